@@ -1,0 +1,1 @@
+"""Stage benchmarks behind ``dmc-mapping bench``: figures printed as ratios measured in one run."""

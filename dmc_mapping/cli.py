@@ -1,0 +1,55 @@
+"""The ``dmc-mapping`` command.
+
+Subcommands are resolved lazily from ``COMMANDS`` so that ``dmc-mapping map info`` does not
+import torch or rclpy. Each target module exposes ``add_arguments(parser)`` and ``run(args) -> int``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+#: name -> (module implementing it, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("dmc_mapping.datasets.demo", "build a map from the sample bag and localize a second traversal"),
+    "run": ("dmc_mapping.nodes.pipeline", "run the four nodes in one process with one shared inference engine"),
+    "map": ("dmc_mapping.core.map_commands", "inspect or export a map store (info, export)"),
+    "convert": ("dmc_mapping.datasets.convert", "convert St. Lucia, Nordland or frame folders to rosbag2"),
+    "synth": ("dmc_mapping.datasets.synth", "generate synthetic traversals of a route with known scene classes"),
+    "replay": ("dmc_mapping.datasets.replay", "replay a bag (raw CDR, /clock, optional lock-step)"),
+    "scene-classes": ("dmc_mapping.datasets.scene_classes", "export reference examples from a labelled traversal"),
+    "train-scene": ("dmc_mapping.models.training", "train the triplet embedding head on labelled images"),
+    "evaluate": ("dmc_mapping.evaluation.commands", "the paper's experiments (scenes, localization, cache, mapping, ...)"),
+    "report": ("dmc_mapping.evaluation.report", "write the HTML report with plots"),
+    "bench": ("dmc_mapping.benchmarks.commands", "stage and pipeline benchmarks"),
+}
+
+
+def _usage() -> str:
+    width = max(len(name) for name in COMMANDS)
+    lines = ["usage: dmc-mapping <command> [options]", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += ["", "dmc-mapping <command> --help for a command's options."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"dmc-mapping: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module_name, help_ = COMMANDS[name]
+    module = importlib.import_module(module_name)
+    parser = argparse.ArgumentParser(prog=f"dmc-mapping {name}", description=help_)
+    module.add_arguments(parser)
+    args = parser.parse_args(rest)
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""The paper's experiments: metrics, sweeps, plots and the HTML report."""

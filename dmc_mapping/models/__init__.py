@@ -1,0 +1,1 @@
+"""torch models: backbones, checkpoints, embedding heads, memorability, the shared inference engine."""

@@ -1,0 +1,1 @@
+"""rclpy glue: message <-> numpy conversions, QoS profiles, diagnostics helpers, the stamp join."""

@@ -1,0 +1,37 @@
+"""ament_python package definition: colcon builds it, ``ros2 run dmc_mapping <node>`` finds it."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE_NAME = "dmc_mapping"
+
+setup(
+    name=PACKAGE_NAME,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE_NAME}"]),
+        (f"share/{PACKAGE_NAME}", ["package.xml"]),
+        (f"share/{PACKAGE_NAME}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE_NAME}/launch", glob("launch/*.launch.py")),
+    ],
+    # rclpy and the ROS message packages come from the ROS distribution (package.xml) or,
+    # in a plain virtual environment, from requirements.txt: never from install_requires.
+    install_requires=["setuptools", "numpy", "pyyaml", "tqdm"],
+    zip_safe=True,
+    maintainer="dmc_mapping developers",
+    maintainer_email="dmc-mapping@example.org",
+    description="Contextual visual mapping by distance, memorability and scene context.",
+    license="BSD-3-Clause",
+    tests_require=["pytest"],
+    entry_points={
+        "console_scripts": [
+            "scene_classifier_node = dmc_mapping.nodes.scene_classifier_node:main",
+            "memorability_node = dmc_mapping.nodes.memorability_node:main",
+            "dmc_mapper_node = dmc_mapping.nodes.dmc_mapper_node:main",
+            "localizer_node = dmc_mapping.nodes.localizer_node:main",
+            "dmc-mapping = dmc_mapping.cli:main",
+        ],
+    },
+)
