@@ -12,8 +12,8 @@ import pytest
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 if "ROS_DOMAIN_ID" not in os.environ:
-    # Domains 1..100 are valid for every RMW; pid and time keep concurrent runs apart.
-    os.environ["ROS_DOMAIN_ID"] = str(random.Random(os.getpid() ^ int.from_bytes(os.urandom(4))).randint(1, 100))
+    # Domains 1..100 are valid for every RMW; a random one keeps concurrent runs apart.
+    os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"
