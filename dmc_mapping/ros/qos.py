@@ -1,0 +1,41 @@
+"""The QoS profiles of the topic contract (docs/design.md), defined once so publishers and
+subscribers of the same topic always agree."""
+
+from __future__ import annotations
+
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+
+#: camera and odometry input: best effort, keep last 5 (a best-effort subscriber also hears reliable publishers)
+SENSOR_QOS: QoSProfile = qos_profile_sensor_data
+
+#: per-frame results and decisions: reliable, deep enough that a slow consumer does not lose a burst
+RESULT_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=50,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+#: /diagnostics, as diagnostic_aggregator expects
+DIAGNOSTICS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=10,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+
+def latched_qos(depth: int = 1) -> QoSProfile:
+    """Reliable + transient local: a subscriber that joins late still gets the last ``depth`` messages."""
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=max(1, int(depth)),
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
