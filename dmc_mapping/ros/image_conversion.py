@@ -101,6 +101,8 @@ def rgb_to_image(rgb: np.ndarray, header: Header | None = None, encoding: str = 
         raise ImageConversionError(f"unsupported encoding {encoding!r}")
     dtype, channels = _LAYOUTS[encoding]
     pixels = _from_rgb(np.asarray(rgb), encoding, channels)
+    if dtype == np.uint16 and pixels.dtype == np.uint8:
+        pixels = pixels.astype(np.uint16) * 257  # 8-bit grey spans the full 16-bit range
     pixels = np.ascontiguousarray(pixels.astype(dtype, copy=False))
     msg = Image()
     if header is not None:

@@ -19,6 +19,7 @@ from rcl_interfaces.msg import (
     ParameterType,
     SetParametersResult,
 )
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
@@ -102,6 +103,10 @@ class ParameterSet:
             # An empty list cannot tell rclpy its element type: declare it typed instead.
             initial = Parameter.Type.STRING_ARRAY if spec.default == [] else spec.default
             node.declare_parameter(spec.name, initial, spec.descriptor())
+            try:
+                node.get_parameter(spec.name)
+            except ParameterUninitializedException:
+                node.set_parameters([Parameter(spec.name, Parameter.Type.STRING_ARRAY, [])])
         self.values: dict[str, object] = {
             name: _plain(node.get_parameter(name).value, spec.default) for name, spec in self._specs.items()
         }

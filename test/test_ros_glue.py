@@ -1,0 +1,194 @@
+"""The rclpy glue on a real node: parameters, statistics, the latest-only worker, image input."""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
+from dmc_mapping.ros.frame_worker import LatestFrameWorker
+from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
+from dmc_mapping.ros.image_input import create_image_subscription, image_topic_for
+from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.qos import RESULT_QOS
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture
+def node() -> Iterator[Node]:
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node("glue_test", context=context)
+    try:
+        yield node
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def _spin_until(node: Node, condition, timeout_s: float = 10.0) -> bool:
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            executor.spin_once(timeout_sec=0.05)
+        return condition()
+    finally:
+        executor.remove_node(node)
+
+
+SPECS = [
+    ParamSpec("threshold", 0.5, "a threshold", min=0.0, max=1.0),
+    ParamSpec("count", 3, "a count", min=1, max=10),
+    ParamSpec("mode", "fast", "a mode", choices=("fast", "slow")),
+    ParamSpec("names", [], "a list"),
+    ParamSpec("low", 0.1, "must stay below high"),
+    ParamSpec("high", 0.9, "must stay above low"),
+]
+
+
+def _low_below_high(values) -> str | None:
+    return None if values["low"] < values["high"] else "low must be below high"
+
+
+def test_parameters_declared_with_ranges_and_choices(node: Node) -> None:
+    params = ParameterSet(node, SPECS, validate=_low_below_high)
+    assert params["threshold"] == 0.5 and params["names"] == []
+    descriptor = node.describe_parameter("threshold")
+    assert descriptor.floating_point_range[0].to_value == 1.0
+    assert "fast, slow" in node.describe_parameter("mode").additional_constraints
+
+
+def test_parameter_change_applies_and_invalid_values_are_refused(node: Node) -> None:
+    applied: list[dict] = []
+    params = ParameterSet(node, SPECS, on_change=applied.append, validate=_low_below_high)
+    assert node.set_parameters([Parameter("threshold", value=0.25)])[0].successful
+    assert params["threshold"] == 0.25 and applied == [{"threshold": 0.25}]
+    refused = [
+        Parameter("threshold", value=1.5),
+        Parameter("mode", value="warp"),
+        Parameter("count", value=0),
+        Parameter("low", value=0.95),
+    ]
+    for parameter in refused:
+        result = node.set_parameters([parameter])[0]
+        assert not result.successful, parameter.name
+        assert result.reason
+    assert params["mode"] == "fast" and params["low"] == 0.1 and len(applied) == 1
+
+
+def test_invalid_initial_parameters_fail_construction_with_reason() -> None:
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        node = Node("bad", context=context, parameter_overrides=[Parameter("mode", value="warp")])
+        with pytest.raises(ValueError, match="mode must be one of fast, slow"):
+            ParameterSet(node, SPECS)
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
+def test_result_array_round_trip_keeps_float_precision() -> None:
+    array = result_array(Header(frame_id="cam"), "scene", "roundabout", {"score": 0.1 + 0.2, "n": 3, "ok": True})
+    message, values = result_values(array)
+    assert message == "roundabout" and values["n"] == "3" and values["ok"] == "true"
+    assert parse_float(values, "score") == 0.1 + 0.2
+    assert parse_float(values, "missing") is None
+    assert parse_float({"x": "nan"}, "x") is None
+    with pytest.raises(ValueError):
+        result_values(DiagnosticArray())
+
+
+def test_statistics_are_published_on_diagnostics(node: Node) -> None:
+    stats = NodeStatistics(node, period_s=0.1)
+    stats.count("processed", 4)
+    stats.record_latency(0.02)
+    received: list[DiagnosticArray] = []
+    node.create_subscription(DiagnosticArray, "/diagnostics", received.append, 10)
+    assert _spin_until(node, lambda: bool(received))
+    _, values = result_values(received[0])
+    assert values["processed"] == "4"
+    assert received[0].status[0].name == "/glue_test"
+
+
+def _wait_for(condition, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return condition()
+
+
+def test_latest_only_worker_drops_waiting_frames_and_survives_errors(node: Node) -> None:
+    stats = NodeStatistics(node)
+    started, release = threading.Event(), threading.Event()
+    seen: list[int] = []
+
+    def process(item: int) -> None:
+        if item == 0:
+            started.set()
+            release.wait(5)
+        if item == 2:
+            raise RuntimeError("bad frame")
+        seen.append(item)
+
+    worker = LatestFrameWorker(process, stats, "test-worker")
+    worker.submit(0)
+    assert started.wait(5)
+    for item in (1, 2, 3):  # 1 and 2 are replaced while 0 is being processed
+        worker.submit(item)
+    release.set()
+    assert _wait_for(lambda: seen == [0, 3] and worker.idle())
+    worker.submit(2)  # raises inside the worker
+    assert _wait_for(lambda: stats.get("errors") == 1 and worker.idle())
+    worker.submit(5)
+    assert _wait_for(lambda: seen == [0, 3, 5])
+    worker.stop()
+    assert stats.get("dropped") == 2
+
+
+@pytest.mark.parametrize("transport", ["raw", "compressed"])
+def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport: str) -> None:
+    stats = NodeStatistics(node)
+    frames: list[tuple[Header, np.ndarray]] = []
+    create_image_subscription(node, "/cam", transport, lambda h, rgb: frames.append((h, rgb)), stats, RESULT_QOS)
+    topic = image_topic_for("/cam", transport)
+    rgb = np.full((8, 8, 3), (10, 200, 30), np.uint8)
+    if transport == "raw":
+        good = rgb_to_image(rgb, Header(frame_id="cam"))
+        bad = Image(height=8, width=8, encoding="rgb8", step=24, data=bytes(5))
+        publisher = node.create_publisher(Image, topic, RESULT_QOS)
+    else:
+        from sensor_msgs.msg import CompressedImage
+
+        good = rgb_to_compressed(rgb, Header(frame_id="cam"), fmt="png")
+        bad = CompressedImage(format="jpeg", data=b"garbage")
+        publisher = node.create_publisher(CompressedImage, topic, RESULT_QOS)
+    assert _spin_until(node, lambda: publisher.get_subscription_count() > 0)
+    publisher.publish(bad)
+    publisher.publish(good)
+    assert _spin_until(node, lambda: bool(frames))
+    header, received = frames[0]
+    assert header.frame_id == "cam"
+    np.testing.assert_array_equal(received, rgb)
+    assert stats.get("skipped_bad_image") == 1 and stats.get("frames_in") == 2
+
+
+def test_unknown_transport_is_refused() -> None:
+    with pytest.raises(ValueError, match="image_transport"):
+        image_topic_for("/cam", "theora")
