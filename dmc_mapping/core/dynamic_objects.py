@@ -1,0 +1,81 @@
+"""Dynamic-object detectors for staticity that need no model download.
+
+The default is OpenCV's bundled HOG + linear-SVM people detector (Dalal & Triggs). OpenCV 5 moved
+``HOGDescriptor`` out of its main modules, so with an OpenCV 5 wheel it is absent: ``hog_available()``
+says so and ``HogPeopleDetector`` raises ``DetectorUnavailable`` with the reason, and the caller
+chooses what to do (the memorability node switches staticity off and says so once).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dmc_mapping.core.memorability import Box, check_image
+
+
+class DetectorUnavailable(RuntimeError):
+    """The requested detector cannot run in this installation; the message says why and what to do."""
+
+
+def hog_available() -> bool:
+    """True when the installed OpenCV has the HOG people detector."""
+    import cv2
+
+    return hasattr(cv2, "HOGDescriptor") and hasattr(cv2, "HOGDescriptor_getDefaultPeopleDetector")
+
+
+@dataclass(frozen=True)
+class HogParams:
+    win_stride: int = 8  # pixels between detection windows (larger = faster, coarser)
+    scale: float = 1.05  # image pyramid step (larger = faster, misses sizes between levels)
+    hit_threshold: float = 0.0  # SVM margin a window must exceed
+    max_side: int = 640  # frames are downscaled to this longest side before detection (speed)
+
+    def validate(self) -> None:
+        if not 4 <= self.win_stride <= 64:
+            raise ValueError(f"hog win_stride must be in 4..64 pixels, got {self.win_stride!r}")
+        if not 1.01 <= self.scale <= 2.0:
+            raise ValueError(f"hog scale must be in 1.01..2.0, got {self.scale!r}")
+        if not -2.0 <= self.hit_threshold <= 5.0:
+            raise ValueError(f"hog hit_threshold must be in -2..5, got {self.hit_threshold!r}")
+        if not 128 <= self.max_side <= 4096:
+            raise ValueError(f"hog max_side must be in 128..4096 pixels, got {self.max_side!r}")
+
+
+class HogPeopleDetector:
+    """People boxes from OpenCV's default HOG detector (64x128 window: people smaller than ~128 px are missed)."""
+
+    def __init__(self, params: HogParams | None = None) -> None:
+        self.params = params or HogParams()
+        self.params.validate()
+        import cv2
+
+        if not hog_available():
+            raise DetectorUnavailable(
+                f"OpenCV {cv2.__version__} has no HOGDescriptor (OpenCV 5 moved it out of the main modules): "
+                "install an OpenCV 4 wheel (opencv-python-headless<5), or use detector 'torchvision' with a "
+                "weights file, or switch staticity off (detector 'none' or w_staticity 0)"
+            )
+        self._hog = cv2.HOGDescriptor()
+        self._hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
+
+    def __call__(self, image: np.ndarray) -> list[Box]:
+        import cv2
+
+        array = check_image(image)
+        if array.ndim == 3 and array.shape[2] == 4:
+            array = array[:, :, :3]
+        height, width = array.shape[:2]
+        factor = min(1.0, self.params.max_side / max(height, width))
+        if factor < 1.0:
+            array = cv2.resize(array, (max(1, round(width * factor)), max(1, round(height * factor))), interpolation=cv2.INTER_AREA)
+        if array.shape[0] < 128 or array.shape[1] < 64:
+            return []  # smaller than one detection window: nothing can be found
+        stride = (self.params.win_stride, self.params.win_stride)
+        rects, _ = self._hog.detectMultiScale(
+            np.ascontiguousarray(array), hitThreshold=self.params.hit_threshold, winStride=stride, scale=self.params.scale
+        )
+        return [(x / factor, y / factor, (x + w) / factor, (y + h) / factor) for x, y, w, h in np.reshape(rects, (-1, 4))]
+

@@ -1,0 +1,212 @@
+"""Frame memorability after "Memorable Maps" (Zaffar et al.): ResMem, entropy, staticity, combined.
+
+Pure numpy: the ResMem score is computed elsewhere (``dmc_mapping.models.resmem``) and passed in,
+and the dynamic-object detector is injected (``dmc_mapping.core.dynamic_objects``), so this module
+is testable without torch or ROS. Every component lies in [0, 1]; a component whose weight is 0 is
+switched off: it is not computed (that saves its cost) and is reported as NaN ("not computed").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from enum import StrEnum
+
+import numpy as np
+
+#: An axis-aligned box in pixel coordinates of the image given to the detector: (x0, y0, x1, y1).
+Box = tuple[float, float, float, float]
+#: A dynamic-object detector: HxWx3 uint8 RGB -> boxes of the people / vehicles it found.
+Detector = Callable[[np.ndarray], Sequence[Box]]
+
+ENTROPY_BITS = 8.0  # a uint8 grey level carries at most 8 bits: the normalisation of the paper
+
+
+class Footprint(StrEnum):
+    """Neighbourhood of the local entropy filter."""
+
+    DISK = "disk"
+    SQUARE = "square"
+
+
+@dataclass(frozen=True)
+class MemorabilityResult:
+    """One frame's scores; a switched-off component is NaN, the others and ``score`` in [0, 1]."""
+
+    memorability: float
+    entropy: float
+    staticity: float
+    score: float
+
+    def as_dict(self) -> dict[str, float]:
+        return {"memorability": self.memorability, "entropy": self.entropy, "staticity": self.staticity, "score": self.score}
+
+
+@dataclass(frozen=True)
+class MemorabilityParams:
+    """Weights of the combination and the entropy filter; ``validate`` names the faulty field."""
+
+    w_memorability: float = 1.0
+    w_entropy: float = 1.0
+    w_staticity: float = 1.0
+    entropy_footprint: Footprint = Footprint.DISK
+    entropy_radius: int = 4  # neighbourhood radius in pixels of the downscaled image (square side 2r+1)
+    entropy_size: int = 128  # longest side of the downscaled grey image the entropy is computed on
+
+    def validate(self) -> None:
+        for name in ("w_memorability", "w_entropy", "w_staticity"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"{name} must be a finite weight >= 0, got {value!r}")
+        if self.w_memorability + self.w_entropy + self.w_staticity <= 0.0:
+            raise ValueError("at least one of w_memorability, w_entropy, w_staticity must be > 0")
+        if self.entropy_footprint not in tuple(Footprint):
+            raise ValueError(f"entropy_footprint must be one of {[f.value for f in Footprint]}, got {self.entropy_footprint!r}")
+        if not 1 <= self.entropy_radius <= 32:
+            raise ValueError(f"entropy_radius must be in 1..32 pixels, got {self.entropy_radius!r}")
+        if not 8 <= self.entropy_size <= 4096:
+            raise ValueError(f"entropy_size must be in 8..4096 pixels, got {self.entropy_size!r}")
+
+    def replace(self, **changes: object) -> MemorabilityParams:
+        """A validated copy with ``changes`` applied."""
+        if "entropy_footprint" in changes:
+            changes["entropy_footprint"] = Footprint(changes["entropy_footprint"])
+        params = replace(self, **changes)
+        params.validate()
+        return params
+
+    @property
+    def uses_memorability(self) -> bool:
+        return self.w_memorability > 0.0
+
+    @property
+    def uses_entropy(self) -> bool:
+        return self.w_entropy > 0.0
+
+    @property
+    def uses_staticity(self) -> bool:
+        return self.w_staticity > 0.0
+
+
+def check_image(image: np.ndarray) -> np.ndarray:
+    """The image as an array if it is HxW or HxWx{1,3,4} uint8 with at least one pixel; ValueError otherwise."""
+    array = np.asarray(image)
+    if array.dtype != np.uint8:
+        raise ValueError(f"image must be uint8, got {array.dtype}")
+    if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] not in (1, 3, 4)):
+        raise ValueError(f"image must be HxW or HxWx1/3/4, got shape {array.shape}")
+    if array.shape[0] == 0 or array.shape[1] == 0:
+        raise ValueError(f"image is empty, shape {array.shape}")
+    return array
+
+
+def to_grey(image: np.ndarray) -> np.ndarray:
+    """ITU-R BT.601 luma of an RGB(A) image as uint8 (what OpenCV's RGB2GRAY computes); grey passes through."""
+    array = check_image(image)
+    if array.ndim == 2:
+        return array
+    if array.shape[2] == 1:
+        return array[:, :, 0]
+    rgb = array[:, :, :3].astype(np.float32)
+    grey = rgb @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    return np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+
+
+def downscale(grey: np.ndarray, longest_side: int) -> np.ndarray:
+    """Area-averaged copy whose longest side is at most ``longest_side`` (never upscales)."""
+    height, width = grey.shape
+    factor = longest_side / max(height, width)
+    if factor >= 1.0:
+        return grey
+    import cv2  # heavy import kept out of module import so pure-core users stay light
+
+    size = (max(1, round(width * factor)), max(1, round(height * factor)))
+    return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
+
+
+def local_entropy(
+    image: np.ndarray, radius: int = 4, footprint: Footprint | str = Footprint.DISK, size: int = 128
+) -> float:
+    """Mean local Shannon entropy (bits) of the grey image divided by 8 bits, in [0, 1].
+
+    The ceiling for a neighbourhood of n pixels is log2(n) / 8 (0.70 for the default disk of 49
+    pixels): the paper's normalisation by 8 bits, kept so scores compare across settings.
+    """
+    from skimage.filters.rank import entropy as rank_entropy
+    from skimage.morphology import disk, footprint_rectangle
+
+    grey = downscale(to_grey(image), size)
+    shape = Footprint(footprint)
+    neighbourhood = disk(radius) if shape is Footprint.DISK else footprint_rectangle((2 * radius + 1, 2 * radius + 1))
+    bits = rank_entropy(np.ascontiguousarray(grey), neighbourhood)
+    return float(np.clip(bits.mean() / ENTROPY_BITS, 0.0, 1.0))
+
+
+def valid_boxes(boxes: Sequence[Box], height: int, width: int) -> list[tuple[int, int, int, int]]:
+    """Boxes clipped to the image and rounded outward to whole pixels; non-finite or empty ones dropped."""
+    kept = []
+    for box in boxes:
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
+            continue
+        left, right = max(0, math.floor(min(x0, x1))), min(width, math.ceil(max(x0, x1)))
+        top, bottom = max(0, math.floor(min(y0, y1))), min(height, math.ceil(max(y0, y1)))
+        if right > left and bottom > top:
+            kept.append((left, top, right, bottom))
+    return kept
+
+
+def staticity(boxes: Sequence[Box], height: int, width: int) -> float:
+    """1 − (union area of the boxes / image area): overlapping detections are counted once."""
+    if height <= 0 or width <= 0:
+        raise ValueError(f"image size must be positive, got {height}x{width}")
+    clipped = valid_boxes(boxes, height, width)
+    if not clipped:
+        return 1.0
+    covered = np.zeros((height, width), dtype=bool)
+    for left, top, right, bottom in clipped:
+        covered[top:bottom, left:right] = True
+    return float(1.0 - covered.mean())
+
+
+def combine(params: MemorabilityParams, memorability: float, entropy: float, staticity_: float) -> float:
+    """Weighted mean of the switched-on components, clipped to [0, 1]."""
+    pairs = [
+        (params.w_memorability, memorability),
+        (params.w_entropy, entropy),
+        (params.w_staticity, staticity_),
+    ]
+    used = [(w, v) for w, v in pairs if w > 0.0]
+    for _, value in used:
+        if not math.isfinite(value):
+            raise ValueError(f"a switched-on component is not finite: {value!r}")
+    total = sum(w for w, _ in used)
+    return float(np.clip(sum(w * v for w, v in used) / total, 0.0, 1.0))
+
+
+def score_frame(
+    image: np.ndarray,
+    params: MemorabilityParams,
+    memorability: float | None = None,
+    detector: Detector | None = None,
+) -> MemorabilityResult:
+    """All switched-on components of one frame and their combination.
+
+    ``memorability`` is the ResMem score of this frame (required when ``w_memorability`` > 0);
+    ``detector`` finds dynamic objects (required when ``w_staticity`` > 0).
+    """
+    array = check_image(image)
+    nan = float("nan")
+    mem = nan
+    if params.uses_memorability:
+        if memorability is None or not math.isfinite(memorability):
+            raise ValueError(f"w_memorability > 0 needs a finite ResMem score, got {memorability!r}")
+        mem = float(np.clip(memorability, 0.0, 1.0))
+    ent = local_entropy(array, params.entropy_radius, params.entropy_footprint, params.entropy_size) if params.uses_entropy else nan
+    stat = nan
+    if params.uses_staticity:
+        if detector is None:
+            raise ValueError("w_staticity > 0 needs a dynamic-object detector")
+        stat = staticity(detector(array), array.shape[0], array.shape[1])
+    return MemorabilityResult(memorability=mem, entropy=ent, staticity=stat, score=combine(params, mem, ent, stat))
