@@ -204,9 +204,13 @@ def test_hog_finds_real_pedestrians_and_not_an_empty_railway(shared_data) -> Non
     if not hog_available():
         pytest.skip(f"OpenCV {cv2.__version__} has no HOGDescriptor (moved out of OpenCV 5's main modules)")
     samples = shared_data / "scene_class_samples"
-    oxford = cv2.cvtColor(cv2.imread(str(samples / "oxford_pedestrian_crossing_frame_with_annotation_box.png")), cv2.COLOR_BGR2RGB)
+
+    def read_rgb(name: str) -> np.ndarray:
+        return cv2.cvtColor(cv2.imread(str(samples / name)), cv2.COLOR_BGR2RGB)
+
+    oxford = read_rgb("oxford_pedestrian_crossing_frame_with_annotation_box.png")
     pedestrians = cv2.resize(oxford[60:200, 60:180], None, fx=4, fy=4, interpolation=cv2.INTER_CUBIC)
-    railway = cv2.cvtColor(cv2.imread(str(samples / "nordland_bridge_frame_with_annotation_box.png")), cv2.COLOR_BGR2RGB)
+    railway = read_rgb("nordland_bridge_frame_with_annotation_box.png")
     detector = HogPeopleDetector(HogParams(max_side=1024))
     params = MemorabilityParams(w_memorability=0.0, w_entropy=0.0)
     assert score_frame(pedestrians, params, detector=detector).staticity < 1.0

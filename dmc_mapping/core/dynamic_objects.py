@@ -70,7 +70,8 @@ class HogPeopleDetector:
         height, width = array.shape[:2]
         factor = min(1.0, self.params.max_side / max(height, width))
         if factor < 1.0:
-            array = cv2.resize(array, (max(1, round(width * factor)), max(1, round(height * factor))), interpolation=cv2.INTER_AREA)
+            size = (max(1, round(width * factor)), max(1, round(height * factor)))
+            array = cv2.resize(array, size, interpolation=cv2.INTER_AREA)
         if array.shape[0] < 128 or array.shape[1] < 64:
             return []  # smaller than one detection window: nothing can be found
         stride = (self.params.win_stride, self.params.win_stride)

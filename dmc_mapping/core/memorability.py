@@ -62,7 +62,8 @@ class MemorabilityParams:
         if self.w_memorability + self.w_entropy + self.w_staticity <= 0.0:
             raise ValueError("at least one of w_memorability, w_entropy, w_staticity must be > 0")
         if self.entropy_footprint not in tuple(Footprint):
-            raise ValueError(f"entropy_footprint must be one of {[f.value for f in Footprint]}, got {self.entropy_footprint!r}")
+            choices = [f.value for f in Footprint]
+            raise ValueError(f"entropy_footprint must be one of {choices}, got {self.entropy_footprint!r}")
         if not 1 <= self.entropy_radius <= 32:
             raise ValueError(f"entropy_radius must be in 1..32 pixels, got {self.entropy_radius!r}")
         if not 8 <= self.entropy_size <= 4096:
@@ -203,7 +204,9 @@ def score_frame(
         if memorability is None or not math.isfinite(memorability):
             raise ValueError(f"w_memorability > 0 needs a finite ResMem score, got {memorability!r}")
         mem = float(np.clip(memorability, 0.0, 1.0))
-    ent = local_entropy(array, params.entropy_radius, params.entropy_footprint, params.entropy_size) if params.uses_entropy else nan
+    ent = nan
+    if params.uses_entropy:
+        ent = local_entropy(array, params.entropy_radius, params.entropy_footprint, params.entropy_size)
     stat = nan
     if params.uses_staticity:
         if detector is None:
