@@ -1,0 +1,265 @@
+"""The shared inference engine: one backbone per process, one trunk pass per frame.
+
+Nodes started in one process call ``get_engine(...)`` with the same spec and get the same engine,
+and ``trunk_for_frame(key, image)`` computes a frame's trunk once however many nodes ask for it,
+so the scene classifier and the memorability node share the ResNet-152 pass. Preprocessing lives
+here, in one place, so every consumer sees identical inputs.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from dmc_mapping.models.backbones import Backbone, BackboneSpec, build_backbone
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """Resize to ``resize`` = (height, width) (PIL bilinear), optional centre crop, scale to [0, 1].
+
+    The default is exactly ResMem's transform: Resize((256, 256)), CenterCrop(227), ToTensor.
+    """
+
+    resize: tuple[int, int] = (256, 256)
+    crop: int | None = 227
+    normalize: bool = False  # ImageNet mean/std when True
+
+
+PREPROCESSINGS: dict[str, Preprocessing] = {
+    "resmem": Preprocessing(),
+    "imagenet": Preprocessing((256, 256), 224, True),
+}
+
+
+@dataclass
+class TrunkOutput:
+    """Everything one trunk pass produced for a batch, on the engine's device.
+
+    The tensors are inference tensors (made under ``torch.inference_mode()``): feed them to other
+    modules inside ``inference_mode`` too, or ``.clone()`` them first to use them in autograd.
+    """
+
+    inputs: torch.Tensor  # [N, 3, H, W] the preprocessed batch
+    pooled: torch.Tensor  # [N, feature_dim]
+    logits: torch.Tensor | None  # [N, 1000] or None without a classifier
+    feature_maps: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def row(self, i: int) -> TrunkOutput:
+        """Frame ``i`` of the batch, keeping the batch dimension (size 1)."""
+        return TrunkOutput(
+            inputs=self.inputs[i : i + 1],
+            pooled=self.pooled[i : i + 1],
+            logits=None if self.logits is None else self.logits[i : i + 1],
+            feature_maps={name: fm[i : i + 1] for name, fm in self.feature_maps.items()},
+        )
+
+    def __len__(self) -> int:
+        return int(self.pooled.shape[0])
+
+
+def _concat(parts: Sequence[TrunkOutput]) -> TrunkOutput:
+    if len(parts) == 1:
+        return parts[0]
+    logits = None if parts[0].logits is None else torch.cat([p.logits for p in parts])  # type: ignore[misc]
+    return TrunkOutput(
+        inputs=torch.cat([p.inputs for p in parts]),
+        pooled=torch.cat([p.pooled for p in parts]),
+        logits=logits,
+        feature_maps={name: torch.cat([p.feature_maps[name] for p in parts]) for name in parts[0].feature_maps},
+    )
+
+
+def as_rgb_uint8(image: np.ndarray) -> np.ndarray:
+    """Validate a frame: HxWx3 uint8 RGB, or HxW / HxWx1 mono (replicated to three channels)."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"expected a numpy image, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ValueError(f"expected a uint8 image, got dtype {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
+    if image.ndim == 2:
+        image = np.repeat(image[:, :, None], 3, axis=2)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected HxWx3 RGB or HxW mono, got shape {image.shape}")
+    if image.shape[0] < 1 or image.shape[1] < 1:
+        raise ValueError(f"empty image of shape {image.shape}")
+    return image
+
+
+class _PendingFrame:
+    """A frame's trunk result, computed by the first caller and awaited by the others."""
+
+    def __init__(self) -> None:
+        self.done = threading.Event()
+        self.result: TrunkOutput | None = None
+        self.error: BaseException | None = None
+
+
+class InferenceEngine:
+    """A backbone on a device with its preprocessing, batched forward and a per-frame cache.
+
+    Forward passes are serialised (one at a time): the backbone's stage hooks hold per-pass state,
+    and on a few CPU cores concurrent passes only compete for the same cores.
+    """
+
+    def __init__(
+        self,
+        spec: BackboneSpec,
+        device: torch.device,
+        preprocessing: Preprocessing,
+        frame_cache_size: int = 16,
+        backbone: Backbone | None = None,
+    ) -> None:
+        self.spec = spec
+        self.device = device
+        self.preprocessing = preprocessing
+        self.backbone = (backbone or build_backbone(spec)).to(device).eval().requires_grad_(False)
+        self.pass_count = 0
+        self._frame_cache_size = max(1, frame_cache_size)
+        self._frames: OrderedDict[Hashable, _PendingFrame] = OrderedDict()
+        self._frames_lock = threading.Lock()
+        self._forward_lock = threading.Lock()
+        self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
+        self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+
+    @property
+    def feature_dim(self) -> int:
+        return self.backbone.feature_dim
+
+    def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
+        """[N, 3, H, W] float batch on the CPU from HxWx3 uint8 RGB frames (any sizes).
+
+        The resize is PIL's bilinear (what torchvision's Resize does on the PIL images ResMem was
+        trained on), so the "resmem" preprocessing reproduces ResMem's transform exactly.
+        """
+        from PIL import Image
+        from torchvision.transforms import functional as tvf
+
+        if len(images) == 0:
+            raise ValueError("no images to preprocess")
+        p = self.preprocessing
+        height, width = p.resize
+        rows = []
+        for image in images:
+            resized = Image.fromarray(as_rgb_uint8(image)).resize((width, height), Image.Resampling.BILINEAR)
+            chw = torch.from_numpy(np.array(resized)).permute(2, 0, 1)
+            if p.crop is not None:
+                chw = tvf.center_crop(chw, [p.crop, p.crop])
+            rows.append(chw)
+        batch = torch.stack(rows).float().div_(255.0)
+        if p.normalize:
+            batch = (batch - self._mean) / self._std
+        return batch
+
+    def trunk(self, images: Sequence[np.ndarray], batch_size: int = 8) -> TrunkOutput:
+        """Preprocess and run the trunk over ``images`` in batches of ``batch_size``."""
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if len(images) == 0:
+            raise ValueError("no images to run the trunk on")
+        parts = []
+        for start in range(0, len(images), batch_size):
+            inputs = self.preprocess(images[start : start + batch_size]).to(self.device)
+            with self._forward_lock, torch.inference_mode():
+                out = self.backbone(inputs)
+                self.pass_count += 1
+            parts.append(TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps)))
+        return _concat(parts)
+
+    def pooled_features(self, images: Sequence[np.ndarray], batch_size: int = 8) -> np.ndarray:
+        """[N, feature_dim] float32 pooled features on the CPU: the embedding before any head."""
+        return self.trunk(images, batch_size).pooled.float().cpu().numpy()
+
+    def trunk_for_frame(self, key: Hashable, image: np.ndarray) -> TrunkOutput:
+        """The trunk of one frame, computed once per ``key`` (e.g. ``(stamp_ns, frame_id)``).
+
+        The first caller for a key computes; concurrent callers for that key wait for its result.
+        Results stay in a small LRU cache; a failed computation is not cached (a retry recomputes)
+        and its error reaches every caller that waited for it.
+        """
+        with self._frames_lock:
+            pending = self._frames.get(key)
+            owner = pending is None
+            if owner:
+                pending = _PendingFrame()
+                self._frames[key] = pending
+                while len(self._frames) > self._frame_cache_size:
+                    self._frames.popitem(last=False)
+            else:
+                self._frames.move_to_end(key)
+        assert pending is not None
+        if owner:
+            try:
+                pending.result = self.trunk([image], batch_size=1)
+            except BaseException as exc:
+                pending.error = exc
+                with self._frames_lock:
+                    if self._frames.get(key) is pending:
+                        del self._frames[key]
+                raise
+            finally:
+                pending.done.set()
+            return pending.result
+        pending.done.wait()
+        if pending.error is not None:
+            raise pending.error
+        assert pending.result is not None
+        return pending.result
+
+
+def resolve_device(device: str) -> torch.device:
+    """``auto`` takes a GPU when there is one; ``cuda`` without one is an error, not a silent CPU."""
+    name = device.strip().lower()
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cpu":
+        return torch.device("cpu")
+    if name == "cuda" or name.startswith("cuda:"):
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"device {device!r} requested but no CUDA GPU is available")
+        resolved = torch.device(name)
+        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
+            raise RuntimeError(f"device {device!r} requested but only {torch.cuda.device_count()} GPU(s) exist")
+        return resolved
+    raise ValueError(f"unknown device {device!r}: use auto, cpu or cuda")
+
+
+_ENGINES: dict[tuple[BackboneSpec, str, str], InferenceEngine] = {}
+_ENGINES_LOCK = threading.Lock()
+
+
+def get_engine(
+    spec: BackboneSpec = BackboneSpec(),  # noqa: B008 - frozen dataclass, safe as a default
+    preprocessing: str = "resmem",
+    device: str = "auto",
+    threads: int = 0,
+) -> InferenceEngine:
+    """The process's engine for (spec, preprocessing, device), built on first use (thread-safe).
+
+    ``threads`` > 0 sets torch's intra-op thread count, which is process-wide.
+    """
+    if preprocessing not in PREPROCESSINGS:
+        raise ValueError(f"unknown preprocessing {preprocessing!r}: use one of {sorted(PREPROCESSINGS)}")
+    if threads < 0:
+        raise ValueError(f"threads must be >= 0, got {threads}")
+    resolved = resolve_device(device)
+    if threads > 0:
+        torch.set_num_threads(threads)
+    key = (spec, preprocessing, str(resolved))
+    with _ENGINES_LOCK:
+        engine = _ENGINES.get(key)
+        if engine is None:
+            # Another preprocessing of the same trunk reuses its weights instead of loading them again.
+            shared = next((e.backbone for (s, _, d), e in _ENGINES.items() if s == spec and d == str(resolved)), None)
+            engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared)
+            _ENGINES[key] = engine
+        return engine
