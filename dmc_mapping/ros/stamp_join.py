@@ -1,0 +1,321 @@
+"""Pair each camera frame with its per-frame results and its interpolated pose, by image stamp.
+
+The mapper receives four independent streams: images, odometry, scene results and memorability
+results (the last two stamped with the image they describe, and possibly arriving before it). This
+module is the rendezvous. It is pure Python (no rclpy), so its rules are unit-tested without ROS.
+
+Rules (why each exists):
+
+* Frames leave in stamp order, oldest first, each exactly once: either *ready* (everything the
+  strategy needs is there) or *skipped* with a reason. Algorithm 1 measures distance along the path,
+  so deciding a newer frame before an older one would make the path run backwards.
+* Which results a frame needs depends on the strategy (``required_channels``): ``distance`` needs
+  only a pose, ``memorability`` the memorability score, ``context`` the scene result, ``dmc`` both.
+* A frame waits for odometry at or past its stamp, so its pose is interpolated rather than held
+  from the last sample; only when it times out does it settle for a held pose (the trajectory's
+  ``max_extrapolation_ns``), which covers the last frames of a recording.
+* A frame is given up on ("skipped", never accepted) when a required input can no longer arrive:
+
+  - *overtaken*: a producer publishes its results in stamp order (one worker thread per node,
+    reliable in-order DDS delivery per writer), so a result newer than a waiting frame means that
+    producer dropped or deliberately skipped the frame (``min_process_distance``). Odometry newer
+    than the frame without a pose at its stamp (a gap, or the frame predates the first odometry)
+    means the pose never comes. This rule does not depend on replay speed at all.
+  - *timeout*: ``timeout_s`` seconds of **wall time** since the image arrived, for a producer that
+    stopped altogether. Wall time, not stamp time, because the stamps of a bag replayed at 10x
+    advance ten times faster than the classifier can work; a replay at any rate only changes how
+    often the overtaken rule fires first.
+  - *evicted*: the buffer holds at most ``max_frames`` waiting frames; the oldest leaves when full.
+
+* Results that arrive before their image wait (bounded) and are matched when the image arrives.
+  Results for a frame already emitted are counted as ``late_result`` and dropped.
+"""
+
+from __future__ import annotations
+
+import bisect
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, Generic, Protocol, TypeVar
+
+from dmc_mapping.core.sampling import Strategy
+from dmc_mapping.core.trajectory import PoseSample
+
+ImageT = TypeVar("ImageT")
+
+
+class Channel(StrEnum):
+    """A per-frame result stream, published with the image's header stamp."""
+
+    SCENE = "scene"
+    MEMORABILITY = "memorability"
+
+
+class SkipReason(StrEnum):
+    """Why a frame left the join without being decided."""
+
+    NO_POSE = "no_pose"
+    NO_SCENE = "no_scene"
+    NO_MEMORABILITY = "no_memorability"
+    EVICTED = "evicted"
+    OUT_OF_ORDER = "out_of_order"
+    DUPLICATE_STAMP = "duplicate_stamp"
+
+
+_MISSING_REASON = {Channel.SCENE: SkipReason.NO_SCENE, Channel.MEMORABILITY: SkipReason.NO_MEMORABILITY}
+
+_REQUIRED: dict[Strategy, frozenset[Channel]] = {
+    Strategy.DISTANCE: frozenset(),
+    Strategy.MEMORABILITY: frozenset({Channel.MEMORABILITY}),
+    Strategy.CONTEXT: frozenset({Channel.SCENE}),
+    Strategy.DMC: frozenset({Channel.SCENE, Channel.MEMORABILITY}),
+}
+
+
+def required_channels(strategy: Strategy | str) -> frozenset[Channel]:
+    """The result streams a strategy cannot decide without (a pose is always required)."""
+    return _REQUIRED[Strategy(strategy)]
+
+
+class PoseSource(Protocol):
+    """What the join needs from ``core.trajectory.Trajectory``."""
+
+    def add(self, sample: PoseSample) -> bool: ...
+
+    def pose_at(self, stamp_ns: int) -> PoseSample | None: ...
+
+    def path_position_at(self, stamp_ns: int) -> float | None: ...
+
+    def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class JoinedFrame(Generic[ImageT]):
+    """One frame leaving the join. ``skip_reason is None`` means it is ready for a decision."""
+
+    stamp_ns: int
+    image: ImageT
+    pose: PoseSample | None
+    path_position: float | None
+    results: dict[Channel, Any]
+    skip_reason: SkipReason | None = None
+    missing: tuple[str, ...] = ()  # every input that was missing when a frame was skipped
+
+    @property
+    def ready(self) -> bool:
+        return self.skip_reason is None
+
+    def result(self, channel: Channel) -> Any | None:
+        return self.results.get(channel)
+
+
+@dataclass
+class _Pending(Generic[ImageT]):
+    stamp_ns: int
+    image: ImageT
+    arrived_s: float
+    results: dict[Channel, Any] = field(default_factory=dict)
+
+
+class StampJoin(Generic[ImageT]):
+    """Bounded rendezvous of images, odometry and per-frame results; see the module docstring.
+
+    Feed it with ``add_image``, ``add_pose`` and ``add_result``, then call ``drain()`` (after each
+    input and periodically, so that timeouts fire) to get the frames that are resolved, in stamp
+    order. Not thread-safe: the owning node serialises its callbacks.
+    """
+
+    def __init__(
+        self,
+        trajectory: PoseSource,
+        required: Iterable[Channel] = (),
+        max_frames: int = 60,
+        timeout_s: float = 2.0,
+        max_early_results: int | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if max_frames < 1:
+            raise ValueError(f"max_frames must be at least 1, got {max_frames}")
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        self._trajectory = trajectory
+        self.required = frozenset(required)
+        self.max_frames = max_frames
+        self.timeout_s = timeout_s
+        self.max_early_results = max_early_results if max_early_results is not None else 4 * max_frames
+        self._clock = clock
+        self.counters: Counter[str] = Counter()
+        self._pending: list[_Pending[ImageT]] = []  # sorted by stamp
+        self._early: dict[Channel, dict[int, Any]] = {channel: {} for channel in Channel}
+        self._latest_result_ns: dict[Channel, int] = {}
+        self._latest_pose_ns: int | None = None
+        self._last_emitted_ns: int | None = None
+        self._out: list[JoinedFrame[ImageT]] = []
+
+    # --- inputs ---------------------------------------------------------------------------
+
+    def add_image(self, stamp_ns: int, image: ImageT) -> None:
+        """Queue a frame; an image older than one already emitted is skipped at once."""
+        self.counters["images"] += 1
+        if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns:
+            reason = SkipReason.DUPLICATE_STAMP if stamp_ns == self._last_emitted_ns else SkipReason.OUT_OF_ORDER
+            self._skip_now(stamp_ns, image, reason)
+            return
+        index = bisect.bisect_left([p.stamp_ns for p in self._pending], stamp_ns)
+        if index < len(self._pending) and self._pending[index].stamp_ns == stamp_ns:
+            self._skip_now(stamp_ns, image, SkipReason.DUPLICATE_STAMP)
+            return
+        frame = _Pending(stamp_ns, image, self._clock())
+        for channel, early in self._early.items():
+            if stamp_ns in early:
+                frame.results[channel] = early.pop(stamp_ns)
+        self._pending.insert(index, frame)
+        while len(self._pending) > self.max_frames:
+            oldest = self._pending.pop(0)
+            located = self._locate(oldest.stamp_ns)
+            self._emit(oldest, located, self._missing(oldest, located), SkipReason.EVICTED)
+
+    def add_pose(self, sample: PoseSample) -> bool:
+        """Add odometry to the trajectory; False when the trajectory refused it (its counters say why)."""
+        accepted = self._trajectory.add(sample)
+        if accepted and (self._latest_pose_ns is None or sample.stamp_ns > self._latest_pose_ns):
+            self._latest_pose_ns = sample.stamp_ns
+        return accepted
+
+    def add_result(self, channel: Channel, stamp_ns: int, result: Any) -> None:
+        """Attach a scene or memorability result to its frame, or keep it until the image arrives."""
+        self.counters[f"{channel}_results"] += 1
+        latest = self._latest_result_ns.get(channel)
+        if latest is None or stamp_ns > latest:
+            self._latest_result_ns[channel] = stamp_ns
+        for frame in self._pending:
+            if frame.stamp_ns == stamp_ns:
+                if channel in frame.results:
+                    self.counters["duplicate_result"] += 1
+                else:
+                    frame.results[channel] = result
+                return
+        if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns:
+            self.counters["late_result"] += 1
+            return
+        early = self._early[channel]
+        if stamp_ns in early:
+            self.counters["duplicate_result"] += 1
+            return
+        early[stamp_ns] = result
+        if len(early) > self.max_early_results:
+            del early[min(early)]
+            self.counters["orphan_result"] += 1
+
+    # --- outputs --------------------------------------------------------------------------
+
+    def drain(self) -> list[JoinedFrame[ImageT]]:
+        """Resolve what can be resolved now and return the frames leaving the join, oldest first.
+
+        A waiting frame that may still complete holds back every newer frame (stamp order); the
+        timeout bounds that wait.
+        """
+        now = self._clock()
+        while self._pending:
+            frame = self._pending[0]
+            located = self._locate(frame.stamp_ns)
+            missing = self._missing(frame, located)
+            if missing or not self._pose_final(frame.stamp_ns):
+                if now - frame.arrived_s >= self.timeout_s:
+                    self.counters["timeout"] += 1
+                elif self._overtaken(frame, located):
+                    self.counters["overtaken"] += 1
+                else:
+                    break
+            self._pending.pop(0)
+            self._emit(frame, located, missing)
+        self._prune_early()
+        out, self._out = self._out, []
+        return out
+
+    def flush(self) -> list[JoinedFrame[ImageT]]:
+        """Give up waiting: emit every pending frame, ready or skipped (shutdown, map save)."""
+        out = self.drain()
+        while self._pending:
+            frame = self._pending.pop(0)
+            located = self._locate(frame.stamp_ns)
+            self._emit(frame, located, self._missing(frame, located))
+        self._prune_early()
+        out += self._out
+        self._out = []
+        return out
+
+    def reset(self) -> None:
+        """Forget every pending frame and result and the trajectory (the mapper's ``~/reset``)."""
+        self._pending.clear()
+        for early in self._early.values():
+            early.clear()
+        self._latest_result_ns.clear()
+        self._latest_pose_ns = None
+        self._last_emitted_ns = None
+        self._out.clear()
+        self._trajectory.reset()
+
+    def __len__(self) -> int:
+        """Frames waiting for inputs."""
+        return len(self._pending)
+
+    @property
+    def early_results(self) -> int:
+        """Results held for images that have not arrived yet."""
+        return sum(len(early) for early in self._early.values())
+
+    # --- internals ------------------------------------------------------------------------
+
+    def _locate(self, stamp_ns: int) -> tuple[PoseSample, float] | None:
+        pose = self._trajectory.pose_at(stamp_ns)
+        path_position = self._trajectory.path_position_at(stamp_ns) if pose is not None else None
+        return None if pose is None or path_position is None else (pose, path_position)
+
+    def _pose_final(self, stamp_ns: int) -> bool:
+        """Odometry at or past the stamp has arrived, so the pose is interpolated, not held."""
+        return self._latest_pose_ns is not None and self._latest_pose_ns >= stamp_ns
+
+    def _missing(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> tuple[str, ...]:
+        missing = [] if located is not None else ["pose"]
+        missing += sorted(str(channel) for channel in self.required - frame.results.keys())
+        return tuple(missing)
+
+    def _overtaken(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> bool:
+        """True when a missing input provably never arrives, so waiting for the rest is pointless."""
+        if located is None and self._pose_final(frame.stamp_ns):
+            return True
+        missing_results = self.required - frame.results.keys()
+        return any(self._latest_result_ns.get(channel, frame.stamp_ns) > frame.stamp_ns for channel in missing_results)
+
+    def _skip_now(self, stamp_ns: int, image: ImageT, reason: SkipReason) -> None:
+        self.counters[f"skipped_{reason}"] += 1
+        self._out.append(JoinedFrame(stamp_ns, image, None, None, {}, reason, ()))
+
+    def _emit(
+        self,
+        frame: _Pending[ImageT],
+        located: tuple[PoseSample, float] | None,
+        missing: tuple[str, ...],
+        reason: SkipReason | None = None,
+    ) -> None:
+        """Queue a frame for output: ready when nothing is missing, else skipped for its first missing input."""
+        pose, path_position = located if located is not None else (None, None)
+        if reason is None and missing:
+            reason = SkipReason.NO_POSE if missing[0] == "pose" else _MISSING_REASON[Channel(missing[0])]
+        self.counters["ready" if reason is None else f"skipped_{reason}"] += 1
+        self._out.append(JoinedFrame(frame.stamp_ns, frame.image, pose, path_position, dict(frame.results), reason, missing))
+        self._last_emitted_ns = frame.stamp_ns
+
+    def _prune_early(self) -> None:
+        """Early results at or before the last emitted frame can never meet their image."""
+        if self._last_emitted_ns is None:
+            return
+        for early in self._early.values():
+            stale = [stamp for stamp in early if stamp <= self._last_emitted_ns]
+            for stamp in stale:
+                del early[stamp]
+            self.counters["orphan_result"] += len(stale)
