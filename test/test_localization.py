@@ -1,0 +1,313 @@
+"""Unit tests of dmc_mapping.core.localization: patchnorm, distances, window prediction, global
+fallback, sequence matching, faiss/numpy agreement, map loading. No ROS, no torch."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from dmc_mapping.core.localization import (
+    DescriptorIndex,
+    Localizer,
+    Metric,
+    PatchNormDescriber,
+    PatchNormParams,
+    PcaProjection,
+    SearchParams,
+    WindowUnit,
+    build_index,
+    contrast_enhance,
+    distances,
+    load_map_descriptors,
+    patch_normalise,
+    patchnorm_descriptor,
+)
+from dmc_mapping.core.visual_map import Keyframe, VisualMap
+
+RNG = np.random.default_rng(7)
+
+
+def random_index(n: int, dim: int = 32, metric: Metric = Metric.COSINE, path=None, **kwargs) -> DescriptorIndex:
+    matrix = RNG.normal(size=(n, dim)).astype(np.float32)
+    path = np.arange(n, dtype=float) if path is None else path
+    return DescriptorIndex.build(metric, range(100, 100 + n), matrix, path, **kwargs)
+
+
+# ----------------------------------------------------------------------------- patchnorm
+
+
+def test_patchnorm_patches_are_zero_mean_unit_variance():
+    image = RNG.integers(0, 256, size=(120, 160, 3), dtype=np.uint8)
+    vector = patchnorm_descriptor(image)
+    assert vector.shape == (64 * 32,) and vector.dtype == np.float32
+    patches = vector.reshape(4, 8, 8, 8).transpose(0, 2, 1, 3).reshape(-1, 64)
+    np.testing.assert_allclose(patches.mean(axis=1), 0.0, atol=1e-5)
+    np.testing.assert_allclose(patches.std(axis=1), 1.0, atol=1e-4)
+
+
+def test_patchnorm_flat_patches_become_zeros_not_nan():
+    image = np.full((32, 64), 17, dtype=np.uint8)
+    image[:8, :8] = np.arange(64, dtype=np.uint8).reshape(8, 8)  # one patch with texture
+    grey = patch_normalise(image.astype(np.float32), 8)
+    assert np.all(np.isfinite(grey))
+    assert np.count_nonzero(grey[8:, :]) == 0 and np.count_nonzero(grey[:8, 8:]) == 0
+    assert np.count_nonzero(grey[:8, :8]) > 0
+
+
+def test_patchnorm_is_invariant_to_brightness_and_contrast_per_patch():
+    image = RNG.integers(40, 120, size=(32, 64), dtype=np.uint8)
+    brighter = (image.astype(np.int32) * 2 + 10).astype(np.uint8)
+    np.testing.assert_allclose(patchnorm_descriptor(image), patchnorm_descriptor(brighter), atol=1e-4)
+
+
+def test_patchnorm_same_for_mono_and_equivalent_rgb():
+    grey = RNG.integers(0, 256, size=(48, 96), dtype=np.uint8)
+    rgb = np.repeat(grey[:, :, None], 3, axis=2)
+    np.testing.assert_allclose(patchnorm_descriptor(grey), patchnorm_descriptor(rgb), atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "image", [np.zeros((0, 10, 3), np.uint8), np.zeros(5, np.uint8), np.full((32, 64), np.nan, np.float32)]
+)
+def test_patchnorm_rejects_malformed_images(image):
+    with pytest.raises(ValueError):
+        patchnorm_descriptor(image)
+
+
+def test_patchnorm_params_validate_patch_grid():
+    with pytest.raises(ValueError, match="whole number"):
+        PatchNormDescriber(PatchNormParams(width=60, height=32, patch=8))
+    assert PatchNormParams().name == "patchnorm-64x32-8"
+
+
+def test_mad_distance_is_mean_absolute_difference():
+    a, b = RNG.normal(size=16).astype(np.float32), RNG.normal(size=(3, 16)).astype(np.float32)
+    np.testing.assert_allclose(distances(a, b, Metric.MAD), np.abs(b - a).mean(axis=1), rtol=1e-6)
+
+
+def test_cosine_and_euclidean_on_unit_vectors():
+    index = random_index(20, metric=Metric.COSINE)
+    query = index.matrix[3]
+    d = index.distances(query)
+    assert int(np.argmin(d)) == 3 and d[3] == pytest.approx(0.0, abs=1e-6)
+    euclid = distances(query, index.matrix, Metric.EUCLIDEAN)
+    np.testing.assert_allclose(euclid, np.linalg.norm(index.matrix - query, axis=1), atol=1e-5)
+
+
+def test_contrast_enhance_is_a_local_z_score():
+    values = np.array([5.0, 5.0, 5.0, 5.0])
+    assert np.all(contrast_enhance(values, 2) == 0.0)
+    values = np.array([1.0, 2.0, 3.0, 10.0, 3.0, 2.0, 1.0])
+    enhanced = contrast_enhance(values, 1)
+    window = values[2:5]
+    assert enhanced[3] == pytest.approx((10.0 - window.mean()) / window.std())
+
+
+def test_pca_reduces_and_normalises():
+    matrix = RNG.normal(size=(50, 20)).astype(np.float32)
+    pca = PcaProjection.fit(matrix, 8, whiten=True)
+    projected = pca.apply(matrix)
+    assert projected.shape == (50, 8)
+    np.testing.assert_allclose(np.linalg.norm(projected, axis=1), 1.0, atol=1e-5)
+    with pytest.raises(ValueError):
+        PcaProjection.fit(matrix[:1], 8)
+
+
+# ----------------------------------------------------------------------------- search
+
+
+def test_global_search_at_start_then_windowed_after_a_confident_match():
+    index = random_index(500)
+    localizer = Localizer(index, SearchParams(window=50, min_margin=0.5))
+    first = localizer.localize(index.matrix[200], path_position=0.0)
+    assert first.global_search and first.row == 200 and first.confident
+    assert first.window_label == "global"
+    second = localizer.localize(index.matrix[210], path_position=10.0)
+    assert not second.global_search and second.row == 210
+    assert second.n_candidates == 50
+    # the window is centred on the predicted row 200 + 10
+    assert second.window_start_id == 100 + 185 and second.window_end_id == 100 + 234
+
+
+def test_window_prediction_follows_path_positions_on_uneven_keyframe_spacing():
+    path = np.cumsum(RNG.uniform(0.5, 20.0, size=300))
+    index = random_index(300, path=path)
+    localizer = Localizer(index, SearchParams(window=20))
+    localizer.localize(index.matrix[100], path_position=1000.0)
+    travelled = path[160] - path[100] + 0.1
+    assert localizer.predicted_row(1000.0 + travelled) == 160
+    rows = localizer.candidate_rows(1000.0 + travelled)
+    assert rows[0] == 150 and rows[-1] == 169
+    # no odometry: the window stays on the last confident match
+    assert localizer.predicted_row(None) == 100
+
+
+def test_window_in_metres_selects_keyframes_by_path_distance():
+    path = np.arange(0, 1000, 5.0)  # one keyframe every 5 m
+    index = random_index(len(path), path=path)
+    localizer = Localizer(index, SearchParams(window=100.0, window_unit=WindowUnit.METRES))
+    localizer.localize(index.matrix[40], path_position=0.0)
+    rows = localizer.candidate_rows(50.0)  # predicted at 200 m + 50 m = row 50
+    assert rows[0] == 40 and rows[-1] == 60  # +-50 m
+
+
+def test_lost_after_k_unconfident_queries_goes_global_again():
+    index = random_index(400)
+    localizer = Localizer(index, SearchParams(window=40, lost_after=3, min_margin=0.5))
+    assert localizer.localize(index.matrix[100], 0.0).confident
+    noise = np.zeros(index.dim, dtype=np.float32)  # equidistant from everything: never confident
+    results = [localizer.localize(noise, float(i)) for i in range(1, 5)]
+    assert [r.global_search for r in results] == [False, False, False, True]
+    assert not any(r.confident for r in results)
+    recovered = localizer.localize(index.matrix[300], 5.0)
+    assert recovered.global_search and recovered.row == 300 and recovered.confident
+    assert not localizer.localize(index.matrix[302], 7.0).global_search
+
+
+def test_window_zero_means_always_global():
+    index = random_index(100)
+    localizer = Localizer(index, SearchParams(window=0))
+    assert all(localizer.localize(index.matrix[i], float(i)).global_search for i in range(5))
+
+
+def test_sequence_matching_resolves_an_aliased_place_single_frames_get_wrong():
+    rng = np.random.default_rng(3)
+    map_matrix = rng.normal(size=(400, 64)).astype(np.float32)
+    queries = {t: map_matrix[t] + rng.normal(scale=0.3, size=64).astype(np.float32) for t in range(290, 305)}
+    map_matrix[104] = queries[304]  # a look-alike elsewhere on the route, closer than the true place
+    index = DescriptorIndex.build(Metric.COSINE, range(400), map_matrix, np.arange(400.0))
+    single = Localizer(index, SearchParams(window=0, sequence_length=1))
+    sequence = Localizer(index, SearchParams(window=0, sequence_length=8))
+    for t in range(290, 305):
+        single_result = single.localize(queries[t], float(t))
+        sequence_result = sequence.localize(queries[t], float(t))
+    assert single_result.keyframe_id == 104
+    assert sequence_result.keyframe_id == 304
+    assert sequence_result.velocity == pytest.approx(1.0, abs=0.15)
+
+
+def test_sequence_matching_without_odometry_uses_frames_as_steps():
+    rng = np.random.default_rng(4)
+    map_matrix = rng.normal(size=(200, 32)).astype(np.float32)
+    index = DescriptorIndex.build(Metric.COSINE, range(200), map_matrix, np.arange(200.0))
+    params = SearchParams(window=0, sequence_length=5, velocity_min=1.5, velocity_max=2.5)
+    localizer = Localizer(index, params)
+    for t in range(50, 60):  # the map advances 2 rows per query frame
+        query = map_matrix[2 * t] + rng.normal(scale=0.5, size=32).astype(np.float32)
+        result = localizer.localize(query, None)
+    assert result.row == 118 and result.velocity == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("metric", [Metric.COSINE, Metric.EUCLIDEAN, Metric.MAD])
+def test_faiss_and_numpy_agree_on_the_top_match(metric):
+    index_np = random_index(3000, dim=64, metric=metric)
+    index_faiss = DescriptorIndex.build(metric, index_np.ids, index_np.matrix, index_np.path_positions, faiss_threshold=1)
+    assert index_faiss.uses_faiss() and not index_np.uses_faiss()
+    for i in range(0, 3000, 250):
+        query = index_np.matrix[i] + RNG.normal(scale=0.3, size=64).astype(np.float32)
+        a = Localizer(index_np, SearchParams(window=0)).localize(query)
+        b = Localizer(index_faiss, SearchParams(window=0)).localize(query)
+        assert a.keyframe_id == b.keyframe_id
+        assert a.distance == pytest.approx(b.distance, rel=1e-3, abs=1e-4)
+
+
+def test_live_index_grows_and_faiss_sees_new_rows():
+    index = DescriptorIndex(Metric.COSINE, 16, faiss_threshold=1)
+    vectors = RNG.normal(size=(70, 16)).astype(np.float32)
+    for i in range(60):
+        index.append(i, vectors[i], float(i))
+    localizer = Localizer(index, SearchParams(window=0))
+    assert localizer.localize(vectors[59]).keyframe_id == 59
+    for i in range(60, 70):
+        index.append(i, vectors[i], float(i))
+    assert len(index) == 70
+    assert localizer.localize(vectors[65]).keyframe_id == 65
+
+
+def test_bad_queries_and_empty_map():
+    index = random_index(10, dim=8)
+    localizer = Localizer(index)
+    with pytest.raises(ValueError, match="8"):
+        localizer.localize(np.zeros(9, np.float32))
+    with pytest.raises(ValueError, match="non-finite"):
+        localizer.localize(np.full(8, np.nan, np.float32))
+    # NaN odometry is treated as unknown, not propagated
+    assert localizer.localize(index.matrix[2], float("nan")).row == 2
+    assert Localizer(DescriptorIndex(Metric.MAD, 8)).localize(np.zeros(8, np.float32)) is None
+
+
+def test_margin_is_nan_without_a_runner_up_and_then_not_confident():
+    index = random_index(3, dim=8)
+    result = Localizer(index, SearchParams(exclusion=2)).localize(index.matrix[1])
+    assert np.isnan(result.margin) and not result.confident
+
+
+@pytest.mark.parametrize(
+    "change", [{"window": -1}, {"sequence_length": 0}, {"velocity_min": 2.0, "velocity_max": 1.0}, {"lost_after": 0}]
+)
+def test_invalid_search_params_are_refused(change):
+    with pytest.raises(ValueError):
+        SearchParams().replace(**change)
+
+
+# ----------------------------------------------------------------------------- map loading
+
+
+def make_map(path, count: int = 6) -> None:
+    with VisualMap.open(path, "create") as store:
+        for i in range(count):
+            image = RNG.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)
+            store.append(
+                Keyframe(
+                    stamp_ns=1_000 + i, frame_id="camera", position=(float(i), 0.0, 0.0), orientation=(0, 0, 0, 1),
+                    scene_class="tunnel" if i % 2 else "station", score=0.1, memorability=0.5, reason="distance",
+                    distance_since_last=1.0, path_position=float(i), image=image,
+                )
+            )
+
+
+def test_descriptors_missing_from_the_map_are_computed_and_stored(tmp_path):
+    path = tmp_path / "map.db"
+    make_map(path)
+    describer = PatchNormDescriber()
+    with VisualMap.open(path, "append") as store:
+        rows = load_map_descriptors(store, describer, batch_size=4, progress=False)
+        assert rows.computed == 6 and rows.stored == 6 and len(rows) == 6
+        assert describer.name in store.descriptor_names()
+        again = load_map_descriptors(store, describer, progress=False)
+        assert again.computed == 0
+        np.testing.assert_array_equal(again.matrix, rows.matrix)
+    assert rows.scene_classes[:2] == ["station", "tunnel"]
+    index = build_index(rows, describer.metric)
+    assert Localizer(index).localize(rows.matrix[4]).keyframe_id == int(rows.ids[4])
+
+
+def test_read_only_map_computes_without_storing(tmp_path):
+    path = tmp_path / "map.db"
+    make_map(path, 3)
+    with VisualMap.open(path, "read") as store:
+        rows = load_map_descriptors(store, PatchNormDescriber(), progress=False)
+        assert rows.computed == 3 and rows.stored == 0
+        assert store.descriptor_names() == []
+
+
+def test_keyframe_with_corrupt_image_is_skipped_with_a_reason(tmp_path):
+    path = tmp_path / "map.db"
+    make_map(path, 4)
+    with sqlite3.connect(path) as conn:
+        conn.execute("UPDATE keyframes SET image = x'00ff' WHERE id = 2")
+    with VisualMap.open(path, "append") as store:
+        rows = load_map_descriptors(store, PatchNormDescriber(), progress=False)
+    assert rows.ids.tolist() == [1, 3, 4]
+    assert len(rows.skipped) == 1 and "keyframe 2" in rows.skipped[0]
+
+
+def test_empty_map_gives_an_empty_index(tmp_path):
+    path = tmp_path / "map.db"
+    VisualMap.open(path, "create").close()
+    with VisualMap.open(path, "read") as store:
+        rows = load_map_descriptors(store, PatchNormDescriber(), progress=False)
+    index = build_index(rows, Metric.MAD)
+    assert len(index) == 0 and Localizer(index).localize(np.zeros(2048, np.float32)) is None
