@@ -1,4 +1,5 @@
-"""Core memorability scoring (no torch, no ROS): entropy, staticity, the combination, bad input."""
+"""Memorability scoring: entropy, staticity, the combination, bad input (core, no torch), and the
+optional torchvision detector."""
 
 from __future__ import annotations
 
@@ -215,3 +216,65 @@ def test_hog_finds_real_pedestrians_and_not_an_empty_railway(shared_data) -> Non
     params = MemorabilityParams(w_memorability=0.0, w_entropy=0.0)
     assert score_frame(pedestrians, params, detector=detector).staticity < 1.0
     assert score_frame(railway, params, detector=detector).staticity == 1.0
+
+
+# --- the optional torchvision detector (models/detection.py) -------------------------------------
+
+
+class FixedDetections:
+    """Stands in for a torchvision detection model: returns the same output for any image."""
+
+    def __init__(self, boxes, labels, scores) -> None:
+        self.output = {"boxes": boxes, "labels": labels, "scores": scores}
+        self.calls = 0
+
+    def to(self, _device):
+        return self
+
+    def eval(self):
+        return self
+
+    def __call__(self, tensors):
+        self.calls += 1
+        assert len(tensors) == 1 and tensors[0].shape[0] == 3 and float(tensors[0].max()) <= 1.0
+        return [self.output]
+
+
+def test_torchvision_detector_keeps_dynamic_classes_above_threshold() -> None:
+    torch = pytest.importorskip("torch")
+    from dmc_mapping.models.detection import TorchvisionDetector
+
+    model = FixedDetections(
+        boxes=torch.tensor([[0, 0, 10, 10], [10, 10, 20, 20], [20, 20, 30, 30], [30, 30, 40, 40]], dtype=torch.float32),
+        labels=torch.tensor([1, 3, 15, 1]),  # person, car, bench (static), person
+        scores=torch.tensor([0.9, 0.6, 0.99, 0.3]),
+    )
+    detector = TorchvisionDetector(model, score_threshold=0.5)  # type: ignore[arg-type]
+    assert detector(EDGE_IMAGES["random"]) == [(0.0, 0.0, 10.0, 10.0), (10.0, 10.0, 20.0, 20.0)]
+    assert detector(EDGE_IMAGES["one_pixel_wide"]) == [] and model.calls == 1  # too thin to run the model
+    with pytest.raises(ValueError, match="score_threshold"):
+        TorchvisionDetector(model, score_threshold=1.5)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+def test_torchvision_detector_loads_a_weights_file_strictly(tmp_path) -> None:
+    torch = pytest.importorskip("torch")
+    from torchvision import models
+
+    from dmc_mapping.models.backbones import CheckpointError
+    from dmc_mapping.models.detection import DEFAULT_ARCH, TorchvisionDetector, build_detection_model
+
+    torch.manual_seed(0)
+    network = models.get_model(DEFAULT_ARCH, weights=None, weights_backbone=None)
+    weights = tmp_path / "detector.pt"
+    torch.save(network.state_dict(), weights)
+    detector = TorchvisionDetector.from_file(weights, score_threshold=0.0)
+    result = score_frame(EDGE_IMAGES["random"], MemorabilityParams(w_memorability=0.0), detector=detector)
+    assert 0.0 <= result.staticity <= 1.0  # random weights: any boxes, but a valid score
+
+    partial = tmp_path / "partial.pt"
+    torch.save({k: v for k, v in network.state_dict().items() if not k.startswith("roi_heads.")}, partial)
+    with pytest.raises(CheckpointError, match=r"partial\.pt.*missing"):
+        build_detection_model(partial)
+    with pytest.raises(ValueError, match="unknown torchvision detection architecture"):
+        build_detection_model(weights, arch="not_a_detector")
