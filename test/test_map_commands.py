@@ -1,0 +1,191 @@
+"""``dmc-mapping map info|export``: the summary, and a bag that rosbags reads back identically."""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from dmc_mapping.cli import main
+from dmc_mapping.core.visual_map import KEYFRAME_INFO_KEYS, Keyframe, VisualMap
+
+TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+
+
+def keyframes() -> list[Keyframe]:
+    rng = np.random.default_rng(7)
+    images = [
+        rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+        rng.integers(0, 256, (24, 32), dtype=np.uint8),
+        rng.integers(0, 65536, (12, 10), dtype=np.uint16),
+        rng.integers(0, 256, (24, 32, 3), dtype=np.uint8),
+    ]
+    classes = ["tunnel", "station", "undefined", "tunnel"]
+    reasons = ["distance", "context", "memorability", "context"]
+    return [
+        Keyframe(
+            stamp_ns=1_600_000_000_123_456_789 + i * 250_000_001,
+            frame_id=f"camera_{i % 2}",
+            position=(3.0 * i + 0.1, -2.0 * i, 0.5 * i),
+            orientation=(0.0, 0.0, math.sin(0.2 * i), math.cos(0.2 * i)),
+            scene_class=classes[i],
+            score=math.nan if i == 2 else 0.1 + i / 7.0,
+            memorability=0.3 + i / 11.0,
+            reason=reasons[i],
+            distance_since_last=0.0 if i == 0 else 3.7 + i / 3.0,
+            path_position=10.0 * i,
+            image=image,
+        )
+        for i, image in enumerate(images)
+    ]
+
+
+@pytest.fixture
+def map_file(tmp_path: Path) -> Path:
+    path = tmp_path / "route.db"
+    with VisualMap.open(path, "create") as store:
+        store.set_metadata("pose_frame_id", "map")
+        store.set_metadata("parameters", {"strategy": "dmc", "b_mem": -0.5})
+        for kf in keyframes():
+            store.append(kf)
+        store.put_descriptor(1, "cnn", np.ones(16))
+    return path
+
+
+def read_bag(bag: Path) -> dict[str, list[tuple[int, object]]]:
+    messages: dict[str, list[tuple[int, object]]] = {}
+    with Reader(bag) as reader:
+        for connection, timestamp, raw in reader.messages():
+            message = TYPESTORE.deserialize_cdr(raw, connection.msgtype)
+            messages.setdefault(connection.topic, []).append((timestamp, message))
+    return messages
+
+
+def stamp_ns(header) -> int:
+    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_export_reads_back_identically(map_file: Path, tmp_path: Path, storage: str) -> None:
+    bag = tmp_path / f"bag_{storage}"
+    assert main(["map", "export", str(map_file), str(bag), "--storage", storage]) == 0
+    messages = read_bag(bag)
+    originals = keyframes()
+    with VisualMap.open(map_file) as store:
+        ids = [kf.id for kf in store.iter_keyframes(with_images=False)]
+
+    images = messages["/visual_map/keyframes"]
+    assert len(images) == len(originals)
+    for (timestamp, msg), kf in zip(images, originals, strict=True):
+        assert timestamp == kf.stamp_ns == stamp_ns(msg.header)
+        assert msg.header.frame_id == kf.frame_id
+        assert (msg.height, msg.width) == kf.image.shape[:2]
+        if kf.image.ndim == 3:
+            assert msg.encoding == "rgb8"
+            pixels = msg.data.reshape(msg.height, msg.step)[:, : 3 * msg.width].reshape(kf.image.shape)
+        elif kf.image.dtype == np.uint16:
+            assert msg.encoding == "mono16" and msg.is_bigendian == 0
+            pixels = msg.data.view("<u2").reshape(msg.height, msg.step // 2)[:, : msg.width]
+        else:
+            assert msg.encoding == "mono8"
+            pixels = msg.data.reshape(msg.height, msg.step)[:, : msg.width]
+        np.testing.assert_array_equal(pixels, kf.image)
+
+    infos = messages["/visual_map/keyframe_info"]
+    assert len(infos) == len(originals)
+    for (timestamp, msg), kf, kid in zip(infos, originals, ids, strict=True):
+        assert timestamp == kf.stamp_ns == stamp_ns(msg.header)
+        (status,) = msg.status
+        assert status.message == kf.scene_class
+        values = {kv.key: kv.value for kv in status.values}
+        assert tuple(values) == KEYFRAME_INFO_KEYS
+        assert int(values["id"]) == kid
+        assert values["scene_class"] == kf.scene_class and values["reason"] == kf.reason
+        for key, expected in (
+            ("score", kf.score),
+            ("memorability", kf.memorability),
+            ("distance_since_last", kf.distance_since_last),
+            ("x", kf.position[0]),
+            ("y", kf.position[1]),
+            ("z", kf.position[2]),
+        ):
+            got = float(values[key])
+            assert (math.isnan(got) and math.isnan(expected)) or got == expected, key
+
+    ((timestamp, path),) = messages["/visual_map/path"]
+    assert timestamp == originals[0].stamp_ns
+    assert path.header.frame_id == "map"
+    assert len(path.poses) == len(originals)
+    for pose, kf in zip(path.poses, originals, strict=True):
+        assert stamp_ns(pose.header) == kf.stamp_ns and pose.header.frame_id == "map"
+        p, q = pose.pose.position, pose.pose.orientation
+        assert (p.x, p.y, p.z) == kf.position
+        assert (q.x, q.y, q.z, q.w) == kf.orientation
+
+
+def test_pose_frame_override_and_empty_map(tmp_path: Path, map_file: Path) -> None:
+    bag = tmp_path / "override"
+    assert main(["map", "export", str(map_file), str(bag), "--pose-frame", "odom"]) == 0
+    ((_, path),) = read_bag(bag)["/visual_map/path"]
+    assert path.header.frame_id == "odom"
+
+    empty = tmp_path / "empty.db"
+    VisualMap.open(empty, "create").close()
+    assert main(["map", "export", str(empty), str(tmp_path / "empty_bag")]) == 0
+    assert read_bag(tmp_path / "empty_bag") == {}
+
+
+def test_export_refuses_an_existing_output_and_a_missing_map(tmp_path: Path, map_file: Path, capsys) -> None:
+    out = tmp_path / "exists"
+    out.mkdir()
+    assert main(["map", "export", str(map_file), str(out)]) == 1
+    assert "exists already" in capsys.readouterr().err
+    assert main(["map", "export", str(tmp_path / "nope.db"), str(tmp_path / "b")]) == 1
+    assert "no such map" in capsys.readouterr().err
+
+
+def test_export_skips_an_unreadable_keyframe_and_says_so(tmp_path: Path, map_file: Path, capsys) -> None:
+    with sqlite3.connect(map_file) as conn:
+        conn.execute("UPDATE keyframes SET image = x'00' WHERE id = 2")
+    bag = tmp_path / "partial"
+    assert main(["map", "export", str(map_file), str(bag)]) == 1
+    err = capsys.readouterr().err
+    assert "keyframe 2" in err and "skipped 1" in err
+    messages = read_bag(bag)
+    assert len(messages["/visual_map/keyframes"]) == 3
+
+
+def test_info_prints_counts_by_class_and_reason(map_file: Path, capsys) -> None:
+    assert main(["map", "info", str(map_file)]) == 0
+    out = capsys.readouterr().out
+    assert "keyframes: 4" in out
+    assert "tunnel                   2" in out and "undefined                1" in out
+    assert "context                  2" in out and "memorability             1" in out
+    assert "cnn                      1 x 16" in out
+    assert '"strategy": "dmc"' in out
+
+
+def test_info_json_has_extent_and_path_length(map_file: Path, capsys) -> None:
+    assert main(["map", "info", str(map_file), "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    originals = keyframes()
+    assert summary["keyframes"] == 4
+    assert summary["by_reason"] == {"context": 2, "distance": 1, "memorability": 1}
+    assert summary["extent"]["min"] == [0.1, -6.0, 0.0] and summary["extent"]["max"] == [9.1, 0.0, 1.5]
+    assert summary["path_length_m"] == pytest.approx(sum(kf.distance_since_last for kf in originals[1:]))
+    assert summary["keyframe_polyline_m"] == pytest.approx(3 * math.sqrt(9 + 4 + 0.25))
+    assert summary["duration_s"] == pytest.approx(3 * 0.250000001)
+    assert summary["metadata"]["pose_frame_id"] == "map"
+
+
+def test_info_reports_a_corrupt_map_without_a_traceback(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.db"
+    bad.write_bytes(b"\x00" * 4096)
+    assert main(["map", "info", str(bad)]) == 1
+    assert "bad.db" in capsys.readouterr().err
