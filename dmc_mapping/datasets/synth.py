@@ -451,10 +451,16 @@ def _draw_roundabout(canvas: _Canvas, world: World, place: Place) -> None:
     arc = np.linspace(math.pi, 2 * math.pi, 17)   # the half of the kerb facing the camera
     near = np.stack([r * np.cos(arc), np.zeros_like(arc), cz + r * np.sin(arc)], axis=1)
     kerb = (200, 195, 60) if place.variant % 2 else (230, 230, 230)
-    lift = np.array([0.0, 0.3, 0.0])
+    lift = np.array([0.0, 0.45, 0.0])
     for a, b in itertools.pairwise(near):
         canvas.wall(np.array([a, b, b + lift, a + lift]), kerb)
-    canvas.ground_poly(_circle(0.0, cz, r, 0.3), (70, 130, 55))
+    canvas.ground_poly(_circle(0.0, cz, r, 0.45), (70, 130, 55))
+    # the "roundabout ahead" warning sign on the left verge, well before the entry
+    zs, xs = place.position - 12.0, -(ROAD_HALF + 0.8)
+    _pole(canvas, xs, zs, 2.0, (120, 120, 120), 0.05)
+    canvas.wall(np.array([[xs - 0.5, 1.9, zs - 0.01], [xs + 0.5, 1.9, zs - 0.01], [xs, 2.75, zs - 0.01]]), (210, 30, 30))
+    canvas.wall(np.array([[xs - 0.33, 2.0, zs - 0.02], [xs + 0.33, 2.0, zs - 0.02], [xs, 2.56, zs - 0.02]]), (245, 245, 245))
+    canvas.disc((xs, 2.2, zs - 0.03), 0.12, (20, 20, 20))
     # chevron board facing the approach, and a tree or a monument in the middle
     z = cz - r + 0.3
     canvas.wall(np.array([[-1.5, 0.5, z], [1.5, 0.5, z], [1.5, 1.3, z], [-1.5, 1.3, z]]), (20, 20, 20))
@@ -464,7 +470,7 @@ def _draw_roundabout(canvas: _Canvas, world: World, place: Place) -> None:
                               [x + 0.12, 0.9, z - 0.01], [x - 0.18, 0.55, z - 0.01]]), (245, 245, 245))
     if place.variant < 2:
         _pole(canvas, 0.0, cz, 3.0, (80, 60, 40), 0.25)
-        canvas.disc((0.0, 4.2, cz), 2.2, (50, 105, 45))
+        canvas.disc((0.0, 4.2, cz), 2.8, (50, 105, 45))
     else:
         _box(canvas, -0.8, 0.8, cz - 0.8, cz + 0.8, 0.3, 2.6, place.colour)
     # exits: side roads leaving the circle
