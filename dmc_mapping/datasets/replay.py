@@ -1,0 +1,352 @@
+"""``dmc-mapping replay``: publish a bag's messages as recorded, optionally in lock-step with the mapper.
+
+Messages go out as the bag's raw CDR (``Publisher.publish(bytes)``), so nothing is deserialised
+and what a subscriber receives is byte-for-byte what was recorded. ``/clock`` follows the bag
+time for nodes with ``use_sim_time``. With ``lockstep`` the next image is published only once
+``/visual_map/decisions`` has answered the previous one (or a timeout passes, counted), so an
+offline run loses no frame however slow the models are; the other topics (odometry, ground truth)
+go out in bag order before the image they precede.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import struct
+import sys
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from dmc_mapping.datasets.bag_io import IMAGE_TYPES, ODOM_TYPE, BagError, open_reader, summarize
+
+DECISIONS_TOPIC = "/visual_map/decisions"
+CLOCK_TOPIC = "/clock"
+
+
+@dataclass(frozen=True)
+class ReplayOptions:
+    """How to replay; ``rate`` 0 publishes as fast as the subscribers allow (no pacing)."""
+
+    rate: float = 1.0
+    lockstep: bool = False
+    lockstep_timeout_s: float = 30.0
+    decisions_topic: str = DECISIONS_TOPIC
+    remaps: Mapping[str, str] = field(default_factory=dict)
+    publish_clock: bool = True
+    reliable: bool = False              # publish sensor topics reliably even without lock-step
+    wait_for_subscribers_s: float = 5.0  # before the first message, wait this long for an image subscriber
+
+    def validate(self) -> None:
+        if not self.rate >= 0.0:
+            raise ValueError(f"rate {self.rate!r} must be >= 0 (0 = as fast as possible)")
+        if not self.lockstep_timeout_s > 0.0:
+            raise ValueError(f"lock-step timeout {self.lockstep_timeout_s!r} must be > 0 s")
+        if not self.wait_for_subscribers_s >= 0.0:
+            raise ValueError(f"subscriber wait {self.wait_for_subscribers_s!r} must be >= 0 s")
+
+
+@dataclass
+class ReplayCounts:
+    """What a replay published, and how the lock-step went."""
+
+    messages: int = 0
+    images: int = 0
+    per_topic: dict[str, int] = field(default_factory=dict)
+    answered: int = 0            # images answered on the decisions topic (lock-step)
+    timeouts: int = 0            # images whose answer did not come within the timeout
+    skipped_topics: dict[str, str] = field(default_factory=dict)   # topic -> why it was not published
+    elapsed_s: float = 0.0
+
+
+def parse_remap(text: str) -> tuple[str, str]:
+    """``FROM:=TO`` as in ``ros2 bag play --remap``."""
+    source, sep, target = text.partition(":=")
+    if not sep or not source or not target:
+        raise ValueError(f"remap {text!r} is not FROM:=TO")
+    return source, target
+
+
+def message_class(msgtype: str) -> Any:
+    """The rclpy message class of ``pkg/msg/Name`` (ImportError/AttributeError when absent)."""
+    package, _, name = msgtype.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), name)
+
+
+def _stamp_ns(stamp: Any) -> int:
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class BagReplayer:
+    """Replays one bag on a node.
+
+    Pass a ``node`` that the caller spins (in another thread: :meth:`run` blocks while waiting
+    for decisions), or none and the replayer creates its own node in a private context and spins
+    it itself. ``on_progress(images_done, images_total)`` is called after every image.
+    """
+
+    def __init__(self, bag: Path | str, options: ReplayOptions | None = None, node: Any | None = None,
+                 on_progress: Callable[[int, int], None] | None = None) -> None:
+        self.bag = Path(bag)
+        self.options = options or ReplayOptions()
+        self.options.validate()
+        self.summary = summarize(self.bag)
+        self.on_progress = on_progress
+        self._own_context = None
+        self._executor = None
+        self._spin_thread: threading.Thread | None = None
+        if node is None:
+            node = self._create_node()
+        self.node = node
+        self._answered: set[int] = set()
+        self._condition = threading.Condition()
+        self._publishers: dict[str, Any] = {}
+        self.counts = ReplayCounts()
+        self._create_publishers()
+        self._decisions = None
+        if self.options.lockstep:
+            from diagnostic_msgs.msg import DiagnosticArray
+
+            from dmc_mapping.ros.qos import RESULT_QOS
+
+            self._decisions = self.node.create_subscription(
+                DiagnosticArray, self.options.decisions_topic, self._on_decision, RESULT_QOS)
+
+    # ------------------------------------------------------------------------------ set-up
+    def _create_node(self) -> Any:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        self._own_context = Context()
+        rclpy.init(context=self._own_context)
+        node = Node("bag_replayer", context=self._own_context)
+        self._executor = SingleThreadedExecutor(context=self._own_context)
+        self._executor.add_node(node)
+        self._spin_thread = threading.Thread(target=self._spin, name="bag_replayer_spin", daemon=True)
+        self._spin_thread.start()
+        return node
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        assert self._executor is not None
+        with contextlib.suppress(ExternalShutdownException):
+            self._executor.spin()
+
+    def _qos_for(self, msgtype: str) -> Any:
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
+
+        sensor = msgtype in IMAGE_TYPES or msgtype == ODOM_TYPE
+        if not sensor:
+            return RESULT_QOS
+        if self.options.lockstep or self.options.reliable:
+            # Reliable publishers are heard by best-effort (SENSOR_QOS) subscribers too.
+            return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE)
+        return SENSOR_QOS
+
+    def _create_publishers(self) -> None:
+        for topic, (msgtype, _count) in sorted(self.summary.topics.items()):
+            try:
+                cls = message_class(msgtype)
+            except (ImportError, AttributeError, ValueError):
+                self.counts.skipped_topics[topic] = f"message type {msgtype} is not installed"
+                continue
+            name = self.options.remaps.get(topic, topic)
+            self._publishers[topic] = self.node.create_publisher(cls, name, self._qos_for(msgtype))
+        self._clock = None
+        if self.options.publish_clock:
+            from rosgraph_msgs.msg import Clock
+
+            from dmc_mapping.ros.qos import RESULT_QOS
+
+            self._clock = self.node.create_publisher(Clock, self.options.remaps.get(CLOCK_TOPIC, CLOCK_TOPIC), RESULT_QOS)
+
+    def _on_decision(self, msg: Any) -> None:
+        with self._condition:
+            self._answered.add(_stamp_ns(msg.header.stamp))
+            self._condition.notify_all()
+
+    def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None) -> bool:
+        """Wait until the given bag topics (default: the image topic) have a subscriber each, and,
+        in lock-step, the decisions topic a publisher; False after ``timeout_s``."""
+        wanted = [self.summary.image_topic or ""] if topics is None else list(topics)
+        publishers = [self._publishers.get(t) or (self._clock if t == CLOCK_TOPIC else None) for t in wanted]
+        deadline = time.monotonic() + timeout_s
+        while True:
+            ready = all(p is not None and p.get_subscription_count() > 0 for p in publishers)
+            if self._decisions is not None:
+                ready = ready and self.node.count_publishers(self.options.decisions_topic) > 0
+            if ready:
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.05)
+
+    # ------------------------------------------------------------------------------- replay
+    def run(self) -> ReplayCounts:
+        """Publish every message once, in bag order; BagError if the bag turns out corrupt."""
+        from rosgraph_msgs.msg import Clock
+
+        options = self.options
+        if options.wait_for_subscribers_s > 0 and not self.wait_for_subscribers(options.wait_for_subscribers_s):
+            self.node.get_logger().warning(f"no subscriber for {self.summary.image_topic} after "
+                                           f"{options.wait_for_subscribers_s:.1f} s; replaying anyway")
+        image_topic = self.summary.image_topic
+        images_total = self.summary.topics[image_topic][1] if image_topic else 0
+        counts = self.counts
+        started = time.monotonic()
+        wall_anchor: float | None = None
+        bag_anchor = 0
+        last_clock: int | None = None
+        reader = open_reader(self.bag)
+        try:
+            connections = [c for c in reader.connections if c.topic in self._publishers]
+            try:
+                for connection, timestamp, raw in reader.messages(connections=connections):
+                    if wall_anchor is None:
+                        wall_anchor, bag_anchor = time.monotonic(), timestamp
+                    if options.rate > 0:
+                        delay = wall_anchor + (timestamp - bag_anchor) / 1e9 / options.rate - time.monotonic()
+                        if delay > 0:
+                            time.sleep(delay)
+                    if self._clock is not None and timestamp != last_clock:
+                        clock = Clock()
+                        clock.clock.sec, clock.clock.nanosec = divmod(int(timestamp), 1_000_000_000)
+                        self._clock.publish(clock)
+                        last_clock = timestamp
+                    self._publishers[connection.topic].publish(bytes(raw))
+                    counts.messages += 1
+                    counts.per_topic[connection.topic] = counts.per_topic.get(connection.topic, 0) + 1
+                    if connection.topic != image_topic:
+                        continue
+                    counts.images += 1
+                    if options.lockstep:
+                        waited = self._wait_for_answer(self._image_stamp(raw))
+                        wall_anchor += waited   # keep the bag's spacing after the wait
+                    if self.on_progress is not None:
+                        self.on_progress(counts.images, images_total)
+            except Exception as exc:
+                raise BagError(f"bag {self.bag} is corrupt or truncated after {counts.messages} messages: {exc}") from None
+        finally:
+            reader.close()
+            counts.elapsed_s = time.monotonic() - started
+        return counts
+
+    @staticmethod
+    def _image_stamp(raw: bytes | memoryview) -> int:
+        """Header stamp of a serialised Image/CompressedImage without deserialising the pixels.
+
+        CDR: a 4-byte encapsulation header (byte 1: 0 big-, 1 little-endian), then the header's
+        ``int32 sec``, ``uint32 nanosec``.
+        """
+        order = "<" if bytes(raw[1:2]) == b"\x01" else ">"
+        sec, nanosec = struct.unpack_from(order + "iI", raw, 4)
+        return sec * 1_000_000_000 + nanosec
+
+    def _wait_for_answer(self, stamp_ns: int) -> float:
+        start = time.monotonic()
+        with self._condition:
+            answered = self._condition.wait_for(lambda: stamp_ns in self._answered, self.options.lockstep_timeout_s)
+            if answered:
+                self.counts.answered += 1
+                # answers for this frame and anything older are settled
+                self._answered = {s for s in self._answered if s > stamp_ns}
+            else:
+                self.counts.timeouts += 1
+        if not answered:
+            self.node.get_logger().warning(
+                f"no decision for image {stamp_ns} within {self.options.lockstep_timeout_s:.1f} s; going on")
+        return time.monotonic() - start
+
+    def close(self) -> None:
+        """Destroy what the replayer created (the node too when it made it)."""
+        for pub in self._publishers.values():
+            self.node.destroy_publisher(pub)
+        self._publishers.clear()
+        if self._clock is not None:
+            self.node.destroy_publisher(self._clock)
+            self._clock = None
+        if self._decisions is not None:
+            self.node.destroy_subscription(self._decisions)
+            self._decisions = None
+        if self._own_context is not None:
+            import rclpy
+
+            assert self._executor is not None
+            self._executor.shutdown()
+            self.node.destroy_node()
+            rclpy.try_shutdown(context=self._own_context)
+            if self._spin_thread is not None:
+                self._spin_thread.join(timeout=5.0)
+            self._own_context = None
+
+    def __enter__(self) -> BagReplayer:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+
+# ------------------------------------------------------------------------------------------ CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    d = ReplayOptions()
+    parser.add_argument("bag", type=Path, help="rosbag2 folder (mcap or sqlite3)")
+    parser.add_argument("--rate", type=float, default=d.rate, help="time scale (default 1; 0 = as fast as possible)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help=f"publish the next image only after {DECISIONS_TOPIC} answered the previous one")
+    parser.add_argument("--lockstep-timeout", type=float, default=d.lockstep_timeout_s,
+                        help="seconds to wait for a decision before going on (counted; default %(default)s)")
+    parser.add_argument("--decisions-topic", default=d.decisions_topic, help="topic answering each image in lock-step")
+    parser.add_argument("--remap", action="append", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
+    parser.add_argument("--clock", action=argparse.BooleanOptionalAction, default=d.publish_clock,
+                        help="publish /clock from the bag time (default on)")
+    parser.add_argument("--reliable", action="store_true", help="publish images and odometry reliably without lock-step")
+    parser.add_argument("--wait-subscribers", type=float, default=d.wait_for_subscribers_s,
+                        help="seconds to wait for an image subscriber before starting (default %(default)s)")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    try:
+        options = ReplayOptions(rate=args.rate, lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
+                                decisions_topic=args.decisions_topic, remaps=dict(parse_remap(r) for r in args.remap),
+                                publish_clock=args.clock, reliable=args.reliable,
+                                wait_for_subscribers_s=args.wait_subscribers)
+        options.validate()
+        summarize(args.bag)
+    except (ValueError, BagError) as exc:
+        print(f"dmc-mapping replay: {exc}", file=sys.stderr)
+        return 2
+    bar = tqdm(desc="replay", unit="image", disable=args.quiet)
+
+    def progress(done: int, total: int) -> None:
+        bar.total = total
+        bar.update(done - bar.n)
+
+    try:
+        with BagReplayer(args.bag, options, on_progress=progress) as replayer:
+            counts = replayer.run()
+    except BagError as exc:
+        print(f"dmc-mapping replay: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    finally:
+        bar.close()
+    line = f"published {counts.messages} messages ({counts.images} images) in {counts.elapsed_s:.1f} s"
+    if options.lockstep:
+        line += f"; {counts.answered} answered, {counts.timeouts} timed out"
+    for topic, why in counts.skipped_topics.items():
+        line += f"; skipped {topic}: {why}"
+    print(line)
+    return 0
