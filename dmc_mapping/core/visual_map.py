@@ -38,7 +38,8 @@ ImageFormat = Literal["png", "jpeg", "zstd"]
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpeg", "zstd")
 OpenMode = Literal["read", "append", "create"]
 
-#: PNG settings measured fastest for 640x480 camera frames at a similar size (bench mapper)
+#: zlib level of PNG keyframes; with the "up" filter and RLE strategy (see ``encode_image``) this was
+#: the fastest and smallest lossless PNG setting for 640x480 camera frames (``dmc-mapping bench mapper``)
 PNG_COMPRESSION_LEVEL = 1
 JPEG_QUALITY = 95
 ZSTD_LEVEL = 1
@@ -153,13 +154,21 @@ def encode_image(image: np.ndarray, image_format: str) -> tuple[bytes, int, int,
     image, channels = _image_layout(image, image_format)
     height, width = image.shape[:2]
     if image_format == "zstd":
-        data = _zstd().compress(np.ascontiguousarray(image).tobytes(), ZSTD_LEVEL)
+        # PNG's "up" filter (each row minus the one above, wrapping) then zstd: PNG-sized, much faster.
+        rows = np.array(image, copy=True, order="C")
+        rows[1:] -= image[:-1]
+        data = _zstd().compress(rows.astype(rows.dtype.newbyteorder("<"), copy=False).tobytes(), ZSTD_LEVEL)
         return data, height, width, channels, image.dtype.name
     import cv2
 
     pixels = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if channels == 3 else image
     if image_format == "png":
-        ok, buffer = cv2.imencode(".png", pixels, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL])
+        params = [
+            cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION_LEVEL,
+            cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_UP,
+            cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+        ]
+        ok, buffer = cv2.imencode(".png", pixels, params)
     elif image_format == "jpeg":
         ok, buffer = cv2.imencode(".jpg", pixels, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     else:
@@ -175,10 +184,10 @@ def decode_image(data: bytes, image_format: str, height: int, width: int, channe
     if image_format == "zstd":
         try:
             raw = _zstd().decompress(data)
-            image = np.frombuffer(raw, dtype=np.dtype(dtype)).reshape(shape)
+            rows = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
         except (ValueError, TypeError, _zstd().ZstdError) as exc:
             raise ValueError(f"corrupt zstd image ({exc})") from exc
-        return image.copy()
+        return np.cumsum(rows, axis=0, dtype=np.dtype(dtype))  # undo the "up" filter (wrapping sum)
     import cv2
 
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
