@@ -5,9 +5,63 @@
 # scene_classifier_node: END
 
 # memorability_node: BEGIN (owned by the memorability work)
+memorability_node:
+  ros__parameters:
+    image_topic: /camera/image_raw        # camera input (read only)
+    image_transport: raw                  # raw | compressed (subscribes <image_topic>/compressed)
+    odom_topic: /odom                     # odometry, used only by min_process_distance
+    min_process_distance: 0.0             # m; skip frames closer than this to the last processed one (0: all)
+    w_memorability: 1.0                   # weight of ResMem in the combined score; 0 switches ResMem off
+    w_entropy: 1.0                        # weight of the mean local entropy; 0 switches it off
+    w_staticity: 1.0                      # weight of staticity (1 - dynamic-object area); 0 switches it off
+    entropy_footprint: disk               # disk | square neighbourhood of the local entropy
+    entropy_radius: 4                     # px, on the downscaled grey image
+    entropy_size: 128                     # px, longest side the grey image is downscaled to
+    detector: hog                         # hog (OpenCV < 5 only) | torchvision (needs detector_weights) | none
+    detector_weights: ""                  # weights file of the torchvision detector (never downloaded)
+    detector_arch: fasterrcnn_mobilenet_v3_large_320_fpn  # torchvision detection architecture
+    detector_score_threshold: 0.5         # torchvision detections below this score are ignored
+    hog_stride: 8                         # px between HOG windows
+    hog_scale: 1.05                       # HOG pyramid step
+    hog_hit_threshold: 0.0                # HOG SVM margin a window must exceed
+    hog_max_side: 640                     # px; frames are downscaled to this longest side for HOG
+    device: auto                          # auto | cpu | cuda for ResMem and the torchvision detector
+    threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
+    resmem_checkpoint: ""                 # empty: the resmem package's model.pt (shares the scene trunk)
+    time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
 # memorability_node: END
 
 # dmc_mapper_node: BEGIN (owned by the mapper work)
+dmc_mapper_node:
+  ros__parameters:
+    # --- inputs (read-only: subscribed once at start-up) ---
+    image_topic: /camera/image_raw            # camera topic; compressed transport reads <topic>/compressed
+    image_transport: raw                      # raw (sensor_msgs/Image) | compressed (sensor_msgs/CompressedImage)
+    odom_topic: /odom                         # nav_msgs/Odometry, interpolated at each image stamp
+    scene_topic: /scene_classifier/scene      # per-frame scene results (DiagnosticArray, image stamp)
+    memorability_topic: /memorability/score   # per-frame memorability results (DiagnosticArray, image stamp)
+    # --- map store (read-only) ---
+    map_path: maps/visual_map.db              # SQLite map store; each keyframe is committed before it is announced
+    map_mode: append                          # append: open (or create) and add | create: refuse a non-empty map
+    image_format: png                         # keyframe image encoding: png | zstd (lossless) | jpeg
+    keyframe_history: 100                     # keyframes a late /visual_map/keyframes subscriber receives
+    # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
+    strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)
+    undefined_policy: fallthrough             # fallthrough: undefined frames may still be taken | discard: never
+    b_mem: -0.5                               # B_mem: s' = s + s*B_mem*mem, -1..1 (negative favours memorable frames)
+    threshold_s: 0.5                          # threshold_S: accept for context when s' is below (scene distance)
+    threshold_mem: 0.7                        # threshold_mem: accept for memorability above this (0..1) ...
+    dist_min: 2.0                             # ... once this many metres were travelled since the last keyframe
+    dist_max: 20.0                            # metres without a keyframe after which any frame is taken; 0 = off
+    distance_interval: 5.0                    # metres between keyframes of strategy distance
+    # --- joining and robustness ---
+    join_timeout_s: 2.0                       # wall seconds a frame waits for its results/pose before it is skipped
+    join_max_frames: 60                       # frames waiting at once; the oldest is skipped (evicted) beyond this
+    require_all_results: false                # wait for scene and memorability whatever the strategy
+    max_jump_m: 50.0                          # odometry steps longer than this are skipped as glitches
+    time_jump_reset_s: 2.0                    # a stamp this much older than the newest = time restarted (looped bag)
+    # --- visualisation ---
+    marker_scale: 1.0                         # keyframe sphere diameter (m) on /visual_map/markers
 # dmc_mapper_node: END
 
 # localizer_node: BEGIN (owned by the localizer work)

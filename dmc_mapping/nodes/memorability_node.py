@@ -1,0 +1,370 @@
+"""memorability_node: per-frame memorability (ResMem), entropy and staticity, and their combination.
+
+Each processed camera frame gets one ``DiagnosticArray`` on ``/memorability/score`` whose header is
+the image's, with the values ``memorability``, ``entropy``, ``staticity`` and ``score`` (combined,
+0..1); a switched-off component is ``nan``. ResMem's ResNet-152 pass comes from the shared
+inference engine keyed by (stamp, frame id), so in one process with the scene classifier the trunk
+runs once per frame. Frames wait in a latest-only queue (drops counted); with
+``min_process_distance`` > 0 frames taken closer than that to the last processed one are skipped.
+Models are (re)built by the worker thread, so a parameter change never blocks the executor.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from collections.abc import Callable, Hashable, Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Header
+
+from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
+from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParams, score_frame
+from dmc_mapping.core.trajectory import Trajectory
+from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
+from dmc_mapping.ros.frame_worker import LatestFrameWorker
+from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
+
+NODE_NAME = "memorability_node"
+SCORE_TOPIC = "/memorability/score"
+DETECTORS = ("hog", "torchvision", "none")
+DEVICES = ("auto", "cpu", "cuda")
+#: ResMem for one frame: (engine frame key, HxWx3 uint8 RGB) -> memorability in [0, 1]
+MemorabilityModel = Callable[[Hashable, np.ndarray], float]
+
+_CORE = MemorabilityParams()
+_HOG = HogParams()
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    # --- inputs (subscribed once) ---
+    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+              read_only=True),
+    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
+              choices=TRANSPORTS, read_only=True),
+    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
+    ParamSpec("min_process_distance", 0.0, "Skip frames taken less than this path length (m) after the last "
+              "processed frame; 0 processes every frame. Frames without odometry are processed.",
+              min=0.0, max=10000.0),
+    # --- the combination ---
+    ParamSpec("w_memorability", _CORE.w_memorability, "Weight of the ResMem score; 0 switches ResMem off.",
+              min=0.0, max=100.0),
+    ParamSpec("w_entropy", _CORE.w_entropy, "Weight of the local-entropy score; 0 switches it off.",
+              min=0.0, max=100.0),
+    ParamSpec("w_staticity", _CORE.w_staticity, "Weight of staticity (1 - dynamic-object area); 0 switches "
+              "the detector off.", min=0.0, max=100.0),
+    # --- entropy ---
+    ParamSpec("entropy_footprint", str(_CORE.entropy_footprint), "Neighbourhood of the local entropy.",
+              choices=tuple(f.value for f in Footprint)),
+    ParamSpec("entropy_radius", _CORE.entropy_radius, "Neighbourhood radius (px of the downscaled image).",
+              min=1, max=32),
+    ParamSpec("entropy_size", _CORE.entropy_size, "Longest side (px) the grey image is downscaled to first.",
+              min=8, max=4096),
+    # --- staticity ---
+    ParamSpec("detector", "hog", "Dynamic-object detector: hog (OpenCV's people detector, where the installed "
+              "OpenCV has it), torchvision (needs detector_weights), none (staticity off).", choices=DETECTORS),
+    ParamSpec("detector_weights", "", "Weights file of the torchvision detector (nothing is downloaded)."),
+    ParamSpec("detector_arch", "fasterrcnn_mobilenet_v3_large_320_fpn", "torchvision detection architecture."),
+    ParamSpec("detector_score_threshold", 0.5, "torchvision detections below this score are ignored.",
+              min=0.0, max=1.0),
+    ParamSpec("hog_stride", _HOG.win_stride, "HOG window stride (px): larger is faster and coarser.", min=4, max=64),
+    ParamSpec("hog_scale", _HOG.scale, "HOG pyramid scale step.", min=1.01, max=2.0),
+    ParamSpec("hog_hit_threshold", _HOG.hit_threshold, "HOG SVM margin a window must exceed.", min=-2.0, max=5.0),
+    ParamSpec("hog_max_side", _HOG.max_side, "Frames are downscaled to this longest side (px) for HOG.",
+              min=128, max=4096),
+    # --- compute ---
+    ParamSpec("device", "auto", "Where ResMem and the torchvision detector run (auto: a GPU when present).",
+              choices=DEVICES),
+    ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
+    ParamSpec("resmem_checkpoint", "", "ResMem model.pt (trunk and head); empty: the resmem package's own, "
+              "which is what lets the scene classifier share the trunk."),
+    ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
+              "(a looped bag): the odometry buffer restarts.", min=0.1, max=1.0e6),
+)  # fmt: skip
+
+#: parameters whose change means the ResMem model or the detector must be rebuilt
+_RESMEM_KEYS = ("device", "threads", "resmem_checkpoint")
+_DETECTOR_KEYS = ("detector", "detector_weights", "detector_arch", "detector_score_threshold", "device",
+                  "hog_stride", "hog_scale", "hog_hit_threshold", "hog_max_side")  # fmt: skip
+
+
+def core_params(values: Mapping[str, object]) -> MemorabilityParams:
+    """The scoring parameters of a parameter set (ValueError names the bad field)."""
+    params = MemorabilityParams(
+        w_memorability=float(values["w_memorability"]),  # type: ignore[arg-type]
+        w_entropy=float(values["w_entropy"]),  # type: ignore[arg-type]
+        w_staticity=float(values["w_staticity"]),  # type: ignore[arg-type]
+        entropy_footprint=Footprint(str(values["entropy_footprint"])),
+        entropy_radius=int(values["entropy_radius"]),  # type: ignore[call-overload]
+        entropy_size=int(values["entropy_size"]),  # type: ignore[call-overload]
+    )
+    params.validate()
+    return params
+
+
+def hog_params(values: Mapping[str, object]) -> HogParams:
+    params = HogParams(
+        win_stride=int(values["hog_stride"]),  # type: ignore[call-overload]
+        scale=float(values["hog_scale"]),  # type: ignore[arg-type]
+        hit_threshold=float(values["hog_hit_threshold"]),  # type: ignore[arg-type]
+        max_side=int(values["hog_max_side"]),  # type: ignore[call-overload]
+    )
+    params.validate()
+    return params
+
+
+def parameter_refusal(values: Mapping[str, object]) -> str | None:
+    """Cross-field rules: a reason to refuse the candidate values, or None."""
+    try:
+        core_params(values)
+        hog_params(values)
+    except ValueError as error:
+        return str(error)
+    if values["detector"] == "torchvision" and not str(values["detector_weights"]):
+        return "detector torchvision needs detector_weights (a weights file; nothing is downloaded)"
+    if values["device"] == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            return "device cuda requested but no CUDA GPU is available"
+    return None
+
+
+def frame_key(header: Header) -> tuple[int, str]:
+    """The shared engine's cache key of a frame: every node of the process must use the same one."""
+    return stamp_to_ns(header.stamp), header.frame_id
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    header: Header
+    rgb: np.ndarray
+    path_position: float | None  # metres along the odometry path at the image stamp, None without odometry
+
+
+@dataclass(frozen=True)
+class Components:
+    """What one frame is scored with; a None model is off (its reason logged and on /diagnostics)."""
+
+    params: MemorabilityParams | None  # the weights in effect; None when no switched-on component could be built
+    resmem: MemorabilityModel | None
+    detector: Detector | None
+
+
+def effective_params(params: MemorabilityParams, has_resmem: bool, has_detector: bool) -> MemorabilityParams | None:
+    """``params`` without the components whose model is missing; None if nothing is left to score."""
+    w_memorability = params.w_memorability if has_resmem else 0.0
+    w_staticity = params.w_staticity if has_detector else 0.0
+    if w_memorability + params.w_entropy + w_staticity <= 0.0:
+        return None
+    return params.replace(w_memorability=w_memorability, w_staticity=w_staticity)
+
+
+class MemorabilityNode(Node):
+    """Scores frames for memorability; see the module docstring for the topic contract."""
+
+    def __init__(
+        self,
+        node_name: str = NODE_NAME,
+        *,
+        memorability_model: MemorabilityModel | None = None,
+        detector: Detector | None = None,
+        **node_kwargs,
+    ) -> None:
+        """``memorability_model`` / ``detector`` replace the ones the parameters would build (for
+        tests and for applications that bring their own); the parameters then do not rebuild them."""
+        super().__init__(node_name, **node_kwargs)
+        self._stats = NodeStatistics(self)
+        self._injected_resmem = memorability_model
+        self._injected_detector = detector
+        self._lock = threading.Lock()
+        self._changed: set[str] = {"*"}  # parameters changed since the worker last built its components
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=parameter_refusal)
+        values = self._params.values
+        self._trajectory = Trajectory()
+        self._latest_odom_ns: int | None = None
+        self._last_processed_position: float | None = None
+        self._components = Components(None, None, None)
+        self._resmem_off_reason = ""
+        self._detector_off_reason = ""
+
+        # Build the models before any frame can arrive, so start-up errors show at once.
+        self._refresh_components()
+        self._publisher = self.create_publisher(DiagnosticArray, SCORE_TOPIC, RESULT_QOS)
+        self._worker: LatestFrameWorker[CameraFrame] = LatestFrameWorker(self._process, self._stats, f"{node_name}_worker")
+        create_image_subscription(
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
+        )
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, SENSOR_QOS)
+        self.get_logger().info(
+            f"scoring {values['image_topic']} ({values['image_transport']}) onto {SCORE_TOPIC}: "
+            f"memorability {'on' if self._components.resmem else 'off'}, entropy "
+            f"{'on' if float(values['w_entropy']) > 0 else 'off'}, staticity "  # type: ignore[arg-type]
+            f"{'on (' + str(values['detector']) + ')' if self._components.detector else 'off'}"
+        )
+
+    # --- parameters and components -----------------------------------------------------------
+
+    def _on_parameters(self, changed: dict[str, object]) -> None:
+        with self._lock:
+            self._changed.update(changed)
+
+    def _refresh_components(self) -> Components:
+        """Rebuild what the changed parameters invalidate; called from the worker before each frame."""
+        with self._lock:
+            changed, self._changed = self._changed, set()
+            values = dict(self._params.values)
+        if not changed:
+            return self._components
+        rebuild_all = "*" in changed
+        params = core_params(values)
+        resmem, detector = self._components.resmem, self._components.detector
+        if rebuild_all or changed & {*_RESMEM_KEYS, "w_memorability"}:
+            resmem = self._build_resmem(values, params)
+        if rebuild_all or changed & {*_DETECTOR_KEYS, "w_staticity"}:
+            detector = self._build_detector(values, params)
+        self._components = Components(effective_params(params, resmem is not None, detector is not None), resmem, detector)
+        self._stats.set("memorability_component", "on" if resmem else f"off: {self._resmem_off_reason}")
+        self._stats.set("staticity_component", "on" if detector else f"off: {self._detector_off_reason}")
+        return self._components
+
+    def _build_resmem(self, values: Mapping[str, object], params: MemorabilityParams) -> MemorabilityModel | None:
+        if not params.uses_memorability:
+            self._resmem_off_reason = "w_memorability is 0"
+            return None
+        if self._injected_resmem is not None:
+            return self._injected_resmem
+        from dmc_mapping.models.backbones import CheckpointError
+        from dmc_mapping.models.resmem import get_resmem_scorer
+
+        try:
+            scorer = get_resmem_scorer(
+                str(values["device"]), int(values["threads"]), str(values["resmem_checkpoint"])  # type: ignore[call-overload]
+            )
+        except (CheckpointError, RuntimeError, ValueError) as error:
+            self._resmem_off_reason = str(error)
+            self.get_logger().error(f"ResMem switched off: {error}")
+            return None
+        return scorer.score_frame
+
+    def _build_detector(self, values: Mapping[str, object], params: MemorabilityParams) -> Detector | None:
+        if not params.uses_staticity:
+            self._detector_off_reason = "w_staticity is 0"
+            return None
+        if self._injected_detector is not None:
+            return self._injected_detector
+        choice = str(values["detector"])
+        if choice == "none":
+            self._detector_off_reason = "detector is none"
+            return None
+        try:
+            if choice == "hog":
+                return HogPeopleDetector(hog_params(values))
+            from dmc_mapping.models.detection import TorchvisionDetector
+            from dmc_mapping.models.engine import resolve_device
+
+            return TorchvisionDetector.from_file(
+                str(values["detector_weights"]), str(values["detector_arch"]),
+                float(values["detector_score_threshold"]), resolve_device(str(values["device"])),  # type: ignore[arg-type]
+            )  # fmt: skip
+        except (DetectorUnavailable, RuntimeError, ValueError, OSError) as error:
+            self._detector_off_reason = str(error)
+            self.get_logger().error(f"staticity switched off: {error}")
+            return None
+
+    # --- input ----------------------------------------------------------------------------------
+
+    @property
+    def statistics(self) -> NodeStatistics:
+        """The counters this node publishes on /diagnostics (frames_in, processed, dropped, skips)."""
+        return self._stats
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        self._stats.count("odom_in")
+        sample = odometry_to_pose(msg)
+        reset_ns = int(float(self._params["time_jump_reset_s"]) * 1e9)  # type: ignore[arg-type]
+        with self._lock:
+            if self._latest_odom_ns is not None and sample.stamp_ns < self._latest_odom_ns - reset_ns:
+                self.get_logger().info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
+                self._trajectory.reset()
+                self._last_processed_position = None
+            self._latest_odom_ns = max(sample.stamp_ns, self._latest_odom_ns or sample.stamp_ns)
+            before = self._trajectory.skipped.copy()
+            if not self._trajectory.add(sample):
+                reason = next(iter(self._trajectory.skipped - before), "invalid")
+                self._stats.count(f"odom_skipped_{reason}")
+                self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
+
+    def _on_image(self, header: Header, rgb: np.ndarray) -> None:
+        stamp_ns = stamp_to_ns(header.stamp)
+        min_distance = float(self._params["min_process_distance"])  # type: ignore[arg-type]
+        with self._lock:
+            position = self._trajectory.path_position_at(stamp_ns)
+            last = self._last_processed_position
+        if min_distance > 0.0:
+            if position is None:
+                self._stats.count("no_pose")
+            elif last is not None and abs(position - last) < min_distance:
+                self._stats.count("skipped_distance")
+                return
+        self._worker.submit(CameraFrame(header, rgb, position))
+
+    # --- work -----------------------------------------------------------------------------------
+
+    def _process(self, frame: CameraFrame) -> None:
+        started = time.monotonic()
+        components = self._refresh_components()
+        if components.params is None:
+            self._stats.count("skipped_no_component")
+            self._stats.warn_throttled("no_component", "no switched-on component could be built: nothing to score")
+            return
+        header = frame.header
+        key = frame_key(header)
+        try:
+            memorability = None
+            if components.params.uses_memorability and components.resmem is not None:
+                memorability = components.resmem(key, frame.rgb)
+            result = score_frame(frame.rgb, components.params, memorability, components.detector)
+        except ValueError as error:
+            self._stats.count("skipped_bad_image")
+            self._stats.warn_throttled("bad_frame", f"skipping a frame that cannot be scored: {error}")
+            return
+        values = result.as_dict()
+        message = f"score {result.score:.3f}" if math.isfinite(result.score) else "score nan"
+        self._publisher.publish(result_array(header, self.get_fully_qualified_name(), message, values))
+        with self._lock:
+            if frame.path_position is not None:
+                self._last_processed_position = frame.path_position
+        self._stats.count("processed")
+        self._stats.record_latency(time.monotonic() - started)
+
+    def destroy_node(self) -> None:
+        self._worker.stop()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = MemorabilityNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

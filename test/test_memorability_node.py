@@ -1,0 +1,267 @@
+"""memorability_node over real DDS: results per frame, bad frames, runtime parameters, odometry skips."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
+
+from dmc_mapping.core.dynamic_objects import hog_available
+from dmc_mapping.core.memorability import local_entropy
+from dmc_mapping.nodes.memorability_node import SCORE_TOPIC, MemorabilityNode
+from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
+from dmc_mapping.ros.qos import RESULT_QOS
+
+pytestmark = pytest.mark.ros
+
+TOPIC = "/test_camera/image"
+ODOM = "/test_odom"
+RNG = np.random.default_rng(7)
+FRAME = RNG.integers(0, 256, (96, 128, 3), dtype=np.uint8)
+S = 1_000_000_000
+
+
+class FakeResMem:
+    """Stands in for ResMem: a fixed score, and the frame keys it was asked for."""
+
+    def __init__(self, score: float = 0.25) -> None:
+        self.score = score
+        self.keys: list[object] = []
+
+    def __call__(self, key, rgb: np.ndarray) -> float:
+        self.keys.append(key)
+        return self.score
+
+
+def left_half_detector(image: np.ndarray):
+    """A 'person' covering the left half of every frame: staticity 0.5."""
+    return [(0, 0, image.shape[1] / 2, image.shape[0])]
+
+
+@dataclass
+class Harness:
+    node: MemorabilityNode
+    peer: Node
+    executor: SingleThreadedExecutor
+    transport: str = "raw"
+    results: list[DiagnosticArray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.peer.create_subscription(DiagnosticArray, SCORE_TOPIC, self.results.append, RESULT_QOS)
+        image_type = CompressedImage if self.transport == "compressed" else Image
+        topic = f"{TOPIC}/compressed" if self.transport == "compressed" else TOPIC
+        self.images = self.peer.create_publisher(image_type, topic, RESULT_QOS)
+        self.odometry = self.peer.create_publisher(Odometry, ODOM, RESULT_QOS)
+        assert self.spin_until(
+            lambda: self.images.get_subscription_count() > 0
+            and self.odometry.get_subscription_count() > 0
+            and self.peer.count_publishers(SCORE_TOPIC) > 0
+        ), "DDS discovery did not match the test topics"
+
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.02)
+        return condition()
+
+    def count(self, key: str) -> int:
+        return self.node.statistics.get(key)
+
+    def publish(self, rgb: np.ndarray, stamp_ns: int, frame_id: str = "camera") -> None:
+        header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=frame_id)
+        msg = rgb_to_compressed(rgb, header, fmt="png") if self.transport == "compressed" else rgb_to_image(rgb, header)
+        self.images.publish(msg)
+
+    def settle(self, frames_in: int) -> None:
+        """Wait until the node has taken ``frames_in`` frames and finished working on them."""
+        assert self.spin_until(lambda: self.count("frames_in") >= frames_in and self.node._worker.idle())
+        self.executor.spin_once(timeout_sec=0.05)  # deliver a result published at the very end
+
+    def score(self, rgb: np.ndarray, stamp_ns: int) -> tuple[Header, dict[str, str]]:
+        before = len(self.results)
+        self.publish(rgb, stamp_ns)
+        assert self.spin_until(lambda: len(self.results) > before), "no result for a valid frame"
+        array = self.results[-1]
+        return array.header, result_values(array)[1]
+
+
+@pytest.fixture
+def harness_factory() -> Iterator[Callable[..., Harness]]:
+    made: list[tuple[rclpy.Context, Harness]] = []
+
+    def make(parameters: dict | None = None, transport: str = "raw", **injected) -> Harness:
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        overrides = {"image_topic": TOPIC, "image_transport": transport, "odom_topic": ODOM, **(parameters or {})}
+        node = MemorabilityNode(
+            context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()], **injected
+        )
+        peer = Node("memorability_test_peer", context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        executor.add_node(peer)
+        harness = Harness(node, peer, executor, transport)
+        made.append((context, harness))
+        return harness
+
+    yield make
+    for context, harness in made:
+        harness.executor.shutdown()
+        harness.node.destroy_node()
+        harness.peer.destroy_node()
+        rclpy.shutdown(context=context)
+
+
+def test_frame_gets_every_component_and_a_malformed_frame_is_skipped_and_counted(harness_factory) -> None:
+    resmem = FakeResMem(0.25)
+    h = harness_factory(memorability_model=resmem, detector=left_half_detector)
+    header, values = h.score(FRAME, 5 * S)
+    assert stamp_to_ns(header.stamp) == 5 * S and header.frame_id == "camera"
+    entropy = local_entropy(FRAME)
+    assert float(values["memorability"]) == 0.25
+    assert float(values["entropy"]) == entropy  # full precision on the wire
+    assert float(values["staticity"]) == 0.5
+    assert float(values["score"]) == pytest.approx((0.25 + entropy + 0.5) / 3)
+    assert resmem.keys == [(5 * S, "camera")]  # the shared engine's frame key
+
+    # A raw image whose data is shorter than its size says: skipped, counted, the node goes on.
+    h.images.publish(Image(header=Header(stamp=ns_to_stamp(6 * S)), height=96, width=128, encoding="rgb8",
+                           step=384, data=bytes(100)))  # fmt: skip
+    h.settle(frames_in=2)
+    assert h.count("skipped_bad_image") == 1 and len(h.results) == 1
+    header, _ = h.score(FRAME, 7 * S)
+    assert stamp_to_ns(header.stamp) == 7 * S
+    assert h.count("processed") == 2 and h.count("errors") == 0
+
+
+def test_frames_the_scorer_refuses_are_skipped_and_counted(harness_factory) -> None:
+    def refuses_thin_frames(key, rgb: np.ndarray) -> float:
+        if rgb.shape[1] < 2:
+            raise ValueError("too thin for this model")
+        return 0.5
+
+    h = harness_factory(memorability_model=refuses_thin_frames, detector=left_half_detector)
+    h.publish(np.zeros((50, 1, 3), np.uint8), 1 * S)
+    h.settle(frames_in=1)
+    assert h.count("skipped_bad_image") == 1 and not h.results
+    _, values = h.score(FRAME, 2 * S)
+    assert float(values["memorability"]) == 0.5
+
+
+def test_parameter_changes_apply_from_the_next_frame_and_invalid_ones_are_refused(harness_factory) -> None:
+    h = harness_factory(memorability_model=FakeResMem(0.25), detector=left_half_detector)
+    _, before = h.score(FRAME, 1 * S)
+
+    result = h.node.set_parameters([Parameter("w_entropy", value=0.0), Parameter("w_memorability", value=3.0)])
+    assert all(r.successful for r in result)
+    _, after = h.score(FRAME, 2 * S)
+    assert math.isnan(float(after["entropy"])) and not math.isnan(float(before["entropy"]))
+    assert float(after["score"]) == pytest.approx((3 * 0.25 + 0.5) / 4)
+
+    result = h.node.set_parameters([Parameter("entropy_radius", value=1), Parameter("w_entropy", value=1.0)])
+    assert all(r.successful for r in result)
+    _, radius_one = h.score(FRAME, 3 * S)
+    assert float(radius_one["entropy"]) == pytest.approx(local_entropy(FRAME, radius=1))
+
+    refusals = {
+        "at least one": [Parameter(n, value=0.0) for n in ("w_memorability", "w_entropy", "w_staticity")],
+        "detector_weights": [Parameter("detector", value="torchvision")],
+        "one of": [Parameter("entropy_footprint", value="hexagon")],
+    }
+    for reason, change in refusals.items():
+        outcome = h.node.set_parameters_atomically(change)
+        assert not outcome.successful and reason in outcome.reason
+    assert h.node.get_parameter("w_memorability").value == 3.0  # refused changes left the values alone
+    assert not h.node.set_parameters_atomically([Parameter("w_entropy", value=-1.0)]).successful  # out of range
+
+
+def test_switching_staticity_off_does_not_run_the_detector(harness_factory) -> None:
+    calls = []
+
+    def counting_detector(image: np.ndarray):
+        calls.append(image.shape)
+        return []
+
+    h = harness_factory({"w_staticity": 0.0}, memorability_model=FakeResMem(0.75), detector=counting_detector)
+    _, values = h.score(FRAME, 1 * S)
+    assert math.isnan(float(values["staticity"])) and not calls
+    assert h.node.set_parameters([Parameter("w_staticity", value=1.0)])[0].successful
+    _, values = h.score(FRAME, 2 * S)
+    assert float(values["staticity"]) == 1.0 and calls == [FRAME.shape]
+
+
+def test_min_process_distance_skips_frames_close_to_the_last_processed(harness_factory) -> None:
+    h = harness_factory({"min_process_distance": 5.0}, memorability_model=FakeResMem(), detector=left_half_detector)
+    # No odometry yet: the frame is processed (distance unknown), and counted as such.
+    h.score(FRAME, 1 * S)
+    assert h.count("no_pose") == 1
+    for second, x in ((0, 0.0), (10, 10.0), (20, 20.0)):  # 1 m/s along x
+        odom = Odometry(header=Header(stamp=ns_to_stamp(second * S), frame_id="odom"))
+        odom.pose.pose.position.x = x
+        odom.pose.pose.orientation.w = 1.0
+        h.odometry.publish(odom)
+    nan_odom = Odometry(header=Header(stamp=ns_to_stamp(21 * S)))
+    nan_odom.pose.pose.position.x = math.nan
+    h.odometry.publish(nan_odom)
+    assert h.spin_until(lambda: h.count("odom_in") == 4)
+    assert h.count("odom_skipped_non_finite") == 1
+
+    stamps = []
+    for frames_in, second in enumerate((2, 4, 8, 9, 14, 15), start=2):
+        h.publish(FRAME, second * S)
+        h.settle(frames_in)
+        stamps = [stamp_to_ns(r.header.stamp) // S for r in h.results]
+    # 2 m is processed (the first with a pose), 4 m is 2 m on, 8 m is 6 m on, 9 skipped, 14 processed, 15 skipped.
+    assert stamps == [1, 2, 8, 14]
+    assert h.count("skipped_distance") == 3
+
+
+def test_compressed_transport(harness_factory) -> None:
+    h = harness_factory(transport="compressed", memorability_model=FakeResMem(), detector=left_half_detector)
+    _, values = h.score(FRAME, 3 * S)
+    assert float(values["entropy"]) == local_entropy(FRAME)  # PNG is lossless: the same pixels
+
+
+def test_missing_hog_switches_staticity_off_and_says_so(harness_factory) -> None:
+    if hog_available():
+        pytest.skip("this OpenCV has the HOG people detector")
+    h = harness_factory({"detector": "hog"}, memorability_model=FakeResMem(0.4))
+    _, values = h.score(FRAME, 1 * S)
+    assert math.isnan(float(values["staticity"]))
+    assert float(values["score"]) == pytest.approx((0.4 + float(values["entropy"])) / 2)
+    assert "HOGDescriptor" in str(h.node.statistics.snapshot()["staticity_component"])
+
+
+@pytest.mark.real_weights
+@pytest.mark.slow
+def test_real_resmem_in_the_node_equals_the_scorer(harness_factory, shared_data) -> None:
+    cv2 = pytest.importorskip("cv2")
+    pytest.importorskip("resmem")
+    from dmc_mapping.models.resmem import get_resmem_scorer
+
+    rgb = cv2.cvtColor(
+        cv2.imread(str(shared_data / "scene_class_samples" / "nordland_station_frame_with_annotation_box.png")),
+        cv2.COLOR_BGR2RGB,
+    )
+    h = harness_factory({"device": "cpu", "detector": "none"})
+    _, values = h.score(rgb, 42 * S)
+    expected = float(get_resmem_scorer(device="cpu").score_images([rgb])[0])
+    assert 0.0 < float(values["memorability"]) < 1.0
+    assert float(values["memorability"]) == pytest.approx(expected, abs=1e-5)
+    assert math.isnan(float(values["staticity"]))
