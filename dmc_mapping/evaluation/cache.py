@@ -396,8 +396,8 @@ class BatchScores:
 class NetworkProducers:
     """The networks and scorers of the online nodes, run in batches over cached frames.
 
-    The embedding is what the scene classifier compares: the backbone's pooled features, through
-    the projection head when one is given, L2-normalised. Memorability is ResMem on the same trunk
+    The embedding is what the scene classifier compares: H3's ``SceneEmbedder`` on the pooled
+    features (through the projection head when one is given, L2-normalised). Memorability is ResMem on the same trunk
     pass plus H4's entropy and staticity, combined with the memorability node's default weights.
     """
 
@@ -414,7 +414,7 @@ class NetworkProducers:
         torch.set_num_threads(max(1, settings.threads))
         self.engine = get_engine(BackboneSpec(settings.backbone, settings.checkpoint_path), settings.preprocessing,
                                  settings.device, settings.threads)
-        self.head = _load_head(settings.head_path, self.engine) if settings.head_path else None
+        self.embedder = _embedder(settings, self.engine)
         self.resmem = None
         if settings.resmem:
             from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer, load_resmem_head
@@ -477,12 +477,7 @@ class NetworkProducers:
         return self._embedding(self.engine.trunk(images, batch_size=self.settings.batch_size))
 
     def _embedding(self, trunk: Any) -> np.ndarray:
-        import torch
-
-        with torch.inference_mode():
-            pooled = trunk.pooled.float()
-            vectors = self.head(pooled) if self.head is not None else torch.nn.functional.normalize(pooled, dim=1)
-        return vectors.float().cpu().numpy()
+        return self.embedder(trunk.pooled)
 
     def score(self, images: Sequence[np.ndarray]) -> BatchScores:
         from dmc_mapping.core.memorability import score_frame
@@ -510,10 +505,14 @@ def _resmem_path() -> str:
     return str(resmem_checkpoint_path())
 
 
-def _load_head(path: str, engine: Any) -> Any:
-    from dmc_mapping.models import heads
+def _embedder(settings: CacheSettings, engine: Any) -> Any:
+    """H3's scene embedder: the projection head when one is given (checked against the backbone)."""
+    from dmc_mapping.models.heads import SceneEmbedder, load_head
 
-    return heads.load_head(path, engine.feature_dim).eval()
+    head = None
+    if settings.head_path:
+        head, _ = load_head(settings.head_path, settings.backbone, engine.feature_dim)
+    return SceneEmbedder(head, engine.device)
 
 
 def _cnn_describer(settings: CacheSettings, engine: Any) -> Any:
