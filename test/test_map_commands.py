@@ -114,6 +114,7 @@ def test_export_reads_back_identically(map_file: Path, tmp_path: Path, storage: 
             ("x", kf.position[0]),
             ("y", kf.position[1]),
             ("z", kf.position[2]),
+            ("path_position", kf.path_position),
         ):
             got = float(values[key])
             assert (math.isnan(got) and math.isnan(expected)) or got == expected, key

@@ -28,7 +28,7 @@ KEYFRAMES_TOPIC = "/visual_map/keyframes"
 KEYFRAME_INFO_TOPIC = "/visual_map/keyframe_info"
 PATH_TOPIC = "/visual_map/path"
 #: the DiagnosticStatus name of a keyframe_info message (the mapper's node name)
-KEYFRAME_INFO_STATUS_NAME = "dmc_mapper"
+KEYFRAME_INFO_STATUS_NAME = "dmc_mapper_node"
 DEFAULT_POSE_FRAME = "odom"
 KEYFRAME_HISTORY = 100  # depth of the latched keyframe topics, as the mapper offers them
 _NS_PER_S = 1_000_000_000

@@ -32,7 +32,9 @@ APPLICATION_ID = 0x444D4331
 #: metadata key the mapper stores the odometry/world frame of the keyframe poses under
 METADATA_POSE_FRAME = "pose_frame_id"
 #: the values of a ``/visual_map/keyframe_info`` status, in this order
-KEYFRAME_INFO_KEYS = ("id", "scene_class", "score", "memorability", "reason", "distance_since_last", "x", "y", "z")
+KEYFRAME_INFO_KEYS = (
+    "id", "scene_class", "score", "memorability", "reason", "distance_since_last", "x", "y", "z", "path_position",
+)
 
 ImageFormat = Literal["png", "jpeg", "zstd"]
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpeg", "zstd")
@@ -112,7 +114,8 @@ class Keyframe:
 def keyframe_info(kf: Keyframe) -> dict[str, object]:
     """The ``/visual_map/keyframe_info`` values of a keyframe, shared by the mapper and the exporter."""
     x, y, z = kf.position
-    values = (kf.id, kf.scene_class, kf.score, kf.memorability, kf.reason, kf.distance_since_last, x, y, z)
+    values = (kf.id, kf.scene_class, kf.score, kf.memorability, kf.reason, kf.distance_since_last, x, y, z,
+              kf.path_position)
     return dict(zip(KEYFRAME_INFO_KEYS, values, strict=True))
 
 
