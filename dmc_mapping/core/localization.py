@@ -673,6 +673,7 @@ class MapDescriptors:
     path_positions: np.ndarray  # float64 [N]
     positions: np.ndarray  # float64 [N, 3]
     scene_classes: list[str]
+    orientations: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))  # float64 [N, 4] x, y, z, w
     computed: int = 0  # descriptors computed now (missing from the map)
     stored: int = 0  # of those, written back to the map
     skipped: list[str] = field(default_factory=list)  # keyframes left out, with the reason
@@ -737,6 +738,7 @@ def load_map_descriptors(
     path = np.array([kf.path_position for kf in kept], dtype=np.float64)
     result.path_positions = path if np.all(np.isfinite(path)) else path_positions_from(result.positions)
     result.scene_classes = [kf.scene_class for kf in kept]
+    result.orientations = np.array([kf.orientation for kf in kept], dtype=np.float64).reshape(-1, 4)
     return result
 
 

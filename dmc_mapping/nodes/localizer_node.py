@@ -1,0 +1,547 @@
+"""localizer_node: matches live camera frames against the visual map.
+
+The map comes from a map store file (``map_path``, reloaded with ``~/reload_map``) or, with
+``follow_live_map``, from the mapper's latched ``/visual_map/keyframes`` + ``/visual_map/keyframe_info``
+as they arrive. Each processed frame gives ``/localizer/pose`` (the matched keyframe's pose, stamped
+with the query image's stamp) and ``/localizer/match`` (id, distance, margin, class, window).
+
+Frames go through a latest-only queue: the node always works on the newest frame, drops counted.
+A missing, empty or unreadable map never stops the node: it says so once, retries, and recovers.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from dmc_mapping.core.localization import (
+    Describer,
+    DescriptorIndex,
+    Localizer,
+    MatchResult,
+    Metric,
+    PatchNormParams,
+    PcaProjection,
+    SearchParams,
+    WindowUnit,
+    build_index,
+    load_map_descriptors,
+)
+from dmc_mapping.core.trajectory import Trajectory
+from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
+from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
+from dmc_mapping.ros.frame_worker import LatestFrameWorker
+from dmc_mapping.ros.image_conversion import ImageConversionError, image_to_rgb
+from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
+
+NODE_NAME = "localizer_node"
+#: pose frame when neither the parameter nor the map names one (the mapper's odometry frame default)
+DEFAULT_POSE_FRAME = "odom"
+#: keyframe images or infos waiting for their partner (same stamp) before the oldest is dropped
+MAX_PENDING_KEYFRAMES = 200
+#: pose standard deviation is multiplied by this for an unconfident match
+UNCONFIDENT_INFLATION = 10.0
+#: orientation variance (rad^2) of a pose: the keyframe's heading, not the query's (none for a live map)
+ORIENTATION_VARIANCE = 0.25
+UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
+
+_SEARCH = SearchParams()
+SEARCH_FIELDS = ("window", "window_unit", "sequence_length", "velocity_min", "velocity_max", "min_margin",
+                 "lost_after", "exclusion", "contrast_radius")  # fmt: skip
+#: parameters that change the stored descriptor or its index: a change re-describes the map
+DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "cnn_backbone",
+                     "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim", "pca_whiten",
+                     "device", "faiss_threshold")  # fmt: skip
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    # --- the map ---
+    ParamSpec("map_path", "maps/visual_map.db", "Map store to localize against (reload with ~/reload_map)."),
+    ParamSpec("follow_live_map", False, "Build the index from the mapper's /visual_map/keyframes and "
+              "/visual_map/keyframe_info as they arrive instead of reading map_path.", read_only=True),
+    ParamSpec("keyframe_history", 1000, "Live map: transient-local depth asked of the keyframe topics (the "
+              "mapper keeps keyframe_history of them for late joiners).", min=1, max=100000, read_only=True),
+    ParamSpec("store_descriptors", True, "Write descriptors computed on load back into the map file, so the "
+              "next load is instant."),
+    ParamSpec("map_retry_s", 5.0, "Seconds between attempts to load a missing, empty or unreadable map.",
+              min=0.1, max=3600.0),
+    ParamSpec("map_frame", "", "frame_id of /localizer/pose; empty: the frame recorded in the map, else odom."),
+    # --- descriptor ---
+    ParamSpec("descriptor", "patchnorm", "patchnorm: SeqSLAM thumbnails (no model); cnn: GeM-pooled backbone "
+              "features.", choices=("patchnorm", "cnn")),
+    ParamSpec("patchnorm_width", 64, "patchnorm thumbnail width (px).", min=8, max=1024),
+    ParamSpec("patchnorm_height", 32, "patchnorm thumbnail height (px).", min=8, max=1024),
+    ParamSpec("patchnorm_patch", 8, "patchnorm normalisation patch (px); divides width and height.", min=2, max=128),
+    ParamSpec("cnn_backbone", "resnet152_imagenet", "cnn: backbone (resnet152_imagenet, torchvision:<arch>, tiny)."),
+    ParamSpec("cnn_checkpoint", "", "cnn: checkpoint file for torchvision:<arch> backbones."),
+    ParamSpec("cnn_layers", ["layer4"], "cnn: backbone stages pooled and concatenated (layer3, layer4)."),
+    ParamSpec("gem_p", 3.0, "cnn: GeM pooling exponent (1 = average pooling).", min=1.0, max=100.0),
+    ParamSpec("preprocessing", "resmem", "cnn: input preprocessing; resmem shares the memorability node's pass.",
+              choices=("resmem", "imagenet")),
+    ParamSpec("metric", "cosine", "cnn: descriptor distance (patchnorm always uses mean absolute difference).",
+              choices=("cosine", "euclidean")),
+    ParamSpec("pca_dim", 0, "cnn: reduce descriptors by a PCA fitted on the map (0 = off; file maps only).",
+              min=0, max=8192),
+    ParamSpec("pca_whiten", False, "cnn: whiten the PCA components."),
+    ParamSpec("device", "auto", "cnn: inference device.", choices=("auto", "cpu", "cuda")),
+    ParamSpec("threads", 0, "cnn: torch threads (0 = torch default).", min=0, max=256, read_only=True),
+    # --- search ---
+    ParamSpec("window", _SEARCH.window, "Candidates around the odometry-predicted place (0 = always global).",
+              min=0.0, max=1.0e9),
+    ParamSpec("window_unit", str(_SEARCH.window_unit), "Unit of window.", choices=tuple(u.value for u in WindowUnit)),
+    ParamSpec("sequence_length", _SEARCH.sequence_length, "Query frames matched as a sequence (1 = single "
+              "frame).", min=1, max=200),
+    ParamSpec("velocity_min", _SEARCH.velocity_min, "Sequence: slowest map advance per query advance.",
+              min=0.01, max=100.0),
+    ParamSpec("velocity_max", _SEARCH.velocity_max, "Sequence: fastest map advance per query advance.",
+              min=0.01, max=100.0),
+    ParamSpec("min_margin", _SEARCH.min_margin, "A match is confident when its margin (runner-up gap in score "
+              "standard deviations) reaches this.", min=0.0, max=100.0),
+    ParamSpec("lost_after", _SEARCH.lost_after, "Unconfident matches in a row before searching globally.",
+              min=1, max=10000),
+    ParamSpec("exclusion", _SEARCH.exclusion, "Keyframes either side of a match ignored for its margin.",
+              min=0, max=1000),
+    ParamSpec("contrast_radius", _SEARCH.contrast_radius, "Sequence: keyframes either side for SeqSLAM "
+              "contrast enhancement (0 = off).", min=0, max=1000),
+    ParamSpec("faiss_threshold", 50000, "Map size from which global single-frame search uses faiss (0 = never).",
+              min=0, max=10**9),
+    # --- inputs ---
+    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+              read_only=True),
+    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
+              choices=TRANSPORTS, read_only=True),
+    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
+              read_only=True),
+    ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) published with a confident match.",
+              min=0.0, max=1.0e6),
+    ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
+              "(a looped bag): trajectory and tracking restart.", min=0.1, max=1.0e6),
+)  # fmt: skip
+
+
+def search_params(values: dict[str, object]) -> SearchParams:
+    """Search settings of a parameter set (ValueError names the bad field)."""
+    params = SearchParams(**{name: values[name] for name in SEARCH_FIELDS})  # type: ignore[arg-type]
+    params.validate()
+    return params
+
+
+def create_describer_for(values: dict[str, object]) -> Describer:
+    """The describer the parameters name; cnn imports torch and loads the backbone (shared engine)."""
+    from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
+
+    patchnorm = PatchNormParams(
+        int(values["patchnorm_width"]), int(values["patchnorm_height"]), int(values["patchnorm_patch"])
+    )
+    cnn = CnnDescriptorParams(
+        backbone=str(values["cnn_backbone"]),
+        checkpoint_path=str(values["cnn_checkpoint"]),
+        layers=tuple(str(layer) for layer in values["cnn_layers"]),  # type: ignore[union-attr]
+        gem_p=float(values["gem_p"]),  # type: ignore[arg-type]
+        preprocessing=str(values["preprocessing"]),
+        metric=Metric(str(values["metric"])),
+    )
+    return create_describer(
+        str(values["descriptor"]), patchnorm=patchnorm, cnn=cnn, device=str(values["device"]),
+        threads=int(values["threads"]),  # type: ignore[arg-type]
+    )
+
+
+@dataclass
+class _MapState:
+    """Everything a query needs, swapped as a whole when a map (re)loads."""
+
+    describer: Describer
+    localizer: Localizer
+    orientations: list[tuple[float, float, float, float] | None]  # per index row
+    pca: PcaProjection | None
+    frame_id: str
+    source: str  # the map file, or "live"
+    generation: int
+
+
+@dataclass(frozen=True)
+class _Query:
+    header: Header
+    rgb: np.ndarray
+
+
+class LocalizerNode(Node):
+    """Per-frame place recognition against the visual map, with odometry-predicted search windows."""
+
+    def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._stats = NodeStatistics(self)
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
+        values = self._params.values
+        self._live = bool(values["follow_live_map"])
+        self._state_lock = threading.Lock()  # guards _state, _describer
+        self._load_lock = threading.Lock()  # one map load at a time
+        self._odom_lock = threading.Lock()  # the Trajectory is not thread-safe
+        self._state: _MapState | None = None
+        self._generation = 0
+        self._describer: Describer | None = None
+        self._trajectory = Trajectory()
+        self._latest_odom_ns: int | None = None
+        self._closed = False
+
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "/localizer/pose", RESULT_QOS)
+        self._match_pub = self.create_publisher(DiagnosticArray, "/localizer/match", RESULT_QOS)
+        self._worker: LatestFrameWorker[_Query] = LatestFrameWorker(self._process, self._stats, "localizer")
+        self._build_describer()
+
+        if self._live:
+            self._pending_images: dict[int, Image] = {}
+            self._pending_infos: dict[int, DiagnosticArray] = {}
+            self._seen_ids: set[int] = set()
+            self._keyframes: queue.Queue[tuple[Image, DiagnosticArray] | None] = queue.Queue()
+            self._indexer = threading.Thread(target=self._index_keyframes, name="localizer-indexer", daemon=True)
+            self._indexer.start()
+            keyframe_qos = latched_qos(int(values["keyframe_history"]))
+            self.create_subscription(Image, "/visual_map/keyframes", self._on_keyframe_image, keyframe_qos)
+            self.create_subscription(DiagnosticArray, "/visual_map/keyframe_info", self._on_keyframe_info, keyframe_qos)
+            source = "the live map on /visual_map/keyframes"
+        else:
+            self.create_service(Trigger, "~/reload_map", self._on_reload_map)
+            self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
+            self._load_map()
+            source = str(values["map_path"])
+
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, SENSOR_QOS)
+        create_image_subscription(
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
+        )
+        self.get_logger().info(
+            f"localizing {values['image_topic']} ({values['image_transport']}) against {source} "
+            f"with {values['descriptor']} descriptors, window {values['window']:g} {values['window_unit']}, "
+            f"sequence {values['sequence_length']}"
+        )
+
+    # --- parameters -----------------------------------------------------------------------
+
+    def _refusal(self, candidate: dict[str, object]) -> str | None:
+        try:
+            search_params(candidate)
+            PatchNormParams(
+                int(candidate["patchnorm_width"]), int(candidate["patchnorm_height"]), int(candidate["patchnorm_patch"])
+            ).validate()
+        except ValueError as error:
+            return str(error)
+        if not candidate["cnn_layers"]:
+            return "cnn_layers must name at least one layer"
+        if getattr(self, "_live", False) and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
+            return "a live map's descriptors cannot be changed at run time (its images are not kept): restart the node"
+        return None
+
+    def _apply_parameters(self, changed: dict[str, object]) -> None:
+        values = self._params.values
+        if changed.keys() & set(SEARCH_FIELDS):
+            with self._state_lock:
+                if self._state is not None:
+                    self._state.localizer.params = search_params(values)
+        if "map_retry_s" in changed and not self._live:
+            self._retry_timer.cancel()
+            self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
+        if changed.keys() & set(DESCRIPTOR_FIELDS):
+            self._build_describer()
+        if changed.keys() & {*DESCRIPTOR_FIELDS, "map_path"} and not self._live:
+            self._load_map()
+
+    def _build_describer(self) -> None:
+        """A describer that cannot be built (e.g. a missing checkpoint) is logged; the node stays up."""
+        try:
+            describer = create_describer_for(self._params.values)
+        except Exception as error:  # CheckpointError, ValueError, RuntimeError (no cuda), OSError
+            self.get_logger().error(f"cannot build the {self._params['descriptor']} descriptor: {error}")
+            describer = None
+        with self._state_lock:
+            self._describer = describer
+        self._stats.set("descriptor", describer.name if describer is not None else "none")
+
+    # --- the map from a file ----------------------------------------------------------------
+
+    def _retry_load(self) -> None:
+        with self._state_lock:
+            loaded = self._state is not None and len(self._state.localizer.index) > 0
+        if not loaded:
+            self._load_map()
+
+    def _load_map(self) -> tuple[bool, str]:
+        """(success, message) of loading ``map_path``; the previous map stays in use on failure."""
+        if not self._load_lock.acquire(blocking=False):
+            return False, "a map load is already running"
+        try:
+            ok, message = self._load_map_locked()
+        finally:
+            self._load_lock.release()
+        if ok:
+            self.get_logger().info(message)
+        else:
+            self._stats.warn_throttled("map", f"{message}; retrying every {self._params['map_retry_s']:g} s", 60.0)
+        return ok, message
+
+    def _load_map_locked(self) -> tuple[bool, str]:
+        values = self._params.values
+        with self._state_lock:
+            describer = self._describer
+        if describer is None:
+            return False, f"no {values['descriptor']} descriptor (see the error above)"
+        path = Path(str(values["map_path"])).expanduser()
+        if not path.is_file():
+            return False, f"map {path} does not exist yet"
+        try:
+            mode = "append" if values["store_descriptors"] and _writable(path) else "read"
+            with VisualMap.open(path, mode) as store:
+                rows = load_map_descriptors(store, describer, store=bool(values["store_descriptors"]))
+                recorded_frame = store.metadata().get(METADATA_POSE_FRAME)
+        except (MapStoreError, ValueError, OSError) as error:
+            return False, f"cannot load map {path}: {error}"
+        for reason in rows.skipped:
+            self.get_logger().warning(f"map {path}: left out {reason}")
+        if len(rows) == 0:
+            return False, f"map {path} has no keyframes yet"
+        pca = None
+        if int(values["pca_dim"]) > 0 and describer.metric is not Metric.MAD:
+            try:
+                pca = PcaProjection.fit(rows.matrix, int(values["pca_dim"]), bool(values["pca_whiten"]))
+            except ValueError as error:
+                self.get_logger().warning(f"PCA not applied: {error}")
+        index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]))
+        frame_id = str(values["map_frame"]) or str(recorded_frame or DEFAULT_POSE_FRAME)
+        orientations = [tuple(float(v) for v in q) for q in rows.orientations]
+        self._install(describer, index, orientations, pca, frame_id, str(path))  # type: ignore[arg-type]
+        computed = f", computed {rows.computed} missing descriptors ({rows.stored} stored)" if rows.computed else ""
+        return True, f"loaded map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
+
+    def _install(self, describer, index: DescriptorIndex, orientations, pca, frame_id: str, source: str) -> None:
+        localizer = Localizer(index, search_params(self._params.values))
+        with self._state_lock:
+            self._generation += 1
+            self._state = _MapState(describer, localizer, orientations, pca, frame_id, source, self._generation)
+        self._stats.set("map_keyframes", len(index))
+
+    def _on_reload_map(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        response.success, response.message = self._load_map()
+        return response
+
+    # --- the live map -----------------------------------------------------------------------
+
+    def _on_keyframe_image(self, msg: Image) -> None:
+        self._pair_keyframe(stamp_to_ns(msg.header.stamp), image=msg)
+
+    def _on_keyframe_info(self, msg: DiagnosticArray) -> None:
+        self._pair_keyframe(stamp_to_ns(msg.header.stamp), info=msg)
+
+    def _pair_keyframe(self, stamp_ns: int, image: Image | None = None, info: DiagnosticArray | None = None) -> None:
+        """A keyframe is indexed once both its image and its info (same header stamp) have arrived."""
+        if image is not None:
+            self._pending_images[stamp_ns] = image
+        if info is not None:
+            self._pending_infos[stamp_ns] = info
+        if stamp_ns in self._pending_images and stamp_ns in self._pending_infos:
+            self._keyframes.put((self._pending_images.pop(stamp_ns), self._pending_infos.pop(stamp_ns)))
+        for pending in (self._pending_images, self._pending_infos):
+            while len(pending) > MAX_PENDING_KEYFRAMES:
+                pending.pop(min(pending))
+                self._stats.count("keyframes_unpaired")
+
+    def _index_keyframes(self) -> None:
+        while True:
+            item = self._keyframes.get()
+            if item is None:
+                return
+            try:
+                self._index_keyframe(*item)
+            except Exception as error:  # one bad keyframe must not stop the live index
+                self._stats.count("keyframes_skipped")
+                self._stats.warn_throttled("keyframe", f"skipping a live keyframe: {error}")
+
+    def _index_keyframe(self, image: Image, info: DiagnosticArray) -> None:
+        label, values = result_values(info)
+        keyframe_id = int(values["id"])
+        if keyframe_id in self._seen_ids:
+            return
+        position = tuple(parse_float(values, key) or 0.0 for key in ("x", "y", "z"))
+        path_position = parse_float(values, "path_position")
+        with self._state_lock:
+            describer, state = self._describer, self._state
+        if describer is None:
+            raise ValueError("no descriptor available")
+        try:
+            rgb = image_to_rgb(image)
+        except ImageConversionError as error:
+            raise ValueError(f"keyframe {keyframe_id}: {error}") from error
+        vector = describer.describe_frame((stamp_to_ns(image.header.stamp), image.header.frame_id), rgb)
+        if path_position is None:  # an older mapper: chain the distances between keyframes
+            step = parse_float(values, "distance_since_last") or 0.0
+            last = state.localizer.index.path_positions[-1] if state is not None else 0.0
+            path_position = float(last) + step
+        scene_class = values.get("scene_class", label)
+        if state is None:
+            index = DescriptorIndex(describer.metric, vector.shape[0], int(self._params["faiss_threshold"]))
+            frame_id = str(self._params["map_frame"]) or DEFAULT_POSE_FRAME
+            self._install(describer, index, [], None, frame_id, "live")
+            with self._state_lock:
+                state = self._state
+        assert state is not None
+        with self._state_lock:
+            state.localizer.index.append(keyframe_id, vector, path_position, position, scene_class)
+            state.orientations.append(None)
+            size = len(state.localizer.index)
+        self._seen_ids.add(keyframe_id)
+        self._stats.set("map_keyframes", size)
+
+    # --- queries ----------------------------------------------------------------------------
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        sample = odometry_to_pose(msg)
+        reset_ns = float(self._params["time_jump_reset_s"]) * 1e9
+        with self._odom_lock:
+            if self._latest_odom_ns is not None and sample.stamp_ns < self._latest_odom_ns - reset_ns:
+                self._trajectory.reset()
+                self._latest_odom_ns = None
+                with self._state_lock:
+                    if self._state is not None:
+                        self._state.localizer.reset()
+                self._stats.count("time_resets")
+                self.get_logger().info("odometry time jumped back: trajectory and tracking restarted")
+            if self._trajectory.add(sample):
+                self._latest_odom_ns = sample.stamp_ns
+            else:
+                self._stats.set("odometry_skipped", dict(self._trajectory.skipped))
+
+    def _on_image(self, header: Header, rgb: np.ndarray) -> None:
+        self._worker.submit(_Query(header, rgb))
+
+    def _process(self, query: _Query) -> None:
+        started = time.perf_counter()
+        with self._state_lock:
+            state = self._state
+        if state is None or len(state.localizer.index) == 0:
+            self._stats.count("skipped_no_map")
+            self._stats.warn_throttled("no_map", "no map keyframes yet: frames are not localized", 30.0)
+            return
+        stamp_ns = stamp_to_ns(query.header.stamp)
+        try:
+            descriptor = state.describer.describe_frame((stamp_ns, query.header.frame_id), query.rgb)
+        except ValueError as error:
+            self._stats.count("skipped_bad_image")
+            self._stats.warn_throttled("describe", f"cannot describe a frame: {error}")
+            return
+        if state.pca is not None:
+            descriptor = state.pca.apply(descriptor[None, :])[0]
+        with self._odom_lock:
+            path_position = self._trajectory.path_position_at(stamp_ns)
+        if path_position is None:
+            self._stats.count("no_odometry")
+        with self._state_lock:
+            if self._state is not state:
+                self._stats.count("skipped_map_changed")
+                return
+            result = state.localizer.localize(descriptor, path_position)
+            orientation = state.orientations[result.row] if result is not None else None
+        if result is None:
+            return
+        self._publish(query.header, state, result, orientation, path_position)
+        self._stats.count("processed")
+        self._stats.count("confident" if result.confident else "unconfident")
+        if result.global_search:
+            self._stats.count("global_searches")
+        self._stats.set("tracking", state.localizer.tracking)
+        self._stats.record_latency(time.perf_counter() - started)
+
+    def _publish(
+        self,
+        header: Header,
+        state: _MapState,
+        result: MatchResult,
+        orientation: tuple[float, float, float, float] | None,
+        path_position: float | None,
+    ) -> None:
+        pose = PoseWithCovarianceStamped()
+        pose.header.stamp = header.stamp
+        pose.header.frame_id = state.frame_id
+        pose.pose.pose.position.x, pose.pose.pose.position.y, pose.pose.pose.position.z = result.position
+        o = pose.pose.pose.orientation
+        o.x, o.y, o.z, o.w = orientation if orientation is not None else (0.0, 0.0, 0.0, 1.0)
+        stddev = float(self._params["pose_stddev_m"]) * (1.0 if result.confident else UNCONFIDENT_INFLATION)
+        rotation = ORIENTATION_VARIANCE if orientation is not None else UNKNOWN_ORIENTATION_VARIANCE
+        pose.pose.covariance = [0.0] * 36
+        for axis in range(3):
+            pose.pose.covariance[axis * 7] = stddev * stddev
+            pose.pose.covariance[(axis + 3) * 7] = rotation
+        self._pose_pub.publish(pose)
+        values = {
+            "keyframe_id": result.keyframe_id,
+            "distance": result.distance,
+            "score": result.score,
+            "margin": result.margin if math.isfinite(result.margin) else "nan",
+            "confident": result.confident,
+            "scene_class": result.scene_class,
+            "window": result.window_label,
+            "window_start_id": result.window_start_id,
+            "window_end_id": result.window_end_id,
+            "candidates": result.n_candidates,
+            "velocity": result.velocity,
+            "descriptor": state.describer.name,
+            "path_position": "" if path_position is None else path_position,
+        }
+        match_header = Header(stamp=header.stamp, frame_id=header.frame_id)
+        message = "confident" if result.confident else "unconfident"
+        self._match_pub.publish(result_array(match_header, NODE_NAME, message, values))
+
+    def destroy_node(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._worker.stop()
+            if self._live:
+                self._keyframes.put(None)
+                self._indexer.join(5.0)
+        super().destroy_node()
+
+
+def _writable(path: Path) -> bool:
+    try:
+        with path.open("r+b"):
+            return True
+    except OSError:
+        return False
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    node: LocalizerNode | None = None
+    try:
+        node = LocalizerNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except ValueError as error:  # invalid parameters at start-up
+        print(f"{NODE_NAME}: {error}", flush=True)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,278 @@
+"""localizer_node over real DDS: matches against a map store made here, a missing map that appears
+later, a live map from the mapper's latched topics, bad input and parameter changes."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
+from dmc_mapping.nodes.localizer_node import LocalizerNode
+from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.diagnostics import result_array, result_values
+from dmc_mapping.ros.image_conversion import rgb_to_image
+from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
+
+pytestmark = pytest.mark.ros
+
+N_KEYFRAMES = 30
+WAIT_S = 20.0  # upper bound for DDS discovery and delivery; never a speed assertion
+
+
+def place_image(index: int) -> np.ndarray:
+    """A distinct textured 48x64 frame per place."""
+    rng = np.random.default_rng(1000 + index)
+    return rng.integers(0, 256, size=(48, 64, 3), dtype=np.uint8)
+
+
+def keyframes(count: int = N_KEYFRAMES) -> list[Keyframe]:
+    return [
+        Keyframe(
+            stamp_ns=1_000_000_000 * (i + 1), frame_id="camera", position=(2.0 * i, 1.0, 0.0),
+            orientation=(0.0, 0.0, 0.0, 1.0), scene_class="tunnel" if i < 10 else "station", score=0.1,
+            memorability=0.5, reason="distance", distance_since_last=2.0, path_position=2.0 * i, image=place_image(i),
+        )
+        for i in range(count)
+    ]
+
+
+def make_map(path: Path, count: int = N_KEYFRAMES) -> None:
+    with VisualMap.open(path, "create") as store:
+        store.set_metadata(METADATA_POSE_FRAME, "world")
+        for kf in keyframes(count):
+            store.append(kf)
+
+
+@pytest.fixture
+def context():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class Harness:
+    """The localizer and a test node (camera, odometry, result sinks) on one executor."""
+
+    def __init__(self, context: Context, **parameters: object) -> None:
+        self.context = context
+        self.executor = SingleThreadedExecutor(context=context)
+        self.probe = rclpy.create_node("localizer_probe", context=context)
+        self.matches: list[DiagnosticArray] = []
+        self.poses: list[PoseWithCovarianceStamped] = []
+        self.probe.create_subscription(DiagnosticArray, "/localizer/match", self.matches.append, RESULT_QOS)
+        self.probe.create_subscription(PoseWithCovarianceStamped, "/localizer/pose", self.poses.append, RESULT_QOS)
+        self.camera = self.probe.create_publisher(Image, "/camera/image_raw", SENSOR_QOS)
+        self.odom = self.probe.create_publisher(Odometry, "/odom", SENSOR_QOS)
+        self.executor.add_node(self.probe)
+        self.node: LocalizerNode | None = None
+        self.parameters = parameters
+
+    def start(self) -> LocalizerNode:
+        overrides = [Parameter(name, value=value) for name, value in self.parameters.items()]
+        self.node = LocalizerNode(context=self.context, parameter_overrides=overrides)
+        self.executor.add_node(self.node)
+        self.wait_for(lambda: self.camera.get_subscription_count() > 0 and self.matches_connected())
+        return self.node
+
+    def matches_connected(self) -> bool:
+        return self.probe.count_publishers("/localizer/match") > 0
+
+    def wait_for(self, condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if condition():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return condition()
+
+    def query(self, image: np.ndarray, stamp_ns: int, x: float | None = None) -> dict[str, str] | None:
+        """Publish one frame (and odometry at its stamp) and wait for its match."""
+        if x is not None:
+            odom = Odometry()
+            odom.header.stamp = ns_to_stamp(stamp_ns)
+            odom.header.frame_id = "odom"
+            odom.pose.pose.position.x = x
+            odom.pose.pose.orientation.w = 1.0
+            self.odom.publish(odom)
+            self.executor.spin_once(timeout_sec=0.01)
+        self.camera.publish(rgb_to_image(image, Header(stamp=ns_to_stamp(stamp_ns), frame_id="camera")))
+        found = self.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == stamp_ns for m in self.matches), 10.0)
+        if not found:
+            return None
+        match = next(m for m in self.matches if stamp_to_ns(m.header.stamp) == stamp_ns)
+        return result_values(match)[1]
+
+    def close(self) -> None:
+        if self.node is not None:
+            self.executor.remove_node(self.node)
+            self.node.destroy_node()
+        self.probe.destroy_node()
+        self.executor.shutdown()
+
+
+@pytest.fixture
+def harness_factory(context):
+    made: list[Harness] = []
+
+    def make(**parameters: object) -> Harness:
+        harness = Harness(context, **parameters)
+        made.append(harness)
+        return harness
+
+    yield make
+    for harness in made:
+        harness.close()
+
+
+def noisy(image: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.clip(image.astype(np.int16) + rng.integers(-12, 13, size=image.shape), 0, 255).astype(np.uint8)
+
+
+def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0)
+    harness.start()
+    with VisualMap.open(path) as store:  # the patchnorm descriptors were computed and stored on load
+        assert store.descriptor_names() == ["patchnorm-64x32-8"]
+    for step, place in enumerate([12, 13, 14, 15]):
+        stamp = 50_000_000_000 + step * 100_000_000
+        values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
+        assert values is not None, f"no match for frame {step}"
+        assert int(values["keyframe_id"]) == place + 1  # ids start at 1
+        assert values["scene_class"] == "station"
+        assert values["descriptor"] == "patchnorm-64x32-8"
+    assert values["window"] != "global"  # the first match was global, then the window narrowed
+    first = result_values(harness.matches[0])[1]
+    assert first["window"] == "global"
+    assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in harness.poses))
+    pose = next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp)
+    assert pose.header.frame_id == "world"
+    assert pose.pose.pose.position.x == pytest.approx(30.0) and pose.pose.pose.position.y == pytest.approx(1.0)
+    assert pose.pose.covariance[0] > 0
+
+
+def test_missing_map_is_survived_and_picked_up_on_reload(tmp_path, harness_factory):
+    path = tmp_path / "later.db"
+    harness = harness_factory(map_path=str(path), map_retry_s=3600.0)
+    node = harness.start()
+    harness.camera.publish(rgb_to_image(place_image(3), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
+    assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)  # counted, no output, no crash
+    assert harness.matches == []
+    make_map(path, 8)
+    client = harness.probe.create_client(Trigger, "/localizer_node/reload_map")
+    assert client.wait_for_service(timeout_sec=WAIT_S)
+    future = client.call_async(Trigger.Request())
+    assert harness.wait_for(future.done)
+    assert future.result().success and "8 keyframes" in future.result().message
+    values = harness.query(place_image(3), 2_000)
+    assert values is not None and int(values["keyframe_id"]) == 4
+
+
+def test_empty_map_then_retry_timer_recovers(tmp_path, harness_factory):
+    path = tmp_path / "empty.db"
+    VisualMap.open(path, "create").close()
+    harness = harness_factory(map_path=str(path), map_retry_s=0.2)
+    node = harness.start()
+    harness.camera.publish(rgb_to_image(place_image(1), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
+    assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)
+    with VisualMap.open(path, "append") as store:
+        for kf in keyframes(5):
+            store.append(kf)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 5)
+    values = harness.query(place_image(2), 2_000)
+    assert values is not None and int(values["keyframe_id"]) == 3
+
+
+def test_follows_the_live_map_from_latched_topics(harness_factory):
+    harness = harness_factory(follow_live_map=True, window=0.0)
+    # The "mapper" published its keyframes before the localizer existed: transient local delivers them.
+    mapper = rclpy.create_node("fake_mapper", context=harness.context)
+    harness.executor.add_node(mapper)
+    images = mapper.create_publisher(Image, "/visual_map/keyframes", latched_qos(100))
+    infos = mapper.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", latched_qos(100))
+    for i, kf in enumerate(keyframes(12)):
+        kf.id = 100 + i
+        header = Header(stamp=ns_to_stamp(kf.stamp_ns), frame_id=kf.frame_id)
+        images.publish(rgb_to_image(kf.image, header))
+        infos.publish(result_array(header, "dmc_mapper_node", kf.scene_class,
+                                   {**keyframe_info(kf), "path_position": kf.path_position}))
+    node = harness.start()
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 12)
+    values = harness.query(noisy(place_image(7), 1), 99_000_000_000)
+    assert values is not None and int(values["keyframe_id"]) == 107
+    assert values["window"] == "global"
+    assert harness.wait_for(lambda: len(harness.poses) > 0)
+    pose = harness.poses[-1]
+    assert pose.pose.pose.position.x == pytest.approx(14.0)
+    mapper.destroy_node()
+
+
+def test_bad_image_is_skipped_and_the_node_keeps_working(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 6)
+    harness = harness_factory(map_path=str(path))
+    node = harness.start()
+    broken = rgb_to_image(place_image(0), Header(stamp=ns_to_stamp(5), frame_id="camera"))
+    broken.data = bytes(broken.data)[:100]  # truncated payload
+    harness.camera.publish(broken)
+    assert harness.wait_for(lambda: node._stats.get("skipped_bad_image") >= 1)
+    values = harness.query(place_image(4), 10_000)
+    assert values is not None and int(values["keyframe_id"]) == 5
+
+
+def test_parameter_changes_are_validated_and_applied(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 10)
+    harness = harness_factory(map_path=str(path))
+    node = harness.start()
+    refused = node.set_parameters([Parameter("velocity_min", value=3.0)])  # above velocity_max
+    assert not refused[0].successful and "velocity" in refused[0].reason
+    refused = node.set_parameters([Parameter("patchnorm_width", value=60)])  # not a whole number of patches
+    assert not refused[0].successful
+    assert node.set_parameters([Parameter("patchnorm_width", value=32), Parameter("patchnorm_height", value=16)])[0]
+    values = harness.query(place_image(6), 20_000)
+    assert values is not None and values["descriptor"] == "patchnorm-32x16-8"
+    assert int(values["keyframe_id"]) == 7
+    assert node.set_parameters([Parameter("sequence_length", value=3)])[0].successful
+    with node._state_lock:
+        assert node._state.localizer.params.sequence_length == 3
+
+
+def test_cnn_descriptor_through_the_shared_engine(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 8)
+    harness = harness_factory(map_path=str(path), descriptor="cnn", cnn_backbone="tiny", device="cpu")
+    harness.start()
+    values = harness.query(place_image(5), 30_000)
+    assert values is not None and int(values["keyframe_id"]) == 6
+    assert values["descriptor"] == "cnn-tiny-gem3-layer4"
+
+
+def test_unusable_backbone_is_logged_and_the_node_stays_up(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 4)
+    # torchvision:<arch> needs a checkpoint file: nothing is downloaded
+    harness = harness_factory(map_path=str(path), descriptor="cnn", cnn_backbone="torchvision:resnet18")
+    node = harness.start()
+    harness.camera.publish(rgb_to_image(place_image(1), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
+    assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)
+    assert node.set_parameters([Parameter("descriptor", value="patchnorm")])[0].successful
+    values = harness.query(place_image(2), 2_000)
+    assert values is not None and int(values["keyframe_id"]) == 3
