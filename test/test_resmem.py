@@ -188,3 +188,18 @@ def test_shared_trunk_equals_separate_computations(real_scorer, real_frames) -> 
     assert separate.pass_count == 2
     assert memorability == pytest.approx(separate_memorability, abs=1e-5)
     torch.testing.assert_close(embedding, separate_embedding, atol=1e-5, rtol=0)
+
+
+@pytest.mark.real_weights
+@pytest.mark.slow
+def test_bench_memorability_reports_the_shared_pair_ratio(real_scorer, tmp_path) -> None:
+    import json
+
+    from dmc_mapping.cli import main
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "memorability", "--frames", "1", "--width", "160", "--height", "120", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["shared_trunk_passes_per_frame"] == 1.0
+    assert {"resmem_torch", "resmem_head_only", "entropy", "pair_shared", "pair_apart"} <= set(figures)
+    assert figures["ratios"]["pair_apart_over_shared"] > 1.0  # two trunk passes cost more than one
