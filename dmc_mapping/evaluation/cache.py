@@ -571,7 +571,8 @@ def _bag_labels(bag: Path, labels_csv: Path | None) -> tuple[Any, str]:
     if labels_csv is not None:
         labels = read_labels(labels_csv)
         return (lambda i, s: labels.label_for(i, s) or ""), str(labels_csv)
-    by_stamp = bag_io.read_labels_from_bag(bag)
+    # read the label topic only when the bag has it (asking rosbags for no connection yields them all)
+    by_stamp = bag_io.read_labels_from_bag(bag) if bag_io.summarize(bag).label_topic else {}
     if by_stamp:
         return (lambda i, s: by_stamp.get(s, "")), "bag"
     beside = bag / "labels.csv" if bag.is_dir() else None
