@@ -2,6 +2,29 @@
 # `dmc-mapping run --params-file` read. Each value is the node's default unless noted.
 
 # scene_classifier_node: BEGIN (owned by the scene-retrieval work)
+scene_classifier_node:
+  ros__parameters:
+    # --- inputs (read only: subscribed once at start-up) ---
+    image_topic: /camera/image_raw        # camera input
+    image_transport: raw                  # raw | compressed (subscribes <image_topic>/compressed)
+    odom_topic: /odom                     # odometry, used only by min_process_distance
+    min_process_distance: 0.0             # m; skip frames closer than this to the last processed one (0: all)
+    time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
+    # --- reference classes (re-read by ~/reload_classes) ---
+    scene_classes_dir: ""                 # folder of <class>/*.png|jpg; empty: idle until set and reloaded
+    # --- embedding (a change rebuilds the model and re-embeds the references) ---
+    backbone: resnet152_imagenet          # resnet152_imagenet (resmem's weights) | torchvision:<arch> | tiny (tests)
+    checkpoint_path: ""                   # weights of a torchvision:<arch> backbone (never downloaded)
+    head_path: ""                         # head from dmc-mapping train-scene; empty: L2-normalised pooled features
+    preprocessing: resmem                 # resmem (shares the trunk pass with memorability_node) | imagenet
+    device: auto                          # auto | cpu | cuda
+    threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
+    # --- classification (runtime-changeable; applies from the next frame) ---
+    aggregation: mean_distance            # mean_distance (the paper) | prototype | knn
+    knn_k: 3                              # k of the knn vote
+    rejection: none                       # none | global (score > rejection_threshold) | per_class (leave-one-out)
+    rejection_threshold: 1.0              # distance above which a frame is undefined (rejection: global)
+    rejection_percentile: 95.0            # percentile of leave-one-out reference distances (rejection: per_class)
 # scene_classifier_node: END
 
 # memorability_node: BEGIN (owned by the memorability work)

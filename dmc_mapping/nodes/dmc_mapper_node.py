@@ -1,0 +1,579 @@
+"""dmc_mapper_node: builds the contextual visual map online (Algorithm 1, DMC, and its baselines).
+
+Images, odometry and the scene / memorability results are paired by image stamp
+(``ros.stamp_join``); each joined frame gets one decision from ``core.sampling.KeyframeSampler``.
+An accepted keyframe is written to the map store first and announced afterwards, so everything
+this node publishes as accepted is already durable on disk. Every frame that comes in gets exactly
+one message on ``/visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
+what lets a bag replay run in lock-step with the mapper.
+"""
+
+from __future__ import annotations
+
+import colorsys
+import copy
+import math
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import ColorRGBA, Header
+from std_srvs.srv import SetBool, Trigger
+from visualization_msgs.msg import Marker, MarkerArray
+
+from dmc_mapping.core.sampling import (
+    UNDEFINED_CLASS,
+    Decision,
+    KeyframeSampler,
+    Observation,
+    SamplerParams,
+    Strategy,
+    UndefinedPolicy,
+)
+from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.visual_map import (
+    IMAGE_FORMATS,
+    METADATA_POSE_FRAME,
+    Keyframe,
+    MapStoreError,
+    VisualMap,
+    keyframe_info,
+)
+from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_msg, stamp_to_ns
+from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
+from dmc_mapping.ros.image_conversion import ImageConversionError, message_to_rgb, rgb_to_image
+from dmc_mapping.ros.image_input import TRANSPORTS, image_topic_for
+from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
+from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, StampJoin, required_channels
+
+NODE_NAME = "dmc_mapper_node"
+#: scene class stored for a keyframe whose frame had no scene result (e.g. ``strategy: distance``)
+UNCLASSIFIED = "unclassified"
+#: skip reasons decided by the node itself (the join adds no_pose, no_scene, evicted, ...)
+BAD_IMAGE = "bad_image"
+PAUSED = "paused"
+MAP_WRITE_FAILED = "map_write_failed"
+#: /visual_map/path and /visual_map/markers carry the whole map: republished at most this often
+VIEW_PERIOD_S = 1.0
+
+#: Camera and odometry: best effort (hears reliable and best-effort publishers alike) but deeper
+#: than the sensor-data default of 5, because the mapper must decide every frame, not the latest.
+INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
+
+_DEFAULTS = SamplerParams()
+SAMPLER_FIELDS = ("strategy", "undefined_policy", "b_mem", "threshold_s", "threshold_mem", "dist_min", "dist_max",
+                  "distance_interval")  # fmt: skip
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    # --- inputs (fixed for the node's lifetime: topics are subscribed once) ---
+    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+              read_only=True),
+    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
+              choices=TRANSPORTS, read_only=True),
+    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry interpolated at each image stamp.", read_only=True),
+    ParamSpec("scene_topic", "/scene_classifier/scene", "Per-frame scene results (DiagnosticArray).", read_only=True),
+    ParamSpec("memorability_topic", "/memorability/score", "Per-frame memorability results (DiagnosticArray).",
+              read_only=True),
+    # --- map store ---
+    ParamSpec("map_path", "maps/visual_map.db", "SQLite map store written keyframe by keyframe.", read_only=True),
+    ParamSpec("map_mode", "append", "append: open or create the map and add to it; create: refuse an existing "
+              "non-empty map.", choices=("append", "create"), read_only=True),
+    ParamSpec("image_format", "png", "How keyframe images are stored (png and zstd are lossless).",
+              choices=IMAGE_FORMATS, read_only=True),
+    ParamSpec("keyframe_history", 100, "Keyframes a late subscriber of /visual_map/keyframes receives "
+              "(transient local depth); the map store keeps them all.", min=1, max=10000, read_only=True),
+    # --- Algorithm 1 ---
+    ParamSpec("strategy", str(_DEFAULTS.strategy), "dmc: the paper's Algorithm 1; distance, memorability, "
+              "context: its baselines.", choices=tuple(s.value for s in Strategy)),
+    ParamSpec("undefined_policy", str(_DEFAULTS.undefined_policy), "fallthrough: undefined frames may still be "
+              "taken for memorability or distance; discard: the printed listing.",
+              choices=tuple(p.value for p in UndefinedPolicy)),
+    ParamSpec("b_mem", _DEFAULTS.b_mem, "B_mem, memorability bias of the scene score: s' = s + s*B_mem*mem "
+              "(negative favours memorable frames).", min=-1.0, max=1.0),
+    ParamSpec("threshold_s", _DEFAULTS.threshold_s, "threshold_S: accept for context when the biased scene "
+              "score (a distance, lower = surer) is below it.", min=0.0, max=100.0),
+    ParamSpec("threshold_mem", _DEFAULTS.threshold_mem, "threshold_mem: accept for memorability above this "
+              "combined score once dist_min is covered.", min=0.0, max=1.0),
+    ParamSpec("dist_min", _DEFAULTS.dist_min, "dist_min (m): path length since the last keyframe before a "
+              "memorable frame may be taken.", min=0.0, max=100000.0),
+    ParamSpec("dist_max", _DEFAULTS.dist_max, "dist_max (m): take any frame after this much path without a "
+              "keyframe (coverage); 0 disables.", min=0.0, max=100000.0),
+    ParamSpec("distance_interval", _DEFAULTS.distance_interval, "Keyframe spacing (m) of strategy distance.",
+              min=0.001, max=100000.0),
+    # --- joining and robustness ---
+    ParamSpec("join_timeout_s", 2.0, "Wall seconds a frame waits for its results and pose before it is skipped "
+              "(wall time, so any replay rate works).", min=0.05, max=600.0),
+    ParamSpec("join_max_frames", 60, "Frames that may wait for results at once; the oldest is skipped "
+              "(evicted) beyond this.", min=1, max=10000),
+    ParamSpec("require_all_results", False, "Wait for both scene and memorability results whatever the "
+              "strategy, so every keyframe carries its class and scores."),
+    ParamSpec("max_jump_m", 50.0, "Odometry steps longer than this (m) are skipped as glitches.",
+              min=0.001, max=1.0e6),
+    ParamSpec("time_jump_reset_s", 2.0, "An image or odometry stamp this many seconds older than the newest "
+              "means time restarted (a looped bag): trajectory, join and sampler restart.", min=0.1, max=1.0e6),
+    # --- visualisation ---
+    ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on /visual_map/markers.",
+              min=0.001, max=1000.0),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class SceneResult:
+    label: str
+    score: float | None
+
+
+@dataclass(frozen=True)
+class MemorabilityResult:
+    score: float  # the combined 0..1 score Algorithm 1 uses
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    header: Header
+    rgb: np.ndarray
+
+
+def sampler_params(values: dict[str, object]) -> SamplerParams:
+    """The sampler thresholds of a parameter set (validated: ValueError names the bad field)."""
+    params = SamplerParams(**{name: values[name] for name in SAMPLER_FIELDS})  # type: ignore[arg-type]
+    params.validate()
+    return params
+
+
+def class_colour(label: str) -> ColorRGBA:
+    """A stable colour per scene class (same label, same colour, in every run); undefined is grey."""
+    if label in (UNDEFINED_CLASS, UNCLASSIFIED):
+        return ColorRGBA(r=0.6, g=0.6, b=0.6, a=1.0)
+    hue = (zlib.crc32(label.encode()) % 360) / 360.0
+    r, g, b = colorsys.hsv_to_rgb(hue, 0.8, 0.95)
+    return ColorRGBA(r=r, g=g, b=b, a=1.0)
+
+
+class DmcMapperNode(Node):
+    """Keyframe selection over joined frames, written to the map store, announced after the write."""
+
+    def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._stats = NodeStatistics(self)
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
+        values = self._params.values
+        self._sampler = KeyframeSampler(sampler_params(values))
+        self._trajectory = Trajectory(max_jump_m=float(values["max_jump_m"]))
+        self._join: StampJoin[CameraFrame] = StampJoin(
+            self._trajectory,
+            self._required_channels(values),
+            max_frames=int(values["join_max_frames"]),
+            timeout_s=float(values["join_timeout_s"]),
+        )
+        self._paused = False
+        self._odom_frame_id = "odom"
+        self._latest_image_ns: int | None = None
+        self._latest_odom_ns: int | None = None
+        self._map_path = Path(str(values["map_path"])).expanduser()
+        self._map = self._open_map(values)
+        self._path_poses: list[PoseStamped] = []
+        self._keyframe_classes: list[str] = []
+        self._views_dirty = False
+        self._views_published_at = -math.inf
+        self._closed = False
+        self._load_existing_keyframes()
+
+        history = int(values["keyframe_history"])
+        self._keyframe_qos = latched_qos(history)
+        self._keyframe_pub = self.create_publisher(Image, "/visual_map/keyframes", self._keyframe_qos)
+        self._info_pub = self.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", self._keyframe_qos)
+        self._decision_pub = self.create_publisher(DiagnosticArray, "/visual_map/decisions", RESULT_QOS)
+        self._path_pub = self.create_publisher(PathMsg, "/visual_map/path", latched_qos(1))
+        self._marker_pub = self.create_publisher(MarkerArray, "/visual_map/markers", latched_qos(1))
+
+        transport = str(values["image_transport"])
+        image_type = CompressedImage if transport == "compressed" else Image
+        self._image_topic = image_topic_for(str(values["image_topic"]), transport)
+        self.create_subscription(image_type, self._image_topic, self._on_image, INPUT_QOS)
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, INPUT_QOS)
+        self.create_subscription(DiagnosticArray, str(values["scene_topic"]), self._on_scene, RESULT_QOS)
+        self.create_subscription(DiagnosticArray, str(values["memorability_topic"]), self._on_memorability, RESULT_QOS)
+        self.create_service(Trigger, "~/save_map", self._on_save_map)
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_service(SetBool, "~/pause", self._on_pause)
+        # Timeouts are wall time, so the drain timer runs on the steady clock even under use_sim_time.
+        self.create_timer(0.1, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+        self._publish_map_views()
+        self._stats.set("keyframes", len(self._map))
+        self.get_logger().info(
+            f"mapping {self._image_topic} + {values['odom_topic']} into {self._map_path} "
+            f"({len(self._map)} keyframes already there), strategy {self._sampler.params.strategy}"
+        )
+
+    # --- parameters -----------------------------------------------------------------------
+
+    @staticmethod
+    def _required_channels(values: dict[str, object]) -> frozenset[Channel]:
+        if values["require_all_results"]:
+            return frozenset(Channel)
+        return required_channels(str(values["strategy"]))
+
+    @staticmethod
+    def _refusal(candidate: dict[str, object]) -> str | None:
+        try:
+            sampler_params(candidate)
+        except ValueError as error:
+            return str(error)
+        return None
+
+    def _apply_parameters(self, changed: dict[str, object]) -> None:
+        values = self._params.values
+        if changed.keys() & set(SAMPLER_FIELDS):
+            self._sampler.params = sampler_params(values)
+        self._join.required = self._required_channels(values)
+        self._join.timeout_s = float(values["join_timeout_s"])
+        self._join.max_frames = int(values["join_max_frames"])
+        self._trajectory.max_jump_m = float(values["max_jump_m"])
+        self._store_parameters()
+
+    def _store_parameters(self) -> None:
+        try:
+            self._map.set_metadata("parameters", dict(self._params.values))
+        except MapStoreError as error:
+            self._stats.warn_throttled("metadata", f"could not record parameters in {self._map_path}: {error}")
+
+    # --- map store ------------------------------------------------------------------------
+
+    def _open_map(self, values: dict[str, object]) -> VisualMap:
+        self._map_path.parent.mkdir(parents=True, exist_ok=True)
+        store = VisualMap.open(self._map_path, mode=str(values["map_mode"]), image_format=str(values["image_format"]))
+        store.set_metadata("parameters", dict(values))
+        return store
+
+    def _load_existing_keyframes(self) -> None:
+        """An appended map shows its earlier keyframes on /visual_map/path and markers too."""
+        self._odom_frame_id = str(self._map.metadata().get(METADATA_POSE_FRAME, self._odom_frame_id))
+        for keyframe in self._map.iter_keyframes(with_images=False):
+            self._remember_keyframe(keyframe)
+
+    def _remember_keyframe(self, keyframe: Keyframe) -> None:
+        pose = PoseStamped()
+        pose.header.frame_id = self._odom_frame_id
+        pose.header.stamp = ns_to_stamp(keyframe.stamp_ns)
+        pose.pose = pose_to_msg(PoseSample(keyframe.stamp_ns, keyframe.position, keyframe.orientation))
+        self._path_poses.append(pose)
+        self._keyframe_classes.append(keyframe.scene_class)
+
+    # --- inputs ---------------------------------------------------------------------------
+
+    def _on_image(self, msg: Image | CompressedImage) -> None:
+        self._stats.count("frames_in")
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        if self._paused:
+            self._publish_skip(msg.header, PAUSED)
+            return
+        try:
+            rgb = message_to_rgb(msg)
+        except ImageConversionError as error:
+            self._stats.warn_throttled(BAD_IMAGE, f"skipping a bad image on {self._image_topic}: {error}")
+            self._publish_skip(msg.header, BAD_IMAGE)
+            return
+        self._check_time_jump(stamp_ns, self._latest_image_ns, "image")
+        self._latest_image_ns = stamp_ns if self._latest_image_ns is None else max(stamp_ns, self._latest_image_ns)
+        self._join.add_image(stamp_ns, CameraFrame(msg.header, rgb))
+        self._stats.set("pending", len(self._join))
+        self._drain()
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        self._stats.count("odom_in")
+        sample = odometry_to_pose(msg)
+        self._check_time_jump(sample.stamp_ns, self._latest_odom_ns, "odometry")
+        if self._join.add_pose(sample):
+            self._latest_odom_ns = sample.stamp_ns
+            if msg.header.frame_id and msg.header.frame_id != self._odom_frame_id:
+                self._odom_frame_id = msg.header.frame_id
+                self._map.set_metadata(METADATA_POSE_FRAME, self._odom_frame_id)
+        else:
+            skipped = dict(self._trajectory.skipped)
+            for reason, count in skipped.items():
+                self._stats.set(f"odom_skipped_{reason}", count)
+            self._stats.warn_throttled("odometry", f"skipping odometry samples on {msg.header.frame_id!r}: {skipped}")
+        self._drain()
+
+    def _on_scene(self, msg: DiagnosticArray) -> None:
+        try:
+            message, values = result_values(msg)
+        except ValueError as error:
+            self._bad_result("scene", str(error))
+            return
+        label = values.get("class") or message
+        if not label:
+            self._bad_result("scene", "a scene result without a class")
+            return
+        self._join.add_result(Channel.SCENE, stamp_to_ns(msg.header.stamp), SceneResult(label, parse_float(values, "score")))
+        self._drain()
+
+    def _on_memorability(self, msg: DiagnosticArray) -> None:
+        try:
+            _, values = result_values(msg)
+        except ValueError as error:
+            self._bad_result("memorability", str(error))
+            return
+        score = parse_float(values, "score")
+        if score is None:
+            self._bad_result("memorability", f"a memorability result without a finite score: {values}")
+            return
+        self._join.add_result(Channel.MEMORABILITY, stamp_to_ns(msg.header.stamp), MemorabilityResult(score))
+        self._drain()
+
+    def _bad_result(self, kind: str, reason: str) -> None:
+        self._stats.count(f"bad_{kind}_result")
+        self._stats.warn_throttled(f"bad_{kind}", f"ignoring a malformed {kind} result: {reason}")
+
+    def _check_time_jump(self, stamp_ns: int, latest_ns: int | None, stream: str) -> None:
+        """A stamp far older than the newest one means time restarted: start the join afresh."""
+        threshold_ns = float(self._params["time_jump_reset_s"]) * 1e9
+        if latest_ns is None or latest_ns - stamp_ns <= threshold_ns:
+            return
+        self._stats.count("time_jumps")
+        self.get_logger().warning(
+            f"{stream} time jumped back {(latest_ns - stamp_ns) / 1e9:.1f} s: restarting the trajectory and the join "
+            "(the map keeps its keyframes)"
+        )
+        for frame in self._join.flush():
+            self._process(frame)
+        self._join.reset()
+        self._sampler.reset()
+        self._latest_image_ns = None
+        self._latest_odom_ns = None
+
+    # --- decisions ------------------------------------------------------------------------
+
+    def _drain(self) -> None:
+        for frame in self._join.drain():
+            self._process(frame)
+        self._stats.set("pending", len(self._join))
+        self._publish_views_if_due()
+
+    def _process(self, frame: JoinedFrame[CameraFrame]) -> None:
+        header = frame.image.header
+        if not frame.ready:
+            self._publish_skip(header, str(frame.skip_reason), frame.missing)
+            return
+        scene: SceneResult | None = frame.result(Channel.SCENE)
+        memorability: MemorabilityResult | None = frame.result(Channel.MEMORABILITY)
+        observation = Observation(
+            path_position=float(frame.path_position),
+            memorability=memorability.score if memorability else None,
+            scene_class=scene.label if scene else None,
+            scene_score=scene.score if scene else None,
+        )
+        before = copy.copy(self._sampler)
+        decision = self._sampler.decide(observation)
+        self._stats.count("processed")
+        keyframe_id: int | None = None
+        if decision.accepted:
+            keyframe = self._keyframe(frame, observation, decision)
+            try:
+                keyframe_id = self._map.append(keyframe)
+            except (MapStoreError, ValueError) as error:
+                self._sampler = before  # the frame never became a keyframe: distances count from the last one
+                self._stats.count(MAP_WRITE_FAILED)
+                self._stats.warn_throttled(MAP_WRITE_FAILED, f"could not write a keyframe to {self._map_path}: {error}")
+                self._publish_skip(header, MAP_WRITE_FAILED)
+                return
+            self._announce_keyframe(frame, keyframe, keyframe_id)
+        self._stats.count("accepted" if decision.accepted else "rejected")
+        self._publish_decision(header, observation, decision, keyframe_id)
+
+    def _keyframe(self, frame: JoinedFrame[CameraFrame], observation: Observation, decision: Decision) -> Keyframe:
+        pose = frame.pose
+        return Keyframe(
+            stamp_ns=frame.stamp_ns,
+            frame_id=frame.image.header.frame_id,
+            position=pose.position,
+            orientation=pose.orientation,
+            scene_class=observation.scene_class or UNCLASSIFIED,
+            score=math.nan if observation.scene_score is None else observation.scene_score,
+            memorability=math.nan if observation.memorability is None else observation.memorability,
+            reason=str(decision.reason),
+            distance_since_last=decision.distance_since_last,
+            path_position=observation.path_position,
+            image=frame.image.rgb,
+        )
+
+    def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
+        header = frame.image.header
+        self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
+        info = {**keyframe_info(keyframe), "path_position": keyframe.path_position}
+        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, info))
+        self._remember_keyframe(keyframe)
+        self._views_dirty = True
+        self._publish_views_if_due()
+        self._stats.set("keyframes", len(self._path_poses))
+
+    def _publish_decision(
+        self, header: Header, observation: Observation, decision: Decision, keyframe_id: int | None
+    ) -> None:
+        values = {
+            "accepted": decision.accepted,
+            "reason": str(decision.reason),
+            "keyframe_id": "" if keyframe_id is None else keyframe_id,
+            "distance_since_last": decision.distance_since_last,
+            "path_position": observation.path_position,
+            "scene_class": observation.scene_class or "",
+            "scene_score": "" if observation.scene_score is None else observation.scene_score,
+            "biased_score": "" if decision.biased_score is None else decision.biased_score,
+            "memorability": "" if observation.memorability is None else observation.memorability,
+            "strategy": str(self._sampler.params.strategy),
+        }
+        message = "accepted" if decision.accepted else "rejected"
+        self._decision_pub.publish(result_array(header, NODE_NAME, message, values))
+
+    def _publish_skip(self, header: Header, reason: str, missing: tuple[str, ...] = ()) -> None:
+        """A frame that was not decided still gets its decision message (a replay waits for it)."""
+        self._stats.count(f"skipped_{reason}")
+        values = {"accepted": False, "reason": reason, "keyframe_id": "", "missing": ",".join(missing)}
+        self._decision_pub.publish(result_array(header, NODE_NAME, "skipped", values))
+
+    # --- map views ------------------------------------------------------------------------
+
+    def _publish_views_if_due(self) -> None:
+        if self._views_dirty and time.monotonic() - self._views_published_at >= VIEW_PERIOD_S:
+            self._publish_map_views()
+
+    def _publish_map_views(self) -> None:
+        """Path and markers are latched whole-map messages: a late RViz sees the map so far."""
+        self._views_dirty = False
+        self._views_published_at = time.monotonic()
+        stamp = self.get_clock().now().to_msg()
+        path = PathMsg()
+        path.header.frame_id = self._odom_frame_id
+        path.header.stamp = stamp
+        path.poses = self._path_poses
+        self._path_pub.publish(path)
+        self._marker_pub.publish(self._markers(stamp))
+
+    def _markers(self, stamp) -> MarkerArray:
+        """One sphere list (a sphere per keyframe, coloured by class) and a label where the class changes.
+
+        A sphere list keeps the message small for maps of many thousands of keyframes.
+        """
+        scale = float(self._params["marker_scale"])
+        clear = Marker(action=Marker.DELETEALL)
+        spheres = Marker(ns="keyframes", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
+        spheres.header.frame_id = self._odom_frame_id
+        spheres.header.stamp = stamp
+        spheres.pose.orientation.w = 1.0
+        spheres.scale.x = spheres.scale.y = spheres.scale.z = scale
+        spheres.points = [pose.pose.position for pose in self._path_poses]
+        spheres.colors = [class_colour(label) for label in self._keyframe_classes]
+        markers = [clear, spheres]
+        previous = None
+        for index, (pose, label) in enumerate(zip(self._path_poses, self._keyframe_classes, strict=True)):
+            if label == previous:
+                continue
+            previous = label
+            text = Marker(ns="labels", id=index, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, text=label)
+            text.header = spheres.header
+            text.pose.position.x = pose.pose.position.x
+            text.pose.position.y = pose.pose.position.y
+            text.pose.position.z = pose.pose.position.z + 2.0 * scale
+            text.pose.orientation.w = 1.0
+            text.scale.z = 1.5 * scale
+            text.color = class_colour(label)
+            markers.append(text)
+        return MarkerArray(markers=markers)
+
+    # --- services -------------------------------------------------------------------------
+
+    def _on_save_map(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Every keyframe is already committed; saving records the parameters and folds the WAL into the
+        main file, so a plain copy of the file is a complete map."""
+        try:
+            self._map.set_metadata("parameters", dict(self._params.values))
+            self._map.checkpoint()
+        except MapStoreError as error:
+            response.success = False
+            response.message = str(error)
+            return response
+        response.success = True
+        response.message = f"{len(self._map)} keyframes in {self._map_path}"
+        return response
+
+    def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        try:
+            self._map.clear()
+        except MapStoreError as error:
+            response.success = False
+            response.message = f"could not clear {self._map_path}: {error}"
+            return response
+        self._sampler.reset()
+        self._path_poses.clear()
+        self._keyframe_classes.clear()
+        # New writers: a late subscriber must not receive keyframes of the map that was just cleared.
+        self.destroy_publisher(self._keyframe_pub)
+        self.destroy_publisher(self._info_pub)
+        self._keyframe_pub = self.create_publisher(Image, "/visual_map/keyframes", self._keyframe_qos)
+        self._info_pub = self.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", self._keyframe_qos)
+        self._publish_map_views()
+        self._stats.count("resets")
+        self._stats.set("keyframes", 0)
+        response.success = True
+        response.message = f"cleared {self._map_path}; the next frame starts the map again"
+        self.get_logger().info(response.message)
+        return response
+
+    def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        self._paused = bool(request.data)
+        response.success = True
+        response.message = "paused: frames are counted, not decided" if self._paused else "mapping"
+        self.get_logger().info(response.message)
+        return response
+
+    def destroy_node(self) -> None:
+        """Close the store. Frames still waiting are decided first while they can still be announced;
+        after a shutdown (Ctrl-C) nothing can be published, so they are dropped, never stored unannounced."""
+        if not self._closed:
+            self._closed = True
+            pending = self._join.flush()
+            if self.context.ok():
+                for frame in pending:
+                    self._process(frame)
+                self._publish_map_views()
+            elif pending:
+                self.get_logger().info(f"shutting down: {len(pending)} frames were still waiting for results")
+            self._map.close()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> int:
+    rclpy.init(args=args)
+    node: DmcMapperNode | None = None
+    try:
+        node = DmcMapperNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (MapStoreError, ValueError) as error:
+        print(f"{NODE_NAME}: {error}", flush=True)
+        return 1
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,396 @@
+"""dmc_mapper_node over real DDS: the keyframes it publishes and stores are the ones Algorithm 1
+takes for the inputs the test plays, in-process and as its own console-script process."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rclpy
+import yaml
+from helpers_mapper import (
+    Harness,
+    Received,
+    RoutePlayer,
+    accepted,
+    assert_matches,
+    expected_decisions,
+    make_route,
+    malformed_image,
+    odometry_for,
+    odometry_samples,
+    per_frame,
+    sampler_params_from,
+)
+from rcl_interfaces.msg import Parameter as ParameterMsg
+from rcl_interfaces.msg import ParameterType, ParameterValue
+from rcl_interfaces.srv import SetParameters
+from rclpy.context import Context
+from rclpy.parameter import Parameter
+from std_srvs.srv import SetBool, Trigger
+
+from dmc_mapping.core.sampling import Reason, SamplerParams, Strategy
+from dmc_mapping.core.trajectory import PoseSample
+from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, DmcMapperNode
+from dmc_mapping.ros.image_conversion import image_to_rgb
+
+pytestmark = pytest.mark.ros
+
+#: Thresholds under which the test route exercises every branch of Algorithm 1.
+DMC_PARAMS = SamplerParams(threshold_s=0.45, threshold_mem=0.75, dist_min=2.0, dist_max=6.0)
+
+
+def overrides(map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> list[Parameter]:
+    values: dict[str, object] = {
+        "map_path": str(map_path),
+        "strategy": str(params.strategy),
+        "undefined_policy": str(params.undefined_policy),
+        "b_mem": params.b_mem,
+        "threshold_s": params.threshold_s,
+        "threshold_mem": params.threshold_mem,
+        "dist_min": params.dist_min,
+        "dist_max": params.dist_max,
+        "distance_interval": params.distance_interval,
+        **extra,
+    }
+    return [Parameter(name, value=value) for name, value in values.items()]
+
+
+@pytest.fixture
+def context():
+    """One rclpy context per test, so tests in one process never share nodes or graph state."""
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+class InProcess:
+    """The mapper and the player in this process, on one executor."""
+
+    def __init__(self, context, map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> None:
+        self.mapper = DmcMapperNode(context=context, parameter_overrides=overrides(map_path, params, **extra))
+        self.player = RoutePlayer(context)
+        self.harness = Harness(context, self.player, self.mapper)
+        self.harness.wait_connected()
+
+    def call(self, service_type, name: str, request):
+        client = self.player.create_client(service_type, f"/dmc_mapper_node/{name}")
+        self.harness.spin_until(lambda: client.service_is_ready(), f"service {name}")
+        future = client.call_async(request)
+        self.harness.spin_until(future.done, f"the {name} response")
+        return future.result()
+
+    def set_parameters(self, **values: object):
+        request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
+        return self.call(SetParameters, "set_parameters", request).results
+
+    def play(self, route: list, odometry: list | None = None) -> list[dict[str, str]]:
+        """Play a stretch of a route with its share of ``odometry`` (default: the stretch's own)."""
+        samples = odometry_samples(route) if odometry is None else odometry_for(route, odometry)
+        return self.harness.play(route, samples)
+
+    def close(self) -> None:
+        if self.player is None:
+            return
+        self.harness.close()
+        self.mapper.destroy_node()
+        self.player.destroy_node()
+        self.player = None
+
+
+@pytest.fixture
+def in_process(context, tmp_path):
+    running: list[InProcess] = []
+
+    def start(params: SamplerParams = DMC_PARAMS, map_name: str = "map.db", **extra: object) -> InProcess:
+        running.append(InProcess(context, tmp_path / map_name, params, **extra))
+        return running[-1]
+
+    yield start
+    for item in running:
+        item.close()
+
+
+def stored(map_path: Path) -> list:
+    with VisualMap.open(map_path, "read") as store:
+        return list(store)
+
+
+def test_route_exercises_every_branch() -> None:
+    """Guard for the tests below: the route really reaches each reason under DMC_PARAMS."""
+    reasons = {d.reason for d in expected_decisions(make_route(40), DMC_PARAMS)}
+    assert reasons == set(Reason)
+
+
+def test_keyframes_are_the_ones_algorithm_1_accepts(in_process, tmp_path) -> None:
+    run = in_process()
+    route = make_route(40)
+    want = expected_decisions(route, DMC_PARAMS)
+
+    got = run.play(route)
+
+    assert_matches(route, got, want)
+    accepted_frames = [route[i] for i in accepted(want)]
+    received = run.player.received
+    run.harness.spin_until(
+        lambda: len(received.keyframes) == len(received.keyframe_info) == len(accepted_frames),
+        "every keyframe and keyframe_info message",
+    )
+    assert [kf.header.stamp.sec * 10**9 + kf.header.stamp.nanosec for kf in received.keyframes] == [
+        f.stamp_ns for f in accepted_frames
+    ]
+    for message, frame in zip(received.keyframes, accepted_frames, strict=True):
+        assert message.header.frame_id == "camera"
+        assert np.array_equal(image_to_rgb(message), frame.image())
+    ids = [int(values["id"]) for values in received.keyframe_info]
+    assert ids == [int(got[i]["keyframe_id"]) for i in accepted(want)]
+
+    keyframes = stored(tmp_path / "map.db")
+    assert [kf.stamp_ns for kf in keyframes] == [f.stamp_ns for f in accepted_frames]
+    for keyframe, frame, decision in zip(keyframes, accepted_frames, [want[i] for i in accepted(want)], strict=True):
+        assert np.array_equal(keyframe.image, frame.image())
+        assert keyframe.scene_class == frame.scene_class
+        assert keyframe.score == frame.scene_score and keyframe.memorability == frame.memorability
+        assert keyframe.reason == str(decision.reason)
+        assert keyframe.position == pytest.approx((frame.x, 0.0, 0.0))
+
+
+def test_late_subscriber_receives_keyframes_path_and_markers(in_process) -> None:
+    run = in_process()
+    route = make_route(25)
+    n_keyframes = len(accepted(expected_decisions(route, DMC_PARAMS)))
+    run.play(route)
+
+    def spheres():
+        return next(m for m in late.markers[-1].markers if m.ns == "keyframes")
+
+    late = Received()
+    run.player.subscribe_map_topics(late)
+    # Path and markers are whole-map messages republished at most once a second: wait for the last.
+    run.harness.spin_until(
+        lambda: len(late.keyframes) == len(late.keyframe_info) == n_keyframes
+        and late.paths and len(late.paths[-1].poses) == n_keyframes
+        and late.markers and len(spheres().points) == n_keyframes,
+        "the latched map topics on a late subscription",
+    )  # fmt: skip
+    assert len(spheres().colors) == n_keyframes
+    labels = [m.text for m in late.markers[-1].markers if m.ns == "labels"]
+    assert labels and set(labels) <= {f.scene_class for f in route}
+
+
+def test_runtime_parameter_change_applies_from_the_next_frame(in_process) -> None:
+    run = in_process()
+    route = make_route(40)
+    odometry = odometry_samples(route)
+    distance = DMC_PARAMS.replace(strategy=Strategy.DISTANCE, distance_interval=3.0)
+    want = expected_decisions(route, DMC_PARAMS, odometry, changes={20: distance})
+
+    first = run.play(route[:20], odometry)
+    results = run.set_parameters(strategy="distance", distance_interval=3.0)
+    assert all(r.successful for r in results), results
+    second = run.play(route[20:], odometry)
+
+    assert_matches(route, first + second, want)
+    assert {d["strategy"] for d in second} == {"distance"}
+
+
+@pytest.mark.parametrize(
+    ("name", "value", "why"),
+    [
+        ("threshold_mem", 1.5, "threshold_mem"),
+        ("dist_max", -1.0, "dist_max"),
+        ("strategy", "random", "strategy must be one of"),
+        ("map_path", "/elsewhere.db", "read-only"),
+    ],
+)
+def test_invalid_parameter_is_refused_with_a_reason(in_process, name, value, why) -> None:
+    run = in_process()
+    (result,) = run.set_parameters(**{name: value})
+    assert not result.successful
+    assert why in result.reason
+    assert run.mapper.get_parameter(name).value != value
+
+
+def test_set_parameters_with_a_wrong_type_is_refused(in_process) -> None:
+    run = in_process()
+    wrong = ParameterMsg(name="dist_min", value=ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="far"))
+    (result,) = run.call(SetParameters, "set_parameters", SetParameters.Request(parameters=[wrong])).results
+    assert not result.successful
+    assert run.mapper.get_parameter("dist_min").value == DMC_PARAMS.dist_min
+
+
+def test_pause_save_and_reset_services(in_process, tmp_path) -> None:
+    run = in_process()
+    route = make_route(30)
+    want = expected_decisions(route[:10], DMC_PARAMS)
+    run.play(route[:10])
+    n_before = len(accepted(want))
+
+    pause = run.call(SetBool, "pause", SetBool.Request(data=True))
+    assert pause.success
+    paused = run.play(route[10:15])
+    assert {(d["message"], d["reason"]) for d in paused} == {("skipped", "paused")}
+    assert run.call(SetBool, "pause", SetBool.Request(data=False)).success
+
+    saved = run.call(Trigger, "save_map", Trigger.Request())
+    assert saved.success
+    assert f"{n_before} keyframes" in saved.message and str(tmp_path / "map.db") in saved.message
+    assert len(stored(tmp_path / "map.db")) == n_before
+
+    reset = run.call(Trigger, "reset", Trigger.Request())
+    assert reset.success
+    assert stored(tmp_path / "map.db") == []
+    after = run.play(route[15:18])
+    assert after[0]["accepted"] == "true" and after[0]["reason"] == "distance"  # a new map starts here
+    assert stored(tmp_path / "map.db")[0].stamp_ns == route[15].stamp_ns
+
+
+def test_malformed_image_is_skipped_counted_and_mapping_goes_on(in_process) -> None:
+    run = in_process()
+    route = make_route(6)
+    odometry = odometry_samples(route)
+    run.play(route[:3], odometry)
+
+    run.player.publish_frame_inputs(route[3], odometry_for(route[3:4], odometry), malformed_image(route[3].stamp_ns))
+    decision = run.harness.wait_decision(route[3].stamp_ns)
+    assert (decision["message"], decision["reason"]) == ("skipped", "bad_image")
+
+    rest = run.play(route[4:], odometry)
+    assert all(d["message"] != "skipped" for d in rest)
+    received = run.player.received
+    run.harness.spin_until(
+        lambda: any(int(d.get("skipped_bad_image", 0)) >= run.harness.pings_decided() + 1 for d in received.diagnostics),
+        "skipped_bad_image on /diagnostics",
+    )
+
+
+def test_bad_odometry_is_skipped_and_frames_without_pose_are_skipped_not_accepted(in_process) -> None:
+    run = in_process(join_timeout_s=0.5)
+    route = make_route(8)
+    odometry = odometry_samples(route)
+    # The first frame comes before any odometry: it can only be skipped, never become a keyframe.
+    first = route[0]
+    run.player.publish_frame_inputs(first, [])
+    assert run.harness.wait_decision(first.stamp_ns)["reason"] == "no_pose"
+
+    glitches = [
+        PoseSample(route[1].stamp_ns - 1, (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
+        PoseSample(route[1].stamp_ns - 2, (0.0, math.inf, 0.0), (0.0, 0.0, 0.0, 1.0)),
+    ]
+    decisions = run.harness.play(route[1:2], glitches + odometry_for(route[1:2], odometry))
+    backwards = PoseSample(route[1].stamp_ns - FRAME_BACK, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+    decisions += run.harness.play(route[2:], [backwards, *odometry_for(route[2:], odometry)])
+
+    want = expected_decisions(route[1:], DMC_PARAMS, odometry_for(route[1:], odometry))
+    assert_matches(route[1:], decisions, want)
+    received = run.player.received
+    run.harness.spin_until(
+        lambda: any(
+            int(d.get("odom_skipped_non_finite", 0)) == 2 and int(d.get("odom_skipped_time_backwards", 0)) == 1
+            for d in received.diagnostics
+        ),
+        "odometry skip counters on /diagnostics",
+    )
+
+
+FRAME_BACK = 30_000_000  # 30 ms: older than the newest odometry, not a restart of time
+
+
+def test_create_mode_refuses_an_existing_map(context, in_process, tmp_path) -> None:
+    run = in_process()
+    run.play(make_route(3))
+    run.close()
+    with pytest.raises(MapStoreError, match="refusing"):
+        DmcMapperNode(context=context, parameter_overrides=overrides(tmp_path / "map.db", map_mode="create"))
+
+
+# --- the node as its own process ----------------------------------------------------------------
+
+
+def config_params(repo_root: Path) -> SamplerParams:
+    config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
+    return sampler_params_from(config["dmc_mapper_node"]["ros__parameters"])
+
+
+def start_mapper_process(repo_root: Path, map_path: Path, log_path: Path) -> subprocess.Popen:
+    executable = Path(sys.executable).parent / "dmc_mapper_node"
+    assert executable.exists(), f"console script {executable} is not installed (pip install -e .)"
+    command = [
+        str(executable), "--ros-args",
+        "--params-file", str(repo_root / "config" / "dmc_mapping.yaml"),
+        "-p", f"map_path:={map_path}",
+    ]  # fmt: skip
+    log = log_path.open("w")
+    return subprocess.Popen(command, cwd=repo_root, env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT)
+
+
+def test_console_script_process_maps_the_same(context, repo_root, tmp_path) -> None:
+    params = config_params(repo_root)
+    route = make_route(30, seed=11)
+    want = expected_decisions(route, params)
+    assert accepted(want), "the route must produce keyframes under the shipped parameters"
+    process = start_mapper_process(repo_root, tmp_path / "map.db", tmp_path / "mapper.log")
+    player = RoutePlayer(context)
+    harness = Harness(context, player)
+    try:
+        harness.wait_connected()
+        got = harness.play(route, odometry_samples(route))
+        assert_matches(route, got, want)
+        harness.spin_until(lambda: len(player.received.keyframes) == len(accepted(want)), "every keyframe message")
+    finally:
+        process.send_signal(signal.SIGINT)
+        rc = process.wait(timeout=30)
+        harness.close()
+        player.destroy_node()
+    assert rc == 0, (tmp_path / "mapper.log").read_text()
+    assert [kf.stamp_ns for kf in stored(tmp_path / "map.db")] == [route[i].stamp_ns for i in accepted(want)]
+
+
+def test_sigkill_loses_no_acknowledged_keyframe(context, repo_root, tmp_path) -> None:
+    params = config_params(repo_root)
+    route = make_route(60, seed=5)
+    want = expected_decisions(route, params)
+    process = start_mapper_process(repo_root, tmp_path / "map.db", tmp_path / "mapper.log")
+    player = RoutePlayer(context)
+    harness = Harness(context, player)
+    try:
+        harness.wait_connected()
+        odometry = odometry_samples(route)
+        harness.play(route[:40], odometry_for(route[:40], odometry))
+        # Mid-run: the next frames are on their way when the process dies.
+        for frame, samples in zip(route[40:], per_frame(route[40:], odometry_for(route[40:], odometry)), strict=True):
+            player.publish_frame_inputs(frame, samples)
+        harness.spin_until(lambda: len(player.received.decisions) > 40, "a decision beyond the lock-step part")
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+        harness.spin_for(0.2)
+    finally:
+        if process.poll() is None:
+            process.kill()
+        harness.close()
+        player.destroy_node()
+    acknowledged = {
+        int(values["keyframe_id"]): stamp
+        for stamp, values in player.received.decisions.items()
+        if values["accepted"] == "true"
+    }
+    assert len(acknowledged) >= len(accepted(want[:40]))
+    with VisualMap.open(tmp_path / "map.db", "read") as store:
+        kept = {kf.id: kf.stamp_ns for kf in store.iter_keyframes(with_images=False)}
+    assert acknowledged.items() <= kept.items()
+
+
+def test_config_file_lists_every_parameter_with_its_default(repo_root) -> None:
+    config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
+    listed = config["dmc_mapper_node"]["ros__parameters"]
+    assert set(listed) == {spec.name for spec in PARAMETERS}
+    for spec in PARAMETERS:
+        assert listed[spec.name] == spec.default, spec.name
