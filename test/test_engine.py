@@ -166,6 +166,18 @@ def test_frame_cache_is_bounded_lru() -> None:
     assert engine.pass_count == 4
 
 
+def test_a_key_reused_for_other_pixels_is_recomputed() -> None:
+    """Two replays sharing stamps must not get each other's trunk."""
+    engine = _engine()
+    first, second = _frames(2)
+    a = engine.trunk_for_frame((5, "camera"), first)
+    b = engine.trunk_for_frame((5, "camera"), second[: first.shape[0], : first.shape[1]].copy())
+    assert engine.pass_count == 2 and engine.key_collisions == 1
+    assert not torch.equal(a.pooled, b.pooled)
+    assert engine.trunk_for_frame((5, "camera"), first.copy()) is not a  # the entry now holds the second frame
+    assert engine.pass_count == 3
+
+
 def test_failures_reach_the_caller_and_are_not_cached() -> None:
     engine = _engine()
     bad = np.zeros((5, 5, 3), np.float64)

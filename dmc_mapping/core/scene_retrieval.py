@@ -18,7 +18,6 @@ rest of its class).
 
 from __future__ import annotations
 
-import logging
 import math
 import pathlib
 from collections import Counter
@@ -29,8 +28,6 @@ from enum import StrEnum
 import numpy as np
 
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
-
-_LOG = logging.getLogger(__name__)
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"})
 
@@ -121,7 +118,11 @@ ImageReader = Callable[[pathlib.Path], np.ndarray | None]
 
 
 def read_class_folders(root: str | pathlib.Path, read: ImageReader = read_rgb) -> ClassImages:
-    """Read ``root/<class>/*``; bad files are skipped with a warning, an empty class is an error."""
+    """Read ``root/<class>/*``; an empty class is an error.
+
+    Non-image and unreadable files are skipped and listed in ``skipped`` (with the reason) for the
+    caller to warn about in its own log (the node's logger, the command's stderr).
+    """
     root = pathlib.Path(root)
     if not root.is_dir():
         raise SceneClassesError(f"scene classes folder {root} does not exist")
@@ -145,8 +146,6 @@ def read_class_folders(root: str | pathlib.Path, read: ImageReader = read_rgb) -
             raise SceneClassesError(f"scene class {folder.name!r} ({folder}) has no usable image")
         result.images[folder.name] = images
         result.sources[folder.name] = sources
-    for skipped in result.skipped:
-        _LOG.warning("scene classes: skipped %s (%s)", skipped.path, skipped.reason)
     return result
 
 

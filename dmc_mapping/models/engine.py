@@ -9,6 +9,7 @@ here, in one place, so every consumer sees identical inputs.
 from __future__ import annotations
 
 import threading
+import zlib
 from collections import OrderedDict
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field
@@ -95,10 +96,17 @@ def as_rgb_uint8(image: np.ndarray) -> np.ndarray:
     return image
 
 
+def _fingerprint(image: np.ndarray) -> tuple[tuple[int, ...], str, int]:
+    """Cheap identity of a frame's pixels (CRC-32 runs at GB/s, far below one trunk pass)."""
+    array = np.ascontiguousarray(image)
+    return tuple(array.shape), str(array.dtype), zlib.crc32(array.data)
+
+
 class _PendingFrame:
     """A frame's trunk result, computed by the first caller and awaited by the others."""
 
-    def __init__(self) -> None:
+    def __init__(self, fingerprint: tuple[tuple[int, ...], str, int]) -> None:
+        self.fingerprint = fingerprint
         self.done = threading.Event()
         self.result: TrunkOutput | None = None
         self.error: BaseException | None = None
@@ -124,6 +132,8 @@ class InferenceEngine:
         self.preprocessing = preprocessing
         self.backbone = (backbone or build_backbone(spec)).to(device).eval().requires_grad_(False)
         self.pass_count = 0
+        #: frames whose key was cached with other pixels (e.g. two replays with the same stamps)
+        self.key_collisions = 0
         self._frame_cache_size = max(1, frame_cache_size)
         self._frames: OrderedDict[Hashable, _PendingFrame] = OrderedDict()
         self._frames_lock = threading.Lock()
@@ -184,14 +194,22 @@ class InferenceEngine:
 
         The first caller for a key computes; concurrent callers for that key wait for its result.
         Results stay in a small LRU cache; a failed computation is not cached (a retry recomputes)
-        and its error reaches every caller that waited for it.
+        and its error reaches every caller that waited for it. A cached key whose pixels differ
+        from ``image`` (two sources or replays sharing stamps) is recomputed, never served stale.
         """
+        if not isinstance(image, np.ndarray):
+            raise ValueError(f"expected a numpy image, got {type(image).__name__}")
+        fingerprint = _fingerprint(image)
         with self._frames_lock:
             pending = self._frames.get(key)
+            if pending is not None and pending.fingerprint != fingerprint:
+                self.key_collisions += 1
+                pending = None
             owner = pending is None
             if owner:
-                pending = _PendingFrame()
+                pending = _PendingFrame(fingerprint)
                 self._frames[key] = pending
+                self._frames.move_to_end(key)
                 while len(self._frames) > self._frame_cache_size:
                     self._frames.popitem(last=False)
             else:

@@ -1,0 +1,367 @@
+"""scene_classifier_node: classifies every camera frame against scene classes given by example images.
+
+Each processed frame gets one ``DiagnosticArray`` on ``/scene_classifier/scene`` whose header is the
+image's: the status message is the class label, the values are ``class``, ``score`` (the label's
+distance, lower = more confident), ``rejected`` and ``distance/<class>`` for every class. Reference
+classes are read from ``scene_classes_dir/<class>/*`` at start-up and by ``~/reload_classes``
+(std_srvs/Trigger). The trunk pass comes from the shared inference engine keyed by (stamp, frame
+id), so in one process with the memorability node a frame's ResNet-152 runs once. Frames wait in a
+latest-only queue (drops counted on /diagnostics); with ``min_process_distance`` > 0, frames taken
+closer than that to the last processed one are skipped. Without usable classes the node stays up,
+logs why, and publishes nothing until a reload succeeds.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from dmc_mapping.core.scene_retrieval import (
+    Aggregation,
+    ReferenceClasses,
+    Rejection,
+    RetrievalParams,
+    SceneClassesError,
+    SceneClassifier,
+)
+from dmc_mapping.core.trajectory import Trajectory
+from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
+from dmc_mapping.ros.frame_worker import LatestFrameWorker
+from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
+
+NODE_NAME = "scene_classifier_node"
+SCENE_TOPIC = "/scene_classifier/scene"
+DEVICES = ("auto", "cpu", "cuda")
+PREPROCESSING_CHOICES = ("resmem", "imagenet")
+#: reference images embedded per trunk call
+REFERENCE_BATCH = 8
+
+_RETRIEVAL = RetrievalParams()
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    # --- inputs (subscribed once) ---
+    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+              read_only=True),
+    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
+              choices=TRANSPORTS, read_only=True),
+    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
+    ParamSpec("min_process_distance", 0.0, "Skip frames taken less than this path length (m) after the last "
+              "processed frame; 0 processes every frame. Frames without odometry are processed.",
+              min=0.0, max=10000.0),
+    ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
+              "(a looped bag): the odometry buffer restarts.", min=0.1, max=1.0e6),
+    # --- reference classes ---
+    ParamSpec("scene_classes_dir", "", "Folder of class sub-folders of example images "
+              "(scene_classes/<class>/*.png|jpg); 'undefined' is an ordinary class meaning none of these. "
+              "Re-read by ~/reload_classes."),
+    # --- embedding ---
+    ParamSpec("backbone", "resnet152_imagenet", "resnet152_imagenet (weights from the resmem package), "
+              "torchvision:<arch> (needs checkpoint_path) or tiny (tests only)."),
+    ParamSpec("checkpoint_path", "", "Weights of a torchvision:<arch> backbone (nothing is downloaded); empty "
+              "for resnet152_imagenet keeps the resmem weights the memorability node shares."),
+    ParamSpec("head_path", "", "Projection head from dmc-mapping train-scene; empty: L2-normalised pooled "
+              "backbone features."),
+    ParamSpec("preprocessing", "resmem", "resmem: ResMem's own transform (lets the trunk pass be shared); "
+              "imagenet: 224 crop with ImageNet normalisation.", choices=PREPROCESSING_CHOICES),
+    ParamSpec("device", "auto", "Where the backbone runs (auto: a GPU when present).", choices=DEVICES),
+    ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
+    # --- classification ---
+    ParamSpec("aggregation", str(_RETRIEVAL.aggregation), "mean_distance (the paper: mean distance to the "
+              "class's references), prototype (distance to their mean) or knn (vote of the knn_k nearest).",
+              choices=tuple(a.value for a in Aggregation)),
+    ParamSpec("knn_k", _RETRIEVAL.knn_k, "k of the knn aggregation.", min=1, max=1000),
+    ParamSpec("rejection", str(_RETRIEVAL.rejection), "Open-set rejection to 'undefined': none, global "
+              "(score above rejection_threshold) or per_class (thresholds calibrated by leave-one-out).",
+              choices=tuple(r.value for r in Rejection)),
+    ParamSpec("rejection_threshold", _RETRIEVAL.rejection_threshold, "Distance above which a frame is "
+              "undefined (rejection: global).", min=1e-9, max=1e9),
+    ParamSpec("rejection_percentile", _RETRIEVAL.rejection_percentile, "Percentile of the references' "
+              "leave-one-out distances that bounds a class (rejection: per_class).", min=0.1, max=100.0),
+)  # fmt: skip
+
+#: parameters whose change means the backbone/head must be rebuilt and the references re-embedded
+_MODEL_KEYS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocessing", "device", "threads"})
+#: ... the references re-read and re-embedded (the model is kept)
+_CLASS_KEYS = frozenset({"scene_classes_dir"})
+#: ... only the classifier rebuilt from the embedded references
+_RULE_KEYS = frozenset({"aggregation", "knn_k", "rejection", "rejection_threshold", "rejection_percentile"})
+
+
+def retrieval_params(values: Mapping[str, object]) -> RetrievalParams:
+    params = RetrievalParams(
+        aggregation=Aggregation(str(values["aggregation"])),
+        knn_k=int(values["knn_k"]),  # type: ignore[call-overload]
+        rejection=Rejection(str(values["rejection"])),
+        rejection_threshold=float(values["rejection_threshold"]),  # type: ignore[arg-type]
+        rejection_percentile=float(values["rejection_percentile"]),  # type: ignore[arg-type]
+    )
+    params.validate()
+    return params
+
+
+def parameter_refusal(values: Mapping[str, object]) -> str | None:
+    """Cross-field rules: a reason to refuse the candidate values, or None."""
+    try:
+        retrieval_params(values)
+    except ValueError as error:
+        return str(error)
+    backbone = str(values["backbone"])
+    if backbone.startswith("torchvision:") and not str(values["checkpoint_path"]):
+        return f"backbone {backbone} needs checkpoint_path (nothing is downloaded)"
+    if values["device"] == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            return "device cuda requested but no CUDA GPU is available"
+    return None
+
+
+def frame_key(header: Header) -> tuple[int, str]:
+    """The shared engine's cache key of a frame: every node of the process must use the same one."""
+    return stamp_to_ns(header.stamp), header.frame_id
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    header: Header
+    rgb: np.ndarray
+    path_position: float | None  # metres along the odometry path at the image stamp, None without odometry
+
+
+@dataclass(frozen=True)
+class Model:
+    """The embedding pipeline: shared engine (trunk) and this node's head."""
+
+    engine: object  # models.engine.InferenceEngine (imported lazily: torch)
+    embedder: object  # models.heads.SceneEmbedder
+
+    def embed(self, images: list[np.ndarray]) -> np.ndarray:
+        return self.embedder(self.engine.trunk(images, batch_size=REFERENCE_BATCH).pooled)  # type: ignore[attr-defined,operator]
+
+    def embed_frame(self, header: Header, rgb: np.ndarray) -> np.ndarray:
+        trunk = self.engine.trunk_for_frame(frame_key(header), rgb)  # type: ignore[attr-defined]
+        return self.embedder(trunk.pooled)[0]  # type: ignore[operator]
+
+
+class SceneClassifierNode(Node):
+    """Classifies frames into scene classes; see the module docstring for the topic contract."""
+
+    def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._stats = NodeStatistics(self)
+        self._lock = threading.Lock()  # guards the state below, shared by executor and worker threads
+        self._build_lock = threading.Lock()  # one (slow) model/reference build at a time
+        self._changed: set[str] = set()
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=parameter_refusal)
+        values = self._params.values
+        self._trajectory = Trajectory()
+        self._latest_odom_ns: int | None = None
+        self._last_processed_position: float | None = None
+        self._model: Model | None = None
+        self._references: ReferenceClasses | None = None
+        self._classifier: SceneClassifier | None = None
+        self._model_error = ""
+        self._classes_error = ""
+
+        # Build before any frame can arrive, so start-up errors show at once.
+        self._rebuild(_MODEL_KEYS | _CLASS_KEYS)
+        self._publisher = self.create_publisher(DiagnosticArray, SCENE_TOPIC, RESULT_QOS)
+        self._worker: LatestFrameWorker[CameraFrame] = LatestFrameWorker(self._process, self._stats, f"{node_name}_worker")
+        create_image_subscription(
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
+        )
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, SENSOR_QOS)
+        # Its own group: with a multi-threaded executor a reload does not hold up image callbacks.
+        self.create_service(Trigger, "~/reload_classes", self._on_reload, callback_group=MutuallyExclusiveCallbackGroup())
+        classes = self._classifier.classes if self._classifier is not None else ()
+        self.get_logger().info(
+            f"classifying {values['image_topic']} ({values['image_transport']}) onto {SCENE_TOPIC} with "
+            f"{values['backbone']}: {len(classes)} classes {list(classes)}"
+        )
+
+    # --- parameters, model, references ------------------------------------------------------
+
+    def _on_parameters(self, changed: dict[str, object]) -> None:
+        with self._lock:
+            self._changed.update(changed)
+
+    def _pending_changes(self) -> set[str]:
+        with self._lock:
+            changed, self._changed = self._changed, set()
+        return changed
+
+    def _rebuild(self, changed: set[str]) -> str | None:
+        """Rebuild what ``changed`` invalidates; the error that leaves the node without classes, or None."""
+        with self._build_lock:
+            values = dict(self._params.values)
+            model, references = self._model, self._references
+            if changed & _MODEL_KEYS or model is None:
+                model = self._build_model(values)
+                references = None
+            if model is not None and (changed & (_MODEL_KEYS | _CLASS_KEYS) or references is None):
+                references = self._read_references(values, model)
+            classifier = None
+            if references is not None:
+                classifier = SceneClassifier(references, retrieval_params(values))
+                if classifier.uncalibrated:
+                    self.get_logger().warning(
+                        f"per-class rejection: classes {list(classifier.uncalibrated)} have a single reference "
+                        "and cannot be calibrated; they are never rejected"
+                    )
+            with self._lock:
+                self._model, self._references, self._classifier = model, references, classifier
+            error = self._model_error if model is None else self._classes_error if references is None else None
+            self._stats.set("classes", len(classifier.classes) if classifier else 0)
+            self._stats.set("state", "classifying" if classifier else f"idle: {error}")
+            return error
+
+    def _build_model(self, values: Mapping[str, object]) -> Model | None:
+        from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
+        from dmc_mapping.models.engine import get_engine
+        from dmc_mapping.models.heads import SceneEmbedder, load_head
+
+        spec = BackboneSpec(str(values["backbone"]), str(values["checkpoint_path"]))
+        try:
+            engine = get_engine(spec, str(values["preprocessing"]), str(values["device"]), int(values["threads"]))  # type: ignore[call-overload]
+            head = None
+            head_path = str(values["head_path"])
+            if head_path:
+                head, info = load_head(head_path, backbone=spec.name, feature_dim=engine.feature_dim)
+                if info.preprocessing != values["preprocessing"]:
+                    self.get_logger().warning(
+                        f"head {head_path} was trained with {info.preprocessing} preprocessing, "
+                        f"the node uses {values['preprocessing']}"
+                    )
+        except (CheckpointError, RuntimeError, ValueError, OSError) as error:
+            self._model_error = f"cannot build the embedding ({spec.describe()}): {error}"
+            self.get_logger().error(self._model_error)
+            return None
+        return Model(engine, SceneEmbedder(head, engine.device))
+
+    def _read_references(self, values: Mapping[str, object], model: Model) -> ReferenceClasses | None:
+        folder = str(values["scene_classes_dir"])
+        if not folder:
+            self._classes_error = "scene_classes_dir is not set: set it and call ~/reload_classes"
+            self.get_logger().error(self._classes_error)
+            return None
+        started = time.monotonic()
+        try:
+            references = ReferenceClasses.from_folder(folder, model.embed)
+        except (SceneClassesError, ValueError, RuntimeError) as error:
+            self._classes_error = f"no usable scene classes: {error}"
+            self.get_logger().error(self._classes_error)
+            return None
+        for skipped in references.skipped:
+            self.get_logger().warning(f"scene classes: skipped {skipped.path} ({skipped.reason})")
+        self._stats.set("reference_files_skipped", len(references.skipped))
+        counts = ", ".join(f"{name} ({n})" for name, n in references.counts().items())
+        self.get_logger().info(f"scene classes from {folder}: {counts} in {time.monotonic() - started:.1f} s")
+        return references
+
+    def _on_reload(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        error = self._rebuild(self._pending_changes() | _CLASS_KEYS)
+        with self._lock:
+            references = self._references
+        response.success = error is None
+        if references is not None and error is None:
+            counts = ", ".join(f"{name} ({n})" for name, n in references.counts().items())
+            response.message = f"{len(references.classes)} classes: {counts}; {len(references.skipped)} files skipped"
+        else:
+            response.message = str(error)
+        return response
+
+    # --- input ----------------------------------------------------------------------------------
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        sample = odometry_to_pose(msg)
+        reset_ns = int(float(self._params["time_jump_reset_s"]) * 1e9)  # type: ignore[arg-type]
+        with self._lock:
+            if self._latest_odom_ns is not None and sample.stamp_ns < self._latest_odom_ns - reset_ns:
+                self.get_logger().info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
+                self._trajectory.reset()
+                self._last_processed_position = None
+            self._latest_odom_ns = max(sample.stamp_ns, self._latest_odom_ns or sample.stamp_ns)
+            before = self._trajectory.skipped.copy()
+            if not self._trajectory.add(sample):
+                reason = next(iter(self._trajectory.skipped - before), "invalid")
+                self._stats.count(f"odom_skipped_{reason}")
+                self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
+
+    def _on_image(self, header: Header, rgb: np.ndarray) -> None:
+        stamp_ns = stamp_to_ns(header.stamp)
+        min_distance = float(self._params["min_process_distance"])  # type: ignore[arg-type]
+        with self._lock:
+            position = self._trajectory.path_position_at(stamp_ns)
+            last = self._last_processed_position
+        if min_distance > 0.0:
+            if position is None:
+                self._stats.count("no_pose")
+            elif last is not None and abs(position - last) < min_distance:
+                self._stats.count("skipped_distance")
+                return
+        self._worker.submit(CameraFrame(header, rgb, position))
+
+    # --- work -----------------------------------------------------------------------------------
+
+    def _process(self, frame: CameraFrame) -> None:
+        started = time.monotonic()
+        changed = self._pending_changes()
+        if changed:
+            self._rebuild(changed)
+        with self._lock:
+            model, classifier = self._model, self._classifier
+        if model is None or classifier is None:
+            self._stats.count("skipped_no_classes")
+            self._stats.warn_throttled("no_classes", "no scene classes loaded: frames are not classified")
+            return
+        try:
+            result = classifier.classify(model.embed_frame(frame.header, frame.rgb))
+        except ValueError as error:
+            self._stats.count("skipped_bad_image")
+            self._stats.warn_throttled("bad_frame", f"skipping a frame that cannot be classified: {error}")
+            return
+        values: dict[str, object] = {"class": result.label, "score": result.score, "rejected": result.rejected}
+        values.update({f"distance/{name}": distance for name, distance in result.distances.items()})
+        self._publisher.publish(result_array(frame.header, self.get_fully_qualified_name(), result.label, values))
+        with self._lock:
+            if frame.path_position is not None:
+                self._last_processed_position = frame.path_position
+        self._stats.count("processed")
+        self._stats.record_latency(time.monotonic() - started)
+
+    def destroy_node(self) -> None:
+        self._worker.stop()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = SceneClassifierNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,241 @@
+"""scene_classifier_node over real DDS with the tiny backbone: topic contract, reload, parameters."""
+
+from __future__ import annotations
+
+import pathlib
+import threading
+import time
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from nav_msgs.msg import Odometry
+from rclpy.context import Context
+from rclpy.executors import MultiThreadedExecutor
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import CompressedImage, Image
+from std_msgs.msg import Header
+from std_srvs.srv import Trigger
+
+from dmc_mapping.nodes.scene_classifier_node import PARAMETERS, SCENE_TOPIC, SceneClassifierNode
+from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
+from dmc_mapping.ros.qos import RESULT_QOS
+
+pytestmark = pytest.mark.ros
+
+#: a bound on a hang, never an assertion about speed
+WAIT_S = 30.0
+START_NS = 1_700_000_000 * 1_000_000_000
+BRIGHT, DARK = 225, 25
+
+
+def _frame(level: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.clip(level + rng.normal(0, 12, (48, 64, 3)), 0, 255).astype(np.uint8)
+
+
+def _classes(root: pathlib.Path) -> pathlib.Path:
+    for name, level in {"bright": BRIGHT, "dark": DARK}.items():
+        (root / name).mkdir(parents=True)
+        for i in range(3):
+            cv2.imwrite(str(root / name / f"{i}.png"), _frame(level, 100 + i + level))
+    (root / "dark" / "README.txt").write_text("not an image")
+    return root
+
+
+def wait_for(condition: Callable[[], bool], what: str) -> None:
+    deadline = time.monotonic() + WAIT_S
+    while not condition():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.01)
+
+
+class Harness:
+    """The node under test and a peer node that plays camera/odometry and records results."""
+
+    def __init__(self, context: Context, classes_dir: pathlib.Path | str, **params: object) -> None:
+        overrides = {"backbone": "tiny", "device": "cpu", "scene_classes_dir": str(classes_dir), **params}
+        self.node = SceneClassifierNode(
+            context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]
+        )
+        self.peer = Node("scene_test_peer", context=context)
+        self.results: list[DiagnosticArray] = []
+        self._lock = threading.Lock()
+        self.peer.create_subscription(DiagnosticArray, SCENE_TOPIC, self._on_result, RESULT_QOS)
+        self.image_pub = self.peer.create_publisher(Image, "/camera/image_raw", 10)
+        self.compressed_pub = self.peer.create_publisher(CompressedImage, "/camera/image_raw/compressed", 10)
+        self.odom_pub = self.peer.create_publisher(Odometry, "/odom", 10)
+        self.executor = MultiThreadedExecutor(num_threads=3, context=context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.peer)
+        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
+        self._spin.start()
+        camera = self.compressed_pub if params.get("image_transport") == "compressed" else self.image_pub
+        wait_for(lambda: camera.get_subscription_count() > 0, "the node's image subscription")
+        wait_for(lambda: self.peer.count_publishers(SCENE_TOPIC) > 0, "the node's result publisher")
+
+    def _on_result(self, msg: DiagnosticArray) -> None:
+        with self._lock:
+            self.results.append(msg)
+
+    def received(self) -> list[DiagnosticArray]:
+        with self._lock:
+            return list(self.results)
+
+    def publish(self, rgb: np.ndarray, index: int, compressed: bool = False) -> int:
+        stamp_ns = START_NS + index * 100_000_000
+        header = Header(stamp=ns_to_stamp(stamp_ns), frame_id="camera")
+        if compressed:
+            self.compressed_pub.publish(rgb_to_compressed(rgb, header, fmt="png"))
+        else:
+            self.image_pub.publish(rgb_to_image(rgb, header))
+        return stamp_ns
+
+    def classify(self, rgb: np.ndarray, index: int, compressed: bool = False) -> tuple[str, dict[str, str], int]:
+        """Publish one frame and wait for its result (by stamp); one frame at a time, so none is dropped."""
+        stamp_ns = self.publish(rgb, index, compressed)
+
+        def mine() -> DiagnosticArray | None:
+            return next((m for m in self.received() if stamp_to_ns(m.header.stamp) == stamp_ns), None)
+
+        wait_for(lambda: mine() is not None, f"the result of frame {index}")
+        msg = mine()
+        assert msg is not None
+        message, values = result_values(msg)
+        return message, values, stamp_ns
+
+    def call_reload(self) -> Trigger.Response:
+        client = self.peer.create_client(Trigger, "/scene_classifier_node/reload_classes")
+        assert client.wait_for_service(timeout_sec=WAIT_S)
+        future = client.call_async(Trigger.Request())
+        wait_for(future.done, "the reload_classes response")
+        return future.result()
+
+    def set_parameters(self, **values: object):
+        return self.node.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.peer.destroy_node()
+
+
+@pytest.fixture
+def context():
+    ctx = Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+@pytest.fixture
+def start(context):
+    harnesses: list[Harness] = []
+
+    def make(classes_dir: pathlib.Path | str, **params: object) -> Harness:
+        harness = Harness(context, classes_dir, **params)
+        harnesses.append(harness)
+        return harness
+
+    yield make
+    for harness in harnesses:
+        harness.close()
+
+
+def test_frames_are_classified_with_the_topic_contract(start, tmp_path: pathlib.Path) -> None:
+    harness = start(_classes(tmp_path / "classes"))
+    message, values, stamp_ns = harness.classify(_frame(BRIGHT, 1), 1)
+    assert message == "bright" and values["class"] == "bright"
+    assert set(values) == {"class", "score", "rejected", "distance/bright", "distance/dark"}
+    assert float(values["score"]) == float(values["distance/bright"]) < float(values["distance/dark"])
+    assert values["rejected"] == "false"
+    message, _, _ = harness.classify(_frame(DARK, 2), 2)
+    assert message == "dark"
+    msg = next(m for m in harness.received() if stamp_to_ns(m.header.stamp) == stamp_ns)
+    assert msg.header.frame_id == "camera"
+    assert harness.node._stats.get("processed") == 2
+
+
+def test_compressed_transport(start, tmp_path: pathlib.Path) -> None:
+    harness = start(_classes(tmp_path / "classes"), image_transport="compressed")
+    assert harness.classify(_frame(DARK, 3), 1, compressed=True)[0] == "dark"
+
+
+def test_missing_classes_keep_the_node_up_until_a_reload_succeeds(start, tmp_path: pathlib.Path) -> None:
+    classes_dir = tmp_path / "later"
+    harness = start(classes_dir)
+    harness.publish(_frame(BRIGHT, 1), 1)
+    wait_for(lambda: harness.node._stats.get("skipped_no_classes") >= 1, "the frame to be skipped")
+    assert harness.received() == []
+    failed = harness.call_reload()
+    assert not failed.success and "does not exist" in failed.message
+    _classes(classes_dir)
+    reloaded = harness.call_reload()
+    assert reloaded.success, reloaded.message
+    assert reloaded.message == "2 classes: bright (3), dark (3); 1 files skipped"
+    assert harness.classify(_frame(BRIGHT, 2), 2)[0] == "bright"
+
+
+def test_reload_reads_new_classes_without_restarting(start, tmp_path: pathlib.Path) -> None:
+    classes_dir = _classes(tmp_path / "classes")
+    harness = start(classes_dir)
+    grey = 125
+    (classes_dir / "grey").mkdir()
+    for i in range(2):
+        cv2.imwrite(str(classes_dir / "grey" / f"{i}.png"), _frame(grey, 300 + i))
+    assert harness.call_reload().success
+    message, values, _ = harness.classify(_frame(grey, 4), 1)
+    assert message == "grey" and "distance/grey" in values
+
+
+def test_runtime_parameters_apply_and_invalid_ones_are_refused(start, tmp_path: pathlib.Path) -> None:
+    harness = start(_classes(tmp_path / "classes"))
+    assert harness.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
+    assert all(r.successful for r in harness.set_parameters(rejection="global", rejection_threshold=1e-6))
+    message, values, _ = harness.classify(_frame(BRIGHT, 2), 2)
+    assert message == "undefined" and values["rejected"] == "true"
+    refused = harness.set_parameters(aggregation="vote")
+    assert not refused[0].successful and "aggregation" in refused[0].reason
+    refused = harness.set_parameters(backbone="torchvision:resnet18")
+    assert not refused[0].successful and "checkpoint_path" in refused[0].reason
+    assert all(r.successful for r in harness.set_parameters(rejection="none", aggregation="knn", knn_k=1))
+    assert harness.classify(_frame(DARK, 3), 3)[0] == "dark"
+
+
+def test_a_bad_head_leaves_the_node_idle_with_a_reason(start, tmp_path: pathlib.Path) -> None:
+    head = tmp_path / "head.pt"
+    head.write_bytes(b"not a head")
+    harness = start(_classes(tmp_path / "classes"), head_path=str(head))
+    assert str(harness.node._stats.snapshot()["state"]).startswith("idle: cannot build the embedding")
+    response = harness.call_reload()
+    assert not response.success and "head.pt" in response.message
+
+
+def test_min_process_distance_skips_frames_of_a_standing_robot(start, tmp_path: pathlib.Path) -> None:
+    harness = start(_classes(tmp_path / "classes"), min_process_distance=5.0)
+    wait_for(lambda: harness.odom_pub.get_subscription_count() > 0, "the node's odometry subscription")
+    for i in range(6):  # odometry standing still at x = 0 across the frames' stamps, one sample at a time
+        odom = Odometry()
+        odom.header = Header(stamp=ns_to_stamp(START_NS + i * 50_000_000), frame_id="odom")
+        odom.pose.pose.orientation.w = 1.0
+        harness.odom_pub.publish(odom)
+        wait_for(lambda n=i + 1: len(harness.node._trajectory) == n, f"odometry sample {i}")
+    harness.classify(_frame(BRIGHT, 1), 1)
+    harness.publish(_frame(BRIGHT, 2), 2)
+    wait_for(lambda: harness.node._stats.get("skipped_distance") == 1, "the second frame to be skipped")
+    assert harness.node._stats.get("processed") == 1
+
+
+def test_parameter_table_matches_the_config_file(repo_root: pathlib.Path) -> None:
+    import yaml
+
+    config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
+    section = config["scene_classifier_node"]["ros__parameters"]
+    assert section == {spec.name: spec.default for spec in PARAMETERS}
