@@ -311,3 +311,118 @@ def test_empty_map_gives_an_empty_index(tmp_path):
         rows = load_map_descriptors(store, PatchNormDescriber(), progress=False)
     index = build_index(rows, Metric.MAD)
     assert len(index) == 0 and Localizer(index).localize(np.zeros(2048, np.float32)) is None
+
+
+# ----------------------------------------------------------------------------- evaluate localization
+
+
+def map_from_bag(bag, map_path, every: int = 3) -> int:
+    """A map store of every ``every``-th frame of a synthetic traversal, posed by its odometry."""
+    from dmc_mapping.core.trajectory import PoseSample, Trajectory
+    from dmc_mapping.datasets.bag_io import decode_image, iter_messages, read_labels_from_bag, stamp_of
+
+    trajectory = Trajectory(max_samples=100_000)
+    for _, _, msg in iter_messages(bag, ("/odom",)):
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+    labels = read_labels_from_bag(bag)
+    topics = ("/camera/image_raw", "/camera/image_raw/compressed")
+    count = 0
+    with VisualMap.open(map_path, "create") as store:
+        for i, (_, _, msg) in enumerate(iter_messages(bag, topics)):
+            stamp = stamp_of(msg)
+            pose = trajectory.pose_at(stamp)
+            if i % every or pose is None:
+                continue
+            store.append(
+                Keyframe(
+                    stamp_ns=stamp, frame_id="camera", position=pose.position, orientation=pose.orientation,
+                    scene_class=labels.get(stamp, "undefined"), score=float("nan"), memorability=float("nan"),
+                    reason="distance", distance_since_last=0.0, path_position=trajectory.path_position_at(stamp),
+                    image=decode_image(msg),
+                )
+            )
+            count += 1
+    return count
+
+
+@pytest.fixture(scope="module")
+def synth_route(tmp_path_factory):
+    from dmc_mapping.cli import main
+
+    out = tmp_path_factory.mktemp("synth")
+    assert main(["synth", "--out", str(out), "--traversals", "2", "--frames", "60", "--size", "160x120", "--quiet"]) == 0
+    map_path = out / "map.db"
+    assert map_from_bag(out / "traversal_0", map_path) == 20
+    sparse = out / "sparse.db"
+    map_from_bag(out / "traversal_0", sparse, every=12)
+    return out, map_path, sparse
+
+
+def test_evaluate_localization_on_a_synthetic_route(synth_route, tmp_path):
+    import json
+
+    from dmc_mapping.cli import main
+
+    out, map_path, sparse = synth_route
+    report = tmp_path / "loc.json"
+    argv = ["evaluate", "localization", "--map", str(map_path), "--queries", str(out / "traversal_1"),
+            "--tolerance-m", "3", "--window", "10", "--baseline", str(sparse), "--json", str(report), "--quiet"]
+    assert main(argv) == 0
+    figures = json.loads(report.read_text())
+    for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "n_queries",
+                "descriptor", "window"):
+        assert key in figures
+    assert figures["n_queries"] == 60 and figures["n_scene"] + figures["n_undefined"] == 60
+    assert figures["descriptor"] == "patchnorm-64x32-8" and figures["window"] == 10
+    # dense map (keyframes 4.5 m apart): nearly every query has a keyframe within 3 m (not the route's very end)
+    assert figures["recall_ceiling"] >= 0.95
+    assert figures["recall_at_1"] >= 3 * figures["chance_rate"]
+    # the sparse baseline (18 m apart) cannot reach most queries
+    assert figures["baseline"]["recall_ceiling"] < 0.5
+    assert set(figures["percent_change"]) == {"recall_at_1", "recall_at_1_scene", "recall_at_1_undefined"}
+    with VisualMap.open(map_path) as store:  # computed on load and written back
+        assert "patchnorm-64x32-8" in store.descriptor_names()
+
+
+def test_evaluate_localization_refuses_bad_inputs(tmp_path, capsys):
+    from dmc_mapping.cli import main
+
+    assert main(["evaluate", "localization", "--frames", str(tmp_path)]) == 2
+    assert main(["evaluate", "localization", "--map", str(tmp_path / "none.db"), "--queries", str(tmp_path)]) == 2
+    assert "no such map" in capsys.readouterr().err
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    assert main(["evaluate", "localization", "--frames", str(folder), "--query-frames", str(folder)]) == 2
+    assert "no images" in capsys.readouterr().err
+
+
+def test_evaluate_frames_with_tolerance_and_ground_truth(tmp_path):
+    import json
+
+    import cv2
+
+    from dmc_mapping.cli import main
+
+    ref, query = tmp_path / "ref", tmp_path / "query"
+    ref.mkdir()
+    query.mkdir()
+    rng = np.random.default_rng(5)
+    for i in range(30):
+        image = rng.integers(0, 256, size=(32, 64, 3), dtype=np.uint8)
+        cv2.imwrite(str(ref / f"{i:04d}.png"), image)
+        noisy = np.clip(image.astype(int) + rng.integers(-20, 21, size=image.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(query / f"{i:04d}.png"), noisy)
+    (query / "0007.png").write_bytes(b"not a png")  # counted, not fatal
+    truth = np.empty((30, 2), dtype=object)
+    for i in range(30):
+        truth[i] = [i, [max(i - 1, 0), i]]
+    np.save(tmp_path / "gt.npy", truth, allow_pickle=True)
+    report = tmp_path / "r.json"
+    argv = ["evaluate", "localization", "--frames", str(ref), "--query-frames", str(query), "--window", "0",
+            "--ground-truth", str(tmp_path / "gt.npy"), "--allow-pickle", "--json", str(report), "--quiet"]
+    assert main(argv) == 0
+    figures = json.loads(report.read_text())
+    assert figures["n_queries"] == 29 and figures["unreadable_images"] == 1
+    assert figures["recall_at_1"] == 1.0 and figures["tolerance"] == "ground_truth"
+    assert figures["chance_rate"] == pytest.approx(np.mean([1 / 30 if i == 0 else 2 / 30 for i in range(30) if i != 7]))

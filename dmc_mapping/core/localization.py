@@ -399,7 +399,7 @@ class SearchParams:
     velocity_min: float = 0.8  # map advance per query advance (path ratio with odometry, rows per frame without)
     velocity_max: float = 1.25
     velocity_steps: int = 5
-    min_margin: float = 0.05  # a match is confident when margin >= this
+    min_margin: float = 0.5  # confident when margin >= this (gap to the runner-up in score std devs)
     lost_after: int = 5  # consecutive unconfident queries before going global
     exclusion: int = DEFAULT_EXCLUSION  # rows around the match ignored when measuring the margin
     faiss_candidates: int = 64  # top-k taken from faiss (single-frame global search) for the margin

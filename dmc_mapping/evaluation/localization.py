@@ -1,0 +1,473 @@
+"""``dmc-mapping evaluate localization``: the paper's localization protocol (Tables IV/V).
+
+Every query frame of another traversal is localized against a map; a match is correct when the
+matched keyframe lies within the tolerance of the query's true place. Recall@1 is reported over
+all queries, over scene-class queries and over undefined queries, with the recall ceiling (the
+share of queries that have any keyframe within tolerance: a sparse map cannot beat it) and the
+chance rate of the windows searched (what a random pick among the candidates would score).
+
+Two inputs:
+- a map store and a query bag (rosbags, no rclpy): truth is the query's odometry position at the
+  image stamp against the keyframe positions (traversals share one ENU frame), or, with
+  ``--tolerance-frames``, keyframes counted from the one nearest that position;
+- index-aligned image folders (``--frames REF --query-frames QUERY``: Nordland, the corridor set):
+  query i shows the place of reference i, within ``--tolerance-frames``, or the acceptable
+  references of a ground-truth file. Frames stand in for odometry (one frame = one unit of path).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from dmc_mapping.core.localization import (
+    Describer,
+    DescriptorIndex,
+    Localizer,
+    MapDescriptors,
+    Metric,
+    PatchNormParams,
+    PcaProjection,
+    SearchParams,
+    WindowUnit,
+    build_index,
+    load_map_descriptors,
+)
+
+UNDEFINED = "undefined"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
+
+
+class EvaluationError(RuntimeError):
+    """Inputs that cannot be evaluated; the message says which and why."""
+
+
+# ----------------------------------------------------------------------------- scoring
+
+
+@dataclass(frozen=True)
+class QueryOutcome:
+    correct: bool
+    label: str | None
+    reachable: bool  # some keyframe lies within tolerance of the true place
+    chance: float  # share of the searched candidates that would have been correct
+    global_search: bool
+    confident: bool
+
+
+def _rate(hits: Sequence[bool]) -> float | None:
+    return float(np.mean(hits)) if len(hits) else None
+
+
+def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, object]:
+    scene = [o for o in outcomes if o.label is not None and o.label != UNDEFINED]
+    undefined = [o for o in outcomes if o.label == UNDEFINED]
+    return {
+        "recall_at_1": _rate([o.correct for o in outcomes]),
+        "recall_at_1_scene": _rate([o.correct for o in scene]),
+        "recall_at_1_undefined": _rate([o.correct for o in undefined]),
+        "recall_ceiling": _rate([o.reachable for o in outcomes]),
+        "chance_rate": _rate([o.chance for o in outcomes]),
+        "n_queries": len(outcomes),
+        "n_scene": len(scene),
+        "n_undefined": len(undefined),
+        "n_unlabelled": sum(o.label is None for o in outcomes),
+        "global_share": _rate([o.global_search for o in outcomes]),
+        "confident_share": _rate([o.confident for o in outcomes]),
+    }
+
+
+def percent_change(value: float | None, baseline: float | None) -> float | None:
+    """The paper's "% change" against a baseline map (None when undefined)."""
+    if value is None or baseline is None or baseline == 0:
+        return None
+    return 100.0 * (value - baseline) / baseline
+
+
+@dataclass(frozen=True)
+class Query:
+    descriptor: np.ndarray
+    path_position: float | None
+    correct_rows: Callable[[], np.ndarray]  # bool [N] over index rows: within tolerance of the truth
+    label: str | None
+
+
+def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iterator[Query], total: int,
+                     progress: bool = True) -> tuple[list[QueryOutcome], float]:  # fmt: skip
+    """Outcomes of the queries in order, and the mean search time per query (ms, descriptor excluded)."""
+    from tqdm import tqdm
+
+    localizer = Localizer(index, params)
+    id_to_row = {int(kid): row for row, kid in enumerate(index.ids)}
+    outcomes: list[QueryOutcome] = []
+    elapsed = 0.0
+    for query in tqdm(queries, total=total, desc="localizing", unit="frame", disable=not progress):
+        started = time.perf_counter()
+        result = localizer.localize(query.descriptor, query.path_position)
+        elapsed += time.perf_counter() - started
+        if result is None:
+            raise EvaluationError("the map has no keyframes to localize against")
+        correct = query.correct_rows()
+        if result.global_search:
+            window = correct
+        else:
+            window = correct[id_to_row[result.window_start_id] : id_to_row[result.window_end_id] + 1]
+        outcomes.append(
+            QueryOutcome(
+                correct=bool(correct[result.row]),
+                label=query.label,
+                reachable=bool(correct.any()),
+                chance=float(window.mean()) if window.size else 0.0,
+                global_search=result.global_search,
+                confident=result.confident,
+            )
+        )
+    return outcomes, 1000.0 * elapsed / max(len(outcomes), 1)
+
+
+# ----------------------------------------------------------------------------- descriptors
+
+
+def describer_from_args(args: argparse.Namespace) -> Describer:
+    from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
+
+    cnn = CnnDescriptorParams(
+        backbone=args.backbone, checkpoint_path=args.checkpoint, layers=tuple(args.layers), gem_p=args.gem_p,
+        preprocessing=args.preprocessing, metric=Metric(args.metric),
+    )
+    patchnorm = PatchNormParams(*args.patchnorm)
+    return create_describer(args.descriptor, patchnorm=patchnorm, cnn=cnn, device=args.device, threads=args.threads)
+
+
+def search_from_args(args: argparse.Namespace) -> SearchParams:
+    return SearchParams(
+        window=float(args.window), window_unit=WindowUnit(args.window_unit), sequence_length=args.sequence,
+        min_margin=args.min_margin, lost_after=args.lost_after,
+    ).replace()
+
+
+def _describe_batches(describer: Describer, images: Iterator[np.ndarray], batch_size: int) -> Iterator[np.ndarray]:
+    batch: list[np.ndarray] = []
+    for image in images:
+        batch.append(image)
+        if len(batch) == batch_size:
+            yield from describer.describe(batch)
+            batch = []
+    if batch:
+        yield from describer.describe(batch)
+
+
+def _index(
+    rows: MapDescriptors, describer: Describer, args: argparse.Namespace
+) -> tuple[DescriptorIndex, PcaProjection | None]:
+    pca = None
+    if args.pca_dim > 0 and describer.metric is not Metric.MAD:
+        pca = PcaProjection.fit(rows.matrix, args.pca_dim, args.whiten)
+    return build_index(rows, describer.metric, pca, args.faiss_threshold), pca
+
+
+def _project(vector: np.ndarray, pca: PcaProjection | None) -> np.ndarray:
+    return vector if pca is None else pca.apply(vector[None, :])[0]
+
+
+# ----------------------------------------------------------------------------- image folders
+
+
+def list_images(folder: Path) -> list[Path]:
+    if not folder.is_dir():
+        raise EvaluationError(f"{folder} is not a folder of images")
+    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise EvaluationError(f"{folder} holds no images ({', '.join(IMAGE_SUFFIXES)})")
+    return files
+
+
+def read_rgb(path: Path) -> np.ndarray | None:
+    import cv2
+
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def load_ground_truth(path: Path, allow_pickle: bool) -> dict[int, set[int]]:
+    """VPR-Bench ``ground_truth_new.npy``: rows ``[query_index, [acceptable reference indices]]``.
+
+    It is a pickled object array, and unpickling runs code from the file: only with
+    ``allow_pickle`` (``--allow-pickle``), for files you trust."""
+    if not allow_pickle:
+        raise EvaluationError(f"{path} is a pickled numpy file: pass --allow-pickle if you trust it")
+    try:
+        rows = np.load(path, allow_pickle=True)
+        truth = {int(row[0]): {int(r) for r in np.atleast_1d(row[1])} for row in rows}
+    except (OSError, ValueError, TypeError, IndexError) as exc:
+        raise EvaluationError(f"{path}: not a [query, [references]] ground-truth array ({exc})") from exc
+    return truth
+
+
+def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_dir: Path, query_dir: Path,
+                    ground_truth: dict[int, set[int]] | None = None) -> dict[str, object]:  # fmt: skip
+    """Index-aligned folders: query i belongs to reference i (+- tolerance) or to ``ground_truth[i]``."""
+    references, queries = list_images(reference_dir), list_images(query_dir)
+    ref_ids, ref_images = [], []
+    for i, path in enumerate(references):
+        image = read_rgb(path)
+        if image is not None:
+            ref_ids.append(i)
+            ref_images.append(image)
+    unreadable = len(references) - len(ref_ids)
+    matrix = np.stack(list(_describe_batches(describer, iter(ref_images), args.batch_size)))
+    ids = np.asarray(ref_ids, dtype=np.int64)
+    rows = MapDescriptors(describer.name, ids, matrix, ids.astype(float), np.zeros((len(ids), 3)), [""] * len(ids))
+    index, pca = _index(rows, describer, args)
+    labels = _read_labels(args.labels) if args.labels else None
+    tolerance = args.tolerance_frames if args.tolerance_frames is not None else 1
+
+    readable = [(i, path) for i, path in enumerate(queries)]
+    query_images = ((i, read_rgb(path)) for i, path in readable)
+    kept = [(i, image) for i, image in query_images if image is not None]
+    unreadable += len(readable) - len(kept)
+
+    def correct_for(i: int) -> Callable[[], np.ndarray]:
+        if ground_truth is not None:
+            accepted = ground_truth.get(i, set())
+            return lambda: np.isin(ids, list(accepted))
+        return lambda: np.abs(ids - i) <= tolerance
+
+    vectors = _describe_batches(describer, (image for _, image in kept), args.batch_size)
+    stream = (
+        Query(_project(v, pca), float(i) if args.frame_odometry else None, correct_for(i),
+              labels.label_for(i, -1) if labels is not None else None)
+        for (i, _), v in zip(kept, vectors, strict=True)
+    )  # fmt: skip
+    outcomes, search_ms = localize_queries(index, search_from_args(args), stream, len(kept), not args.quiet)
+    summary = summarise(outcomes)
+    summary.update(
+        map=str(reference_dir), queries=str(query_dir), n_keyframes=len(index), unreadable_images=unreadable,
+        tolerance=("ground_truth" if ground_truth is not None else f"{tolerance} frames"), search_ms=search_ms,
+    )
+    return summary
+
+
+# ----------------------------------------------------------------------------- bags
+
+
+def _read_labels(path: str):
+    from dmc_mapping.datasets.labels import LabelError, read_labels
+
+    try:
+        return read_labels(path)
+    except LabelError as exc:
+        raise EvaluationError(str(exc)) from exc
+
+
+def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path, bag: Path) -> dict[str, object]:
+    """A map store against a query bag; truth from the bag's odometry (and labels)."""
+    from dmc_mapping.core.trajectory import PoseSample, Trajectory
+    from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+    from dmc_mapping.datasets.bag_io import (
+        BagError,
+        decode_image,
+        iter_messages,
+        read_labels_from_bag,
+        stamp_of,
+        summarize,
+    )
+
+    try:
+        mode = "append" if args.store and _writable(map_path) else "read"
+        with VisualMap.open(map_path, mode) as store:
+            rows = load_map_descriptors(store, describer, args.batch_size, progress=not args.quiet, store=args.store)
+    except MapStoreError as exc:
+        raise EvaluationError(str(exc)) from exc
+    if len(rows) == 0:
+        raise EvaluationError(f"map {map_path} has no keyframes")
+    index, pca = _index(rows, describer, args)
+    try:
+        summary_bag = summarize(bag, require_odom=True)
+        trajectory = Trajectory(max_samples=summary_bag.topics[summary_bag.odom_topic][1] + 2)
+        for _, _, msg in iter_messages(bag, (summary_bag.odom_topic,)):
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+        bag_labels = read_labels_from_bag(bag) if summary_bag.label_topic else {}
+    except BagError as exc:
+        raise EvaluationError(str(exc)) from exc
+    csv_labels = _read_labels(args.labels) if args.labels else None
+    positions = index.positions
+    keyframe_path = index.path_positions
+    skipped = {"no_pose": 0, "bad_image": 0}
+
+    def frames() -> Iterator[tuple[int, int, np.ndarray]]:
+        for frame_index, (_, _, msg) in enumerate(iter_messages(bag, (summary_bag.image_topic,))):
+            try:
+                yield frame_index, stamp_of(msg), decode_image(msg)
+            except ValueError:
+                skipped["bad_image"] += 1
+
+    def correct_for(true_position: np.ndarray) -> Callable[[], np.ndarray]:
+        def rows_within() -> np.ndarray:
+            distances = np.linalg.norm(positions - true_position, axis=1)
+            if args.tolerance_frames is None:
+                return distances <= args.tolerance_m
+            nearest = int(np.argmin(distances))
+            return np.abs(np.arange(len(positions)) - nearest) <= args.tolerance_frames
+
+        return rows_within
+
+    def queries() -> Iterator[Query]:
+        pending: list[tuple[int, int, np.ndarray]] = []
+
+        def flush() -> Iterator[Query]:
+            vectors = describer.describe([image for _, _, image in pending])
+            for (frame_index, stamp, _), vector in zip(pending, vectors, strict=True):
+                pose = trajectory.pose_at(stamp)
+                if pose is None:
+                    skipped["no_pose"] += 1
+                    continue
+                label = csv_labels.label_for(frame_index, stamp) if csv_labels is not None else bag_labels.get(stamp)
+                yield Query(_project(vector, pca), trajectory.path_position_at(stamp),
+                            correct_for(np.asarray(pose.position)), label)  # fmt: skip
+            pending.clear()
+
+        for item in frames():
+            pending.append(item)
+            if len(pending) == args.batch_size:
+                yield from flush()
+        if pending:
+            yield from flush()
+
+    try:
+        total = summary_bag.topics[summary_bag.image_topic][1]
+        outcomes, search_ms = localize_queries(index, search_from_args(args), queries(), total, not args.quiet)
+    except BagError as exc:
+        raise EvaluationError(str(exc)) from exc
+    summary = summarise(outcomes)
+    tolerance = f"{args.tolerance_m:g} m" if args.tolerance_frames is None else f"{args.tolerance_frames} keyframes"
+    summary.update(
+        map=str(map_path), queries=str(bag), n_keyframes=len(index), descriptors_computed=rows.computed,
+        map_path_length=float(keyframe_path[-1] - keyframe_path[0]) if len(keyframe_path) else 0.0,
+        skipped_no_pose=skipped["no_pose"], skipped_bad_image=skipped["bad_image"], tolerance=tolerance,
+        search_ms=search_ms,
+    )  # fmt: skip
+    return summary
+
+
+def _writable(path: Path) -> bool:
+    try:
+        with path.open("r+b"):
+            return True
+    except OSError:
+        return False
+
+
+# ----------------------------------------------------------------------------- command
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_argument_group("inputs (a map and a query bag, or two index-aligned image folders)")
+    source.add_argument("--map", type=Path, help="map store (SQLite) to localize against")
+    source.add_argument("--queries", type=Path, help="rosbag2 traversal whose frames are localized")
+    source.add_argument("--baseline", type=Path, help="second map: also evaluated, %% change printed")
+    source.add_argument("--frames", type=Path, help="reference image folder (index-aligned with --query-frames)")
+    source.add_argument("--query-frames", type=Path, help="query image folder")
+    source.add_argument("--ground-truth", type=Path, help="VPR-Bench ground_truth_new.npy for --frames")
+    source.add_argument("--allow-pickle", action="store_true", help="trust --ground-truth (a pickled numpy file)")
+    source.add_argument("--labels", help="scene labels csv (frame,class or stamp_ns,class) of the queries")
+    truth = parser.add_mutually_exclusive_group()
+    truth.add_argument("--tolerance-m", type=float, default=None, help="correct within this many metres (bags; 5)")
+    truth.add_argument("--tolerance-frames", type=int, default=None,
+                       help="correct within this many frames (folders; default 1) or keyframes (bags)")
+    method = parser.add_argument_group("method")
+    method.add_argument("--descriptor", choices=("patchnorm", "cnn"), default="patchnorm")
+    method.add_argument("--patchnorm", type=int, nargs=3, default=(64, 32, 8), metavar=("W", "H", "PATCH"))
+    method.add_argument("--backbone", default="resnet152_imagenet")
+    method.add_argument("--checkpoint", default="", help="checkpoint for torchvision:<arch> backbones")
+    method.add_argument("--layers", nargs="+", default=["layer4"])
+    method.add_argument("--gem-p", type=float, default=3.0)
+    method.add_argument("--preprocessing", choices=("resmem", "imagenet"), default="resmem")
+    method.add_argument("--metric", choices=("cosine", "euclidean"), default="cosine", help="cnn distance")
+    method.add_argument("--pca-dim", type=int, default=0, help="cnn: PCA fitted on the map (0 = off)")
+    method.add_argument("--whiten", action="store_true")
+    method.add_argument("--window", type=float, default=100.0, help="candidates around the prediction (0 = global)")
+    method.add_argument("--window-unit", choices=[u.value for u in WindowUnit], default="keyframes")
+    method.add_argument("--sequence", type=int, default=1, help="sequence length (1 = single frame)")
+    method.add_argument("--min-margin", type=float, default=SearchParams().min_margin)
+    method.add_argument("--lost-after", type=int, default=SearchParams().lost_after)
+    method.add_argument("--faiss-threshold", type=int, default=50000, help="map size from which faiss is used")
+    method.add_argument("--no-frame-odometry", dest="frame_odometry", action="store_false",
+                        help="folders: do not treat frames as path steps (windows then stay on the last match)")
+    run = parser.add_argument_group("run")
+    run.add_argument("--device", default="auto")
+    run.add_argument("--threads", type=int, default=0)
+    run.add_argument("--batch-size", type=int, default=16)
+    run.add_argument("--no-store", dest="store", action="store_false", help="do not write computed descriptors to the map")
+    run.add_argument("--json", type=Path, help="write the figures here")
+    run.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def _format(value: object) -> str:
+    if value is None:
+        return "n/a"
+    return f"{100 * value:.1f}%" if isinstance(value, float) else str(value)
+
+
+def run(args: argparse.Namespace) -> int:
+    folders = args.frames is not None or args.query_frames is not None
+    bags = args.map is not None or args.queries is not None
+    if folders == bags or (folders and (args.frames is None or args.query_frames is None)) or (
+        bags and (args.map is None or args.queries is None)
+    ):
+        print("evaluate localization: give --map MAP --queries BAG, or --frames REF_DIR --query-frames DIR",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    if args.tolerance_m is None and args.tolerance_frames is None:
+        args.tolerance_m = 5.0
+    if (args.tolerance_m is not None and not (math.isfinite(args.tolerance_m) and args.tolerance_m >= 0)) or (
+        args.tolerance_frames is not None and args.tolerance_frames < 0
+    ):
+        print("evaluate localization: tolerances must be >= 0", file=sys.stderr)
+        return 2
+    try:
+        describer = describer_from_args(args)
+        search_from_args(args)
+        results: dict[str, dict[str, object]] = {}
+        if folders:
+            truth = load_ground_truth(args.ground_truth, args.allow_pickle) if args.ground_truth else None
+            results["map"] = evaluate_frames(args, describer, args.frames, args.query_frames, truth)
+        else:
+            results["map"] = evaluate_bag(args, describer, args.map, args.queries)
+            if args.baseline is not None:
+                results["baseline"] = evaluate_bag(args, describer, args.baseline, args.queries)
+    except (EvaluationError, ValueError, RuntimeError) as exc:
+        print(f"evaluate localization: {exc}", file=sys.stderr)
+        return 2
+    output = dict(results["map"])
+    output.update(descriptor=describer.name, window=args.window, window_unit=args.window_unit, sequence=args.sequence)
+    if "baseline" in results:
+        base = results["baseline"]
+        output["baseline"] = base
+        output["percent_change"] = {
+            key: percent_change(output[key], base[key])  # type: ignore[arg-type]
+            for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined")
+        }
+    print(f"descriptor {describer.name}, window {args.window:g} {args.window_unit}, sequence {args.sequence}, "
+          f"tolerance {output['tolerance']}")  # fmt: skip
+    print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes")
+    for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "chance_rate"):
+        line = f"  {key:<22} {_format(output[key])}"
+        if "percent_change" in output:
+            base = output["baseline"][key]  # type: ignore[index]
+            change = output["percent_change"].get(key)  # type: ignore[union-attr]
+            line += f"   baseline {_format(base)}" + (f"   change {change:+.1f}%" if change is not None else "")
+        print(line)
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(output, indent=2, default=str) + "\n")
+    return 0
