@@ -130,3 +130,52 @@ def interpolate_track(stamps_ns: np.ndarray, points: np.ndarray, query_ns: np.nd
     q = (query - stamps[0]).astype(float)
     points = np.asarray(points, dtype=float)
     return np.stack([np.interp(q, t, points[:, k]) for k in range(points.shape[1])], axis=1)
+
+
+class Track:
+    """A timed ENU track (GPS fixes) answering "where and heading which way" at any stamp.
+
+    Between two fixes the position is interpolated linearly and the heading is the direction of
+    the next movement (:func:`headings_from_track`). A stamp inside a gap between fixes longer
+    than ``max_gap_ns``, or outside the track, has no pose: converters skip and count such frames
+    rather than invent a position.
+    """
+
+    def __init__(self, stamps_ns: np.ndarray, points: np.ndarray, max_gap_ns: int | None = None) -> None:
+        self.stamps = np.asarray(stamps_ns, dtype=np.int64)
+        self.points = np.asarray(points, dtype=float)
+        if self.stamps.ndim != 1 or len(self.stamps) == 0 or self.points.shape != (len(self.stamps), 3):
+            raise ValueError(f"track needs N stamps and N x 3 points, got {self.stamps.shape} and {self.points.shape}")
+        if np.any(np.diff(self.stamps) <= 0):
+            raise ValueError("track stamps must be strictly increasing")
+        self.max_gap_ns = max_gap_ns
+        self.yaw = headings_from_track(self.points)
+
+    @property
+    def start_ns(self) -> int:
+        return int(self.stamps[0])
+
+    @property
+    def end_ns(self) -> int:
+        return int(self.stamps[-1])
+
+    def pose(self, stamp_ns: int) -> tuple[tuple[float, float, float], float] | str:
+        """(position, yaw) at ``stamp_ns``, or the reason there is none: "outside_gps" or "gps_gap"."""
+        stamp = int(stamp_ns)
+        if stamp < self.start_ns or stamp > self.end_ns:
+            return "outside_gps"
+        j = int(np.searchsorted(self.stamps, stamp, side="right")) - 1
+        if j >= len(self.stamps) - 1 or self.stamps[j] == stamp:
+            p = self.points[j]
+            return (float(p[0]), float(p[1]), float(p[2])), float(self.yaw[j])
+        t0, t1 = int(self.stamps[j]), int(self.stamps[j + 1])
+        if self.max_gap_ns is not None and t1 - t0 > self.max_gap_ns:
+            return "gps_gap"
+        a = (stamp - t0) / (t1 - t0)
+        p = self.points[j] * (1.0 - a) + self.points[j + 1] * a
+        return (float(p[0]), float(p[1]), float(p[2])), float(self.yaw[j])
+
+    def gaps(self, min_gap_ns: int) -> list[tuple[int, int]]:
+        """(start stamp, length ns) of every gap between fixes longer than ``min_gap_ns``."""
+        d = np.diff(self.stamps)
+        return [(int(self.stamps[i]), int(d[i])) for i in np.flatnonzero(d > min_gap_ns)]
