@@ -15,7 +15,7 @@ from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
-from sensor_msgs.msg import Image
+from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
@@ -23,7 +23,7 @@ from dmc_mapping.core.sampling import Decision, KeyframeSampler, Observation, Sa
 from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_array, result_values
-from dmc_mapping.ros.image_conversion import rgb_to_image
+from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
 
 START_NS = 1_700_000_000 * 1_000_000_000
@@ -163,7 +163,7 @@ def memorability_msg(frame: RouteFrame) -> DiagnosticArray:
 
 @dataclass
 class Received:
-    decisions: dict[int, dict[str, str]] = field(default_factory=dict)  # stamp -> values (+ "message")
+    decisions: list[tuple[int, dict[str, str]]] = field(default_factory=list)  # (stamp, values + "message")
     keyframes: list[Image] = field(default_factory=list)
     keyframe_info: list[dict[str, str]] = field(default_factory=list)
     diagnostics: list[dict[str, str]] = field(default_factory=list)
@@ -175,11 +175,15 @@ class RoutePlayer(Node):
     """Publishes what the camera, odometry, scene classifier and memorability node would, and records
     everything the mapper publishes."""
 
-    def __init__(self, context, name: str = "route_player", mapper: str = "dmc_mapper_node") -> None:
+    def __init__(self, context, name: str = "route_player", mapper: str = "dmc_mapper_node", transport: str = "raw") -> None:
         super().__init__(name, context=context)
         self.mapper = mapper
+        self.compressed = transport == "compressed"
         self.received = Received()
-        self.image_pub = self.create_publisher(Image, "/camera/image_raw", 50)
+        if self.compressed:
+            self.image_pub = self.create_publisher(CompressedImage, "/camera/image_raw/compressed", 50)
+        else:
+            self.image_pub = self.create_publisher(Image, "/camera/image_raw", 50)
         self.odom_pub = self.create_publisher(Odometry, "/odom", 100)
         self.scene_pub = self.create_publisher(DiagnosticArray, "/scene_classifier/scene", RESULT_QOS)
         self.mem_pub = self.create_publisher(DiagnosticArray, "/memorability/score", RESULT_QOS)
@@ -201,7 +205,7 @@ class RoutePlayer(Node):
 
     def _on_decision(self, msg: DiagnosticArray) -> None:
         message, values = result_values(msg)
-        self.received.decisions[stamp_to_ns(msg.header.stamp)] = {**values, "message": message}
+        self.received.decisions.append((stamp_to_ns(msg.header.stamp), {**values, "message": message}))
 
     def _on_diagnostics(self, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -215,10 +219,23 @@ class RoutePlayer(Node):
         pubs = (self.image_pub, self.odom_pub, self.scene_pub, self.mem_pub)
         return all(p.get_subscription_count() > 0 for p in pubs) and self.decision_sub.get_publisher_count() > 0
 
-    def publish_frame_inputs(self, frame: RouteFrame, odometry: list[PoseSample], image: Image | None = None) -> None:
+    def camera_msg(self, frame: RouteFrame) -> Image | CompressedImage:
+        header = frame_header(frame.stamp_ns)
+        if self.compressed:  # png: lossless, so stored pixels can still be compared exactly
+            return rgb_to_compressed(frame.image(), header, fmt="png")
+        return rgb_to_image(frame.image(), header)
+
+    def malformed_msg(self, stamp_ns: int) -> Image | CompressedImage:
+        if self.compressed:
+            return CompressedImage(header=frame_header(stamp_ns), format="png", data=b"not a png")
+        return malformed_image(stamp_ns)
+
+    def publish_frame_inputs(
+        self, frame: RouteFrame, odometry: list[PoseSample], image: Image | CompressedImage | None = None
+    ) -> None:
         for sample in odometry:
             self.odom_pub.publish(odometry_msg(sample))
-        image = image if image is not None else rgb_to_image(frame.image(), frame_header(frame.stamp_ns))
+        image = image if image is not None else self.camera_msg(frame)
         if frame.results_first:
             self.scene_pub.publish(scene_msg(frame))
             self.mem_pub.publish(memorability_msg(frame))
@@ -265,26 +282,33 @@ class Harness:
                 raise AssertionError("the mapper never answered a ping frame")
             stamp = PING_NS + len(self.pings)
             self.pings.append(stamp)
-            self.player.image_pub.publish(malformed_image(stamp))
+            self.player.image_pub.publish(self.player.malformed_msg(stamp))
             self.player.odom_pub.publish(odometry_msg(PoseSample(stamp, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))))
             self.spin_for(0.2)
 
     def pings_decided(self) -> int:
         """Ping images the mapper decided (each counts once as skipped_bad_image)."""
-        return sum(stamp in self.player.received.decisions for stamp in self.pings)
+        pings = set(self.pings)
+        return sum(stamp in pings for stamp, _ in self.player.received.decisions)
 
     def play(self, route: list[RouteFrame], odometry: list[PoseSample]) -> list[dict[str, str]]:
         """Publish each frame's inputs and wait for its decision before the next (lock-step replay)."""
         decisions = []
         for frame, samples in zip(route, per_frame(route, odometry), strict=True):
+            seen = len(self.player.received.decisions)
             self.player.publish_frame_inputs(frame, samples)
-            decisions.append(self.wait_decision(frame.stamp_ns))
+            decisions.append(self.wait_decision(frame.stamp_ns, seen))
         return decisions
 
-    def wait_decision(self, stamp_ns: int) -> dict[str, str]:
-        received = self.player.received.decisions
-        self.spin_until(lambda: stamp_ns in received, f"the decision for the frame at {stamp_ns}")
-        return received[stamp_ns]
+    def wait_decision(self, stamp_ns: int, seen: int = 0) -> dict[str, str]:
+        """The first decision for ``stamp_ns`` among those after the first ``seen`` ones."""
+        log = self.player.received.decisions
+
+        def found() -> dict[str, str] | None:
+            return next((values for stamp, values in log[seen:] if stamp == stamp_ns), None)
+
+        self.spin_until(lambda: found() is not None, f"the decision for the frame at {stamp_ns}")
+        return found()
 
     def close(self) -> None:
         self.executor.shutdown()

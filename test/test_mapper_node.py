@@ -77,7 +77,7 @@ class InProcess:
 
     def __init__(self, context, map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> None:
         self.mapper = DmcMapperNode(context=context, parameter_overrides=overrides(map_path, params, **extra))
-        self.player = RoutePlayer(context)
+        self.player = RoutePlayer(context, transport=str(extra.get("image_transport", "raw")))
         self.harness = Harness(context, self.player, self.mapper)
         self.harness.wait_connected()
 
@@ -304,6 +304,38 @@ def test_bad_odometry_is_skipped_and_frames_without_pose_are_skipped_not_accepte
 FRAME_BACK = 30_000_000  # 30 ms: older than the newest odometry, not a restart of time
 
 
+def test_compressed_transport_maps_the_same(in_process, tmp_path) -> None:
+    run = in_process(image_transport="compressed")
+    route = make_route(20)
+    want = expected_decisions(route, DMC_PARAMS)
+    assert_matches(route, run.play(route), want)
+    keyframes = stored(tmp_path / "map.db")
+    assert [kf.stamp_ns for kf in keyframes] == [route[i].stamp_ns for i in accepted(want)]
+    assert all(np.array_equal(kf.image, route[i].image()) for kf, i in zip(keyframes, accepted(want), strict=True))
+
+
+def test_a_looped_recording_restarts_the_trajectory_and_keeps_mapping(in_process, tmp_path) -> None:
+    """Replaying a bag again sends time back: the second lap is mapped like the first, appended."""
+    run = in_process()
+    route = make_route(40)  # 4 s of stamps, more than time_jump_reset_s
+    want = expected_decisions(route, DMC_PARAMS)
+    assert_matches(route, run.play(route), want)
+    assert_matches(route, run.play(route), want)
+    assert len(stored(tmp_path / "map.db")) == 2 * len(accepted(want))
+
+
+def test_require_all_results_gives_distance_keyframes_their_scene_class(in_process, tmp_path) -> None:
+    params = DMC_PARAMS.replace(strategy=Strategy.DISTANCE)
+    run = in_process(params, require_all_results=True)
+    route = make_route(20)
+    want = expected_decisions(route, params)
+    assert_matches(route, run.play(route), want)
+    keyframes = stored(tmp_path / "map.db")
+    assert [(kf.scene_class, kf.memorability) for kf in keyframes] == [
+        (route[i].scene_class, route[i].memorability) for i in accepted(want)
+    ]
+
+
 def test_create_mode_refuses_an_existing_map(context, in_process, tmp_path) -> None:
     run = in_process()
     run.play(make_route(3))
@@ -368,7 +400,10 @@ def test_sigkill_loses_no_acknowledged_keyframe(context, repo_root, tmp_path) ->
         # Mid-run: the next frames are on their way when the process dies.
         for frame, samples in zip(route[40:], per_frame(route[40:], odometry_for(route[40:], odometry)), strict=True):
             player.publish_frame_inputs(frame, samples)
-        harness.spin_until(lambda: len(player.received.decisions) > 40, "a decision beyond the lock-step part")
+        later = {frame.stamp_ns for frame in route[40:]}
+        harness.spin_until(
+            lambda: any(stamp in later for stamp, _ in player.received.decisions), "a decision beyond the lock-step part"
+        )
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
         harness.spin_for(0.2)
@@ -378,9 +413,7 @@ def test_sigkill_loses_no_acknowledged_keyframe(context, repo_root, tmp_path) ->
         harness.close()
         player.destroy_node()
     acknowledged = {
-        int(values["keyframe_id"]): stamp
-        for stamp, values in player.received.decisions.items()
-        if values["accepted"] == "true"
+        int(values["keyframe_id"]): stamp for stamp, values in player.received.decisions if values["accepted"] == "true"
     }
     assert len(acknowledged) >= len(accepted(want[:40]))
     with VisualMap.open(tmp_path / "map.db", "read") as store:
