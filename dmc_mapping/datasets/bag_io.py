@@ -278,6 +278,8 @@ def iter_messages(path: Path | str, topics: tuple[str, ...]) -> Iterator[tuple[s
     reader = open_reader(path)
     try:
         connections = [c for c in reader.connections if c.topic in topics]
+        if not connections:   # rosbags reads every topic when given none
+            return
         try:
             for connection, timestamp, raw in reader.messages(connections=connections):
                 yield connection.topic, int(timestamp), typestore().deserialize_cdr(raw, connection.msgtype)
