@@ -73,3 +73,20 @@ def test_quaternion_and_interpolation() -> None:
     assert pts.tolist() == [[5.0, 10.0], [10.0, 20.0]]
     with pytest.raises(ValueError, match="strictly increasing"):
         interpolate_track(np.array([0, 0]), np.zeros((2, 2)), np.array([0]))
+
+
+def test_track_interpolates_bridges_short_gaps_and_refuses_long_ones() -> None:
+    from dmc_mapping.core.geodesy import Track
+
+    stamps = np.array([0, 1, 2, 10, 11]) * 1_000_000_000
+    points = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [2, 8, 0], [2, 9, 0]], dtype=float)
+    track = Track(stamps, points, max_gap_ns=5_000_000_000)
+    position, yaw = track.pose(1_500_000_000)
+    assert position == pytest.approx((1.5, 0.0, 0.0)) and yaw == pytest.approx(0.0)
+    assert track.pose(5_000_000_000) == "gps_gap"
+    assert track.pose(-1) == "outside_gps" and track.pose(12_000_000_000) == "outside_gps"
+    position, yaw = track.pose(11_000_000_000)
+    assert position == pytest.approx((2.0, 9.0, 0.0)) and yaw == pytest.approx(math.pi / 2)
+    assert track.gaps(5_000_000_000) == [(2_000_000_000, 8_000_000_000)]
+    with pytest.raises(ValueError):
+        Track(np.array([0, 0]), np.zeros((2, 3)))
