@@ -226,3 +226,39 @@ def test_bad_options_are_refused(bag: Path) -> None:
     assert result.returncode == 2 and "rate" in result.stderr
     result = _cli(str(bag), "--remap", "nonsense")
     assert result.returncode == 2 and "FROM:=TO" in result.stderr
+
+
+def test_lockstep_through_the_real_mapper_gives_one_decision_per_image(bag: Path, tmp_path: Path) -> None:
+    from diagnostic_msgs.msg import DiagnosticArray
+    from rclpy.parameter import Parameter
+
+    from dmc_mapping.datasets.bag_io import iter_images
+    from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
+    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
+    from dmc_mapping.ros.qos import RESULT_QOS
+
+    side = _Spinner("mapper_host")
+    mapper = DmcMapperNode(context=side.context, parameter_overrides=[
+        Parameter("map_path", value=str(tmp_path / "map.db")), Parameter("strategy", value="distance")])
+    side.executor.add_node(mapper)
+    decisions: list[int] = []
+
+    def on_decision(msg: DiagnosticArray) -> None:
+        decisions.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+
+    side.node.create_subscription(DiagnosticArray, "/visual_map/decisions", on_decision, RESULT_QOS)
+    try:
+        options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=30.0, wait_for_subscribers_s=30.0)
+        with BagReplayer(bag, options) as replayer:
+            counts = replayer.run()
+        for _ in range(100):
+            if len(decisions) >= 20:
+                break
+            threading.Event().wait(0.05)
+    finally:
+        side.executor.remove_node(mapper)
+        mapper.destroy_node()
+        side.close()
+    stamps = [s for s, _ in iter_images(bag)]
+    assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
+    assert decisions == stamps
