@@ -37,7 +37,7 @@ from std_srvs.srv import SetBool, Trigger
 
 from dmc_mapping.core.sampling import Reason, SamplerParams, Strategy
 from dmc_mapping.core.trajectory import PoseSample
-from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, DmcMapperNode
 from dmc_mapping.ros.image_conversion import image_to_rgb
 
@@ -419,6 +419,38 @@ def test_sigkill_loses_no_acknowledged_keyframe(context, repo_root, tmp_path) ->
     with VisualMap.open(tmp_path / "map.db", "read") as store:
         kept = {kf.id: kf.stamp_ns for kf in store.iter_keyframes(with_images=False)}
     assert acknowledged.items() <= kept.items()
+
+
+@pytest.mark.parametrize(
+    ("argument", "why"),
+    [
+        ("threshold_mem:=1.5", "threshold_mem"),
+        ("dist_min:=far", "dist_min"),
+        ("strategy:=bogus", "strategy must be one of"),
+        ("map_mode:=create", "refusing to overwrite"),
+    ],
+)
+def test_console_script_refuses_a_bad_start_with_one_clear_line(repo_root, tmp_path, argument, why) -> None:
+    map_path = tmp_path / "map.db"
+    with VisualMap.open(map_path, "create") as store:  # a non-empty map for map_mode:=create to refuse
+        store.append(stored_keyframe())
+    executable = Path(sys.executable).parent / "dmc_mapper_node"
+    result = subprocess.run(
+        [str(executable), "--ros-args", "-p", f"map_path:={map_path}", "-p", argument],
+        capture_output=True, text=True, timeout=60, env=dict(os.environ),
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert "Traceback" not in result.stderr
+    assert "cannot start" in result.stderr and why in result.stderr
+    assert len(stored(map_path)) == 1
+
+
+def stored_keyframe() -> Keyframe:
+    return Keyframe(
+        stamp_ns=1, frame_id="camera", position=(0.0, 0.0, 0.0), orientation=(0.0, 0.0, 0.0, 1.0),
+        scene_class="corridor", score=0.1, memorability=0.5, reason="distance", distance_since_last=0.0,
+        path_position=0.0, image=np.zeros((4, 4, 3), np.uint8),
+    )  # fmt: skip
 
 
 def test_config_file_lists_every_parameter_with_its_default(repo_root) -> None:

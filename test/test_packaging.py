@@ -96,13 +96,15 @@ def test_ros2_run_resolution_finds_and_runs_the_cli(install_prefix: Path) -> Non
         f"print(get_package_share_directory({PACKAGE!r}))\n"
     )
     env = _installed_env(install_prefix)
-    located = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    located = subprocess.run(
+        [sys.executable, "-c", code], env=env, cwd=install_prefix, capture_output=True, text=True, timeout=60
+    )
     assert located.returncode == 0, located.stderr
     prefix, share = located.stdout.split()
     assert Path(prefix) == install_prefix
     assert Path(share) == install_prefix / "share" / PACKAGE
     cli = Path(prefix) / "lib" / PACKAGE / "dmc-mapping"
-    result = subprocess.run([str(cli), "--help"], env=env, capture_output=True, text=True, timeout=60)
+    result = subprocess.run([str(cli), "--help"], env=env, cwd=install_prefix, capture_output=True, text=True, timeout=60)
     assert result.returncode == 0, result.stderr
     assert "usage: dmc-mapping" in result.stdout
 
@@ -120,9 +122,11 @@ def test_installed_node_entry_points_import_from_the_install(install_prefix: Pat
         "    print(name, module.__file__)\n"
     )
     env = _installed_env(install_prefix)
+    # cwd outside the source tree: ``python -c`` puts the working directory first on sys.path.
     result = subprocess.run(
-        [sys.executable, "-c", code, *NODE_EXECUTABLES], env=env, capture_output=True, text=True, timeout=120
-    )
+        [sys.executable, "-c", code, *NODE_EXECUTABLES],
+        env=env, cwd=install_prefix, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     loaded = dict(line.split(maxsplit=1) for line in result.stdout.splitlines())
     assert set(loaded) == set(NODE_EXECUTABLES)
@@ -141,3 +145,14 @@ def test_launch_file_compiles_and_starts_every_node(repo_root: Path, tmp_path: P
         if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "NODES" for t in node.targets)
     )
     assert set(ast.literal_eval(nodes)) == set(NODE_EXECUTABLES)
+
+
+def test_installed_mapper_executable_runs(install_prefix: Path, tmp_path: Path) -> None:
+    """The installed dmc_mapper_node starts a node (rclpy, parameters) and refuses a bad start cleanly."""
+    executable = install_prefix / "lib" / PACKAGE / "dmc_mapper_node"
+    result = subprocess.run(
+        [str(executable), "--ros-args", "-p", f"map_path:={tmp_path / 'map.db'}", "-p", "strategy:=bogus"],
+        env=_installed_env(install_prefix), cwd=tmp_path, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 1, result.stderr
+    assert "strategy must be one of" in result.stderr

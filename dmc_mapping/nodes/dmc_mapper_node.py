@@ -13,6 +13,7 @@ from __future__ import annotations
 import colorsys
 import copy
 import math
+import sys
 import time
 import zlib
 from dataclasses import dataclass
@@ -25,6 +26,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -247,15 +249,19 @@ class DmcMapperNode(Node):
         self._store_parameters()
 
     def _store_parameters(self) -> None:
+        self._record_metadata("parameters", dict(self._params.values))
+
+    def _record_metadata(self, key: str, value: object) -> None:
+        """Metadata describes the map; failing to write it must not stop the mapping."""
         try:
-            self._map.set_metadata("parameters", dict(self._params.values))
+            self._map.set_metadata(key, value)
         except MapStoreError as error:
-            self._stats.warn_throttled("metadata", f"could not record parameters in {self._map_path}: {error}")
+            self._stats.count("metadata_errors")
+            self._stats.warn_throttled("metadata", f"could not record {key} in {self._map_path}: {error}")
 
     # --- map store ------------------------------------------------------------------------
 
     def _open_map(self, values: dict[str, object]) -> VisualMap:
-        self._map_path.parent.mkdir(parents=True, exist_ok=True)
         store = VisualMap.open(self._map_path, mode=str(values["map_mode"]), image_format=str(values["image_format"]))
         store.set_metadata("parameters", dict(values))
         return store
@@ -302,7 +308,7 @@ class DmcMapperNode(Node):
             self._latest_odom_ns = sample.stamp_ns
             if msg.header.frame_id and msg.header.frame_id != self._odom_frame_id:
                 self._odom_frame_id = msg.header.frame_id
-                self._map.set_metadata(METADATA_POSE_FRAME, self._odom_frame_id)
+                self._record_metadata(METADATA_POSE_FRAME, self._odom_frame_id)
         else:
             skipped = dict(self._trajectory.skipped)
             for reason, count in skipped.items():
@@ -565,8 +571,9 @@ def main(args: list[str] | None = None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (MapStoreError, ValueError) as error:
-        print(f"{NODE_NAME}: {error}", flush=True)
+    except (MapStoreError, ValueError, ParameterException) as error:
+        # A refused start-up (bad parameter, map refused): one clear line instead of a traceback.
+        print(f"{NODE_NAME}: cannot start: {error}", file=sys.stderr, flush=True)
         return 1
     finally:
         if node is not None:
