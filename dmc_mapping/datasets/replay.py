@@ -261,9 +261,10 @@ class BagReplayer:
                 self._answered = {s for s in self._answered if s > stamp_ns}
             else:
                 self.counts.timeouts += 1
-        if not answered:
+        if not answered and self.counts.timeouts % 100 == 1:   # the first, then every 100th
             self.node.get_logger().warning(
-                f"no decision for image {stamp_ns} within {self.options.lockstep_timeout_s:.1f} s; going on")
+                f"no decision on {self.options.decisions_topic} for image {stamp_ns} within "
+                f"{self.options.lockstep_timeout_s:g} s; going on ({self.counts.timeouts} timed out so far)")
         return time.monotonic() - start
 
     def close(self) -> None:
