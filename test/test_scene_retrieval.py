@@ -19,6 +19,7 @@ from dmc_mapping.core.scene_retrieval import (
     pairwise_distances,
     read_class_folders,
 )
+from dmc_mapping.evaluation.scenes import LabelledEmbeddings, SceneEvaluation, evaluate, evenly_spaced, sequential_sections
 
 
 def _refs(**classes: list[tuple[float, ...]]) -> ReferenceClasses:
@@ -200,3 +201,102 @@ def test_bad_queries_and_parameters_raise() -> None:
         RetrievalParams(aggregation="vote").validate()  # type: ignore[arg-type]
     with pytest.raises(SceneClassesError, match="different sizes"):
         ReferenceClasses({"a": np.zeros((1, 2)), "b": np.zeros((1, 3))})
+
+
+# --- the evaluation protocol (dmc-mapping evaluate scenes) -------------------------------------
+
+
+def _traversal(labels: list[str], seed: int = 0) -> LabelledEmbeddings:
+    """Embeddings clustered by class (class i around 10*e_i), in the order the labels give."""
+    rng = np.random.default_rng(seed)
+    names = sorted(set(labels))
+    centres = {name: 10.0 * np.eye(len(names))[i] for i, name in enumerate(names)}
+    vectors = np.stack([centres[name] + rng.normal(0, 0.5, len(names)) for name in labels])
+    return LabelledEmbeddings(vectors, tuple(labels), tuple(range(len(labels))))
+
+
+def test_sections_are_sequential_per_class() -> None:
+    parts = sequential_sections(["a", "b", "a", "a", "b", "a", "b", "b", "a"], 2)
+    assert [p.tolist() for p in parts["a"]] == [[0, 2, 3], [5, 8]]
+    assert [p.tolist() for p in parts["b"]] == [[1, 4], [6, 7]]
+    assert evenly_spaced(np.arange(10), 3).tolist() == [0, 4, 9]
+    assert evenly_spaced(np.arange(3), 0).tolist() == [0, 1, 2]
+
+
+def test_protocol_queries_never_include_the_fold_references() -> None:
+    labels = ["tunnel"] * 8 + ["railway"] * 12
+    result = evaluate(_traversal(labels), RetrievalParams(), sections=4)
+    # each fold: a quarter of each class is the references, the rest are queries; over 4 folds every
+    # frame is a query 3 times
+    assert result.confusion.sum() == 3 * len(labels)
+    assert result.per_class_accuracy == {"railway": 1.0, "tunnel": 1.0}
+    assert result.average_accuracy == 1.0 and result.macro_f1 == 1.0
+    assert result.undefined_accuracy is None
+
+
+def test_metrics_of_a_known_confusion_matrix() -> None:
+    result = SceneEvaluation(
+        "mean_distance",
+        classes=("a", "b", "undefined"),
+        predicted_labels=("a", "b", "undefined"),
+        confusion=np.array([[8, 2, 0], [4, 4, 0], [0, 5, 5]]),
+    )
+    assert result.per_class_accuracy == {"a": 0.8, "b": 0.5, "undefined": 0.5}
+    assert result.average_accuracy == pytest.approx(0.65)  # defined classes only
+    assert result.undefined_accuracy == 0.5
+    assert result.overall_accuracy == pytest.approx(17 / 28)
+    f1 = {"a": 2 * (8 / 12) * 0.8 / (8 / 12 + 0.8), "b": 2 * (4 / 11) * 0.5 / (4 / 11 + 0.5), "undefined": 2 / 3}
+    assert result.macro_f1 == pytest.approx(np.mean(list(f1.values())))
+
+
+def test_protocol_undefined_sample_exclusions_and_rejection_column() -> None:
+    labels = ["a"] * 8 + ["undefined"] * 40 + ["b"] * 8 + ["tiny_class"] * 3
+    data = _traversal(labels)
+    result = evaluate(data, RetrievalParams(), sections=4, undefined_max=8)
+    assert result.excluded == {"tiny_class": "3 labelled frames, fewer than the 4 sections"}
+    assert result.confusion[result.classes.index("undefined")].sum() == 3 * 8
+    assert result.undefined_accuracy == 1.0
+    rejecting = evaluate(
+        _traversal(["a"] * 8 + ["b"] * 8), RetrievalParams(rejection=Rejection.GLOBAL, rejection_threshold=1e-3)
+    )
+    assert rejecting.predicted_labels == ("a", "b", "undefined")
+    assert rejecting.average_accuracy == 0.0  # every query rejected
+    with pytest.raises(ValueError, match="two classes"):
+        evaluate(_traversal(["a"] * 8), RetrievalParams())
+    with pytest.raises(ValueError, match="sections"):
+        evaluate(data, RetrievalParams(), sections=1)
+
+
+def test_evaluate_scenes_command_on_a_frames_folder(tmp_path: pathlib.Path) -> None:
+    import argparse
+    import json
+
+    from dmc_mapping.evaluation import scenes as command
+
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rows = ["frame,class"]
+    colours = {"red": (230, 20, 20), "blue": (20, 20, 230)}
+    for i in range(16):
+        name = "red" if i < 8 else "blue"
+        _write_png(frames / f"f{i:03d}.png", colours[name])
+        rows.append(f"{i},{name}")
+    (frames / "f999.png").write_bytes(b"broken")
+    rows += ["16,red", "oops", "17,"]
+    (tmp_path / "labels.csv").write_text("\n".join(rows) + "\n")
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    args = parser.parse_args(
+        ["--frames", str(frames), "--labels", str(tmp_path / "labels.csv"), "--backbone", "tiny", "--device", "cpu",
+         "--aggregation", "all", "--json", str(tmp_path / "out.json"), "--plot", str(tmp_path / "cm.png"), "--quiet"]
+    )  # fmt: skip
+    assert command.run(args) == 0
+    report = json.loads((tmp_path / "out.json").read_text())
+    assert [r["rule"] for r in report["results"]] == ["mean_distance", "prototype", "knn"]
+    assert report["frames"] == {"blue": 8, "red": 8}
+    assert report["unreadable_frames"] == 1  # f999.png is frame 16, labelled red
+    assert all(r["average_accuracy"] == 1.0 for r in report["results"])
+    for rule in ("mean_distance", "prototype", "knn"):
+        assert (tmp_path / f"cm_{rule}.png").stat().st_size > 1000
+    bad = parser.parse_args(["--frames", str(tmp_path / "absent"), "--labels", str(tmp_path / "labels.csv")])
+    assert command.run(bad) == 2
