@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import datetime
+import functools
 import hashlib
 import json
 import math
@@ -334,7 +335,14 @@ def fingerprint_differences(a: dict[str, str], b: dict[str, str]) -> list[str]:
 
 
 def file_digest(path: str | Path) -> str:
-    """sha256 of a file's bytes (read in 1 MiB blocks)."""
+    """sha256 of a file's bytes; remembered per (path, size, mtime) because checkpoints are large
+    (resmem's model.pt is 500 MB and feeds two fingerprint fields)."""
+    stat = os.stat(path)
+    return _digest(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.lru_cache(maxsize=64)
+def _digest(path: str, size: int, mtime_ns: int) -> str:
     digest = hashlib.sha256()
     with open(path, "rb") as handle:
         for block in iter(lambda: handle.read(1 << 20), b""):
