@@ -182,8 +182,9 @@ def convert_nordland(gps_path: Path, options: ConvertOptions, video: Path | None
         duration = (count - 1) / rate
         total = (count + options.every - 1) // options.every
     else:
+        assert frames_dir is not None   # exactly one source, checked above
         rate = fps or 1.0
-        listing = numbered_frames(frames_dir)  # type: ignore[arg-type]
+        listing = numbered_frames(frames_dir)
         iterator = iter_folder(listing, options.every)
         duration = (listing[-1][0] - listing[0][0]) / rate
         total = (len(listing) + options.every - 1) // options.every

@@ -35,13 +35,13 @@ def numbered_frames(folder: Path | str) -> list[tuple[int, Path]]:
     files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     if not files:
         raise FrameSourceError(f"frame folder {folder} has no images ({', '.join(IMAGE_SUFFIXES)})")
-    numbers = []
-    for path in files:
-        found = _NUMBER.findall(path.stem)
-        numbers.append(int(found[-1]) if found else None)
-    if None in numbers or len(set(numbers)) != len(numbers):
+    found = [_NUMBER.findall(path.stem) for path in files]
+    if not all(found):
         return list(enumerate(files))
-    return sorted(zip(numbers, files, strict=True))  # type: ignore[arg-type]
+    numbers = [int(f[-1]) for f in found]
+    if len(set(numbers)) != len(numbers):
+        return list(enumerate(files))
+    return sorted(zip(numbers, files, strict=True))
 
 
 def read_rgb(path: Path) -> np.ndarray | None:

@@ -23,6 +23,7 @@ import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -246,7 +247,9 @@ class _Canvas:
     camera: _Camera
     appearance: Appearance
     ground: list[tuple[np.ndarray, Colour]] = field(default_factory=list)
-    solids: list[tuple[float, str, object, Colour]] = field(default_factory=list)
+    polys: list[tuple[float, np.ndarray, Colour]] = field(default_factory=list)      # depth, camera points
+    discs: list[tuple[float, np.ndarray, float, Colour]] = field(default_factory=list)  # depth, centre, radius
+    order: list[tuple[float, int, int]] = field(default_factory=list)   # (depth, 0 poly | 1 disc, index), drawing order
 
     def _haze(self, colour: Colour, depth: float) -> Colour:
         a = self.appearance.haze * (1.0 - math.exp(-max(depth, 0.0) / 55.0))
@@ -267,12 +270,15 @@ class _Canvas:
         depth = float(cam[:, 2].mean())
         if depth > FAR_M or (cam[:, 2] < NEAR_M).all():
             return
-        self.solids.append((depth, "poly", cam, colour))
+        self.order.append((depth, 0, len(self.polys)))
+        self.polys.append((depth, cam, colour))
 
     def disc(self, centre: tuple[float, float, float], radius: float, colour: Colour) -> None:
         cam = self.camera.to_camera(np.array([centre], dtype=float))
         if NEAR_M * 4 < cam[0, 2] < FAR_M:
-            self.solids.append((float(cam[0, 2]) - 0.01, "disc", (cam, radius), colour))
+            depth = float(cam[0, 2]) - 0.01
+            self.order.append((depth, 1, len(self.discs)))
+            self.discs.append((depth, cam, radius, colour))
 
     def _fill(self, img: np.ndarray, cam: np.ndarray, colour: Colour, depth: float) -> None:
         import cv2
@@ -290,16 +296,18 @@ class _Canvas:
         for pts, colour in self.ground:
             cam = self.camera.to_camera(pts)
             self._fill(img, cam, colour, float(np.clip(cam[:, 2], 0, None).mean()))
-        for depth, kind, data, colour in sorted(self.solids, key=lambda item: -item[0]):
-            if kind == "poly":
-                self._fill(img, data, colour, depth)  # type: ignore[arg-type]
-            else:
-                cam, radius = data  # type: ignore[misc]
-                centre = self.camera.project(cam)[0]
-                r = self.camera.f * radius / cam[0, 2]
-                if r >= 0.5:
-                    cv2.circle(img, (round(centre[0] * 16), round(centre[1] * 16)), round(r * 16),
-                               self._haze(colour, depth), -1, cv2.LINE_AA, 4)
+        # far to near; equal depths keep drawing order, so a sign drawn after its board stays on top
+        for depth, kind, index in sorted(self.order, key=lambda item: -item[0]):
+            if kind == 0:
+                _, cam, colour = self.polys[index]
+                self._fill(img, cam, colour, depth)
+                continue
+            _, cam, radius, colour = self.discs[index]
+            centre = self.camera.project(cam)[0]
+            r = self.camera.f * radius / cam[0, 2]
+            if r >= 0.5:
+                cv2.circle(img, (round(centre[0] * 16), round(centre[1] * 16)), round(r * 16),
+                           self._haze(colour, depth), -1, cv2.LINE_AA, 4)
 
 
 def _box(canvas: _Canvas, x0: float, x1: float, z0: float, z1: float, y0: float, y1: float, colour: Colour) -> None:
@@ -580,7 +588,7 @@ def traversal_frames(world: World, appearance: Appearance, frames: int) -> Itera
         yield i, s, world.label_at(s)
 
 
-def write_traversal(config: SynthConfig, world: World, index: int, progress: object | None = None) -> dict[str, int]:
+def write_traversal(config: SynthConfig, world: World, index: int, progress: Any = None) -> dict[str, int]:
     """One traversal's bag and labels.csv; returns counts per class."""
     from dmc_mapping.datasets.bag_io import BagWriter
     from dmc_mapping.datasets.labels import write_labels
@@ -603,12 +611,12 @@ def write_traversal(config: SynthConfig, world: World, index: int, progress: obj
             bag.write_image(stamp, image)
             counts[label] = counts.get(label, 0) + 1
             if progress is not None:
-                progress.update(1)  # type: ignore[attr-defined]
+                progress.update(1)
     write_labels(path / "labels.csv", [(i, label) for i, _, label in frames], key="frame")
     return counts
 
 
-def write_references(config: SynthConfig, progress: object | None = None) -> dict[str, int]:
+def write_references(config: SynthConfig, progress: Any = None) -> dict[str, int]:
     """``scene_classes/<class>/*.png`` from a held-out world and appearance (never a bag frame)."""
     import cv2
 
@@ -639,7 +647,7 @@ def write_references(config: SynthConfig, progress: object | None = None) -> dic
                 raise RuntimeError("PNG encoding failed")
             (folder / f"{cls}_{k:02d}.png").write_bytes(buf.tobytes())
             if progress is not None:
-                progress.update(1)  # type: ignore[attr-defined]
+                progress.update(1)
         written[cls] = n
     return written
 
