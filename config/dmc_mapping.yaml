@@ -79,6 +79,8 @@ dmc_mapper_node:
     distance_interval: 5.0                    # metres between keyframes of strategy distance
     # --- joining and robustness ---
     join_timeout_s: 2.0                       # wall seconds a frame waits for its results/pose before it is skipped
+    join_pose_wait_s: 0.1                     # wall seconds a complete frame waits for odometry past its stamp
+                                              # before taking the last pose held (lock-step replays need it)
     join_max_frames: 60                       # frames waiting at once; the oldest is skipped (evicted) beyond this
     require_all_results: false                # wait for scene and memorability whatever the strategy
     max_jump_m: 50.0                          # odometry steps longer than this are skipped as glitches

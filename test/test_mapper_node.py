@@ -23,6 +23,7 @@ from helpers_mapper import (
     expected_decisions,
     make_route,
     malformed_image,
+    observation,
     odometry_for,
     odometry_samples,
     per_frame,
@@ -35,14 +36,16 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from std_srvs.srv import SetBool, Trigger
 
-from dmc_mapping.core.sampling import Reason, SamplerParams, Strategy
-from dmc_mapping.core.trajectory import PoseSample
+from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, Strategy
+from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, DmcMapperNode
 from dmc_mapping.ros.image_conversion import image_to_rgb
 
 pytestmark = pytest.mark.ros
 
+MS = 1_000_000
+IDENTITY = (0.0, 0.0, 0.0, 1.0)
 #: Thresholds under which the test route exercises every branch of Algorithm 1.
 DMC_PARAMS = SamplerParams(threshold_s=0.45, threshold_mem=0.75, dist_min=2.0, dist_max=6.0)
 
@@ -76,6 +79,7 @@ class InProcess:
     """The mapper and the player in this process, on one executor."""
 
     def __init__(self, context, map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> None:
+        self.map_path = map_path
         self.mapper = DmcMapperNode(context=context, parameter_overrides=overrides(map_path, params, **extra))
         self.player = RoutePlayer(context, transport=str(extra.get("image_transport", "raw")))
         self.harness = Harness(context, self.player, self.mapper)
@@ -302,6 +306,28 @@ def test_bad_odometry_is_skipped_and_frames_without_pose_are_skipped_not_accepte
 
 
 FRAME_BACK = 30_000_000  # 30 ms: older than the newest odometry, not a restart of time
+
+
+def test_lock_step_replay_that_holds_odometry_back_still_maps(in_process) -> None:
+    """A lock-step replay publishes the odometry recorded after an image only once the image is
+    decided; the frame then takes the last pose held instead of waiting for the (huge) timeout."""
+    run = in_process(join_timeout_s=600.0)
+    route = make_route(15)
+    # (the route starts at the harness's ping odometry, x = 0, so it adds no path length)
+    before = [PoseSample(f.stamp_ns - 30 * MS, (f.x, 0.0, 0.0), IDENTITY) for f in route]
+    after = [PoseSample(f.stamp_ns + 20 * MS, (f.x + 0.1, 0.0, 0.0), IDENTITY) for f in route]
+    trajectory, sampler, want, got = Trajectory(), KeyframeSampler(DMC_PARAMS), [], []
+    for i, frame in enumerate(route):
+        batch = [after[i - 1], before[i]] if i else [before[i]]
+        for sample in batch:
+            trajectory.add(sample)
+        seen = len(run.player.received.decisions)
+        run.player.publish_frame_inputs(frame, batch)
+        got.append(run.harness.wait_decision(frame.stamp_ns, seen))
+        want.append(sampler.decide(observation(frame, trajectory.path_length)))  # held: the pose 30 ms before
+    assert_matches(route, got, want)
+    keyframes = stored(run.map_path)
+    assert [kf.position[0] for kf in keyframes] == pytest.approx([before[i].position[0] for i in accepted(want)])
 
 
 def test_compressed_transport_maps_the_same(in_process, tmp_path) -> None:

@@ -94,13 +94,15 @@ def test_results_arriving_before_their_image_are_matched() -> None:
 
 
 def test_frame_waits_for_odometry_past_its_stamp() -> None:
-    join, _ = make_join(required=())
+    join, clock = make_join(required=(), pose_wait_s=0.1)
     odometry_until(join, 100 * MS)
     join.add_image(120 * MS, "img")
     assert join.drain() == []  # the held pose of 100 ms would do, but interpolation is better
+    clock.now += 0.05
     join.add_pose(pose(150 * MS, 0.15))
     (frame,) = join.drain()
     assert frame.ready and frame.pose.position[0] == pytest.approx(0.12)
+    assert join.counters["held_pose"] == 0
 
 
 def test_timeout_skips_a_frame_whose_result_never_comes() -> None:
@@ -118,14 +120,28 @@ def test_timeout_skips_a_frame_whose_result_never_comes() -> None:
     assert join.counters["timeout"] == 1 and join.counters["skipped_no_scene"] == 1
 
 
-def test_timeout_settles_for_a_held_pose_at_the_end_of_a_recording() -> None:
-    join, clock = make_join(required=(), timeout_s=1.0)
+def test_after_pose_wait_a_complete_frame_settles_for_the_held_pose() -> None:
+    """The last frames of a recording, and lock-step replays that hold odometry back until a decision."""
+    join, clock = make_join(required=(Channel.SCENE,), pose_wait_s=0.1, timeout_s=5.0)
     odometry_until(join, 100 * MS)
     join.add_image(150 * MS, "last frame")  # 50 ms after the last odometry, within extrapolation
-    assert join.drain() == []
-    clock.now += 1.0
+    clock.now += 0.2
+    assert join.drain() == []  # the scene result is still missing: pose_wait does not release it
+    join.add_result(Channel.SCENE, 150 * MS, "scene")
     (frame,) = join.drain()
     assert frame.ready and frame.pose.position[0] == pytest.approx(0.1)
+    assert join.counters["held_pose"] == 1
+
+
+def test_beyond_the_extrapolation_limit_no_pose_is_held() -> None:
+    join, clock = make_join(required=(), pose_wait_s=0.1, timeout_s=1.0, max_extrapolation_ns=100 * MS)
+    odometry_until(join, 100 * MS)
+    join.add_image(300 * MS, "far ahead of odometry")
+    clock.now += 0.5
+    assert join.drain() == []
+    clock.now += 0.5
+    (frame,) = join.drain()
+    assert frame.skip_reason is SkipReason.NO_POSE
 
 
 def test_without_any_odometry_frames_time_out_as_no_pose() -> None:
@@ -291,6 +307,8 @@ def test_invalid_construction_is_refused() -> None:
         StampJoin(Trajectory(), max_frames=0)
     with pytest.raises(ValueError, match="timeout_s"):
         StampJoin(Trajectory(), timeout_s=0.0)
+    with pytest.raises(ValueError, match="pose_wait_s"):
+        StampJoin(Trajectory(), pose_wait_s=-1.0)
 
 
 @st.composite

@@ -70,6 +70,8 @@ PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
 #: /visual_map/path and /visual_map/markers carry the whole map: republished at most this often
 VIEW_PERIOD_S = 1.0
+#: how often waiting frames are checked against the join's wall-time limits
+DRAIN_PERIOD_S = 0.05
 
 #: Camera and odometry: best effort (hears reliable and best-effort publishers alike) but deeper
 #: than the sensor-data default of 5, because the mapper must decide every frame, not the latest.
@@ -118,6 +120,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     # --- joining and robustness ---
     ParamSpec("join_timeout_s", 2.0, "Wall seconds a frame waits for its results and pose before it is skipped "
               "(wall time, so any replay rate works).", min=0.05, max=600.0),
+    ParamSpec("join_pose_wait_s", 0.1, "Wall seconds a frame with all its results waits for odometry past its "
+              "stamp (an interpolated pose) before it takes the last pose held; lock-step replays rely on it.",
+              min=0.0, max=60.0),
     ParamSpec("join_max_frames", 60, "Frames that may wait for results at once; the oldest is skipped "
               "(evicted) beyond this.", min=1, max=10000),
     ParamSpec("require_all_results", False, "Wait for both scene and memorability results whatever the "
@@ -180,6 +185,7 @@ class DmcMapperNode(Node):
             self._required_channels(values),
             max_frames=int(values["join_max_frames"]),
             timeout_s=float(values["join_timeout_s"]),
+            pose_wait_s=float(values["join_pose_wait_s"]),
         )
         self._paused = False
         self._odom_frame_id = "odom"
@@ -213,7 +219,7 @@ class DmcMapperNode(Node):
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
         # Timeouts are wall time, so the drain timer runs on the steady clock even under use_sim_time.
-        self.create_timer(0.1, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(DRAIN_PERIOD_S, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
         self._publish_map_views()
         self._stats.set("keyframes", len(self._map))
@@ -244,6 +250,7 @@ class DmcMapperNode(Node):
             self._sampler.params = sampler_params(values)
         self._join.required = self._required_channels(values)
         self._join.timeout_s = float(values["join_timeout_s"])
+        self._join.pose_wait_s = float(values["join_pose_wait_s"])
         self._join.max_frames = int(values["join_max_frames"])
         self._trajectory.max_jump_m = float(values["max_jump_m"])
         self._store_parameters()

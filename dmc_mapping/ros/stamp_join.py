@@ -12,8 +12,10 @@ Rules (why each exists):
 * Which results a frame needs depends on the strategy (``required_channels``): ``distance`` needs
   only a pose, ``memorability`` the memorability score, ``context`` the scene result, ``dmc`` both.
 * A frame waits for odometry at or past its stamp, so its pose is interpolated rather than held
-  from the last sample; only when it times out does it settle for a held pose (the trajectory's
-  ``max_extrapolation_ns``), which covers the last frames of a recording.
+  from the last sample, but only for ``pose_wait_s`` of wall time once everything else is there:
+  then it settles for the last pose held (within the trajectory's ``max_extrapolation_ns``). That
+  covers the last frames of a recording and a lock-step replay, which publishes the odometry
+  recorded after an image only once the image has been decided.
 * A frame is given up on ("skipped", never accepted) when a required input can no longer arrive:
 
   - *overtaken*: a producer publishes its results in stamp order (one worker thread per node,
@@ -134,6 +136,7 @@ class StampJoin(Generic[ImageT]):
         required: Iterable[Channel] = (),
         max_frames: int = 60,
         timeout_s: float = 2.0,
+        pose_wait_s: float = 0.1,
         max_early_results: int | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -141,10 +144,13 @@ class StampJoin(Generic[ImageT]):
             raise ValueError(f"max_frames must be at least 1, got {max_frames}")
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if not pose_wait_s >= 0:
+            raise ValueError(f"pose_wait_s must be >= 0, got {pose_wait_s}")
         self._trajectory = trajectory
         self.required = frozenset(required)
         self.max_frames = max_frames
         self.timeout_s = timeout_s
+        self.pose_wait_s = pose_wait_s
         self.max_early_results = max_early_results if max_early_results is not None else 4 * max_frames
         self._clock = clock
         self.counters: Counter[str] = Counter()
@@ -223,8 +229,11 @@ class StampJoin(Generic[ImageT]):
             frame = self._pending[0]
             located = self._locate(frame.stamp_ns)
             missing = self._missing(frame, located)
-            if missing or not self._pose_final(frame.stamp_ns):
-                if now - frame.arrived_s >= self.timeout_s:
+            waited_s = now - frame.arrived_s
+            if not missing and not self._pose_final(frame.stamp_ns) and waited_s >= self.pose_wait_s:
+                self.counters["held_pose"] += 1
+            elif missing or not self._pose_final(frame.stamp_ns):
+                if waited_s >= self.timeout_s:
                     self.counters["timeout"] += 1
                 elif self._overtaken(frame, located):
                     self.counters["overtaken"] += 1
