@@ -265,3 +265,52 @@ def test_real_resmem_in_the_node_equals_the_scorer(harness_factory, shared_data)
     assert 0.0 < float(values["memorability"]) < 1.0
     assert float(values["memorability"]) == pytest.approx(expected, abs=1e-5)
     assert math.isnan(float(values["staticity"]))
+
+
+def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(harness_factory, tmp_path) -> None:
+    """Both nodes in one process over real DDS: each frame's trunk runs once for the two of them, and
+    the memorability equals ResMem computed on its own."""
+    cv2 = pytest.importorskip("cv2")
+    torch = pytest.importorskip("torch")
+    from dmc_mapping.models.backbones import BackboneSpec
+    from dmc_mapping.models.engine import get_engine
+    from dmc_mapping.models.resmem import ResMemHead, ResMemScorer
+    from dmc_mapping.nodes.scene_classifier_node import SCENE_TOPIC, SceneClassifierNode
+
+    for name, level in (("bright", 200), ("dark", 30)):
+        (tmp_path / name).mkdir()
+        for i in range(2):
+            example = np.clip(RNG.normal(level, 20, (60, 80, 3)), 0, 255).astype(np.uint8)
+            cv2.imwrite(str(tmp_path / name / f"{i}.png"), example)
+    torch.manual_seed(0)
+    engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu")  # the engine the scene classifier gets too
+    scorer = ResMemScorer(engine, ResMemHead().eval())
+    h = harness_factory(memorability_model=scorer.score_frame, detector=left_half_detector)
+    passes_before_scene_node = engine.pass_count
+    scene = SceneClassifierNode(
+        context=h.node.context,
+        parameter_overrides=[
+            Parameter("image_topic", value=TOPIC), Parameter("odom_topic", value=ODOM),
+            Parameter("scene_classes_dir", value=str(tmp_path)), Parameter("backbone", value="tiny"),
+            Parameter("preprocessing", value="resmem"), Parameter("device", value="cpu"),
+        ],
+    )  # fmt: skip
+    try:
+        assert engine.pass_count > passes_before_scene_node  # it embedded its references with this very engine
+        h.executor.add_node(scene)
+        scenes: list[DiagnosticArray] = []
+        h.peer.create_subscription(DiagnosticArray, SCENE_TOPIC, scenes.append, RESULT_QOS)
+        assert h.spin_until(lambda: h.peer.count_publishers(SCENE_TOPIC) > 0 and h.images.get_subscription_count() >= 2)
+        frames = [RNG.integers(0, 256, (72, 96, 3), dtype=np.uint8) for _ in range(3)]
+        before = engine.pass_count
+        for index, frame in enumerate(frames, start=1):
+            h.publish(frame, index * S)
+            assert h.spin_until(lambda n=index: len(h.results) >= n and len(scenes) >= n)
+        assert engine.pass_count - before == len(frames)
+        assert [stamp_to_ns(a.header.stamp) for a in scenes] == [stamp_to_ns(a.header.stamp) for a in h.results]
+        alone = scorer.score_trunk(engine.trunk(frames))
+        published = [float(result_values(a)[1]["memorability"]) for a in h.results]
+        np.testing.assert_allclose(published, alone, atol=1e-6, rtol=0)
+    finally:
+        h.executor.remove_node(scene)
+        scene.destroy_node()
