@@ -1,0 +1,166 @@
+"""``dmc-mapping demo``: the four nodes in one process on synthetic bags, end to end.
+
+The demo runs as a user runs it (the console script in a subprocess, inheriting the test's ROS
+domain), so its exit codes and its JSON are what is checked. The metric helpers are unit-tested
+without ROS.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dmc_mapping.datasets.demo import (
+    DemoError,
+    distance_interval_selection,
+    find_sample,
+    inclusion_fraction,
+    nearest_keyframe_distance,
+    read_truth,
+    recall,
+)
+from dmc_mapping.datasets.synth import SynthConfig, generate
+
+REQUIRED_KEYS = ("keyframes", "frames", "scene_class_inclusion", "distance_baseline_inclusion",
+                 "recall_at_1_scene", "recall_at_1_undefined")  # fmt: skip
+
+
+def demo_command(*args: str) -> list[str]:
+    return [str(Path(sys.executable).with_name("dmc-mapping")), "demo", *args]
+
+
+def run_demo(tmp_path: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(demo_command(*args), cwd=tmp_path, env=dict(os.environ), capture_output=True,
+                          text=True, timeout=timeout, check=False)
+
+
+@pytest.fixture(scope="module")
+def small_bags(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Two short traversals (one pedestrian crossing each) and two references per class."""
+    out = tmp_path_factory.mktemp("demo_bags") / "bags"
+    generate(SynthConfig(out=out, traversals=2, frames=40, references_per_class=2), show_progress=False)
+    return out
+
+
+# --- metric helpers (no ROS) ----------------------------------------------------------------------
+
+def test_distance_interval_selection_spaces_frames_evenly_along_the_path() -> None:
+    path = np.arange(0.0, 101.0, 1.0)  # 101 frames 1 m apart
+    assert distance_interval_selection(path, 5).tolist() == [0, 25, 50, 75, 100]
+    uneven = np.array([0.0, 0.1, 0.2, 5.0, 9.9, 10.0])  # a stop, then driving on
+    assert distance_interval_selection(uneven, 3).tolist() == [0, 3, 5]
+
+
+def test_distance_interval_selection_skips_frames_without_odometry_and_caps_the_count() -> None:
+    path = np.array([np.nan, 0.0, 1.0, np.nan, 3.0])
+    assert distance_interval_selection(path, 10).tolist() == [1, 2, 4]
+    assert distance_interval_selection(path, 0).size == 0
+    assert distance_interval_selection(np.full(3, np.nan), 2).size == 0
+
+
+def test_inclusion_and_recall_are_fractions_and_nan_when_undefined() -> None:
+    selected = np.array([True, False, True, False])
+    is_scene = np.array([True, True, False, False])
+    assert inclusion_fraction(selected, is_scene) == 0.5
+    assert math.isnan(inclusion_fraction(selected, np.zeros(4, dtype=bool)))
+    assert recall(selected, is_scene) == 0.5
+    assert recall(selected, ~is_scene) == 0.5
+    assert math.isnan(recall(selected, np.zeros(4, dtype=bool)))
+
+
+def test_nearest_keyframe_distance() -> None:
+    queries = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [np.nan, np.nan, np.nan]])
+    keyframes = np.array([[1.0, 0.0, 0.0], [10.0, 3.0, 0.0]])
+    assert nearest_keyframe_distance(queries, keyframes).tolist() == [1.0, 3.0, math.inf]
+    assert nearest_keyframe_distance(queries, np.zeros((0, 3))).tolist() == [math.inf] * 3
+
+
+def test_truth_of_a_synth_traversal_matches_its_labels_csv(small_bags: Path) -> None:
+    truth = read_truth(small_bags / "traversal_0")
+    rows = (small_bags / "traversal_0" / "labels.csv").read_text().splitlines()[1:]
+    assert truth.labels == [row.split(",")[1] for row in rows]
+    assert len(truth) == 40 and np.all(np.diff(truth.stamps) > 0)
+    assert np.all(np.isfinite(truth.positions)) and np.all(np.diff(truth.path) > 0)
+    assert 0 < int(truth.is_scene.sum()) < 40
+
+
+def test_find_sample_names_what_is_missing(tmp_path: Path, small_bags: Path) -> None:
+    with pytest.raises(DemoError, match="does not exist"):
+        find_sample(tmp_path / "nowhere", "traversal_0", "traversal_1")
+    with pytest.raises(DemoError, match="no traversal traversal_5"):
+        find_sample(small_bags, "traversal_0", "traversal_5")
+    with pytest.raises(DemoError, match="must differ"):
+        find_sample(small_bags, "traversal_0", "traversal_0")
+    sample = find_sample(small_bags, "traversal_0", "traversal_1")
+    assert sample.image_transport == "compressed" and sample.image_topic == "/camera/image_raw"
+
+
+# --- the command ------------------------------------------------------------------------------------
+
+@pytest.mark.ros
+def test_demo_refuses_a_missing_or_incomplete_bags_folder(tmp_path: Path) -> None:
+    missing = run_demo(tmp_path, "--bags", str(tmp_path / "absent"))
+    assert missing.returncode == 2
+    assert "does not exist" in missing.stderr and "Traceback" not in missing.stderr
+    incomplete = tmp_path / "bags"
+    (incomplete / "traversal_0").mkdir(parents=True)
+    (incomplete / "traversal_0" / "metadata.yaml").write_text("not: a bag\n")
+    broken = run_demo(tmp_path, "--bags", str(incomplete))
+    assert broken.returncode == 2
+    assert "traversal_0" in broken.stderr and "Traceback" not in broken.stderr
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path) -> None:
+    out = tmp_path / "demo.json"
+    map_path = tmp_path / "maps" / "demo.db"
+    first = run_demo(tmp_path, "--bags", str(small_bags), "--map", str(map_path), "--backbone", "tiny",
+                     "--json", str(out), "--quiet")
+    assert first.returncode == 0, first.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    for key in REQUIRED_KEYS:
+        assert key in figures, key
+    assert figures["frames"] == 40
+    assert 0 < figures["keyframes"] <= figures["frames"]
+    assert figures["decisions"] == 40 and figures["decision_timeouts"] == 0  # one decision per image
+    assert sum(figures["keyframes_by_reason"].values()) == figures["keyframes"]
+    assert sum(figures["keyframes_by_true_class"].values()) == figures["keyframes"]
+    for key in ("scene_class_inclusion", "distance_baseline_inclusion", "recall_at_1_scene",
+                "recall_at_1_undefined", "recall_ceiling"):
+        assert 0.0 <= figures[key] <= 1.0, key
+    assert figures["queries"] == 40 and figures["matches"] == 40 and figures["match_timeouts"] == 0
+    assert "R@1 scene-class frames" in first.stdout
+
+    # the map is rebuilt, not appended to, on every run
+    second = run_demo(tmp_path, "--bags", str(small_bags), "--map", str(map_path), "--backbone", "tiny",
+                      "--json", str(out), "--quiet")
+    assert second.returncode == 0, second.stderr[-3000:]
+    assert json.loads(out.read_text())["keyframes"] == figures["keyframes"]
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.real_weights
+def test_demo_with_the_real_weights_on_the_shipped_bags(tmp_path: Path, repo_root: Path) -> None:
+    pytest.importorskip("resmem")
+    bags = repo_root / "bags"
+    if not (bags / "traversal_0").is_dir():
+        pytest.skip("the shipped bags/ sample is absent (make bags)")
+    out = tmp_path / "demo.json"
+    result = run_demo(tmp_path, "--bags", str(bags), "--map", str(tmp_path / "demo.db"), "--json", str(out),
+                      "--quiet", timeout=900.0)
+    assert result.returncode == 0, result.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    print(json.dumps(figures, indent=2))
+    assert figures["decisions"] == figures["frames"] and figures["matches"] == figures["queries"]
+    assert figures["keyframes"] > 0
+    # the real embedding must tell the synthetic classes apart far above chance (5 classes: 0.2)
+    assert figures["scene_accuracy"] >= 0.5
