@@ -247,3 +247,21 @@ def test_convert_refuses_to_write_nothing(tmp_path: Path) -> None:
     with pytest.raises(ConvertError, match="no frame"):
         convert_stlucia(video, gps, ConvertOptions(out=tmp_path / "bag", progress=False))
     assert not (tmp_path / "bag").exists()
+
+
+def test_nordland_video_frames_take_the_video_rate(tmp_path: Path) -> None:
+    import cv2
+
+    video = tmp_path / "season.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 2.0, (64, 48))
+    for i in range(10):
+        writer.write(np.full((48, 64, 3), 20 * i, np.uint8))
+    writer.release()
+    lines = ["tid,lat,lon,speed,course,alt"] + [f"{6000000 + 100 * s},6400000,{1100000 + 10 * s},0,0,0" for s in range(6)]
+    (tmp_path / "season.csv").write_text("\n".join(lines) + "\n")
+    report = convert_nordland(tmp_path / "season.csv", ConvertOptions(out=tmp_path / "bag", progress=False), video=video)
+    assert report.frames_written == 10 and not report.notices       # 4.5 s of video inside 5 s of GPS
+    odom = _odometry(tmp_path / "bag")
+    assert [round((o[0] - odom[0][0]) / 1e6) for o in odom[:3]] == [0, 500, 1000]
+    assert odom[1][1] == pytest.approx(odom[2][1] / 2, rel=1e-3)     # east, interpolated half-way
+    assert abs(odom[0][3]) < 1e-3                                     # heading east
