@@ -157,6 +157,15 @@ def test_keyframes_are_the_ones_algorithm_1_accepts(in_process, tmp_path) -> Non
     ids = [int(values["id"]) for values in received.keyframe_info]
     assert ids == [int(got[i]["keyframe_id"]) for i in accepted(want)]
 
+    run.harness.spin_until(
+        lambda: any(
+            d.get("accepted") == str(len(accepted_frames)) and d.get("processed") == str(len(route))
+            for d in received.diagnostics
+        ),
+        "the mapper's counters on /diagnostics",
+    )
+    assert any("latency_ms_p50" in d and "join_ready" in d for d in received.diagnostics)
+
     keyframes = stored(tmp_path / "map.db")
     assert [kf.stamp_ns for kf in keyframes] == [f.stamp_ns for f in accepted_frames]
     for keyframe, frame, decision in zip(keyframes, accepted_frames, [want[i] for i in accepted(want)], strict=True):

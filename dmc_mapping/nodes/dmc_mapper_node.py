@@ -152,6 +152,7 @@ class MemorabilityResult:
 class CameraFrame:
     header: Header
     rgb: np.ndarray
+    received_s: float  # monotonic arrival time: the decision latency on /diagnostics counts from here
 
 
 def sampler_params(values: dict[str, object]) -> SamplerParams:
@@ -303,7 +304,7 @@ class DmcMapperNode(Node):
             return
         self._check_time_jump(stamp_ns, self._latest_image_ns, "image")
         self._latest_image_ns = stamp_ns if self._latest_image_ns is None else max(stamp_ns, self._latest_image_ns)
-        self._join.add_image(stamp_ns, CameraFrame(msg.header, rgb))
+        self._join.add_image(stamp_ns, CameraFrame(msg.header, rgb, time.monotonic()))
         self._stats.set("pending", len(self._join))
         self._drain()
 
@@ -376,6 +377,8 @@ class DmcMapperNode(Node):
         for frame in self._join.drain():
             self._process(frame)
         self._stats.set("pending", len(self._join))
+        for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
+            self._stats.set(f"join_{key}", count)
         self._publish_views_if_due()
 
     def _process(self, frame: JoinedFrame[CameraFrame]) -> None:
@@ -408,6 +411,7 @@ class DmcMapperNode(Node):
             self._announce_keyframe(frame, keyframe, keyframe_id)
         self._stats.count("accepted" if decision.accepted else "rejected")
         self._publish_decision(header, observation, decision, keyframe_id)
+        self._stats.record_latency(time.monotonic() - frame.image.received_s)
 
     def _keyframe(self, frame: JoinedFrame[CameraFrame], observation: Observation, decision: Decision) -> Keyframe:
         pose = frame.pose
