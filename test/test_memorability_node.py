@@ -238,14 +238,15 @@ def test_compressed_transport(harness_factory) -> None:
     assert float(values["entropy"]) == local_entropy(FRAME)  # PNG is lossless: the same pixels
 
 
-def test_missing_hog_switches_staticity_off_and_says_so(harness_factory) -> None:
-    if hog_available():
-        pytest.skip("this OpenCV has the HOG people detector")
+def test_hog_detector_runs_where_opencv_has_it_and_is_switched_off_with_the_reason_where_not(harness_factory) -> None:
     h = harness_factory({"detector": "hog"}, memorability_model=FakeResMem(0.4))
     _, values = h.score(FRAME, 1 * S)
-    assert math.isnan(float(values["staticity"]))
-    assert float(values["score"]) == pytest.approx((0.4 + float(values["entropy"])) / 2)
-    assert "HOGDescriptor" in str(h.node.statistics.snapshot()["staticity_component"])
+    component = str(h.node.statistics.snapshot()["staticity_component"])
+    if hog_available():
+        assert 0.0 <= float(values["staticity"]) <= 1.0 and component == "on"
+    else:  # OpenCV 5: no HOGDescriptor
+        assert math.isnan(float(values["staticity"])) and "HOGDescriptor" in component
+        assert float(values["score"]) == pytest.approx((0.4 + float(values["entropy"])) / 2)
 
 
 @pytest.mark.real_weights
