@@ -3,6 +3,7 @@ takes for the inputs the test plays, in-process and as its own console-script pr
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import signal
@@ -337,6 +338,31 @@ def test_lock_step_replay_that_holds_odometry_back_still_maps(in_process) -> Non
     assert_matches(route, got, want)
     keyframes = stored(run.map_path)
     assert [kf.position[0] for kf in keyframes] == pytest.approx([before[i].position[0] for i in accepted(want)])
+
+
+def test_a_failed_map_write_is_never_acknowledged_and_distances_count_from_the_last_stored(in_process) -> None:
+    run = in_process()
+    route = make_route(30)
+    odometry = odometry_samples(route)
+    first = run.play(route[:10], odometry)
+    run.mapper._map.close()  # the store fails from here on (as a full or vanished disk would)
+    rest = run.play(route[10:], odometry)
+
+    trajectory = Trajectory()
+    for sample in odometry:
+        trajectory.add(sample)
+    sampler = KeyframeSampler(DMC_PARAMS)
+    for frame, got in zip(route, first + rest, strict=True):
+        stored_before = copy.copy(sampler)
+        decision = sampler.decide(observation(frame, trajectory.path_position_at(frame.stamp_ns)))
+        if decision.accepted and frame.index >= 10:
+            sampler = stored_before
+            assert (got["message"], got["reason"], got["accepted"]) == ("skipped", "map_write_failed", "false")
+        else:
+            assert (got["accepted"], got["reason"]) == (str(decision.accepted).lower(), str(decision.reason))
+    assert any(got["reason"] == "map_write_failed" for got in rest)
+    saved = run.call(Trigger, "save_map", Trigger.Request())
+    assert not saved.success and "closed" in saved.message
 
 
 def test_compressed_transport_maps_the_same(in_process, tmp_path) -> None:

@@ -404,7 +404,6 @@ class DmcMapperNode(Node):
                 keyframe_id = self._map.append(keyframe)
             except (MapStoreError, ValueError) as error:
                 self._sampler = before  # the frame never became a keyframe: distances count from the last one
-                self._stats.count(MAP_WRITE_FAILED)
                 self._stats.warn_throttled(MAP_WRITE_FAILED, f"could not write a keyframe to {self._map_path}: {error}")
                 self._publish_skip(header, MAP_WRITE_FAILED)
                 return
@@ -520,12 +519,13 @@ class DmcMapperNode(Node):
         try:
             self._map.set_metadata("parameters", dict(self._params.values))
             self._map.checkpoint()
+            count = len(self._map)
         except MapStoreError as error:
             response.success = False
             response.message = str(error)
             return response
         response.success = True
-        response.message = f"{len(self._map)} keyframes in {self._map_path}"
+        response.message = f"{count} keyframes in {self._map_path}"
         return response
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
