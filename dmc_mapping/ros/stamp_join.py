@@ -258,7 +258,8 @@ class StampJoin(Generic[ImageT]):
         return out
 
     def reset(self) -> None:
-        """Forget every pending frame and result and the trajectory (the mapper's ``~/reset``)."""
+        """Forget every pending frame and result, and the trajectory: for when time restarts (a looped
+        bag), after which nothing waiting can be matched any more. Call ``flush`` first to keep them."""
         self._pending.clear()
         for early in self._early.values():
             early.clear()
