@@ -238,3 +238,22 @@ def test_resnet152_engine_on_real_weights() -> None:
     with torch.inference_mode():  # engine outputs are inference tensors
         assert torch.allclose(engine.backbone.network.fc(out.pooled), out.logits, atol=1e-4)
     assert torch.isfinite(out.pooled).all()
+
+
+def test_bench_scenes_runs_and_writes_its_figures(tmp_path) -> None:
+    import argparse
+    import json
+
+    from dmc_mapping.benchmarks import scenes as bench
+
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "bench.json"
+    args = parser.parse_args(
+        ["--backbone", "tiny", "--devices", "cpu", "--repeats", "1", "--references", "10", "--json", str(out)]
+    )
+    assert bench.run(args) == 0
+    report = json.loads(out.read_text())
+    cpu = report["embedding"]["cpu (cpu)"]
+    assert cpu["embed_ms_per_frame_batch1"] > 0 and cpu["embed_ms_per_frame_batch8"] > 0
+    assert report["classification"]["classify_ms_mean_distance_d64"] > 0
