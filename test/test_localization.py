@@ -213,6 +213,22 @@ def test_faiss_and_numpy_agree_on_the_top_match(metric):
         assert a.distance == pytest.approx(b.distance, rel=1e-3, abs=1e-4)
 
 
+def test_faiss_sq8_candidates_are_reranked_exactly():
+    index_np = random_index(3000, dim=64)
+    index_sq8 = DescriptorIndex.build(
+        Metric.COSINE, index_np.ids, index_np.matrix, index_np.path_positions, faiss_threshold=1, faiss_index="sq8"
+    )
+    for i in range(0, 3000, 300):
+        query = index_np.matrix[i] + RNG.normal(scale=0.3, size=64).astype(np.float32)
+        a = Localizer(index_np, SearchParams(window=0)).localize(query)
+        b = Localizer(index_sq8, SearchParams(window=0)).localize(query)
+        assert a.keyframe_id == b.keyframe_id
+        assert a.distance == pytest.approx(b.distance, abs=1e-6)  # exact distances, not quantised ones
+    assert index_sq8.memory_bytes() < 2 * index_np.memory_bytes()
+    with pytest.raises(ValueError, match="faiss_index"):
+        DescriptorIndex(Metric.COSINE, 4, faiss_index="hnsw")
+
+
 def test_live_index_grows_and_faiss_sees_new_rows():
     index = DescriptorIndex(Metric.COSINE, 16, faiss_threshold=1)
     vectors = RNG.normal(size=(70, 16)).astype(np.float32)
@@ -426,3 +442,20 @@ def test_evaluate_frames_with_tolerance_and_ground_truth(tmp_path):
     assert figures["n_queries"] == 29 and figures["unreadable_images"] == 1
     assert figures["recall_at_1"] == 1.0 and figures["tolerance"] == "ground_truth"
     assert figures["chance_rate"] == pytest.approx(np.mean([1 / 30 if i == 0 else 2 / 30 for i in range(30) if i != 7]))
+
+
+def test_bench_localizer_runs_and_writes_figures(tmp_path):
+    import json
+
+    from dmc_mapping.cli import main
+
+    out = tmp_path / "bench.json"
+    argv = ["bench", "localizer", "--sizes", "300", "--queries", "5", "--window", "20", "--sequence", "3",
+            "--dim", "32", "--json", str(out)]
+    assert main(argv) == 0
+    figures = json.loads(out.read_text())
+    cases = {(c["search"], c["backend"]) for c in figures["cases"]}
+    assert cases == {("windowed", "numpy"), ("windowed_seq3", "numpy"), ("global", "numpy"), ("global", "faiss"),
+                     ("global", "faiss-sq8")}
+    assert all(c["top1_correct"] == 1.0 and c["bytes_per_keyframe"] > 32 * 4 for c in figures["cases"])
+    assert "patchnorm-64x32-8" in figures["descriptor_ms"]

@@ -23,6 +23,8 @@ import numpy as np
 #: Keyframe rows inside +-this many rows of the best match are "the same place" when the margin
 #: (distance to the runner-up) is measured.
 DEFAULT_EXCLUSION = 2
+#: faiss index kinds for global search: exhaustive float, or 8-bit scalar-quantised codes
+FAISS_INDEXES = ("flat", "sq8")
 
 
 class Metric(StrEnum):
@@ -213,11 +215,14 @@ class DescriptorIndex:
     Rows keep map (id) order, so "a window of K keyframes" is a contiguous run of rows. Grows in
     place for a live map (capacity doubling); faiss, when enabled, is fed the same rows."""
 
-    def __init__(self, metric: Metric, dim: int, faiss_threshold: int = 0) -> None:
+    def __init__(self, metric: Metric, dim: int, faiss_threshold: int = 0, faiss_index: str = "flat") -> None:
+        if faiss_index not in FAISS_INDEXES:
+            raise ValueError(f"faiss_index must be one of {', '.join(FAISS_INDEXES)}, not {faiss_index!r}")
         self.metric = Metric(metric)
         self.dim = dim
         #: map size from which global search uses faiss (0 = never)
         self.faiss_threshold = faiss_threshold
+        self.faiss_index = faiss_index
         self._size = 0
         self._matrix = np.zeros((0, dim), dtype=np.float32)
         self._ids = np.zeros(0, dtype=np.int64)
@@ -238,11 +243,12 @@ class DescriptorIndex:
         positions: Iterable[Sequence[float]] | None = None,
         scene_classes: Iterable[str] | None = None,
         faiss_threshold: int = 0,
+        faiss_index: str = "flat",
     ) -> DescriptorIndex:
         matrix = np.asarray(matrix, dtype=np.float32)
         if matrix.ndim != 2:
             raise ValueError(f"descriptor matrix must be 2-D, got shape {matrix.shape}")
-        index = cls(metric, matrix.shape[1], faiss_threshold)
+        index = cls(metric, matrix.shape[1], faiss_threshold, faiss_index)
         index.extend(ids, matrix, path_positions, positions, scene_classes)
         return index
 
@@ -268,7 +274,8 @@ class DescriptorIndex:
     def memory_bytes(self) -> int:
         """Bytes held for the rows in use (descriptors, ids, path and positions; faiss adds a copy)."""
         per_row = self.dim * 4 + 8 + 8 + 24
-        faiss_bytes = self._faiss_rows * self.dim * 4
+        code_bytes = self.dim if self.faiss_index == "sq8" and self.metric is not Metric.MAD else self.dim * 4
+        faiss_bytes = self._faiss_rows * code_bytes
         return self._size * per_row + faiss_bytes
 
     def prepare(self, vectors: np.ndarray) -> np.ndarray:
@@ -362,30 +369,32 @@ class DescriptorIndex:
         return self.faiss_threshold > 0 and self._size >= self.faiss_threshold
 
     def faiss_search(self, query: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Top-k rows and distances (same scale as :func:`distances`) from a flat faiss index:
-        inner product on unit vectors for cosine/euclidean, L1 for mad."""
+        """Top-k rows by exact distance (same scale as :func:`distances`).
+
+        faiss proposes the candidates, the float rows re-rank them exactly: ``flat`` is exhaustive
+        (inner product on unit vectors, L1 for mad); ``sq8`` scans 8-bit codes, a quarter of the
+        memory traffic, and may miss a near-tie that the exact re-ranking would have ordered."""
         import faiss
 
         if self._faiss is None:
             if self.metric is Metric.MAD:
                 self._faiss = faiss.IndexFlat(self.dim, faiss.METRIC_L1)
+            elif self.faiss_index == "sq8":
+                self._faiss = faiss.IndexScalarQuantizer(
+                    self.dim, faiss.ScalarQuantizer.QT_8bit, faiss.METRIC_INNER_PRODUCT
+                )
+                self._faiss.train(np.ascontiguousarray(self.matrix))  # per-dimension ranges of the map
             else:
                 self._faiss = faiss.IndexFlatIP(self.dim)
             self._faiss_rows = 0
         if self._faiss_rows < self._size:
             self._faiss.add(np.ascontiguousarray(self.matrix[self._faiss_rows :]))
             self._faiss_rows = self._size
-        scores, rows = self._faiss.search(np.ascontiguousarray(query[None, :], dtype=np.float32), min(k, self._size))
-        scores, rows = scores[0], rows[0].astype(np.int64)
-        valid = rows >= 0
-        scores, rows = scores[valid], rows[valid]
-        if self.metric is Metric.MAD:
-            dist = scores / self.dim
-        elif self.metric is Metric.COSINE:
-            dist = 1.0 - scores
-        else:
-            dist = np.sqrt(np.maximum(2.0 - 2.0 * scores, 0.0))
-        return rows, dist.astype(np.float32)
+        _, rows = self._faiss.search(np.ascontiguousarray(query[None, :], dtype=np.float32), min(k, self._size))
+        rows = rows[0][rows[0] >= 0].astype(np.int64)
+        exact = self.distances(query, rows)
+        order = np.argsort(exact, kind="stable")
+        return rows[order], exact[order]
 
 
 # --------------------------------------------------------------------------- search
@@ -743,12 +752,16 @@ def load_map_descriptors(
 
 
 def build_index(
-    rows: MapDescriptors, metric: Metric, pca: PcaProjection | None = None, faiss_threshold: int = 0
+    rows: MapDescriptors,
+    metric: Metric,
+    pca: PcaProjection | None = None,
+    faiss_threshold: int = 0,
+    faiss_index: str = "flat",
 ) -> DescriptorIndex:
     """A search index over a map's rows (projected by ``pca`` when given)."""
     if len(rows) == 0:
-        return DescriptorIndex(metric, 0, faiss_threshold)
+        return DescriptorIndex(metric, 0, faiss_threshold, faiss_index)
     matrix = pca.apply(rows.matrix) if pca is not None else rows.matrix
     return DescriptorIndex.build(
-        metric, rows.ids, matrix, rows.path_positions, rows.positions, rows.scene_classes, faiss_threshold
+        metric, rows.ids, matrix, rows.path_positions, rows.positions, rows.scene_classes, faiss_threshold, faiss_index
     )

@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from dmc_mapping.core.localization import (
+    FAISS_INDEXES,
     Describer,
     DescriptorIndex,
     Localizer,
@@ -171,7 +172,7 @@ def _index(
     pca = None
     if args.pca_dim > 0 and describer.metric is not Metric.MAD:
         pca = PcaProjection.fit(rows.matrix, args.pca_dim, args.whiten)
-    return build_index(rows, describer.metric, pca, args.faiss_threshold), pca
+    return build_index(rows, describer.metric, pca, args.faiss_threshold, args.faiss_index), pca
 
 
 def _project(vector: np.ndarray, pca: PcaProjection | None) -> np.ndarray:
@@ -401,6 +402,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     method.add_argument("--min-margin", type=float, default=SearchParams().min_margin)
     method.add_argument("--lost-after", type=int, default=SearchParams().lost_after)
     method.add_argument("--faiss-threshold", type=int, default=50000, help="map size from which faiss is used")
+    method.add_argument("--faiss-index", choices=FAISS_INDEXES, default="sq8", help="faiss candidate index")
     method.add_argument("--no-frame-odometry", dest="frame_odometry", action="store_false",
                         help="folders: do not treat frames as path steps (windows then stay on the last match)")
     run = parser.add_argument_group("run")

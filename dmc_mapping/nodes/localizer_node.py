@@ -30,6 +30,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from dmc_mapping.core.localization import (
+    FAISS_INDEXES,
     Describer,
     DescriptorIndex,
     Localizer,
@@ -69,7 +70,7 @@ SEARCH_FIELDS = ("window", "window_unit", "sequence_length", "velocity_min", "ve
 #: parameters that change the stored descriptor or its index: a change re-describes the map
 DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "cnn_backbone",
                      "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim", "pca_whiten",
-                     "device", "faiss_threshold")  # fmt: skip
+                     "device", "faiss_threshold", "faiss_index")  # fmt: skip
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- the map ---
@@ -122,6 +123,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "contrast enhancement (0 = off).", min=0, max=1000),
     ParamSpec("faiss_threshold", 50000, "Map size from which global single-frame search uses faiss (0 = never).",
               min=0, max=10**9),
+    ParamSpec("faiss_index", "sq8", "faiss candidates from 8-bit codes (sq8, a quarter of the memory traffic) or "
+              "exhaustive floats (flat); both re-ranked exactly.", choices=FAISS_INDEXES),
     # --- inputs ---
     ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
@@ -323,7 +326,7 @@ class LocalizerNode(Node):
                 pca = PcaProjection.fit(rows.matrix, int(values["pca_dim"]), bool(values["pca_whiten"]))
             except ValueError as error:
                 self.get_logger().warning(f"PCA not applied: {error}")
-        index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]))
+        index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]), str(values["faiss_index"]))
         frame_id = str(values["map_frame"]) or str(recorded_frame or DEFAULT_POSE_FRAME)
         orientations = [tuple(float(v) for v in q) for q in rows.orientations]
         self._install(describer, index, orientations, pca, frame_id, str(path))  # type: ignore[arg-type]
@@ -395,7 +398,9 @@ class LocalizerNode(Node):
             path_position = float(last) + step
         scene_class = values.get("scene_class", label)
         if state is None:
-            index = DescriptorIndex(describer.metric, vector.shape[0], int(self._params["faiss_threshold"]))
+            index = DescriptorIndex(
+                describer.metric, vector.shape[0], int(self._params["faiss_threshold"]), str(self._params["faiss_index"])
+            )
             frame_id = str(self._params["map_frame"]) or DEFAULT_POSE_FRAME
             self._install(describer, index, [], None, frame_id, "live")
             with self._state_lock:
