@@ -90,4 +90,46 @@ dmc_mapper_node:
 # dmc_mapper_node: END
 
 # localizer_node: BEGIN (owned by the localizer work)
+localizer_node:
+  ros__parameters:
+    # --- the map ---
+    map_path: maps/visual_map.db              # map store to localize against; ~/reload_map re-reads it
+    follow_live_map: false                    # read-only; true: index /visual_map/keyframes + keyframe_info as they arrive
+    keyframe_history: 1000                    # read-only; live map: transient-local depth asked of the keyframe topics
+    store_descriptors: true                   # write descriptors computed on load back into the map file
+    map_retry_s: 5.0                          # seconds between loads of a missing, empty or unreadable map
+    map_frame: ""                             # frame_id of /localizer/pose; "": the map's recorded frame, else odom
+    # --- descriptor (a change re-describes the map) ---
+    descriptor: patchnorm                     # patchnorm (SeqSLAM thumbnails, no model) | cnn (GeM-pooled backbone)
+    patchnorm_width: 64                       # patchnorm thumbnail width (px)
+    patchnorm_height: 32                      # patchnorm thumbnail height (px)
+    patchnorm_patch: 8                        # patchnorm normalisation patch (px); divides width and height
+    cnn_backbone: resnet152_imagenet          # cnn: resnet152_imagenet | torchvision:<arch> | tiny (tests)
+    cnn_checkpoint: ""                        # cnn: checkpoint file for torchvision:<arch> (nothing is downloaded)
+    cnn_layers: [layer4]                      # cnn: stages pooled and concatenated (layer3, layer4)
+    gem_p: 3.0                                # cnn: GeM exponent (1 = average pooling)
+    preprocessing: resmem                     # cnn: resmem (shares the memorability pass) | imagenet
+    metric: cosine                            # cnn: cosine | euclidean (patchnorm: mean absolute difference)
+    pca_dim: 0                                # cnn: PCA fitted on the map (0 = off; file maps only)
+    pca_whiten: false                         # cnn: whiten the PCA components
+    device: auto                              # cnn: auto | cpu | cuda
+    threads: 0                                # read-only; cnn: torch threads (0 = torch default)
+    faiss_threshold: 50000                    # map size from which global single-frame search uses faiss (0 = never)
+    faiss_index: sq8                          # faiss candidates: sq8 (8-bit codes) | flat; both re-ranked exactly
+    # --- search (runtime-changeable; a change restarts the sequence history) ---
+    window: 100.0                             # candidates around the odometry-predicted place (0 = always global)
+    window_unit: keyframes                    # keyframes | metres (total window width)
+    sequence_length: 1                        # query frames matched as a sequence (1 = single frame)
+    velocity_min: 0.8                         # sequence: slowest map advance per query advance
+    velocity_max: 1.25                        # sequence: fastest map advance per query advance
+    min_margin: 0.5                           # confident when the runner-up is this many score std devs behind
+    lost_after: 5                             # unconfident matches in a row before searching globally again
+    exclusion: 2                              # keyframes either side of a match ignored for its margin
+    contrast_radius: 5                        # sequence: SeqSLAM contrast enhancement radius (keyframes; 0 = off)
+    # --- inputs (read-only) ---
+    image_topic: /camera/image_raw            # camera topic; compressed transport reads <topic>/compressed
+    image_transport: raw                      # raw | compressed
+    odom_topic: /odom                         # nav_msgs/Odometry: distance travelled moves the window
+    pose_stddev_m: 5.0                        # position std dev (m) of a confident /localizer/pose (x10 unconfident)
+    time_jump_reset_s: 2.0                    # odometry this much older than the newest: a restart (looped bag)
 # localizer_node: END

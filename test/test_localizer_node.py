@@ -276,3 +276,19 @@ def test_unusable_backbone_is_logged_and_the_node_stays_up(tmp_path, harness_fac
     assert node.set_parameters([Parameter("descriptor", value="patchnorm")])[0].successful
     values = harness.query(place_image(2), 2_000)
     assert values is not None and int(values["keyframe_id"]) == 3
+
+
+def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path, context):
+    import yaml
+
+    from dmc_mapping.nodes.localizer_node import PARAMETERS
+
+    config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
+    values = config["localizer_node"]["ros__parameters"]
+    assert values == {spec.name: spec.default for spec in PARAMETERS}
+    values["map_path"] = str(tmp_path / "none.db")
+    node = LocalizerNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
+    try:
+        assert node.get_parameter("cnn_layers").value == ["layer4"]
+    finally:
+        node.destroy_node()
