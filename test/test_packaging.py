@@ -80,11 +80,12 @@ def test_executables_land_in_lib_package_dir(install_prefix: Path) -> None:
         assert os.access(executable, os.X_OK), f"{executable} is not executable"
 
 
-def test_ament_index_marker_and_share_files(install_prefix: Path, repo_root: Path) -> None:
+def test_ament_index_marker_and_share_files(install_prefix: Path) -> None:
     assert (install_prefix / "share" / "ament_index" / "resource_index" / "packages" / PACKAGE).is_file()
     share = install_prefix / "share" / PACKAGE
     assert (share / "package.xml").is_file()
-    assert (share / "config" / "dmc_mapping.yaml").read_text() == (repo_root / "config" / "dmc_mapping.yaml").read_text()
+    source = install_prefix.parents[1] / "src" / PACKAGE  # the copy that was built
+    assert (share / "config" / "dmc_mapping.yaml").read_text() == (source / "config" / "dmc_mapping.yaml").read_text()
     assert (share / "launch" / "dmc_mapping.launch.py").is_file()
 
 
