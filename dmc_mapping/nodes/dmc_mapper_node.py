@@ -431,8 +431,8 @@ class DmcMapperNode(Node):
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
         header = frame.image.header
         self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
-        info = {**keyframe_info(keyframe), "path_position": keyframe.path_position}
-        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, info))
+        # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
+        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, keyframe_info(keyframe)))
         self._remember_keyframe(keyframe)
         self._views_dirty = True
         self._publish_views_if_due()
