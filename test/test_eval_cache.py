@@ -161,3 +161,22 @@ def test_a_corrupt_image_is_skipped_and_counted(tmp_path):
     assert cache.traversal_info("one_bad")["skipped"] == {"bad_image": 1}
     assert cache.traversal_info("one_bad")["labels_source"] == ""
     assert set(cache.traversal("one_bad").labels) == {""}
+
+
+@pytest.mark.real_weights
+@pytest.mark.slow
+def test_real_weights_cache_scores_resmem_on_the_shared_trunk(tmp_path):
+    """ResNet-152 + ResMem from the resmem package: ResMem scores lie in (0, 1) and the fingerprint
+    names the checkpoint (skips when resmem is not installed)."""
+    pytest.importorskip("resmem")
+    route = tmp_path / "route"
+    generate(SynthConfig(out=route, traversals=1, frames=10, size=(64, 48), references_per_class=1), show_progress=False)
+    out = tmp_path / "c.npz"
+    assert main(["evaluate", "cache", str(route / "traversal_0"), "--out", str(out), "--scene-classes",
+                 str(route / "scene_classes"), "--device", "cpu", "--threads", "2", "--descriptors", "patchnorm"]) == 0
+    cache = ScoreCache.load(out)
+    frames = cache.traversal("traversal_0")
+    assert ((frames.memorability > 0) & (frames.memorability < 1)).all()
+    assert frames.scene_embedding.shape == (10, 2048)
+    assert cache.fingerprint["checkpoint"] != "none"
+    assert cache.fingerprint["memorability"].startswith("resmem ")
