@@ -166,6 +166,7 @@ def test_real_resnet152_separates_the_classes_far_above_chance(repo_root: Path) 
     actual = [truth[s] for s in stamps]
     per_class = [np.mean([p == c for p, a in zip(predicted, actual, strict=True) if a == c]) for c in synth.ALL_CLASSES]
     balanced = float(np.mean(per_class))
-    print(f"balanced accuracy {balanced:.3f}, per class {dict(zip(synth.ALL_CLASSES, np.round(per_class, 2), strict=True))}")
+    print(f"balanced accuracy {balanced:.3f}, per class "
+          + ", ".join(f"{c} {float(a):.2f}" for c, a in zip(synth.ALL_CLASSES, per_class, strict=True)))
     assert balanced >= 0.5          # chance is 0.2 with five classes
     assert balanced < 0.98          # and the task is not trivial
