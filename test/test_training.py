@@ -176,3 +176,36 @@ def test_train_scene_command_reports_bad_input(tmp_path: pathlib.Path, capsys: p
     assert run(_parse(["--data", str(data), "--out", str(tmp_path / "h.pt"), "--margin", "-1"])) == 2
     assert "margin" in capsys.readouterr().err
     assert not (tmp_path / "h.pt").exists()
+
+
+def test_fine_tuning_trains_a_copy_of_the_backbone(tmp_path: pathlib.Path) -> None:
+    """Device-agnostic code path, run here on the CPU with tiny (the command itself wants a GPU)."""
+    from dmc_mapping.core.scene_retrieval import read_class_folders
+    from dmc_mapping.models.backbones import BackboneSpec, build_backbone
+    from dmc_mapping.models.engine import get_engine
+    from dmc_mapping.models.training import fine_tune
+
+    folders = read_class_folders(_image_folder(tmp_path / "data"))
+    classes = tuple(folders.images)
+    images = [im for c in classes for im in folders.images[c]]
+    labels = np.array([i for i, c in enumerate(classes) for _ in folders.images[c]])
+    engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu")
+    config = TrainingConfig(epochs=2, val_fraction=0.4, out_dim=8, hidden_dim=16, learning_rate=1e-2)
+    result = fine_tune(engine, images, labels, classes, config, backbone_lr=1e-2, progress=False)
+    assert [s.epoch for s in result.history] == [1, 2] and result.baseline_accuracy is not None
+    pristine = build_backbone(BackboneSpec("tiny")).network.state_dict()
+    assert any(not torch.equal(result.backbone_state[k], pristine[k]) for k in pristine)
+    # the process-wide engine other nodes share is untouched
+    assert all(torch.equal(engine.backbone.network.state_dict()[k], pristine[k]) for k in pristine)
+    with torch.no_grad():
+        out = result.head(torch.rand(3, 64))  # type: ignore[operator]
+    assert torch.allclose(out.norm(dim=1), torch.ones(3), atol=1e-5)
+
+
+def test_fine_tune_command_refuses_a_cpu(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    data = _image_folder(tmp_path / "data")
+    args = _parse(["--data", str(data), "--out", str(tmp_path / "h.pt"), "--backbone", "tiny", "--device", "cpu",
+                   "--fine-tune"])  # fmt: skip
+    assert run(args) == 2
+    assert "--fine-tune trains all of the backbone and needs a GPU" in capsys.readouterr().err
+    assert not (tmp_path / "h.pt").exists()

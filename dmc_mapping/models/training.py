@@ -6,6 +6,10 @@ one class, negative from another (random, or semi-hard: farther than the positiv
 margin, mined once per epoch on the current embedding). A stratified held-out split is classified
 each epoch with the paper's mean-distance rule (training images are the references), and the head
 of the best held-out epoch is saved (the last epoch when there is no held-out split).
+
+``--fine-tune`` trains the backbone too (end to end on the images, BatchNorm frozen): that needs a
+GPU, so the command refuses it on a CPU. The fine-tuned network is saved as a plain torchvision
+checkpoint beside the head and is loaded back as ``torchvision:<arch>`` with ``checkpoint_path``.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassesError, SceneClassifier, read_class_folders
 
@@ -135,7 +140,6 @@ def train_head(
 ) -> TrainingResult:
     """Train a ProjectionHead on cached features [N, D] with integer labels into ``classes``."""
     import torch
-    from tqdm import tqdm
 
     from dmc_mapping.models.heads import ProjectionHead
 
@@ -206,6 +210,120 @@ def train_head(
     return result
 
 
+@dataclass
+class FineTuneResult(TrainingResult):
+    backbone_state: dict = field(default_factory=dict)  # the fine-tuned network's state_dict (CPU tensors)
+
+
+def fine_tune(
+    engine: object,
+    images: Sequence[np.ndarray],
+    labels: np.ndarray,
+    classes: Sequence[str],
+    config: TrainingConfig = TrainingConfig(),
+    backbone_lr: float = 1e-5,
+    on_epoch: Callable[[EpochStats], None] | None = None,
+    progress: bool = True,
+) -> FineTuneResult:
+    """Train the backbone and a head end to end with triplet loss (practical on a GPU only).
+
+    A fresh copy of the engine's backbone is trained (the shared engine is left untouched), with
+    BatchNorm statistics frozen (batches of 8 triplets are too small to estimate them) and a
+    smaller learning rate than the head's. Same triplets, split and best-epoch rule as
+    :func:`train_head`; the images are preprocessed once, as the engine does.
+    """
+    import torch
+
+    from dmc_mapping.models.backbones import build_backbone
+    from dmc_mapping.models.heads import ProjectionHead
+
+    config.validate()
+    if not (math.isfinite(backbone_lr) and backbone_lr > 0):
+        raise ValueError(f"backbone_lr must be > 0, got {backbone_lr}")
+    labels = np.asarray(labels, dtype=np.int64)
+    if len(images) != labels.size:
+        raise ValueError(f"{len(images)} images but {labels.size} labels")
+    if len(np.unique(labels)) < 2:
+        raise ValueError("triplet training needs at least two classes")
+    train_idx, val_idx = stratified_split(labels, config.val_fraction, config.seed)
+    y_train, y_val = labels[train_idx], labels[val_idx]
+    counts = np.bincount(y_train, minlength=len(classes))
+    anchor_pool = np.flatnonzero(counts[y_train] >= 2)
+    if anchor_pool.size == 0:
+        raise ValueError("triplet training needs a class with at least two training images")
+
+    device = engine.device  # type: ignore[attr-defined]
+    inputs = engine.preprocess(list(images))  # type: ignore[attr-defined]
+    backbone = build_backbone(engine.spec).to(device).eval().requires_grad_(True)  # type: ignore[attr-defined]
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(config.seed)
+        head = ProjectionHead(backbone.feature_dim, config.out_dim, config.hidden_dim).to(device)
+    optimizer = torch.optim.Adam(
+        [{"params": backbone.parameters(), "lr": backbone_lr}, {"params": head.parameters(), "lr": config.learning_rate}]
+    )
+    loss_fn = torch.nn.TripletMarginLoss(margin=config.margin, p=2)
+    rng = np.random.default_rng(config.seed)
+
+    def forward(rows: np.ndarray) -> torch.Tensor:
+        return head(backbone(inputs[rows].to(device)).pooled)
+
+    def embed_all(normalised_features: bool = False) -> np.ndarray:
+        head.eval()
+        chunks = []
+        with torch.no_grad():
+            for start in range(0, inputs.shape[0], config.batch_size):
+                rows = np.arange(start, min(start + config.batch_size, inputs.shape[0]))
+                pooled = backbone(inputs[rows].to(device)).pooled
+                out = torch.nn.functional.normalize(pooled, dim=1) if normalised_features else head(pooled)
+                chunks.append(out.float().cpu().numpy())
+        return np.concatenate(chunks)
+
+    has_val = len(val_idx) > 0
+    baseline = None
+    if has_val:
+        plain = embed_all(normalised_features=True)
+        baseline = mean_distance_accuracy(plain[train_idx], y_train, plain[val_idx], y_val)
+    result = FineTuneResult(head=head, classes=tuple(classes), baseline_accuracy=baseline)
+    best_score = -1.0
+    steps = math.ceil(anchor_pool.size / config.batch_size)
+    bar = tqdm(total=config.epochs * steps, desc="fine-tuning", unit="step", disable=not progress)
+    for epoch in range(1, config.epochs + 1):
+        mined = embed_all()[train_idx] if config.mining == "semihard" else None
+        order = rng.permutation(anchor_pool)
+        losses = []
+        head.train()
+        for start in range(0, order.size, config.batch_size):
+            anchors = order[start : start + config.batch_size]
+            positives, negatives = _triplets(anchors, y_train, rng, config.mining, config.margin, mined)
+            rows = train_idx[np.concatenate([anchors, positives, negatives])]
+            a, p, n = forward(rows).split(anchors.size)
+            loss = loss_fn(a, p, n)
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+            losses.append(float(loss.detach()))
+            bar.update(1)
+        accuracy = None
+        if has_val:
+            embedded = embed_all()
+            accuracy = mean_distance_accuracy(embedded[train_idx], y_train, embedded[val_idx], y_val)
+        stats = EpochStats(epoch, float(np.mean(losses)), accuracy)
+        result.history.append(stats)
+        if on_epoch is not None:
+            on_epoch(stats)
+        score = accuracy if accuracy is not None else float(epoch)
+        if score > best_score:
+            best_score = score
+            result.best_epoch = epoch
+            result.backbone_state = {k: v.detach().cpu().clone() for k, v in backbone.network.state_dict().items()}
+            best_head = {k: v.detach().cpu().clone() for k, v in head.state_dict().items()}
+    bar.close()
+    head = head.cpu()
+    head.load_state_dict(best_head)
+    result.head = head.eval()
+    return result
+
+
 def extract_features(
     engine: object, data_dir: str | pathlib.Path, batch_size: int = 8, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], list]:
@@ -213,8 +331,6 @@ def extract_features(
 
     Returns (features [N, D] float32, labels [N], classes, skipped files).
     """
-    from tqdm import tqdm
-
     folders = read_class_folders(data_dir)
     classes = tuple(folders.images)
     images = [im for c in classes for im in folders.images[c]]
@@ -239,14 +355,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mining", choices=MINING, default="random")
     parser.add_argument("--val-fraction", type=float, default=0.2, help="held-out share per class (0: none)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate of the head")
     parser.add_argument("--out-dim", type=int, default=256, help="embedding size")
     parser.add_argument("--hidden-dim", type=int, default=512)
+    parser.add_argument(
+        "--fine-tune",
+        action="store_true",
+        help="also train the backbone (GPU only); writes OUT's backbone weights beside it as <out>.backbone.pt",
+    )
+    parser.add_argument("--backbone-lr", type=float, default=1e-5, help="Adam learning rate of the backbone (--fine-tune)")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _fine_tuned_backbone_name(spec_name: str) -> str:
+    """The registry name a fine-tuned network is loaded back with (a plain torchvision checkpoint)."""
+    from dmc_mapping.models.backbones import DEFAULT_BACKBONE, TORCHVISION_PREFIX
+
+    return f"{TORCHVISION_PREFIX}resnet152" if spec_name == DEFAULT_BACKBONE else spec_name
+
+
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
+    import torch
+
+    from dmc_mapping.models.backbones import TORCHVISION_PREFIX, BackboneSpec, CheckpointError
     from dmc_mapping.models.engine import get_engine
     from dmc_mapping.models.heads import HeadInfo, save_head
 
@@ -265,23 +396,42 @@ def run(args: argparse.Namespace) -> int:
         config.validate()
         spec = BackboneSpec(args.backbone, args.checkpoint_path)
         engine = get_engine(spec, args.preprocessing, args.device, args.threads)
-        features, labels, classes, skipped = extract_features(engine, args.data, progress=not args.quiet)
+        if args.fine_tune:
+            if engine.device.type != "cuda":
+                raise ValueError(
+                    "--fine-tune trains all of the backbone and needs a GPU (--device cuda on a machine with one); "
+                    "on a CPU, train the head alone on cached features (leave out --fine-tune)"
+                )
+            if not _fine_tuned_backbone_name(spec.name).startswith(TORCHVISION_PREFIX):
+                raise ValueError(f"--fine-tune needs a torchvision backbone, not {spec.name!r}")
+            folders = read_class_folders(args.data)
+            classes = tuple(folders.images)
+            images = [im for c in classes for im in folders.images[c]]
+            labels = np.array([i for i, c in enumerate(classes) for _ in folders.images[c]], dtype=np.int64)
+            skipped = folders.skipped
+            feature_dim = engine.feature_dim
+        else:
+            features, labels, classes, skipped = extract_features(engine, args.data, progress=not args.quiet)
+            feature_dim = features.shape[1]
     except (ValueError, RuntimeError, SceneClassesError, CheckpointError) as exc:
         print(f"train-scene: {exc}", file=sys.stderr)
         return 2
     for s in skipped:
         print(f"skipped {s.path} ({s.reason})", file=sys.stderr)
     counts = ", ".join(f"{c}: {int((labels == i).sum())}" for i, c in enumerate(classes))
-    print(
-        f"{len(labels)} images in {len(classes)} classes ({counts}); features {features.shape[1]}-d from {spec.describe()}"
-    )
+    print(f"{len(labels)} images in {len(classes)} classes ({counts}); features {feature_dim}-d from {spec.describe()}")
 
     def report(stats: EpochStats) -> None:
         acc = "" if stats.val_accuracy is None else f", held-out accuracy {stats.val_accuracy:.3f}"
         print(f"epoch {stats.epoch}/{config.epochs}: triplet loss {stats.loss:.4f}{acc}", flush=True)
 
     try:
-        result = train_head(features, labels, classes, config, on_epoch=report, progress=not args.quiet)
+        if args.fine_tune:
+            result: TrainingResult = fine_tune(
+                engine, images, labels, classes, config, args.backbone_lr, on_epoch=report, progress=not args.quiet
+            )
+        else:
+            result = train_head(features, labels, classes, config, on_epoch=report, progress=not args.quiet)
     except ValueError as exc:
         print(f"train-scene: {exc}", file=sys.stderr)
         return 2
@@ -290,7 +440,7 @@ def run(args: argparse.Namespace) -> int:
             f"held-out accuracy: {result.best_accuracy:.3f} with the head (epoch {result.best_epoch}), "
             f"{result.baseline_accuracy:.3f} without"
         )
-    training = {
+    training: dict[str, float | int | str] = {
         "margin": config.margin,
         "epochs": config.epochs,
         "best_epoch": result.best_epoch,
@@ -298,14 +448,25 @@ def run(args: argparse.Namespace) -> int:
         "mining": config.mining,
         "seed": config.seed,
         "images": len(labels),
+        "fine_tuned": int(args.fine_tune),
     }
     if result.best_accuracy is not None:
         training["val_accuracy"] = result.best_accuracy
         training["baseline_val_accuracy"] = float(result.baseline_accuracy or 0.0)
+    backbone_name = spec.name
+    if isinstance(result, FineTuneResult):
+        backbone_path = args.out.with_name(args.out.stem + ".backbone.pt")
+        backbone_path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = backbone_path.with_name(backbone_path.name + ".tmp")
+        torch.save(result.backbone_state, tmp)
+        tmp.replace(backbone_path)
+        backbone_name = _fine_tuned_backbone_name(spec.name)
+        training["backbone_checkpoint"] = str(backbone_path)
+        print(f"saved the fine-tuned backbone to {backbone_path}: use backbone {backbone_name} with this checkpoint")
     info = HeadInfo(
-        backbone=spec.name,
+        backbone=backbone_name,
         classes=classes,
-        in_dim=features.shape[1],
+        in_dim=feature_dim,
         out_dim=config.out_dim,
         hidden_dim=config.hidden_dim,
         preprocessing=args.preprocessing,
