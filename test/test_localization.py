@@ -153,6 +153,15 @@ def test_window_in_metres_selects_keyframes_by_path_distance():
     assert rows[0] == 40 and rows[-1] == 60  # +-50 m
 
 
+def test_window_in_metres_over_a_gap_in_the_map_searches_globally():
+    path = np.concatenate([np.arange(0, 100, 5.0), np.arange(500, 600, 5.0)])  # no keyframe in 100..500 m
+    index = random_index(len(path), path=path)
+    localizer = Localizer(index, SearchParams(window=40.0, window_unit=WindowUnit.METRES))
+    localizer.localize(index.matrix[19], path_position=0.0)  # matched at 95 m
+    assert localizer.candidate_rows(200.0) is None  # predicted at 295 m: nothing within 20 m
+    assert localizer.candidate_rows(10.0).tolist() == [17, 18, 19]  # 85..125 m: the map stops at 95 m
+
+
 def test_lost_after_k_unconfident_queries_goes_global_again():
     index = random_index(400)
     localizer = Localizer(index, SearchParams(window=40, lost_after=3, min_margin=0.5))
@@ -298,6 +307,24 @@ def test_descriptors_missing_from_the_map_are_computed_and_stored(tmp_path):
     assert rows.scene_classes[:2] == ["station", "tunnel"]
     index = build_index(rows, describer.metric)
     assert Localizer(index).localize(rows.matrix[4]).keyframe_id == int(rows.ids[4])
+
+
+def test_a_keyframe_image_the_describer_refuses_is_skipped(tmp_path):
+    class PickyDescriber(PatchNormDescriber):
+        """Refuses the keyframe whose top-left pixel is odd, like a network refusing a mono16 image."""
+
+        def describe(self, images):
+            if any(int(image[0, 0, 0]) % 2 for image in images):
+                raise ValueError("refused")
+            return super().describe(images)
+
+    path = tmp_path / "map.db"
+    make_map(path, 8)
+    with VisualMap.open(path, "read") as store:
+        odd = {kf.id for kf in store.iter_keyframes() if int(kf.image[0, 0, 0]) % 2}
+        rows = load_map_descriptors(store, PickyDescriber(), batch_size=4, progress=False)
+    assert odd and set(rows.ids.tolist()) == set(range(1, 9)) - odd
+    assert len(rows.skipped) == len(odd)
 
 
 def test_read_only_map_computes_without_storing(tmp_path):

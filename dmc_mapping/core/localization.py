@@ -509,34 +509,38 @@ class Localizer:
         self._anchor = None
         self._unconfident = 0
 
-    def predicted_row(self, path_position: float | None) -> int | None:
-        """Row of the odometry-predicted place: the last confident match moved on by the distance
-        travelled since (along the map's path positions); None while not tracking."""
+    def predicted_path(self, path_position: float | None) -> float | None:
+        """Map path position of the odometry-predicted place: the last confident match moved on by
+        the distance the query travelled since; None while not tracking."""
         if self._anchor is None:
             return None
         row, anchor_path = self._anchor
+        matched = float(self.index.path_positions[row])
         if path_position is None or anchor_path is None or not math.isfinite(path_position):
-            return row
-        travelled = path_position - anchor_path
-        return self.index.nearest_row_by_path(float(self.index.path_positions[row]) + travelled)
+            return matched
+        return matched + (path_position - anchor_path)
+
+    def predicted_row(self, path_position: float | None) -> int | None:
+        """Row of the keyframe nearest the predicted place; None while not tracking."""
+        predicted = self.predicted_path(path_position)
+        return None if predicted is None else self.index.nearest_row_by_path(predicted)
 
     def candidate_rows(self, path_position: float | None) -> np.ndarray | None:
-        """Rows searched for this query; None = global."""
+        """Rows searched for this query; None = global (also when a window in metres holds no keyframe)."""
         params = self._params
-        centre = self.predicted_row(path_position)
-        if centre is None or params.window <= 0:
+        predicted = self.predicted_path(path_position)
+        if predicted is None or params.window <= 0:
             return None
         size = len(self.index)
         if params.window_unit is WindowUnit.KEYFRAMES:
             width = max(round(params.window), 1)
             if width >= size:
                 return None
+            centre = self.index.nearest_row_by_path(predicted)
             start = min(max(centre - width // 2, 0), size - width)
             return np.arange(start, start + width)
-        path = self.index.path_positions
-        half = params.window / 2.0
-        rows = np.flatnonzero(np.abs(path - path[centre]) <= half)
-        return None if rows.size >= size else rows
+        rows = np.flatnonzero(np.abs(self.index.path_positions - predicted) <= params.window / 2.0)
+        return None if rows.size == 0 or rows.size >= size else rows
 
     def localize(self, descriptor: np.ndarray, path_position: float | None = None) -> MatchResult | None:
         """Best keyframe for this query (None on an empty map)."""
@@ -730,7 +734,7 @@ def load_map_descriptors(
                 except (KeyError, RuntimeError) as exc:  # MapStoreError: corrupt image; KeyError: removed meanwhile
                     result.skipped.append(f"keyframe {keyframe_id}: {exc}")
             if images:
-                for keyframe_id, vector in zip(batch_ids, describer.describe(images), strict=True):
+                for keyframe_id, vector in _describe_each(describer, batch_ids, images, result.skipped):
                     vectors[keyframe_id] = vector
                     result.computed += 1
                     if writable:
@@ -749,6 +753,22 @@ def load_map_descriptors(
     result.scene_classes = [kf.scene_class for kf in kept]
     result.orientations = np.array([kf.orientation for kf in kept], dtype=np.float64).reshape(-1, 4)
     return result
+
+
+def _describe_each(
+    describer: Describer, ids: list[int], images: list[np.ndarray], skipped: list[str]
+) -> list[tuple[int, np.ndarray]]:
+    """One batch; when it fails (an image the describer refuses), frame by frame, skipping the bad ones."""
+    try:
+        return list(zip(ids, describer.describe(images), strict=True))
+    except ValueError:
+        described = []
+        for keyframe_id, image in zip(ids, images, strict=True):
+            try:
+                described.append((keyframe_id, describer.describe([image])[0]))
+            except ValueError as exc:
+                skipped.append(f"keyframe {keyframe_id}: {exc}")
+        return described
 
 
 def build_index(
