@@ -47,8 +47,18 @@ def main(argv: list[str] | None = None) -> int:
     module = importlib.import_module(module_name)
     parser = argparse.ArgumentParser(prog=f"dmc-mapping {name}", description=help_)
     module.add_arguments(parser)
+    rest, ros_args = split_ros_args(rest)
     args = parser.parse_args(rest)
+    args.ros_args = ros_args
     return int(module.run(args) or 0)
+
+
+def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:
+    """Split at ``--ros-args``: what follows belongs to rclpy (``-p x:=y``, ``-r a:=b``), not argparse."""
+    if "--ros-args" not in argv:
+        return argv, []
+    index = argv.index("--ros-args")
+    return argv[:index], argv[index:]
 
 
 if __name__ == "__main__":

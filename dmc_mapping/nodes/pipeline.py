@@ -38,7 +38,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"comma-separated subset of {', '.join(NODE_CLASSES)} (default: all four)",
     )
     parser.add_argument("--threads", type=int, default=0, help="executor threads (0: one per node plus one)")
-    parser.add_argument("ros_args", nargs=argparse.REMAINDER, help="further ROS arguments after --ros-args")
+    parser.epilog = "ROS arguments go last: ... --ros-args -p dmc_mapper_node:map_path:=maps/run.db"
 
 
 def run(args: argparse.Namespace) -> int:

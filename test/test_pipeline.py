@@ -1,0 +1,61 @@
+"""``dmc-mapping run``: the four nodes in one process, started as a user would start them."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
+
+
+def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: Path, tmp_path: Path) -> None:
+    overrides = [
+        "-p", f"scene_classifier_node:scene_classes_dir:={repo_root / 'bags' / 'scene_classes'}",
+        "-p", "scene_classifier_node:backbone:=tiny",
+        "-p", "memorability_node:w_memorability:=0.0",
+        "-p", f"dmc_mapper_node:map_path:={tmp_path / 'run.db'}",
+        "-p", f"localizer_node:map_path:={tmp_path / 'absent.db'}",
+    ]
+    command = [
+        sys.executable, "-m", "dmc_mapping.cli", "run",
+        "--params-file", str(repo_root / "config" / "dmc_mapping.yaml"), "--ros-args", *overrides,
+    ]
+    process = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = Node("pipeline_probe", context=context)
+    reporting: set[str] = set()
+    node.create_subscription(
+        DiagnosticArray, "/diagnostics",
+        lambda msg: reporting.update(status.name.lstrip("/") for status in msg.status), 50,
+    )
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 120
+        while not reporting.issuperset(NODES) and time.monotonic() < deadline and process.poll() is None:
+            executor.spin_once(timeout_sec=0.2)
+        assert reporting.issuperset(NODES), f"only {sorted(reporting)} reported; process exit {process.poll()}"
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=60)
+        assert process.returncode == 0, output[-3000:]
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.communicate()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
