@@ -235,6 +235,16 @@ def test_bad_image_is_skipped_and_the_node_keeps_working(tmp_path, harness_facto
     assert harness.wait_for(lambda: node._stats.get("skipped_bad_image") >= 1)
     values = harness.query(place_image(4), 10_000)
     assert values is not None and int(values["keyframe_id"]) == 5
+    statuses: list[dict[str, str]] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        statuses.extend({kv.key: kv.value for kv in s.values} for s in msg.status if s.name == "/localizer_node")
+
+    harness.probe.create_subscription(DiagnosticArray, "/diagnostics", on_diagnostics, 10)
+    assert harness.wait_for(lambda: any(int(s.get("processed", 0)) >= 1 for s in statuses))
+    latest = statuses[-1]
+    assert int(latest["skipped_bad_image"]) == 1 and latest["map_keyframes"] == "6"
+    assert latest["descriptor"] == "patchnorm-64x32-8"
 
 
 def test_parameter_changes_are_validated_and_applied(tmp_path, harness_factory):
