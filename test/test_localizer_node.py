@@ -302,3 +302,40 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
         assert node.get_parameter("cnn_layers").value == ["layer4"]
     finally:
         node.destroy_node()
+
+
+def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
+    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
+
+    harness = harness_factory(follow_live_map=True, window=0.0)
+    mapper_overrides = [Parameter("map_path", value=str(tmp_path / "live.db")),
+                        Parameter("strategy", value="distance"), Parameter("distance_interval", value=1.0)]
+    mapper = DmcMapperNode(context=harness.context, parameter_overrides=mapper_overrides)
+    harness.executor.add_node(mapper)
+    node = harness.start()
+    for i in range(10):  # a 2 m step per frame: every frame is a keyframe
+        stamp = 1_000_000_000 * (i + 1)
+        odom = Odometry()
+        odom.header.stamp, odom.header.frame_id = ns_to_stamp(stamp), "odom"
+        odom.pose.pose.position.x = 2.0 * i
+        odom.pose.pose.orientation.w = 1.0
+        harness.odom.publish(odom)
+        odom.header.stamp = ns_to_stamp(stamp + 500_000_000)
+        odom.pose.pose.position.x = 2.0 * i + 1.0
+        harness.odom.publish(odom)
+        harness.executor.spin_once(timeout_sec=0.01)
+        harness.camera.publish(rgb_to_image(place_image(i), Header(stamp=ns_to_stamp(stamp), frame_id="camera")))
+        harness.wait_for(lambda: False, 0.1)
+    try:
+        assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes", 0) >= 8)
+        with node._state_lock:
+            index = node._state.localizer.index
+            indexed = dict(zip(index.ids.tolist(), index.positions[:, 0].tolist(), strict=True))
+        place = next(i for i in range(10) if 2.0 * i in indexed.values())
+        harness.matches.clear()
+        values = harness.query(noisy(place_image(place), 3), 99_000_000_000)
+        assert values is not None
+        assert indexed[int(values["keyframe_id"])] == pytest.approx(2.0 * place)
+    finally:
+        harness.executor.remove_node(mapper)
+        mapper.destroy_node()
