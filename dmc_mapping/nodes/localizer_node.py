@@ -221,6 +221,8 @@ class LocalizerNode(Node):
             self.create_subscription(Image, "/visual_map/keyframes", self._on_keyframe_image, keyframe_qos)
             self.create_subscription(DiagnosticArray, "/visual_map/keyframe_info", self._on_keyframe_info, keyframe_qos)
             source = "the live map on /visual_map/keyframes"
+            if int(values["pca_dim"]) > 0:
+                self.get_logger().warning("pca_dim is ignored for a live map (PCA is fitted on a whole map file)")
         else:
             self.create_service(Trigger, "~/reload_map", self._on_reload_map)
             self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
@@ -265,7 +267,7 @@ class LocalizerNode(Node):
         if changed.keys() & set(DESCRIPTOR_FIELDS):
             self._build_describer()
         if changed.keys() & {*DESCRIPTOR_FIELDS, "map_path"} and not self._live:
-            self._load_map()
+            self._load_map(wait=True)
 
     def _build_describer(self) -> None:
         """A describer that cannot be built (e.g. a missing checkpoint) is logged; the node stays up."""
@@ -286,9 +288,10 @@ class LocalizerNode(Node):
         if not loaded:
             self._load_map()
 
-    def _load_map(self) -> tuple[bool, str]:
-        """(success, message) of loading ``map_path``; the previous map stays in use on failure."""
-        if not self._load_lock.acquire(blocking=False):
+    def _load_map(self, wait: bool = False) -> tuple[bool, str]:
+        """(success, message) of loading ``map_path``; the previous map stays in use on failure.
+        ``wait``: queue behind a load already running (new parameters must be applied) instead of skipping."""
+        if not self._load_lock.acquire(blocking=wait):
             return False, "a map load is already running"
         try:
             ok, message = self._load_map_locked()
