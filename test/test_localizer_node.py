@@ -86,7 +86,8 @@ class Harness:
         overrides = [Parameter(name, value=value) for name, value in self.parameters.items()]
         self.node = LocalizerNode(context=self.context, parameter_overrides=overrides)
         self.executor.add_node(self.node)
-        self.wait_for(lambda: self.camera.get_subscription_count() > 0 and self.matches_connected())
+        raw = self.parameters.get("image_transport", "raw") == "raw"
+        self.wait_for(lambda: (not raw or self.camera.get_subscription_count() > 0) and self.matches_connected())
         return self.node
 
     def matches_connected(self) -> bool:
@@ -339,3 +340,20 @@ def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
     finally:
         harness.executor.remove_node(mapper)
         mapper.destroy_node()
+
+
+def test_compressed_transport(tmp_path, harness_factory):
+    from sensor_msgs.msg import CompressedImage
+
+    from dmc_mapping.ros.image_conversion import rgb_to_compressed
+
+    path = tmp_path / "map.db"
+    make_map(path, 6)
+    harness = harness_factory(map_path=str(path), image_transport="compressed")
+    compressed = harness.probe.create_publisher(CompressedImage, "/camera/image_raw/compressed", SENSOR_QOS)
+    harness.start()
+    assert harness.wait_for(lambda: compressed.get_subscription_count() > 0)
+    header = Header(stamp=ns_to_stamp(42_000), frame_id="camera")
+    compressed.publish(rgb_to_compressed(place_image(2), header, fmt="png"))
+    assert harness.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == 42_000 for m in harness.matches))
+    assert int(result_values(harness.matches[-1])[1]["keyframe_id"]) == 3
