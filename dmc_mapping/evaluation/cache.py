@@ -378,6 +378,7 @@ class CacheSettings:
     staticity: str = "hog"  # "hog" | "none"
     descriptors: tuple[str, ...] = ("patchnorm", "cnn")
     thumbnail_height: int = THUMBNAIL_HEIGHT
+    max_jump_m: float = 50.0  # odometry steps longer than this are glitches (H1's Trajectory)
 
     def validate(self) -> None:
         if self.batch_size < 1:
@@ -387,6 +388,8 @@ class CacheSettings:
         unknown = sorted(set(self.descriptors) - {"patchnorm", "cnn"})
         if unknown:
             raise ValueError(f"unknown descriptors {unknown}: use patchnorm and/or cnn")
+        if not (math.isfinite(self.max_jump_m) and self.max_jump_m > 0):
+            raise ValueError(f"max_jump_m must be a positive distance, got {self.max_jump_m}")
         if not 8 <= self.thumbnail_height <= 512:
             raise ValueError(f"thumbnail_height must be in 8..512, got {self.thumbnail_height}")
 
@@ -544,13 +547,13 @@ class _Frame:
     path_position: float
 
 
-def _bag_frames(bag: Path, skipped: Counter[str]) -> Iterator[_Frame]:
+def _bag_frames(bag: Path, skipped: Counter[str], max_jump_m: float) -> Iterator[_Frame]:
     """Every image of a bag with its interpolated pose; frames without one are counted, not yielded."""
     from dmc_mapping.core.trajectory import PoseSample, Trajectory
     from dmc_mapping.datasets import bag_io
 
     summary = bag_io.summarize(bag)
-    trajectory = Trajectory(max_samples=max(2, summary.topics[summary.odom_topic][1] + 1))
+    trajectory = Trajectory(max_jump_m=max_jump_m, max_samples=max(2, summary.topics[summary.odom_topic][1] + 1))
     for _, _, msg in bag_io.iter_messages(bag, (summary.odom_topic,)):
         p, q = msg.pose.pose.position, msg.pose.pose.orientation
         trajectory.add(PoseSample(bag_io.stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
@@ -641,7 +644,7 @@ def build_cache(
         frame_labels: list[str] = []
         thumb_size: tuple[int, int] | None = None if cache is None else cache.arrays["thumbnails"].shape[1:3]
         with tqdm(total=image_count, desc=f"cache {name}", unit="frame", disable=not progress) as bar:
-            for batch in _batched(_bag_frames(bag, skipped), settings.batch_size):
+            for batch in _batched(_bag_frames(bag, skipped, settings.max_jump_m), settings.batch_size):
                 if thumb_size is None:
                     h, w = batch[0].image.shape[:2]
                     thumb_size = (settings.thumbnail_height, max(8, round(settings.thumbnail_height * w / h)))
@@ -714,6 +717,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-resmem", action="store_true", help="leave ResMem out of the memorability score")
     parser.add_argument("--staticity", default=d.staticity, choices=("hog", "none"))
     parser.add_argument("--descriptors", default=",".join(d.descriptors), help="comma list of patchnorm, cnn")
+    parser.add_argument("--max-jump-m", type=float, default=d.max_jump_m,
+                        help="odometry steps longer than this are skipped as glitches (default %(default)s m)")
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--append", action="store_true", help="add the traversals to an existing cache (same settings)")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing cache")
@@ -735,6 +740,7 @@ def run(args: argparse.Namespace) -> int:
         backbone=args.backbone, checkpoint_path=args.checkpoint, head_path=args.head, preprocessing=args.preprocessing,
         device=args.device, threads=args.threads, batch_size=args.batch_size, resmem=not args.no_resmem,
         staticity=args.staticity, descriptors=tuple(d.strip() for d in args.descriptors.split(",") if d.strip()),
+        max_jump_m=args.max_jump_m,
     )
     try:
         existing = ScoreCache.load(args.out) if args.append and args.out.exists() else None
