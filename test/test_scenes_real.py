@@ -30,7 +30,8 @@ def _engine(preprocessing: str):
         resmem_checkpoint_path()
     except CheckpointError as exc:
         pytest.skip(str(exc))
-    torch.set_num_threads(2)
+    # one thread: on a shared, oversubscribed CPU OpenMP's 2-thread barriers cost 10x (see docs)
+    torch.set_num_threads(1)
     # get_engine caches per process: every test (and file) asking for it shares one loaded ResNet-152
     return get_engine(BackboneSpec(), preprocessing, "cpu")
 

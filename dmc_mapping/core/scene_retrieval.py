@@ -160,9 +160,14 @@ def _as_matrix(vectors: np.ndarray, what: str) -> np.ndarray:
     return matrix
 
 
-def pairwise_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Euclidean distances [len(a), len(b)], via the Gram matrix (clipped at 0 against rounding)."""
-    squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
+def pairwise_distances(a: np.ndarray, b: np.ndarray, b_squared: np.ndarray | None = None) -> np.ndarray:
+    """Euclidean distances [len(a), len(b)], via the Gram matrix (clipped at 0 against rounding).
+
+    ``b_squared`` (the squared norms of ``b``'s rows) can be passed in when ``b`` is fixed.
+    """
+    if b_squared is None:
+        b_squared = np.einsum("ij,ij->i", b, b)
+    squared = np.einsum("ij,ij->i", a, a)[:, None] + b_squared[None, :] - 2.0 * (a @ b.T)
     return np.sqrt(np.maximum(squared, 0.0))
 
 
@@ -225,6 +230,8 @@ class SceneClassifier:
         self._classes = references.classes
         self._stacked = np.concatenate([references.embeddings[c] for c in self._classes])
         self._owner = np.concatenate([np.full(references.embeddings[c].shape[0], i) for i, c in enumerate(self._classes)])
+        self._stacked_squared = np.einsum("ij,ij->i", self._stacked, self._stacked)
+        self._columns = [np.flatnonzero(self._owner == ci) for ci in range(len(self._classes))]
         self._prototypes = np.stack([references.embeddings[c].mean(0) for c in self._classes])
         self.thresholds: dict[str, float] = {}
         #: classes with a single reference, which leave-one-out cannot calibrate (never rejected)
@@ -236,18 +243,25 @@ class SceneClassifier:
     def classes(self) -> tuple[str, ...]:
         return self._classes
 
-    def _class_distances(self, queries: np.ndarray, exclude_self: bool = False) -> np.ndarray:
+    def _reference_distances(self, queries: np.ndarray) -> np.ndarray:
+        """[N, n_references] distances from each query to every reference (stacked class order)."""
+        return pairwise_distances(queries, self._stacked, self._stacked_squared)
+
+    def _class_distances(
+        self, queries: np.ndarray, full: np.ndarray | None = None, exclude_self: bool = False
+    ) -> np.ndarray:
         """[N, n_classes] aggregated distances; ``exclude_self`` drops each query's own reference."""
         aggregation = Aggregation(self.params.aggregation)
         if aggregation == Aggregation.PROTOTYPE and not exclude_self:
             return pairwise_distances(queries, self._prototypes)
-        full = pairwise_distances(queries, self._stacked)
+        if full is None:
+            full = self._reference_distances(queries)
         if exclude_self:
             # queries are the stacked references themselves, in order
+            full = full.copy()
             np.fill_diagonal(full, np.nan)
         out = np.empty((queries.shape[0], len(self._classes)))
-        for ci, _name in enumerate(self._classes):
-            cols = self._owner == ci
+        for ci, cols in enumerate(self._columns):
             block = full[:, cols]
             if aggregation == Aggregation.MEAN_DISTANCE:
                 out[:, ci] = _nanmean_rows(block)
@@ -266,14 +280,13 @@ class SceneClassifier:
                 out[:, ci] = _mean_of_k_smallest(block, self.params.knn_k)
         return out
 
-    def _labels(self, queries: np.ndarray, distances: np.ndarray) -> np.ndarray:
-        """Class index per query: argmin of the aggregated distance, or the k-NN vote."""
-        if Aggregation(self.params.aggregation) != Aggregation.KNN:
+    def _labels(self, full: np.ndarray | None, distances: np.ndarray) -> np.ndarray:
+        """Class index per query: argmin of the aggregated distance, or the k-NN vote over ``full``."""
+        if Aggregation(self.params.aggregation) != Aggregation.KNN or full is None:
             return np.argmin(distances, axis=1)
-        full = pairwise_distances(queries, self._stacked)
         k = min(self.params.knn_k, full.shape[1])
         nearest = np.argsort(full, axis=1, kind="stable")[:, :k]
-        labels = np.empty(queries.shape[0], dtype=np.int64)
+        labels = np.empty(full.shape[0], dtype=np.int64)
         for qi, row in enumerate(nearest):
             votes = Counter(self._owner[row].tolist())
             top = max(votes.values())
@@ -307,8 +320,10 @@ class SceneClassifier:
         queries = _as_matrix(embeddings, "query")
         if queries.shape[1] != self.references.dim:
             raise ValueError(f"query embeddings have {queries.shape[1]} dimensions, the references {self.references.dim}")
-        distances = self._class_distances(queries)
-        labels = self._labels(queries, distances)
+        needs_full = Aggregation(self.params.aggregation) != Aggregation.PROTOTYPE
+        full = self._reference_distances(queries) if needs_full else None
+        distances = self._class_distances(queries, full)
+        labels = self._labels(full, distances)
         results = []
         for qi, ci in enumerate(labels):
             nearest = self._classes[int(ci)]
