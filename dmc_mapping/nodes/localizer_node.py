@@ -177,7 +177,6 @@ class _MapState:
     pca: PcaProjection | None
     frame_id: str
     source: str  # the map file, or "live"
-    generation: int
 
 
 @dataclass(frozen=True)
@@ -199,7 +198,6 @@ class LocalizerNode(Node):
         self._load_lock = threading.Lock()  # one map load at a time
         self._odom_lock = threading.Lock()  # the Trajectory is not thread-safe
         self._state: _MapState | None = None
-        self._generation = 0
         self._describer: Describer | None = None
         self._trajectory = Trajectory()
         self._latest_odom_ns: int | None = None
@@ -339,9 +337,9 @@ class LocalizerNode(Node):
     def _install(self, describer, index: DescriptorIndex, orientations, pca, frame_id: str, source: str) -> None:
         localizer = Localizer(index, search_params(self._params.values))
         with self._state_lock:
-            self._generation += 1
-            self._state = _MapState(describer, localizer, orientations, pca, frame_id, source, self._generation)
+            self._state = _MapState(describer, localizer, orientations, pca, frame_id, source)
         self._stats.set("map_keyframes", len(index))
+        self._stats.set("map", source)
 
     def _on_reload_map(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         response.success, response.message = self._load_map()
