@@ -33,6 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--classes", type=int, default=5)
     parser.add_argument("--references", type=int, default=100, help="references per class")
     parser.add_argument("--head-dim", type=int, default=256, help="embedding size with a projection head")
+    parser.add_argument("--no-embedding", action="store_true", help="classification figures only (no network)")
+    parser.add_argument("--feature-dim", type=int, default=2048, help="feature size used with --no-embedding")
     parser.add_argument("--json", type=pathlib.Path, help="also write the figures to this JSON file")
 
 
@@ -129,11 +131,13 @@ def run(args: argparse.Namespace) -> int:
         "torch_threads": None,
         "embedding": {},
     }
+    feature_dim = args.feature_dim
     try:
-        for device in _devices(args.devices):
+        for device in [] if args.no_embedding else _devices(args.devices):
             engine = get_engine(spec, args.preprocessing, device, args.threads)
             report["torch_threads"] = torch.get_num_threads()
             name = torch.cuda.get_device_name(engine.device) if engine.device.type == "cuda" else "cpu"
+            feature_dim = engine.feature_dim
             figures = bench_embedding(engine, args.repeats, args.head_dim)
             report["embedding"][f"{engine.device} ({name})"] = figures  # type: ignore[index]
             print(f"embedding on {engine.device} ({name}), {spec.describe()}, {WIDTH}x{HEIGHT} frames:")
@@ -142,7 +146,6 @@ def run(args: argparse.Namespace) -> int:
     except (CheckpointError, RuntimeError, ValueError) as exc:
         print(f"bench scenes: {exc}", file=sys.stderr)
         return 2
-    feature_dim = engine.feature_dim
     classification = bench_classification(args.classes, args.references, (feature_dim, args.head_dim))
     report["classification"] = {"classes": args.classes, "references_per_class": args.references, **classification}
     print(f"classification, {args.classes} classes x {args.references} references (ms):")
