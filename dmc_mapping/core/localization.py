@@ -332,10 +332,6 @@ class DescriptorIndex:
         self._matrix, self._ids = grow(self._matrix), grow(self._ids)
         self._path, self._positions = grow(self._path), grow(self._positions)
 
-    def row_of(self, keyframe_id: int) -> int | None:
-        hits = np.flatnonzero(self.ids == keyframe_id)
-        return int(hits[0]) if hits.size else None
-
     def nearest_row_by_path(self, path_position: float) -> int:
         """Row whose path position is closest (searchsorted on a monotonic map, a scan otherwise)."""
         path = self.path_positions
