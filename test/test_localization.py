@@ -463,8 +463,12 @@ def test_evaluate_frames_with_tolerance_and_ground_truth(tmp_path):
     np.save(tmp_path / "gt.npy", truth, allow_pickle=True)
     report = tmp_path / "r.json"
     argv = ["evaluate", "localization", "--frames", str(ref), "--query-frames", str(query), "--window", "0",
-            "--ground-truth", str(tmp_path / "gt.npy"), "--allow-pickle", "--json", str(report), "--quiet"]
+            "--ground-truth", str(tmp_path / "gt.npy"), "--allow-pickle", "--json", str(report), "--quiet",
+            "--per-query", str(tmp_path / "q.csv")]
     assert main(argv) == 0
+    lines = (tmp_path / "q.csv").read_text().splitlines()
+    assert lines[0] == "query,label,keyframe_id,correct,reachable,distance,margin,confident,window"
+    assert len(lines) == 30 and lines[8].startswith("8,,")  # query 7 was unreadable
     figures = json.loads(report.read_text())
     assert figures["n_queries"] == 29 and figures["unreadable_images"] == 1
     assert figures["recall_at_1"] == 1.0 and figures["tolerance"] == "ground_truth"

@@ -99,11 +99,18 @@ class Query:
     path_position: float | None
     correct_rows: Callable[[], np.ndarray]  # bool [N] over index rows: within tolerance of the truth
     label: str | None
+    key: int  # frame index (folders) or image stamp ns (bags), for the per-query table
+
+
+PER_QUERY_COLUMNS = ("query", "label", "keyframe_id", "correct", "reachable", "distance", "margin", "confident",
+                     "window")  # fmt: skip
 
 
 def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iterator[Query], total: int,
-                     progress: bool = True) -> tuple[list[QueryOutcome], float]:  # fmt: skip
-    """Outcomes of the queries in order, and the mean search time per query (ms, descriptor excluded)."""
+                     progress: bool = True, records: list[dict[str, object]] | None = None,
+                     ) -> tuple[list[QueryOutcome], float]:  # fmt: skip
+    """Outcomes of the queries in order, and the mean search time per query (ms, descriptor excluded).
+    ``records`` collects one :data:`PER_QUERY_COLUMNS` row per query when given."""
     from tqdm import tqdm
 
     localizer = Localizer(index, params)
@@ -131,6 +138,12 @@ def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iter
                 confident=result.confident,
             )
         )
+        if records is not None:
+            records.append({
+                "query": query.key, "label": query.label or "", "keyframe_id": result.keyframe_id,
+                "correct": outcomes[-1].correct, "reachable": outcomes[-1].reachable, "distance": result.distance,
+                "margin": result.margin, "confident": result.confident, "window": result.window_label,
+            })  # fmt: skip
     return outcomes, 1000.0 * elapsed / max(len(outcomes), 1)
 
 
@@ -214,7 +227,8 @@ def load_ground_truth(path: Path, allow_pickle: bool) -> dict[int, set[int]]:
 
 
 def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_dir: Path, query_dir: Path,
-                    ground_truth: dict[int, set[int]] | None = None) -> dict[str, object]:  # fmt: skip
+                    ground_truth: dict[int, set[int]] | None = None,
+                    records: list[dict[str, object]] | None = None) -> dict[str, object]:  # fmt: skip
     """Index-aligned folders: query i belongs to reference i (+- tolerance) or to ``ground_truth[i]``."""
     references, queries = list_images(reference_dir), list_images(query_dir)
     ref_ids, ref_images = [], []
@@ -245,10 +259,12 @@ def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_di
     vectors = _describe_batches(describer, (image for _, image in kept), args.batch_size)
     stream = (
         Query(_project(v, pca), float(i) if args.frame_odometry else None, correct_for(i),
-              labels.label_for(i, -1) if labels is not None else None)
+              labels.label_for(i, -1) if labels is not None else None, i)
         for (i, _), v in zip(kept, vectors, strict=True)
     )  # fmt: skip
-    outcomes, search_ms = localize_queries(index, search_from_args(args), stream, len(kept), not args.quiet)
+    outcomes, search_ms = localize_queries(
+        index, search_from_args(args), stream, len(kept), not args.quiet, records
+    )
     summary = summarise(outcomes)
     summary.update(
         map=str(reference_dir), queries=str(query_dir), n_keyframes=len(index), unreadable_images=unreadable,
@@ -269,7 +285,8 @@ def _read_labels(path: str):
         raise EvaluationError(str(exc)) from exc
 
 
-def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path, bag: Path) -> dict[str, object]:
+def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path, bag: Path,
+                 records: list[dict[str, object]] | None = None) -> dict[str, object]:  # fmt: skip
     """A map store against a query bag; truth from the bag's odometry (and labels)."""
     from dmc_mapping.core.trajectory import PoseSample, Trajectory
     from dmc_mapping.core.visual_map import MapStoreError, VisualMap
@@ -334,7 +351,7 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
                     continue
                 label = csv_labels.label_for(frame_index, stamp) if csv_labels is not None else bag_labels.get(stamp)
                 yield Query(_project(vector, pca), trajectory.path_position_at(stamp),
-                            correct_for(np.asarray(pose.position)), label)  # fmt: skip
+                            correct_for(np.asarray(pose.position)), label, stamp)  # fmt: skip
             pending.clear()
 
         for item in frames():
@@ -346,7 +363,9 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
 
     try:
         total = summary_bag.topics[summary_bag.image_topic][1]
-        outcomes, search_ms = localize_queries(index, search_from_args(args), queries(), total, not args.quiet)
+        outcomes, search_ms = localize_queries(
+            index, search_from_args(args), queries(), total, not args.quiet, records
+        )
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
     summary = summarise(outcomes)
@@ -411,6 +430,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--batch-size", type=int, default=16)
     run.add_argument("--no-store", dest="store", action="store_false", help="do not write computed descriptors to the map")
     run.add_argument("--json", type=Path, help="write the figures here")
+    run.add_argument("--per-query", type=Path, help="write one csv row per query (match, correctness, margin)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
@@ -440,11 +460,12 @@ def run(args: argparse.Namespace) -> int:
         describer = describer_from_args(args)
         search_from_args(args)
         results: dict[str, dict[str, object]] = {}
+        records: list[dict[str, object]] = []
         if folders:
             truth = load_ground_truth(args.ground_truth, args.allow_pickle) if args.ground_truth else None
-            results["map"] = evaluate_frames(args, describer, args.frames, args.query_frames, truth)
+            results["map"] = evaluate_frames(args, describer, args.frames, args.query_frames, truth, records)
         else:
-            results["map"] = evaluate_bag(args, describer, args.map, args.queries)
+            results["map"] = evaluate_bag(args, describer, args.map, args.queries, records)
             if args.baseline is not None:
                 results["baseline"] = evaluate_bag(args, describer, args.baseline, args.queries)
     except (EvaluationError, ValueError, RuntimeError) as exc:
@@ -472,4 +493,12 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(output, indent=2, default=str) + "\n")
+    if args.per_query is not None:
+        import csv
+
+        args.per_query.parent.mkdir(parents=True, exist_ok=True)
+        with args.per_query.open("w", newline="", encoding="utf-8") as handle:
+            writer = csv.DictWriter(handle, fieldnames=PER_QUERY_COLUMNS, lineterminator="\n")
+            writer.writeheader()
+            writer.writerows(records)
     return 0
