@@ -7,6 +7,8 @@ import sqlite3
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dmc_mapping.core.localization import (
     DescriptorIndex,
@@ -267,6 +269,30 @@ def test_margin_is_nan_without_a_runner_up_and_then_not_confident():
     index = random_index(3, dim=8)
     result = Localizer(index, SearchParams(exclusion=2)).localize(index.matrix[1])
     assert np.isnan(result.margin) and not result.confident
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    size=st.integers(1, 60),
+    window=st.integers(0, 80),
+    sequence=st.integers(1, 4),
+    steps=st.lists(st.floats(-3.0, 10.0), min_size=1, max_size=8),
+    seed=st.integers(0, 1000),
+)
+def test_every_result_lies_in_the_window_it_reports(size, window, sequence, steps, seed):
+    rng = np.random.default_rng(seed)
+    matrix = rng.normal(size=(size, 8)).astype(np.float32)
+    index = DescriptorIndex.build(Metric.COSINE, range(10, 10 + size), matrix, np.cumsum(rng.uniform(0, 3, size)))
+    localizer = Localizer(index, SearchParams(window=float(window), sequence_length=sequence, min_margin=0.0))
+    path = 0.0
+    for step in steps:  # odometry may even run backwards: results must stay consistent
+        path += step
+        result = localizer.localize(rng.normal(size=8).astype(np.float32), path)
+        assert result.keyframe_id == int(index.ids[result.row])
+        assert result.window_start_id <= result.keyframe_id <= result.window_end_id
+        assert np.isnan(result.margin) or result.margin >= 0.0
+        if not result.global_search:
+            assert result.n_candidates <= max(window, 1)
 
 
 @pytest.mark.parametrize(
