@@ -164,7 +164,8 @@ def describer_from_args(args: argparse.Namespace) -> Describer:
 def search_from_args(args: argparse.Namespace) -> SearchParams:
     return SearchParams(
         window=float(args.window), window_unit=WindowUnit(args.window_unit), sequence_length=args.sequence,
-        min_margin=args.min_margin, lost_after=args.lost_after,
+        min_margin=args.min_margin, lost_after=args.lost_after, contrast_radius=args.contrast_radius,
+        exclusion=args.exclusion,
     ).replace()
 
 
@@ -420,6 +421,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     method.add_argument("--sequence", type=int, default=1, help="sequence length (1 = single frame)")
     method.add_argument("--min-margin", type=float, default=SearchParams().min_margin)
     method.add_argument("--lost-after", type=int, default=SearchParams().lost_after)
+    method.add_argument("--exclusion", type=int, default=SearchParams().exclusion,
+                        help="keyframes either side of a match ignored for its margin")
+    method.add_argument("--contrast-radius", type=int, default=SearchParams().contrast_radius,
+                        help="sequence: SeqSLAM contrast enhancement radius in keyframes (0 = off)")
     method.add_argument("--faiss-threshold", type=int, default=50000, help="map size from which faiss is used")
     method.add_argument("--faiss-index", choices=FAISS_INDEXES, default="sq8", help="faiss candidate index")
     method.add_argument("--no-frame-odometry", dest="frame_odometry", action="store_false",
