@@ -13,18 +13,19 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from dmc_mapping.datasets.demo import (
     DemoError,
+    TraversalTruth,
     distance_interval_selection,
     find_sample,
     inclusion_fraction,
-    nearest_keyframe_distance,
+    query_outcomes,
     read_truth,
-    recall,
 )
 from dmc_mapping.datasets.synth import SynthConfig, generate
 
@@ -65,21 +66,36 @@ def test_distance_interval_selection_skips_frames_without_odometry_and_caps_the_
     assert distance_interval_selection(np.full(3, np.nan), 2).size == 0
 
 
-def test_inclusion_and_recall_are_fractions_and_nan_when_undefined() -> None:
+def test_inclusion_is_a_fraction_and_nan_without_scene_frames() -> None:
     selected = np.array([True, False, True, False])
     is_scene = np.array([True, True, False, False])
     assert inclusion_fraction(selected, is_scene) == 0.5
     assert math.isnan(inclusion_fraction(selected, np.zeros(4, dtype=bool)))
-    assert recall(selected, is_scene) == 0.5
-    assert recall(selected, ~is_scene) == 0.5
-    assert math.isnan(recall(selected, np.zeros(4, dtype=bool)))
 
 
-def test_nearest_keyframe_distance() -> None:
-    queries = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [np.nan, np.nan, np.nan]])
-    keyframes = np.array([[1.0, 0.0, 0.0], [10.0, 3.0, 0.0]])
-    assert nearest_keyframe_distance(queries, keyframes).tolist() == [1.0, 3.0, math.inf]
-    assert nearest_keyframe_distance(queries, np.zeros((0, 3))).tolist() == [math.inf] * 3
+def test_query_outcomes_judge_matches_by_position_and_count_unanswered_frames_as_failures() -> None:
+    keyframes = [SimpleNamespace(id=k, position=(10.0 * (k - 1), 0.0, 0.0)) for k in (1, 2, 3, 4)]
+    truth = TraversalTruth(
+        stamps=np.array([100, 200, 300, 400], dtype=np.int64),
+        labels=["undefined", "roundabout", "roundabout", "undefined"],
+        positions=np.array([[1.0, 0, 0], [12.0, 0, 0], [29.0, 0, 0], [500.0, 0, 0]]),
+        path=np.array([1.0, 12.0, 29.0, 500.0]),
+    )
+    answers = {
+        100: ("confident", {"keyframe_id": "1", "window": "global", "confident": "true"}),
+        200: ("unconfident", {"keyframe_id": "4", "window": "1..4", "window_start_id": "1", "window_end_id": "4",
+                              "confident": "false"}),  # 18 m off
+        # 300 never answered; 400 matched but no keyframe lies within tolerance of it
+        400: ("confident", {"keyframe_id": "4", "window": "3..4", "window_start_id": "3", "window_end_id": "4",
+                            "confident": "true"}),
+    }
+    outcomes = query_outcomes(truth, answers, keyframes, tolerance_m=5.0)
+    assert [o.correct for o in outcomes] == [True, False, False, False]
+    assert [o.reachable for o in outcomes] == [True, True, True, False]
+    assert [o.confident for o in outcomes] == [True, False, False, True]
+    assert [o.global_search for o in outcomes] == [True, False, False, False]
+    assert outcomes[1].chance == 0.25 and outcomes[0].chance == 0.25 and outcomes[3].chance == 0.0
+    assert [o.label for o in outcomes] == truth.labels
 
 
 def test_truth_of_a_synth_traversal_matches_its_labels_csv(small_bags: Path) -> None:

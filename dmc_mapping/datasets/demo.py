@@ -41,9 +41,12 @@ RECORDER_SETTLE_S = 5.0
 #: the mapper waits this long (wall time) for a frame's scene and memorability results
 JOIN_TIMEOUT_S = 120.0
 
-#: Algorithm 1 thresholds of the demo besides threshold_S (``--threshold-s``); see docs/demo.md.
-DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.7, "dist_min": 2.0, "dist_max": 20.0}
-DEMO_THRESHOLD_S = 0.5
+#: Algorithm 1 thresholds of the demo, chosen on the shipped sample from the per-frame scores that
+#: ``--details`` writes (docs/demo.md): there the biased scene distances of ResNet-152 lie in
+#: 0.37..0.48 and the combined memorability in 0.50..0.64, so the node defaults (0.5, 0.7) would take
+#: nearly every classified frame and never a memorable one. threshold_S is ``--threshold-s``.
+DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.62, "dist_min": 2.0, "dist_max": 20.0}
+DEMO_THRESHOLD_S = 0.42
 
 
 class DemoError(RuntimeError):
@@ -187,18 +190,46 @@ def inclusion_fraction(selected: np.ndarray, is_scene: np.ndarray) -> float:
     return float(np.count_nonzero(selected & is_scene)) / scene if scene else math.nan
 
 
-def recall(correct: np.ndarray, mask: np.ndarray) -> float:
-    """Share (0..1) of the masked queries whose first match is correct; NaN for no query."""
-    n = int(np.count_nonzero(mask))
-    return float(np.count_nonzero(correct & mask)) / n if n else math.nan
+def query_outcomes(truth: TraversalTruth, answers: Mapping[int, tuple[str, Mapping[str, str]]],
+                   keyframes: Sequence[Any], tolerance_m: float) -> list[Any]:
+    """One ``evaluation.localization.QueryOutcome`` per query frame from the localizer's match messages.
+
+    A match is correct when the matched keyframe lies within ``tolerance_m`` of the query's odometry
+    position; a frame the localizer never answered counts as a failure (not correct, not confident).
+    """
+    from dmc_mapping.evaluation.localization import QueryOutcome
+
+    ordered = sorted(keyframes, key=lambda kf: int(kf.id))
+    ids = np.array([int(kf.id) for kf in ordered], dtype=np.int64)
+    positions = np.array([kf.position for kf in ordered], dtype=float).reshape(-1, 3)
+    outcomes = []
+    for i, stamp in enumerate(truth.stamps):
+        within = np.linalg.norm(positions - truth.positions[i], axis=1) <= tolerance_m
+        label = truth.labels[i]
+        values = answers.get(int(stamp), ("", {}))[1]
+        row = _row_of(ids, values.get("keyframe_id"))
+        if row is None:
+            outcomes.append(QueryOutcome(False, label, bool(within.any()), 0.0, False, False))
+            continue
+        global_search = values.get("window", "global") == "global"
+        window = within
+        if not global_search:
+            start, end = _row_of(ids, values.get("window_start_id")), _row_of(ids, values.get("window_end_id"))
+            window = within[start : end + 1] if start is not None and end is not None else within
+        outcomes.append(QueryOutcome(bool(within[row]), label, bool(within.any()),
+                                     float(window.mean()) if window.size else 0.0, global_search,
+                                     values.get("confident") == "true"))
+    return outcomes
 
 
-def nearest_keyframe_distance(queries: np.ndarray, keyframes: np.ndarray) -> np.ndarray:
-    """Metres from each query position to its nearest keyframe (inf without keyframes or position)."""
-    if keyframes.size == 0:
-        return np.full(len(queries), np.inf)
-    d = np.linalg.norm(queries[:, None, :] - keyframes[None, :, :], axis=2).min(axis=1)
-    return np.where(np.isfinite(d), d, np.inf)
+def _row_of(ids: np.ndarray, text: str | None) -> int | None:
+    """Row of a keyframe id given as text in a result message; None when absent or unknown."""
+    try:
+        keyframe_id = int(text or "")
+    except ValueError:
+        return None
+    row = int(np.searchsorted(ids, keyframe_id))
+    return row if row < ids.size and ids[row] == keyframe_id else None
 
 
 # ------------------------------------------------------------------------------------- ROS side
@@ -233,28 +264,60 @@ class Recorder:
 
 
 class Pipeline:
-    """One rclpy context with a multi-threaded executor spun in a thread; nodes come and go."""
+    """One rclpy context whose nodes a multi-threaded executor spins in a background thread.
+
+    Entities are destroyed only while the executor is stopped (``paused``): rclpy's executor can
+    fail on a publisher or subscription destroyed while it builds its wait set, so the phases
+    change between two executors, never under a running one.
+    """
 
     def __init__(self, ros_args: Sequence[str] = ()) -> None:
         import rclpy
         from rclpy.context import Context
-        from rclpy.executors import MultiThreadedExecutor
         from rclpy.node import Node
 
         self.context = Context()
-        rclpy.init(args=["--ros-args", *ros_args] if ros_args else None, context=self.context)
-        self.executor = MultiThreadedExecutor(num_threads=6, context=self.context)
+        rclpy.init(args=["--ros-args", *ros_args] if ros_args else [], context=self.context)
         self.node = Node("dmc_demo", context=self.context)
-        self.executor.add_node(self.node)
         self._nodes: list[Any] = []
-        self._thread = threading.Thread(target=self._spin, name="dmc_demo_executor", daemon=True)
+        self._clients: dict[str, Any] = {}
+        self._executor: Any = None
+        self._thread: threading.Thread | None = None
+        self._start_executor()
+
+    def _start_executor(self) -> None:
+        from rclpy.executors import MultiThreadedExecutor
+
+        self._executor = MultiThreadedExecutor(num_threads=6, context=self.context)
+        for node in (self.node, *self._nodes):
+            self._executor.add_node(node)
+        self._thread = threading.Thread(target=self._spin, args=(self._executor,), name="dmc_demo_executor",
+                                        daemon=True)
         self._thread.start()
 
-    def _spin(self) -> None:
+    def _stop_executor(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown()
+            self._executor = None
+        if self._thread is not None:
+            self._thread.join(timeout=10.0)
+            self._thread = None
+
+    @staticmethod
+    def _spin(executor: Any) -> None:
         from rclpy.executors import ExternalShutdownException
 
         with suppress(ExternalShutdownException):
-            self.executor.spin()
+            executor.spin()
+
+    @contextmanager
+    def paused(self) -> Iterator[None]:
+        """Stop spinning for the body (destroy entities there), then spin again."""
+        self._stop_executor()
+        try:
+            yield
+        finally:
+            self._start_executor()
 
     def start(self, name: str, overrides: Mapping[str, object]) -> Any:
         """Construct the pipeline node ``name`` (see nodes.pipeline) with parameter overrides and spin it."""
@@ -265,13 +328,15 @@ class Pipeline:
         parameters = [Parameter(key, value=value) for key, value in overrides.items()]
         node = node_class(name)(context=self.context, parameter_overrides=parameters)
         self._nodes.append(node)
-        self.executor.add_node(node)
+        self._executor.add_node(node)
         return node
 
-    def stop(self, node: Any) -> None:
-        self.executor.remove_node(node)
-        node.destroy_node()
-        self._nodes.remove(node)
+    def stop(self, nodes: Sequence[Any]) -> None:
+        """Destroy nodes (in the order given), the executor stopped meanwhile."""
+        with self.paused():
+            for node in nodes:
+                self._nodes.remove(node)
+                node.destroy_node()
 
     def record(self, topic: str) -> Recorder:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -286,29 +351,28 @@ class Pipeline:
         """Call a std_srvs/Trigger service; (False, why) when it is absent or does not answer."""
         from std_srvs.srv import Trigger
 
-        client = self.node.create_client(Trigger, service)
-        try:
-            if not client.wait_for_service(timeout_sec=timeout_s):
-                return False, f"service {service} is not available"
-            done = threading.Event()
-            future = client.call_async(Trigger.Request())
-            future.add_done_callback(lambda _f: done.set())
-            if not done.wait(timeout_s):
-                return False, f"service {service} did not answer within {timeout_s:.0f} s"
-            response = future.result()
-            return bool(response.success), str(response.message)
-        finally:
-            self.node.destroy_client(client)
+        client = self._clients.get(service)
+        if client is None:
+            client = self._clients[service] = self.node.create_client(Trigger, service)
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            return False, f"service {service} is not available"
+        done = threading.Event()
+        future = client.call_async(Trigger.Request())
+        future.add_done_callback(lambda _f: done.set())
+        if not done.wait(timeout_s):
+            return False, f"service {service} did not answer within {timeout_s:.0f} s"
+        response = future.result()
+        return bool(response.success), str(response.message)
 
     def close(self) -> None:
         import rclpy
 
-        for node in list(self._nodes):
-            self.stop(node)
-        self.executor.shutdown()
+        self._stop_executor()
+        for node in reversed(self._nodes):
+            node.destroy_node()
+        self._nodes.clear()
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
-        self._thread.join(timeout=5.0)
 
 
 @contextmanager
@@ -347,7 +411,8 @@ def replay_phase(pipe: Pipeline, bag: Path, answers_topic: str, label: str, quie
         try:
             counts = replayer.run()
         finally:
-            replayer.close()
+            with pipe.paused():
+                replayer.close()
     recorder.wait_for(counts.answered, RECORDER_SETTLE_S)
     with recorder.lock:
         answers = dict(recorder.answers)
@@ -447,8 +512,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
             raise DemoError(f"cannot start the pipeline: {exc}") from exc
         timings["startup_s"] = time.monotonic() - started
         mapping = replay_phase(pipe, sample.map_bag, DECISIONS_TOPIC, f"map {sample.map_bag.name}", config.quiet)
-        for node in reversed(workers):  # the mapper closes the map store when destroyed
-            pipe.stop(node)
+        pipe.stop(list(reversed(workers)))  # the mapper closes the map store when destroyed
         timings["mapping_s"] = mapping.seconds
 
         started = time.monotonic()
@@ -516,6 +580,10 @@ def _keyframes(map_path: Path) -> list[Any]:
         return list(store.iter_keyframes(with_images=False))
 
 
+def _share(hits: Sequence[bool]) -> float | None:
+    return float(np.mean(hits)) if len(hits) else None
+
+
 def _finite_or_none(value: float) -> float | None:
     return value if math.isfinite(value) else None
 
@@ -536,31 +604,22 @@ def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTr
     baseline[distance_interval_selection(truth_map.path, len(keyframes))] = True
     is_scene = truth_map.is_scene
 
-    outcomes: Counter[str] = Counter()
+    decision_outcomes: Counter[str] = Counter()
     classified = correct_class = 0
     for stamp, (message, values) in mapping.answers.items():
-        outcomes[message if message != "skipped" else f"skipped_{values.get('reason', '')}"] += 1
+        decision_outcomes[message if message != "skipped" else f"skipped_{values.get('reason', '')}"] += 1
         i = map_index.get(stamp)
         predicted = values.get("scene_class", "")
         if i is not None and predicted:
             classified += 1
             correct_class += predicted == truth_map.labels[i]
 
-    by_id = {int(kf.id): np.asarray(kf.position, dtype=float) for kf in keyframes}
-    kf_positions = np.array(list(by_id.values()), dtype=float).reshape(-1, 3)
-    n_queries = len(truth_query)
-    correct = np.zeros(n_queries, dtype=bool)
-    answered = np.zeros(n_queries, dtype=bool)
-    for i, stamp in enumerate(truth_query.stamps):
-        entry = localizing.answers.get(int(stamp))
-        if entry is None:
-            continue
-        answered[i] = True
-        error = _match_error(entry[1], by_id, truth_query.positions[i])
-        correct[i] = error is not None and error <= config.tolerance_m
-    reachable = nearest_keyframe_distance(truth_query.positions, kf_positions) <= config.tolerance_m
-    query_scene = truth_query.is_scene
-    everyone = np.ones(n_queries, dtype=bool)
+    from dmc_mapping.evaluation.localization import summarise
+
+    outcomes = query_outcomes(truth_query, localizing.answers, keyframes, config.tolerance_m)
+    localization = summarise(outcomes)
+    scene_outcomes = [o for o in outcomes if o.label != UNDEFINED_CLASS]
+    undefined_outcomes = [o for o in outcomes if o.label == UNDEFINED_CLASS]
     figures: dict[str, Any] = {
         "keyframes": len(keyframes),
         "frames": len(truth_map),
@@ -571,19 +630,21 @@ def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTr
         "keyframes_by_class": dict(sorted(Counter(kf.scene_class for kf in keyframes).items())),
         "keyframes_by_true_class": dict(sorted(true_class.items())),
         "decisions": mapping.answered,
-        "decision_outcomes": dict(sorted(outcomes.items())),
+        "decision_outcomes": dict(sorted(decision_outcomes.items())),
         "decision_timeouts": mapping.timeouts,
         "scene_accuracy": correct_class / classified if classified else math.nan,
-        "queries": n_queries,
-        "queries_scene": int(np.count_nonzero(query_scene)),
-        "matches": int(np.count_nonzero(answered)),
+        "queries": len(outcomes),
+        "queries_scene": len(scene_outcomes),
+        "matches": sum(int(stamp) in localizing.answers for stamp in truth_query.stamps),
         "match_timeouts": localizing.timeouts,
-        "recall_at_1": recall(correct, everyone),
-        "recall_at_1_scene": recall(correct, query_scene),
-        "recall_at_1_undefined": recall(correct, ~query_scene),
-        "recall_ceiling": recall(reachable, everyone),
-        "recall_ceiling_scene": recall(reachable, query_scene),
-        "recall_ceiling_undefined": recall(reachable, ~query_scene),
+        "recall_at_1": localization["recall_at_1"],
+        "recall_at_1_scene": localization["recall_at_1_scene"],
+        "recall_at_1_undefined": localization["recall_at_1_undefined"],
+        "recall_ceiling": localization["recall_ceiling"],
+        "recall_ceiling_scene": _share([o.reachable for o in scene_outcomes]),
+        "recall_ceiling_undefined": _share([o.reachable for o in undefined_outcomes]),
+        "chance_rate": localization["chance_rate"],
+        "confident_share": localization["confident_share"],
         "tolerance_m": config.tolerance_m,
         "backbone": config.backbone,
         "descriptor": config.descriptor,
