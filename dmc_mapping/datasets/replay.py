@@ -162,7 +162,7 @@ class BagReplayer:
             name = self.options.remaps.get(topic, topic)
             self._publishers[topic] = self.node.create_publisher(cls, name, self._qos_for(msgtype))
         self._clock = None
-        if self.options.publish_clock:
+        if self.options.publish_clock and CLOCK_TOPIC not in self.summary.topics:   # a recorded /clock is replayed as is
             from rosgraph_msgs.msg import Clock
 
             from dmc_mapping.ros.qos import RESULT_QOS
