@@ -239,3 +239,37 @@ def test_parameter_table_matches_the_config_file(repo_root: pathlib.Path) -> Non
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
     section = config["scene_classifier_node"]["ros__parameters"]
     assert section == {spec.name: spec.default for spec in PARAMETERS}
+
+
+def test_two_nodes_in_one_process_share_one_trunk_pass_per_frame(start, context, tmp_path: pathlib.Path) -> None:
+    from dmc_mapping.models.backbones import BackboneSpec
+    from dmc_mapping.models.engine import get_engine
+
+    classes_dir = _classes(tmp_path / "classes")
+    harness = start(classes_dir)
+    second = SceneClassifierNode(
+        "second_scene_classifier",
+        context=context,
+        parameter_overrides=[
+            Parameter("backbone", value="tiny"),
+            Parameter("device", value="cpu"),
+            Parameter("scene_classes_dir", value=str(classes_dir)),
+        ],
+    )
+    harness.executor.add_node(second)
+    try:
+        wait_for(lambda: harness.image_pub.get_subscription_count() >= 2, "both image subscriptions")
+        engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu")
+        passes_before = engine.pass_count
+        stamp_ns = harness.publish(_frame(DARK, 7), 777)  # a stamp no other test uses: nothing cached
+
+        def results() -> list[DiagnosticArray]:
+            return [m for m in harness.received() if stamp_to_ns(m.header.stamp) == stamp_ns]
+
+        wait_for(lambda: len(results()) == 2, "both nodes' results")
+        assert {result_values(m)[0] for m in results()} == {"dark"}
+        assert {m.status[0].name for m in results()} == {"/scene_classifier_node", "/second_scene_classifier"}
+        assert engine.pass_count == passes_before + 1
+    finally:
+        harness.executor.remove_node(second)
+        second.destroy_node()
