@@ -300,3 +300,35 @@ def test_evaluate_scenes_command_on_a_frames_folder(tmp_path: pathlib.Path) -> N
         assert (tmp_path / f"cm_{rule}.png").stat().st_size > 1000
     bad = parser.parse_args(["--frames", str(tmp_path / "absent"), "--labels", str(tmp_path / "labels.csv")])
     assert command.run(bad) == 2
+
+
+@pytest.mark.parametrize("compressed", [False, True])
+def test_evaluate_scenes_command_on_a_bag_with_its_label_topic(tmp_path: pathlib.Path, compressed: bool) -> None:
+    import argparse
+    import json
+
+    from dmc_mapping.datasets.bag_io import BagWriter
+    from dmc_mapping.evaluation import scenes as command
+
+    colours = {"red": (230, 20, 20), "blue": (20, 20, 230), "undefined": (120, 120, 120)}
+    order = ["red"] * 4 + ["undefined"] * 6 + ["blue"] * 4 + ["unlabelled"] * 2
+    bag = tmp_path / "traversal"
+    with BagWriter(bag, compressed=compressed) as writer:
+        for i, name in enumerate(order):
+            stamp_ns = 1_000_000_000 + i * 100_000_000
+            if name != "unlabelled":
+                writer.write_label(stamp_ns, name)
+            image = np.zeros((24, 32, 3), np.uint8)
+            image[:] = colours.get(name, (0, 0, 0))
+            writer.write_image(stamp_ns, image)
+    parser = argparse.ArgumentParser()
+    command.add_arguments(parser)
+    out = tmp_path / "out.json"
+    args = parser.parse_args(["--bag", str(bag), "--backbone", "tiny", "--device", "cpu", "--json", str(out), "--quiet"])
+    assert command.run(args) == 0
+    report = json.loads(out.read_text())
+    assert report["frames"] == {"blue": 4, "red": 4, "undefined": 6}
+    assert report["labels"].endswith("/ground_truth/scene")
+    (result,) = report["results"]
+    assert result["average_accuracy"] == 1.0 and result["undefined_accuracy"] == 1.0
+    assert command.run(parser.parse_args(["--frames", str(tmp_path), "--backbone", "tiny"])) == 2  # needs --labels
