@@ -158,7 +158,8 @@ def test_real_resnet152_separates_the_classes_far_above_chance(repo_root: Path) 
         refs[cls] = embed([cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in files])
     bag = sample / "traversal_1"
     truth = read_labels_from_bag(bag)
-    stamps, images = zip(*iter_images(bag), strict=True)
+    # every second frame: 75 queries keep every class instance and halve the CPU cost
+    stamps, images = zip(*list(iter_images(bag))[::2], strict=True)
     query = embed(list(images))
     scores = np.stack([np.linalg.norm(query[:, None] - refs[c][None], axis=2).mean(axis=1) for c in synth.ALL_CLASSES],
                       axis=1)
