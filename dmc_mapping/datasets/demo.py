@@ -43,10 +43,10 @@ JOIN_TIMEOUT_S = 120.0
 
 #: Algorithm 1 thresholds of the demo, chosen on the shipped sample from the per-frame scores that
 #: ``--details`` writes (docs/demo.md): there the biased scene distances of ResNet-152 lie in
-#: 0.37..0.48 and the combined memorability in 0.50..0.64, so the node defaults (0.5, 0.7) would take
-#: nearly every classified frame and never a memorable one. threshold_S is ``--threshold-s``.
-DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.62, "dist_min": 2.0, "dist_max": 20.0}
-DEMO_THRESHOLD_S = 0.42
+#: 0.33..0.44 and the combined memorability in 0.67..0.76, so the node defaults (0.5, 0.7) would take
+#: nearly every frame. threshold_S is ``--threshold-s``.
+DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.75, "dist_min": 2.0, "dist_max": 20.0}
+DEMO_THRESHOLD_S = 0.38
 
 
 class DemoError(RuntimeError):
