@@ -218,6 +218,23 @@ def test_a_bad_head_leaves_the_node_idle_with_a_reason(start, tmp_path: pathlib.
     assert not response.success and "head.pt" in response.message
 
 
+def test_a_trained_head_is_used_for_the_embedding(start, tmp_path: pathlib.Path) -> None:
+    import torch
+
+    from dmc_mapping.models.heads import HeadInfo, ProjectionHead, save_head
+
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(3)
+        head = ProjectionHead(64, 8, 16)
+    path = tmp_path / "head.pt"
+    save_head(path, head, HeadInfo(backbone="tiny", classes=("bright", "dark"), in_dim=64, out_dim=8, hidden_dim=16))
+    harness = start(_classes(tmp_path / "classes"), head_path=str(path))
+    assert harness.node._stats.snapshot()["state"] == "classifying"
+    assert harness.node._references is not None and harness.node._references.dim == 8  # the head's output
+    message, values, _ = harness.classify(_frame(DARK, 5), 1)
+    assert message == "dark" and 0.0 <= float(values["score"]) <= 2.0  # distances of unit vectors
+
+
 def test_min_process_distance_skips_frames_of_a_standing_robot(start, tmp_path: pathlib.Path) -> None:
     harness = start(_classes(tmp_path / "classes"), min_process_distance=5.0)
     wait_for(lambda: harness.odom_pub.get_subscription_count() > 0, "the node's odometry subscription")
