@@ -188,6 +188,11 @@ def test_run_gives_every_strategy_a_row_per_share(frames):
     assert len({r["inclusion_mean"] for r in result["distance"]}) == 1
     assert all({"threshold_s", "threshold_mem", "dist_max", "b_mem"} <= set(r) for r in result["dmc"])
     assert all("threshold_s_per_seed" in r and len(r["threshold_s_per_seed"]) == 2 for r in result["context"])
+    # every reported setting is one the mapper node accepts (its parameter ranges)
+    for row in result["context"] + result["dmc"] + result["memorability"]:
+        assert 0.0 <= row.get("threshold_s", 0.0) <= 100.0
+        assert 0.0 <= row.get("threshold_mem", 0.0) <= 1.0
+        assert row["dist_max"] >= 0.0
     # with a perfect classifier, context at 100 % beats distance mapping
     assert result["context"][-1]["inclusion_mean"] > result["distance"][-1]["inclusion_mean"] + 30.0
 

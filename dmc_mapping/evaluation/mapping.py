@@ -78,8 +78,8 @@ class MappingSettings:
         for name in ("reference_fraction", "undefined_reference_fraction", "dmc_memorability_fraction"):
             if not 0.0 <= getattr(self, name) < 1.0:
                 raise ValueError(f"{name} must be in [0, 1), got {getattr(self, name)}")
-        if not math.isfinite(self.b_mem):
-            raise ValueError(f"b_mem must be finite, got {self.b_mem}")
+        if not -1.0 <= self.b_mem <= 1.0:
+            raise ValueError(f"b_mem must be in [-1, 1] (the mapper's range), got {self.b_mem}")
         if not (math.isfinite(self.dist_min) and self.dist_min >= 0.0):
             raise ValueError(f"dist_min must be >= 0 metres, got {self.dist_min}")
 
@@ -254,10 +254,11 @@ class MappingExperiment:
 
     @staticmethod
     def _lower_threshold(values: np.ndarray, k: int) -> float:
-        """A threshold t with exactly the k smallest values below it (ties aside)."""
+        """A threshold t with exactly the k smallest values below it (ties aside); for k = 0 it is
+        0 when every value is >= 0 (scene scores are distances), so it stays in the node's range."""
         ordered = np.sort(values[np.isfinite(values)])
         if k <= 0 or ordered.size == 0:
-            return float(ordered[0] - 1.0) if ordered.size else 0.0
+            return min(0.0, float(ordered[0])) if ordered.size else 0.0
         if k >= ordered.size:
             return float(ordered[-1] + 1.0)
         return float(0.5 * (ordered[k - 1] + ordered[k]))
