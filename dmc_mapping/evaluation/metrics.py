@@ -69,4 +69,6 @@ def format_number(value: float, digits: int = 1, signed: bool = False) -> str:
     """Table text for a figure: fixed digits, ``n/a`` for NaN."""
     if value is None or not math.isfinite(value):
         return "n/a"
+    if abs(value) < 0.5 * 10.0**-digits:
+        value = 0.0  # no "-0.0" for a change that rounds to nothing
     return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
