@@ -228,3 +228,26 @@ def test_cli_writes_the_json_and_reports_bad_input(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
     assert main(["evaluate", "mapping", str(path), "--traversal", "nope", "--no-progress"]) == 2
     assert "no traversal 'nope'" in capsys.readouterr().err
+
+
+def test_metric_helpers_say_nan_instead_of_inventing_numbers():
+    from dmc_mapping.evaluation.metrics import (
+        confusion_matrix,
+        format_number,
+        inclusion,
+        mean_std,
+        recall_at_1,
+        relative_change,
+    )
+
+    scene = np.array([True, True, False, True])
+    assert inclusion([True, False, False, True], scene) == pytest.approx(200 / 3)
+    assert inclusion([True, False, False, True], scene, pool=[False, True, True, True]) == pytest.approx(50.0)
+    assert math.isnan(inclusion([True] * 4, np.zeros(4, bool)))
+    assert relative_change(60.0, 50.0) == pytest.approx(20.0)
+    assert math.isnan(relative_change(10.0, 0.0))
+    assert recall_at_1([True, False, True, True], [True, True, False, False]) == pytest.approx(50.0)
+    assert math.isnan(recall_at_1([True], [False]))
+    assert mean_std([1.0, float("nan"), 3.0]) == (2.0, 1.0)
+    assert confusion_matrix(["a", "b", "x"], ["a", "a", "a"], ["a", "b"]).tolist() == [[1, 0], [1, 0]]
+    assert format_number(float("nan")) == "n/a" and format_number(-0.01, signed=True) == "+0.0"
