@@ -206,6 +206,9 @@ class BagReplayer:
         wall_anchor: float | None = None
         bag_anchor = 0
         last_clock: int | None = None
+        # Lock-step waits for an image's answer just before the NEXT image, so the odometry recorded
+        # after an image is already out and the mapper can interpolate its pose instead of holding it.
+        unanswered: int | None = None
         reader = open_reader(self.bag)
         try:
             connections = [c for c in reader.connections if c.topic in self._publishers]
@@ -213,6 +216,9 @@ class BagReplayer:
                 for connection, timestamp, raw in reader.messages(connections=connections):
                     if wall_anchor is None:
                         wall_anchor, bag_anchor = time.monotonic(), timestamp
+                    if connection.topic == image_topic and unanswered is not None:
+                        wall_anchor += self._wait_for_answer(unanswered)  # keep the bag's spacing after the wait
+                        unanswered = None
                     if options.rate > 0:
                         delay = wall_anchor + (timestamp - bag_anchor) / 1e9 / options.rate - time.monotonic()
                         if delay > 0:
@@ -229,10 +235,11 @@ class BagReplayer:
                         continue
                     counts.images += 1
                     if options.lockstep:
-                        waited = self._wait_for_answer(self._image_stamp(raw))
-                        wall_anchor += waited   # keep the bag's spacing after the wait
+                        unanswered = self._image_stamp(raw)
                     if self.on_progress is not None:
                         self.on_progress(counts.images, images_total)
+                if unanswered is not None:
+                    self._wait_for_answer(unanswered)
             except Exception as exc:
                 raise BagError(f"bag {self.bag} is corrupt or truncated after {counts.messages} messages: {exc}") from None
         finally:
