@@ -203,6 +203,8 @@ def test_runtime_parameters_apply_and_invalid_ones_are_refused(start, tmp_path: 
     assert message == "undefined" and values["rejected"] == "true"
     refused = harness.set_parameters(aggregation="vote")
     assert not refused[0].successful and "aggregation" in refused[0].reason
+    refused = harness.set_parameters(backbone="vgg16_places")
+    assert not refused[0].successful and "backbone must be" in refused[0].reason
     refused = harness.set_parameters(backbone="torchvision:resnet18")
     assert not refused[0].successful and "checkpoint_path" in refused[0].reason
     assert all(r.successful for r in harness.set_parameters(rejection="none", aggregation="knn", knn_k=1))

@@ -121,6 +121,8 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
     except ValueError as error:
         return str(error)
     backbone = str(values["backbone"])
+    if backbone not in ("resnet152_imagenet", "tiny") and not backbone.startswith("torchvision:"):
+        return f"backbone must be resnet152_imagenet, torchvision:<arch> or tiny, not {backbone!r}"
     if backbone.startswith("torchvision:") and not str(values["checkpoint_path"]):
         return f"backbone {backbone} needs checkpoint_path (nothing is downloaded)"
     if values["device"] == "cuda":
