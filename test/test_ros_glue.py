@@ -192,3 +192,41 @@ def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport
 def test_unknown_transport_is_refused() -> None:
     with pytest.raises(ValueError, match="image_transport"):
         image_topic_for("/cam", "theora")
+
+
+def _odometry(stamp_ns: int, x: float):
+    from nav_msgs.msg import Odometry
+
+    from dmc_mapping.ros.conversions import ns_to_stamp
+
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(stamp_ns)
+    msg.pose.pose.position.x = x
+    msg.pose.pose.orientation.w = 1.0
+    return msg
+
+
+def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node) -> None:
+    from dmc_mapping.ros.odometry_input import OdometryTracker
+
+    stats = NodeStatistics(node)
+    restarts: list[int] = []
+    tracker = OdometryTracker(stats, lambda: 2.0, on_restart=lambda: restarts.append(1))
+    second = 1_000_000_000
+    for i in range(5):
+        tracker.on_odometry(_odometry(100 * second + i * second, float(i)))
+    tracker.on_odometry(_odometry(104 * second + 1, float("nan")))
+    assert stats.get("odom_skipped_non_finite") == 1
+    assert tracker.path_position_at(int(101.5 * second)) == pytest.approx(1.5)
+
+    assert tracker.admit(100 * second, 1.5) == (True, 0.0)
+    tracker.mark_processed(0.0)
+    assert tracker.admit(101 * second, 1.5) == (False, 1.0)
+    assert tracker.admit(102 * second, 1.5) == (True, 2.0)
+    assert tracker.admit(50 * second, 1.5) == (True, None)  # no pose: processed, counted
+    assert stats.get("skipped_distance") == 1 and stats.get("no_pose") == 1
+
+    tracker.on_odometry(_odometry(10 * second, 0.0))  # a bag started again
+    assert restarts == [1] and stats.get("time_resets") == 1
+    assert tracker.path_position_at(100 * second) is None
+    assert tracker.admit(10 * second, 1.5) == (True, 0.0)  # the gate forgot the last processed frame

@@ -245,7 +245,7 @@ def test_min_process_distance_skips_frames_of_a_standing_robot(start, tmp_path: 
         odom.header = Header(stamp=ns_to_stamp(START_NS + i * 50_000_000), frame_id="odom")
         odom.pose.pose.orientation.w = 1.0
         harness.odom_pub.publish(odom)
-        wait_for(lambda n=i + 1: len(harness.node._trajectory) == n, f"odometry sample {i}")
+        wait_for(lambda n=i + 1: harness.node._stats.get("odom_in") == n, f"odometry sample {i}")
     harness.classify(_frame(BRIGHT, 1), 1)
     harness.publish(_frame(BRIGHT, 2), 2)
     wait_for(lambda: harness.node._stats.get("skipped_distance") == 1, "the second frame to be skipped")

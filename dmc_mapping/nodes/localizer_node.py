@@ -43,13 +43,13 @@ from dmc_mapping.core.localization import (
     build_index,
     load_map_descriptors,
 )
-from dmc_mapping.core.trajectory import Trajectory
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
-from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import ImageConversionError, image_to_rgb
 from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
 
@@ -196,11 +196,11 @@ class LocalizerNode(Node):
         self._live = bool(values["follow_live_map"])
         self._state_lock = threading.Lock()  # guards _state, _describer
         self._load_lock = threading.Lock()  # one map load at a time
-        self._odom_lock = threading.Lock()  # the Trajectory is not thread-safe
         self._state: _MapState | None = None
         self._describer: Describer | None = None
-        self._trajectory = Trajectory()
-        self._latest_odom_ns: int | None = None
+        self._odometry = OdometryTracker(
+            self._stats, lambda: float(self._params["time_jump_reset_s"]), on_restart=self._restart_tracking  # type: ignore[arg-type]
+        )
         self._closed = False
 
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "/localizer/pose", RESULT_QOS)
@@ -227,7 +227,7 @@ class LocalizerNode(Node):
             self._load_map()
             source = str(values["map_path"])
 
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, SENSOR_QOS)
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._odometry.on_odometry, SENSOR_QOS)
         create_image_subscription(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
         )
@@ -392,7 +392,7 @@ class LocalizerNode(Node):
             rgb = image_to_rgb(image)
         except ImageConversionError as error:
             raise ValueError(f"keyframe {keyframe_id}: {error}") from error
-        vector = describer.describe_frame((stamp_to_ns(image.header.stamp), image.header.frame_id), rgb)
+        vector = describer.describe_frame(frame_key(image.header), rgb)
         if path_position is None:  # an older mapper: chain the distances between keyframes
             step = parse_float(values, "distance_since_last") or 0.0
             last = state.localizer.index.path_positions[-1] if state is not None else 0.0
@@ -416,22 +416,11 @@ class LocalizerNode(Node):
 
     # --- queries ----------------------------------------------------------------------------
 
-    def _on_odometry(self, msg: Odometry) -> None:
-        sample = odometry_to_pose(msg)
-        reset_ns = float(self._params["time_jump_reset_s"]) * 1e9
-        with self._odom_lock:
-            if self._latest_odom_ns is not None and sample.stamp_ns < self._latest_odom_ns - reset_ns:
-                self._trajectory.reset()
-                self._latest_odom_ns = None
-                with self._state_lock:
-                    if self._state is not None:
-                        self._state.localizer.reset()
-                self._stats.count("time_resets")
-                self.get_logger().info("odometry time jumped back: trajectory and tracking restarted")
-            if self._trajectory.add(sample):
-                self._latest_odom_ns = sample.stamp_ns
-            else:
-                self._stats.set("odometry_skipped", dict(self._trajectory.skipped))
+    def _restart_tracking(self) -> None:
+        """Odometry started again (a replayed bag): the predicted position means nothing now."""
+        with self._state_lock:
+            if self._state is not None:
+                self._state.localizer.reset()
 
     def _on_image(self, header: Header, rgb: np.ndarray) -> None:
         self._worker.submit(_Query(header, rgb))
@@ -446,15 +435,14 @@ class LocalizerNode(Node):
             return
         stamp_ns = stamp_to_ns(query.header.stamp)
         try:
-            descriptor = state.describer.describe_frame((stamp_ns, query.header.frame_id), query.rgb)
+            descriptor = state.describer.describe_frame(frame_key(query.header), query.rgb)
         except ValueError as error:
             self._stats.count("skipped_bad_image")
             self._stats.warn_throttled("describe", f"cannot describe a frame: {error}")
             return
         if state.pca is not None:
             descriptor = state.pca.apply(descriptor[None, :])[0]
-        with self._odom_lock:
-            path_position = self._trajectory.path_position_at(stamp_ns)
+        path_position = self._odometry.path_position_at(stamp_ns)
         if path_position is None:
             self._stats.count("no_odometry")
         with self._state_lock:

@@ -27,11 +27,11 @@ from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
 from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParams, score_frame
-from dmc_mapping.core.trajectory import Trajectory
-from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
 
@@ -139,11 +139,6 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
     return None
 
 
-def frame_key(header: Header) -> tuple[int, str]:
-    """The shared engine's cache key of a frame: every node of the process must use the same one."""
-    return stamp_to_ns(header.stamp), header.frame_id
-
-
 @dataclass(frozen=True)
 class CameraFrame:
     header: Header
@@ -190,9 +185,7 @@ class MemorabilityNode(Node):
         self._changed: set[str] = {"*"}  # parameters changed since the worker last built its components
         self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=parameter_refusal)
         values = self._params.values
-        self._trajectory = Trajectory()
-        self._latest_odom_ns: int | None = None
-        self._last_processed_position: float | None = None
+        self._odometry = OdometryTracker(self._stats, lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._components = Components(None, None, None)
         self._resmem_off_reason = ""
         self._detector_off_reason = ""
@@ -204,7 +197,7 @@ class MemorabilityNode(Node):
         create_image_subscription(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
         )
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, SENSOR_QOS)
+        self.create_subscription(Odometry, str(values["odom_topic"]), self._odometry.on_odometry, SENSOR_QOS)
         self.get_logger().info(
             f"scoring {values['image_topic']} ({values['image_transport']}) onto {SCORE_TOPIC}: "
             f"memorability {'on' if self._components.resmem else 'off'}, entropy "
@@ -288,35 +281,11 @@ class MemorabilityNode(Node):
         """The counters this node publishes on /diagnostics (frames_in, processed, dropped, skips)."""
         return self._stats
 
-    def _on_odometry(self, msg: Odometry) -> None:
-        self._stats.count("odom_in")
-        sample = odometry_to_pose(msg)
-        reset_ns = int(float(self._params["time_jump_reset_s"]) * 1e9)  # type: ignore[arg-type]
-        with self._lock:
-            if self._latest_odom_ns is not None and sample.stamp_ns < self._latest_odom_ns - reset_ns:
-                self.get_logger().info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
-                self._trajectory.reset()
-                self._last_processed_position = None
-            self._latest_odom_ns = max(sample.stamp_ns, self._latest_odom_ns or sample.stamp_ns)
-            before = self._trajectory.skipped.copy()
-            if not self._trajectory.add(sample):
-                reason = next(iter(self._trajectory.skipped - before), "invalid")
-                self._stats.count(f"odom_skipped_{reason}")
-                self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
-
     def _on_image(self, header: Header, rgb: np.ndarray) -> None:
-        stamp_ns = stamp_to_ns(header.stamp)
         min_distance = float(self._params["min_process_distance"])  # type: ignore[arg-type]
-        with self._lock:
-            position = self._trajectory.path_position_at(stamp_ns)
-            last = self._last_processed_position
-        if min_distance > 0.0:
-            if position is None:
-                self._stats.count("no_pose")
-            elif last is not None and abs(position - last) < min_distance:
-                self._stats.count("skipped_distance")
-                return
-        self._worker.submit(CameraFrame(header, rgb, position))
+        admitted, position = self._odometry.admit(stamp_to_ns(header.stamp), min_distance)
+        if admitted:
+            self._worker.submit(CameraFrame(header, rgb, position))
 
     # --- work -----------------------------------------------------------------------------------
 
@@ -341,9 +310,7 @@ class MemorabilityNode(Node):
         values = result.as_dict()
         message = f"score {result.score:.3f}" if math.isfinite(result.score) else "score nan"
         self._publisher.publish(result_array(header, self.get_fully_qualified_name(), message, values))
-        with self._lock:
-            if frame.path_position is not None:
-                self._last_processed_position = frame.path_position
+        self._odometry.mark_processed(frame.path_position)
         self._stats.count("processed")
         self._stats.record_latency(time.monotonic() - started)
 

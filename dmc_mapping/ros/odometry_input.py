@@ -1,0 +1,90 @@
+"""Odometry as the per-frame nodes (scene classifier, memorability, localizer) need it.
+
+Each of them asks "how far along the path was this image taken?" from its own worker thread
+while odometry arrives on the executor's, so the buffer is locked here once. Bad samples are
+skipped by ``core.trajectory.Trajectory`` and counted on /diagnostics as
+``odom_skipped_<reason>``; a stamp much older than the newest (a bag started again) restarts the
+buffer instead of being refused forever. ``min_process_distance`` lives here too: a stationary or
+slow robot then costs no network time.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Callable
+
+from nav_msgs.msg import Odometry
+from std_msgs.msg import Header
+
+from dmc_mapping.core.trajectory import Trajectory
+from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.diagnostics import NodeStatistics
+
+
+def frame_key(header: Header) -> tuple[int, str]:
+    """The shared engine's cache key of a frame: every node of a process must use the same one."""
+    return stamp_to_ns(header.stamp), header.frame_id
+
+
+class OdometryTracker:
+    def __init__(
+        self,
+        stats: NodeStatistics,
+        time_jump_reset_s: Callable[[], float],
+        on_restart: Callable[[], None] | None = None,
+    ) -> None:
+        """``time_jump_reset_s`` is read at every sample, so a parameter change applies at once."""
+        self._stats = stats
+        self._time_jump_reset_s = time_jump_reset_s
+        self._on_restart = on_restart
+        self._lock = threading.Lock()
+        self._trajectory = Trajectory()
+        self._latest_ns: int | None = None
+        self._last_processed: float | None = None
+
+    def on_odometry(self, msg: Odometry) -> None:
+        self._stats.count("odom_in")
+        sample = odometry_to_pose(msg)
+        reset_ns = self._time_jump_reset_s() * 1e9
+        restarted = False
+        with self._lock:
+            if self._latest_ns is not None and sample.stamp_ns < self._latest_ns - reset_ns:
+                self._trajectory.reset()
+                self._latest_ns, self._last_processed = None, None
+                restarted = True
+            before = self._trajectory.skipped.copy()
+            if self._trajectory.add(sample):
+                self._latest_ns = sample.stamp_ns
+            else:
+                reason = next(iter(self._trajectory.skipped - before), "invalid")
+                self._stats.count(f"odom_skipped_{reason}")
+                self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
+        if restarted:
+            self._stats.count("time_resets")
+            self._stats.logger.info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
+            if self._on_restart is not None:
+                self._on_restart()
+
+    def path_position_at(self, stamp_ns: int) -> float | None:
+        with self._lock:
+            return self._trajectory.path_position_at(stamp_ns)
+
+    def admit(self, stamp_ns: int, min_distance: float) -> tuple[bool, float | None]:
+        """(process this frame?, its path position). With ``min_distance`` > 0, a frame closer than
+        that to the last processed one is refused and counted ``skipped_distance``; a frame without
+        a pose is processed (counted ``no_pose``), since refusing it would starve a robot without odometry."""
+        with self._lock:
+            position = self._trajectory.path_position_at(stamp_ns)
+            last = self._last_processed
+        if min_distance > 0.0:
+            if position is None:
+                self._stats.count("no_pose")
+            elif last is not None and abs(position - last) < min_distance:
+                self._stats.count("skipped_distance")
+                return False, position
+        return True, position
+
+    def mark_processed(self, position: float | None) -> None:
+        if position is not None:
+            with self._lock:
+                self._last_processed = position
