@@ -134,6 +134,27 @@ def test_demo_refuses_a_missing_or_incomplete_bags_folder(tmp_path: Path) -> Non
 
 
 @pytest.mark.ros
+def test_demo_refuses_to_mix_its_replay_with_another_publisher(tmp_path: Path, small_bags: Path) -> None:
+    import rclpy
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+
+    context = Context()
+    rclpy.init(context=context)
+    try:
+        intruder = rclpy.create_node("odometry_intruder", context=context)
+        intruder.create_publisher(Odometry, "/odom", 10)
+        result = run_demo(tmp_path, "--bags", str(small_bags), "--map", str(tmp_path / "demo.db"),
+                          "--backbone", "tiny", "--quiet")
+        intruder.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "publishes /odom" in result.stderr and "ROS_DOMAIN_ID" in result.stderr
+    assert "Traceback" not in result.stderr
+
+
+@pytest.mark.ros
 @pytest.mark.slow
 def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path) -> None:
     out = tmp_path / "demo.json"

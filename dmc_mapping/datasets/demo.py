@@ -129,24 +129,30 @@ class TraversalTruth:
 
 
 def read_truth(bag: Path) -> TraversalTruth:
-    """Ground truth of a bag: labels from ``/ground_truth/scene`` (else ``labels.csv``), poses from odometry."""
+    """Ground truth of a bag: labels from ``/ground_truth/scene`` (else ``labels.csv``; a frame without a
+    label counts as undefined), positions and path length from the whole odometry (no glitch filter:
+    ground truth is taken as recorded)."""
     from dmc_mapping.core.trajectory import PoseSample, Trajectory
-    from dmc_mapping.datasets.bag_io import LABEL_TOPIC, iter_messages, stamp_of, summarize
+    from dmc_mapping.datasets.bag_io import LABEL_TOPIC, BagError, iter_messages, stamp_of, summarize
     from dmc_mapping.datasets.labels import LabelError, read_labels
 
-    summary = summarize(bag)
-    topics = tuple(t for t in (summary.image_topic, summary.odom_topic, summary.label_topic) if t)
-    stamps: list[int] = []
-    bag_labels: dict[int, str] = {}
-    trajectory = Trajectory(max_jump_m=1.0e9)
-    for topic, _, msg in iter_messages(bag, topics):
-        if topic == summary.image_topic:
-            stamps.append(stamp_of(msg))
-        elif topic == summary.odom_topic:
-            p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
-        elif topic == LABEL_TOPIC and msg.status:
-            bag_labels[stamp_of(msg)] = msg.status[0].message
+    try:
+        summary = summarize(bag)
+        odometry_count = summary.topics[str(summary.odom_topic)][1]
+        topics = tuple(t for t in (summary.image_topic, summary.odom_topic, summary.label_topic) if t)
+        stamps: list[int] = []
+        bag_labels: dict[int, str] = {}
+        trajectory = Trajectory(max_jump_m=1.0e9, max_samples=max(odometry_count, 2))
+        for topic, _, msg in iter_messages(bag, topics):
+            if topic == summary.image_topic:
+                stamps.append(stamp_of(msg))
+            elif topic == summary.odom_topic:
+                p, q = msg.pose.pose.position, msg.pose.pose.orientation
+                trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+            elif topic == LABEL_TOPIC and msg.status:
+                bag_labels[stamp_of(msg)] = msg.status[0].message
+    except BagError as exc:
+        raise DemoError(str(exc)) from None
     if bag_labels:
         labels = [bag_labels.get(s, UNDEFINED_CLASS) for s in stamps]
     else:
@@ -338,6 +344,21 @@ class Pipeline:
                 self._nodes.remove(node)
                 node.destroy_node()
 
+    def check_alone(self, bag: Path, answers_topic: str) -> None:
+        """DemoError when another process on this ROS domain publishes what the demo replays or waits
+        for: its messages would mix with the bag's (odometry going backwards, foreign decisions)."""
+        from dmc_mapping.datasets.bag_io import summarize
+
+        summary = summarize(bag)
+        foreign = [t for t in (summary.image_topic, summary.odom_topic, summary.label_topic)
+                   if t and self.node.count_publishers(t) > 0]
+        if self.node.count_publishers(answers_topic) > 1:
+            foreign.append(answers_topic)
+        if foreign:
+            raise DemoError(
+                f"another process on ROS domain {self.context.get_domain_id()} publishes {', '.join(foreign)}: "
+                "its messages would mix with the demo's; stop it or set ROS_DOMAIN_ID to a free domain")
+
     def record(self, topic: str) -> Recorder:
         from diagnostic_msgs.msg import DiagnosticArray
 
@@ -397,8 +418,10 @@ def replay_phase(pipe: Pipeline, bag: Path, answers_topic: str, label: str, quie
     """Replay ``bag`` in lock-step on ``answers_topic`` with a progress bar; the answers by stamp."""
     from tqdm import tqdm
 
+    from dmc_mapping.datasets.bag_io import BagError
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
 
+    pipe.check_alone(bag, answers_topic)
     recorder = pipe.record(answers_topic)
     options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=ANSWER_TIMEOUT_S,
                             decisions_topic=answers_topic, publish_clock=False)
@@ -410,6 +433,8 @@ def replay_phase(pipe: Pipeline, bag: Path, answers_topic: str, label: str, quie
         replayer = BagReplayer(bag, options, node=pipe.node, on_progress=progress)
         try:
             counts = replayer.run()
+        except BagError as exc:
+            raise DemoError(str(exc)) from None
         finally:
             with pipe.paused():
                 replayer.close()
@@ -491,6 +516,13 @@ def remove_map(path: Path) -> None:
             candidate.unlink()
 
 
+def _startup_errors() -> tuple[type[Exception], ...]:
+    from rclpy.exceptions import ParameterException
+
+    # MapStoreError and CheckpointError are RuntimeErrors; a programming error keeps its traceback
+    return (ValueError, RuntimeError, OSError, ParameterException)
+
+
 def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Both phases and the summary; DemoError for unusable inputs or a node that cannot start."""
     config.validate()
@@ -501,6 +533,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
     config.map_path.parent.mkdir(parents=True, exist_ok=True)
     ros_args = ["--params-file", str(config.params_file)] if config.params_file else []
     timings: dict[str, float] = {}
+    startup_errors = _startup_errors()
     with pipeline(ros_args) as pipe:
         started = time.monotonic()
         log(f"starting the scene classifier ({config.backbone}), memorability and mapper nodes ...")
@@ -508,7 +541,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         try:
             for name in ("scene_classifier_node", "memorability_node", "dmc_mapper_node"):
                 workers.append(pipe.start(name, overrides[name]))
-        except Exception as exc:  # a node refusing its parameters, a model that cannot load
+        except startup_errors as exc:  # a node refusing its parameters, a model or map that cannot load
             raise DemoError(f"cannot start the pipeline: {exc}") from exc
         timings["startup_s"] = time.monotonic() - started
         mapping = replay_phase(pipe, sample.map_bag, DECISIONS_TOPIC, f"map {sample.map_bag.name}", config.quiet)
@@ -518,7 +551,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         started = time.monotonic()
         try:
             pipe.start("localizer_node", overrides["localizer_node"])
-        except Exception as exc:
+        except startup_errors as exc:
             raise DemoError(f"cannot start the localizer: {exc}") from exc
         loaded, message = pipe.trigger("/localizer_node/reload_map")
         if not loaded:
@@ -726,14 +759,14 @@ def run(args: argparse.Namespace) -> int:
                         quiet=args.quiet)
     try:
         figures = run_demo(config)
-    except DemoError as exc:
+        print(format_summary(figures))
+        if config.json_path is not None:
+            config.json_path.parent.mkdir(parents=True, exist_ok=True)
+            config.json_path.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+            print(f"figures written to {config.json_path}")
+    except (DemoError, OSError) as exc:  # OSError: an output (map, --json, --details) cannot be written
         print(f"dmc-mapping demo: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
-    print(format_summary(figures))
-    if config.json_path is not None:
-        config.json_path.parent.mkdir(parents=True, exist_ok=True)
-        config.json_path.write_text(json.dumps(figures, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-        print(f"figures written to {config.json_path}")
     return 0
