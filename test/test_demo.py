@@ -22,10 +22,12 @@ from dmc_mapping.datasets.demo import (
     DemoError,
     TraversalTruth,
     distance_interval_selection,
+    distance_map_path,
     find_sample,
     inclusion_fraction,
     query_outcomes,
     read_truth,
+    write_distance_map,
 )
 from dmc_mapping.datasets.synth import SynthConfig, generate
 
@@ -80,6 +82,7 @@ def test_query_outcomes_judge_matches_by_position_and_count_unanswered_frames_as
         labels=["undefined", "roundabout", "roundabout", "undefined"],
         positions=np.array([[1.0, 0, 0], [12.0, 0, 0], [29.0, 0, 0], [500.0, 0, 0]]),
         path=np.array([1.0, 12.0, 29.0, 500.0]),
+        orientations=np.tile([0.0, 0.0, 0.0, 1.0], (4, 1)),
     )
     answers = {
         100: ("confident", {"keyframe_id": "1", "window": "global", "confident": "true"}),
@@ -105,6 +108,26 @@ def test_truth_of_a_synth_traversal_matches_its_labels_csv(small_bags: Path) -> 
     assert len(truth) == 40 and np.all(np.diff(truth.stamps) > 0)
     assert np.all(np.isfinite(truth.positions)) and np.all(np.diff(truth.path) > 0)
     assert 0 < int(truth.is_scene.sum()) < 40
+
+
+def test_distance_map_holds_the_chosen_frames_with_their_poses_and_true_classes(tmp_path: Path,
+                                                                              small_bags: Path) -> None:
+    from dmc_mapping.core.visual_map import VisualMap
+
+    truth = read_truth(small_bags / "traversal_0")
+    chosen = distance_interval_selection(truth.path, 6)
+    path = distance_map_path(tmp_path / "demo.db")
+    assert path.name == "demo_distance.db"
+    assert write_distance_map(path, small_bags / "traversal_0", truth, chosen) == 6
+    with VisualMap.open(path, "read") as store:
+        keyframes = list(store.iter_keyframes())
+    assert [kf.stamp_ns for kf in keyframes] == truth.stamps[chosen].tolist()
+    assert [kf.scene_class for kf in keyframes] == [truth.labels[i] for i in chosen]
+    assert {kf.reason for kf in keyframes} == {"distance"}
+    assert np.allclose([kf.position for kf in keyframes], truth.positions[chosen])
+    assert keyframes[0].image.shape == (240, 320, 3)
+    # written again, the map is replaced rather than appended to
+    assert write_distance_map(path, small_bags / "traversal_0", truth, chosen[:2]) == 2
 
 
 def test_find_sample_names_what_is_missing(tmp_path: Path, small_bags: Path) -> None:
@@ -171,9 +194,12 @@ def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path
     assert sum(figures["keyframes_by_reason"].values()) == figures["keyframes"]
     assert sum(figures["keyframes_by_true_class"].values()) == figures["keyframes"]
     for key in ("scene_class_inclusion", "distance_baseline_inclusion", "recall_at_1_scene",
-                "recall_at_1_undefined", "recall_ceiling"):
+                "recall_at_1_undefined", "recall_ceiling", "distance_baseline_recall_at_1_scene",
+                "distance_baseline_recall_at_1_undefined"):
         assert 0.0 <= figures[key] <= 1.0, key
     assert figures["queries"] == 40 and figures["matches"] == 40 and figures["match_timeouts"] == 0
+    assert figures["distance_baseline_matches"] == 40
+    assert Path(figures["distance_baseline_map"]) == tmp_path / "maps" / "demo_distance.db"
     assert "R@1 scene-class frames" in first.stdout
 
     # the map is rebuilt, not appended to, on every run

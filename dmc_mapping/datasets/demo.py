@@ -116,6 +116,7 @@ class TraversalTruth:
     labels: list[str]
     positions: np.ndarray  # float [N, 3]; NaN where no odometry covers the stamp
     path: np.ndarray       # float [N]; metres along the odometry path, NaN likewise
+    orientations: np.ndarray  # float [N, 4] quaternions x, y, z, w; NaN likewise
 
     def __len__(self) -> int:
         return int(self.stamps.size)
@@ -162,13 +163,14 @@ def read_truth(bag: Path) -> TraversalTruth:
             raise DemoError(str(exc)) from None
         labels = [csv_labels.label_for(i, s) or UNDEFINED_CLASS for i, s in enumerate(stamps)]
     positions = np.full((len(stamps), 3), np.nan)
+    orientations = np.full((len(stamps), 4), np.nan)
     path = np.full(len(stamps), np.nan)
     for i, stamp in enumerate(stamps):
         pose = trajectory.pose_at(stamp)
         if pose is not None:
-            positions[i] = pose.position
+            positions[i], orientations[i] = pose.position, pose.orientation
             path[i] = trajectory.path_position_at(stamp)
-    return TraversalTruth(np.array(stamps, dtype=np.int64), labels, positions, path)
+    return TraversalTruth(np.array(stamps, dtype=np.int64), labels, positions, path, orientations)
 
 
 # --------------------------------------------------------------------------------------- metrics
@@ -336,6 +338,11 @@ class Pipeline:
         self._nodes.append(node)
         self._executor.add_node(node)
         return node
+
+    @property
+    def nodes(self) -> tuple[Any, ...]:
+        """The pipeline nodes started and not yet stopped (the demo's own node aside)."""
+        return tuple(self._nodes)
 
     def stop(self, nodes: Sequence[Any]) -> None:
         """Destroy nodes (in the order given), the executor stopped meanwhile."""
@@ -516,6 +523,39 @@ def remove_map(path: Path) -> None:
             candidate.unlink()
 
 
+def distance_map_path(map_path: Path) -> Path:
+    """Where the distance-interval map of the same size is written: ``maps/demo_distance.db``."""
+    return map_path.with_name(f"{map_path.stem}_distance{map_path.suffix or '.db'}")
+
+
+def write_distance_map(path: Path, bag: Path, truth: TraversalTruth, chosen: np.ndarray) -> int:
+    """A map store holding the ``chosen`` frames of ``bag`` as keyframes (the distance baseline),
+    labelled with their ground-truth class; returns the number of keyframes written."""
+    from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
+    from dmc_mapping.datasets.bag_io import BagError, iter_images
+
+    wanted = {int(truth.stamps[i]): int(i) for i in chosen}
+    remove_map(path)
+    previous: float | None = None
+    try:
+        with VisualMap.open(path, "create") as store:
+            for stamp, rgb in iter_images(bag):
+                i = wanted.get(stamp)
+                if i is None:
+                    continue
+                position, orientation = truth.positions[i], truth.orientations[i]
+                store.append(Keyframe(
+                    stamp_ns=stamp, frame_id="camera", position=tuple(position), orientation=tuple(orientation),
+                    scene_class=truth.labels[i], score=math.nan, memorability=math.nan, reason="distance",
+                    distance_since_last=0.0 if previous is None else float(truth.path[i]) - previous,
+                    path_position=float(truth.path[i]), image=rgb,
+                ))  # fmt: skip
+                previous = float(truth.path[i])
+            return len(store)
+    except (BagError, MapStoreError, ValueError) as exc:
+        raise DemoError(f"cannot write the distance-interval map {path}: {exc}") from None
+
+
 def _startup_errors() -> tuple[type[Exception], ...]:
     from rclpy.exceptions import ParameterException
 
@@ -560,7 +600,24 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         localizing = replay_phase(pipe, sample.query_bag, MATCH_TOPIC, f"localize {sample.query_bag.name}",
                                   config.quiet)
         timings["localization_s"] = localizing.seconds
+
+        # the same queries against a distance-interval map of the same size, built from the same traversal
+        baseline_path = distance_map_path(config.map_path)
+        chosen = distance_interval_selection(truth_map.path, len(_keyframes(config.map_path)))
+        write_distance_map(baseline_path, sample.map_bag, truth_map, chosen)
+        pipe.stop(list(pipe.nodes))
+        try:
+            pipe.start("localizer_node", {**overrides["localizer_node"], "map_path": str(baseline_path)})
+        except startup_errors as exc:
+            raise DemoError(f"cannot start the localizer: {exc}") from exc
+        loaded, message = pipe.trigger("/localizer_node/reload_map")
+        if not loaded:
+            raise DemoError(f"the localizer cannot use {baseline_path}: {message}")
+        baseline = replay_phase(pipe, sample.query_bag, MATCH_TOPIC, "localize against the distance map",
+                                config.quiet)
+        timings["baseline_localization_s"] = baseline.seconds
     figures = summarize_demo(config, sample, truth_map, truth_query, mapping, localizing, timings)
+    figures.update(baseline_figures(baseline_path, truth_query, baseline, config.tolerance_m))
     if config.details_dir is not None:
         write_details(config.details_dir, config, truth_map, mapping, truth_query, localizing)
     return figures
@@ -611,6 +668,23 @@ def _keyframes(map_path: Path) -> list[Any]:
 
     with VisualMap.open(map_path, "read") as store:
         return list(store.iter_keyframes(with_images=False))
+
+
+def baseline_figures(path: Path, truth_query: TraversalTruth, localizing: PhaseResult,
+                     tolerance_m: float) -> dict[str, Any]:
+    """R@1 of the query traversal against the distance-interval map, and the change the DMC map makes."""
+    from dmc_mapping.evaluation.localization import summarise
+
+    outcomes = query_outcomes(truth_query, localizing.answers, _keyframes(path), tolerance_m)
+    figures = summarise(outcomes)
+    return {
+        "distance_baseline_map": str(path),
+        "distance_baseline_recall_at_1": figures["recall_at_1"],
+        "distance_baseline_recall_at_1_scene": figures["recall_at_1_scene"],
+        "distance_baseline_recall_at_1_undefined": figures["recall_at_1_undefined"],
+        "distance_baseline_recall_ceiling": figures["recall_ceiling"],
+        "distance_baseline_matches": sum(int(s) in localizing.answers for s in truth_query.stamps),
+    }
 
 
 def _share(hits: Sequence[bool]) -> float | None:
@@ -718,8 +792,13 @@ def format_summary(figures: Mapping[str, Any]) -> str:
         f"  R@1 scene-class frames: {_percent(figures['recall_at_1_scene'])} (ceiling "
         f"{_percent(figures['recall_ceiling_scene'])}), undefined frames: {_percent(figures['recall_at_1_undefined'])}"
         f" (ceiling {_percent(figures['recall_ceiling_undefined'])}), all: {_percent(figures['recall_at_1'])}",
+        f"  against the distance-interval map of the same size: R@1 scene-class "
+        f"{_percent(figures['distance_baseline_recall_at_1_scene'])}, undefined "
+        f"{_percent(figures['distance_baseline_recall_at_1_undefined'])}, all "
+        f"{_percent(figures['distance_baseline_recall_at_1'])}",
         f"time: start-up {t['startup_s']:.1f} s, mapping {t['mapping_s']:.1f} s, localizer start-up "
-        f"{t['localizer_startup_s']:.1f} s, localization {t['localization_s']:.1f} s",
+        f"{t['localizer_startup_s']:.1f} s, localization {t['localization_s']:.1f} s "
+        f"(+ {t['baseline_localization_s']:.1f} s against the distance map)",
     ]
     return "\n".join(lines)
 
