@@ -10,7 +10,8 @@ memorability node, the mapper and the localizer (following the live map):
 
 Figures: ``pipeline_fps`` (frames per second of the lock-step replay), ``network_fps`` (the same
 frames through the same computations called directly in a loop: trunk, ResMem head, scene
-embedding and classification, entropy, patchnorm), ``overhead_ratio`` = pipeline / network (goal
+embedding and classification, entropy, patchnorm; run before and after the one-process pipeline,
+the mean of the two), ``overhead_ratio`` = pipeline / network (goal
 at least 0.9), ``latency_ms_p50`` (image publication to its keyframe's arrival on
 ``/visual_map/keyframes``; includes the mapper's 0.1 s drain timer), and ``peak_rss_mb`` (this
 process; for separate processes the sum of the nodes' peaks). All measured in one run.
@@ -361,8 +362,14 @@ def run(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory(prefix="dmc_bench_pipeline_") as tmp:
             workdir = Path(tmp)
             bag, image_topic, stamps = truncate_bag(settings.bag, workdir, settings.warmup + settings.frames)
+            # the networks alone before and after the pipeline: on a shared machine the load moves,
+            # and bracketing the pipeline shows how much (both runs are reported, their mean used)
+            before = run_networks(settings, bag)
             one = run_one_process(settings, bag, image_topic, stamps, workdir)
-            networks = run_networks(settings, bag)
+            after = run_networks(settings, bag)
+            networks = {"frames": before["frames"], "fps": 0.5 * (before["fps"] + after["fps"]),
+                        "fps_before": before["fps"], "fps_after": after["fps"]}
+            networks["ms_per_frame"] = 1e3 / networks["fps"]
             separate = run_separate_processes(settings, bag, image_topic, stamps, workdir) if settings.separate else None
     except (BagError, ValueError, RuntimeError) as exc:
         print(f"bench pipeline: {exc}", file=sys.stderr)
@@ -387,7 +394,8 @@ def run(args: argparse.Namespace) -> int:
         figures["separate_latency_ms_p50"] = separate["latency_ms_p50"]
         figures["separate_peak_rss_mb"] = separate["peak_rss_mb"]
     print(f"frames: {one['frames']} timed after {settings.warmup} warm-up ({settings.backbone}, {figures['device']})")
-    print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame)")
+    print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame; "
+          f"{networks['fps_before']:.2f} before, {networks['fps_after']:.2f} after the pipeline)")
     print(f"one process         {one['fps']:7.2f} fps  overhead ratio {figures['overhead_ratio']:.2f} "
           f"(goal >= {OVERHEAD_GOAL})  latency p50 {one['latency_ms_p50']:.0f} ms  peak RSS {one['peak_rss_mb']:.0f} MB")
     if separate is not None:
