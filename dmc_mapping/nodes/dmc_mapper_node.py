@@ -565,9 +565,12 @@ class DmcMapperNode(Node):
             self._closed = True
             pending = self._join.flush()
             if self.context.ok():
-                for frame in pending:
-                    self._process(frame)
-                self._publish_map_views()
+                try:
+                    for frame in pending:
+                        self._process(frame)
+                    self._publish_map_views()
+                except Exception as error:  # Ctrl-C can close the context under us (rclpy's private RCLError)
+                    self.get_logger().info(f"shutting down: could not announce the last frames: {error}")
             elif pending:
                 self.get_logger().info(f"shutting down: {len(pending)} frames were still waiting for results")
             self._map.close()
