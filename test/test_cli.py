@@ -58,3 +58,19 @@ def test_run_refuses_unknown_nodes(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["run", "--nodes", "dmc_mapper_node,teleporter_node"]) == 2
     assert "teleporter_node" in capsys.readouterr().out
     assert set(NODE_CLASSES) == {"scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node"}
+
+
+def test_bench_without_a_stage_runs_every_stage_and_gathers_their_json(
+    monkeypatch: pytest.MonkeyPatch, tmp_path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from dmc_mapping.benchmarks import commands
+
+    monkeypatch.setattr(commands, "BENCHMARKS", {"mapper": BENCHMARKS["mapper"]})
+    out = tmp_path / "bench.json"
+    assert main(["bench", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert set(figures["stages"]) == {"mapper"}
+    assert "=== bench mapper ===" in capsys.readouterr().out
+    assert figures["stages"]["mapper"]  # the stage's own JSON, not an exit code
