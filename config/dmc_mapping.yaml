@@ -66,7 +66,7 @@ dmc_mapper_node:
     # --- map store (read-only) ---
     map_path: maps/visual_map.db              # SQLite map store; each keyframe is committed before it is announced
     map_mode: append                          # append: open (or create) and add | create: refuse a non-empty map
-    image_format: png                         # keyframe image encoding: png | zstd (lossless) | jpeg
+    image_format: zstd                        # keyframe image encoding: zstd | png (both lossless) | jpeg
     keyframe_history: 100                     # keyframes a late /visual_map/keyframes subscriber receives
     # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)

@@ -95,7 +95,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("map_path", "maps/visual_map.db", "SQLite map store written keyframe by keyframe.", read_only=True),
     ParamSpec("map_mode", "append", "append: open or create the map and add to it; create: refuse an existing "
               "non-empty map.", choices=("append", "create"), read_only=True),
-    ParamSpec("image_format", "png", "How keyframe images are stored (png and zstd are lossless).",
+    ParamSpec("image_format", "zstd", "How keyframe images are stored: zstd (lossless, fastest to write), "
+              "png (lossless, viewable as a file), jpeg (lossy).",
               choices=IMAGE_FORMATS, read_only=True),
     ParamSpec("keyframe_history", 100, "Keyframes a late subscriber of /visual_map/keyframes receives "
               "(transient local depth); the map store keeps them all.", min=1, max=10000, read_only=True),
