@@ -11,10 +11,11 @@ memorability node, the mapper and the localizer (following the live map):
 Figures: ``pipeline_fps`` (frames per second of the lock-step replay), ``network_fps`` (the same
 frames through the same computations called directly in a loop: trunk, ResMem head, scene
 embedding and classification, entropy, patchnorm; run before and after the one-process pipeline,
-the mean of the two), ``overhead_ratio`` = pipeline / network (goal
+the faster of the two), ``overhead_ratio`` = pipeline / network (goal
 at least 0.9), ``latency_ms_p50`` (image publication to its keyframe's arrival on
-``/visual_map/keyframes``; includes the mapper's 0.1 s drain timer), and ``peak_rss_mb`` (this
-process; for separate processes the sum of the nodes' peaks). All measured in one run.
+``/visual_map/keyframes``), ``peak_rss_mb`` (this process; for separate processes the sum of the
+nodes' peaks) and, in one process, ``trunk_passes_per_frame`` (1.0 when the scene classifier and
+the memorability node share the pass). All measured in one run.
 
 A warm-up replay of the first frames precedes each timed replay, so model loading and reference
 embedding are not timed.
@@ -212,6 +213,8 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
+    from dmc_mapping.models.backbones import BackboneSpec
+    from dmc_mapping.models.engine import get_engine
     from dmc_mapping.nodes.pipeline import node_class
 
     transport = "compressed" if image_topic.endswith("/compressed") else "raw"
@@ -230,7 +233,11 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
             executor.add_node(node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
+        engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device)  # the nodes' shared engine
+        passes = engine.pass_count
         result = measure(bag, image_topic, stamps, settings.warmup, probe, settings.timeout_s)
+        # one pass per frame when the scene classifier and memorability share the trunk
+        result["trunk_passes_per_frame"] = (engine.pass_count - passes) / len(stamps)
     finally:
         executor.shutdown()
         for node in nodes:
@@ -363,11 +370,12 @@ def run(args: argparse.Namespace) -> int:
             workdir = Path(tmp)
             bag, image_topic, stamps = truncate_bag(settings.bag, workdir, settings.warmup + settings.frames)
             # the networks alone before and after the pipeline: on a shared machine the load moves,
-            # and bracketing the pipeline shows how much (both runs are reported, their mean used)
+            # and bracketing the pipeline shows how much. Both are reported; the faster (the less
+            # disturbed) is the reference, which makes the overhead ratio conservative.
             before = run_networks(settings, bag)
             one = run_one_process(settings, bag, image_topic, stamps, workdir)
             after = run_networks(settings, bag)
-            networks = {"frames": before["frames"], "fps": 0.5 * (before["fps"] + after["fps"]),
+            networks = {"frames": before["frames"], "fps": max(before["fps"], after["fps"]),
                         "fps_before": before["fps"], "fps_after": after["fps"]}
             networks["ms_per_frame"] = 1e3 / networks["fps"]
             separate = run_separate_processes(settings, bag, image_topic, stamps, workdir) if settings.separate else None
@@ -397,7 +405,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame; "
           f"{networks['fps_before']:.2f} before, {networks['fps_after']:.2f} after the pipeline)")
     print(f"one process         {one['fps']:7.2f} fps  overhead ratio {figures['overhead_ratio']:.2f} "
-          f"(goal >= {OVERHEAD_GOAL})  latency p50 {one['latency_ms_p50']:.0f} ms  peak RSS {one['peak_rss_mb']:.0f} MB")
+          f"(goal >= {OVERHEAD_GOAL})  latency p50 {one['latency_ms_p50']:.0f} ms  peak RSS {one['peak_rss_mb']:.0f} MB"
+          f"  trunk passes/frame {one['trunk_passes_per_frame']:.2f}")
     if separate is not None:
         print(f"separate processes  {separate['fps']:7.2f} fps  overhead ratio {figures['separate_overhead_ratio']:.2f}  "
               f"latency p50 {separate['latency_ms_p50']:.0f} ms  peak RSS {separate['peak_rss_mb']:.0f} MB (sum)")
