@@ -3,10 +3,12 @@
 Phase 1 replays one traversal in lock-step through the scene classifier, the memorability node and
 the mapper (one rclpy context, one multi-threaded executor, so the ResNet-152 pass of a frame is
 shared) and builds ``maps/demo.db``. Phase 2 stops those three, starts the localizer on the finished
-map and replays a second traversal in lock-step on ``/localizer/match``. The summary compares the
-map with a distance-interval map of the same size (the paper's inclusion measure) and scores the
-localization against ground truth: a match is correct when the matched keyframe lies within
-``--tolerance-m`` of the query frame's odometry position (the synthetic traversals share one frame).
+map and replays a second traversal in lock-step on ``/localizer/match``; phase 3 does the same
+against a distance-interval map of the same size built from the first traversal. The summary
+compares the two maps by the share of scene-class frames they include (the paper's inclusion
+measure) and by localization R@1 against ground truth: a match is correct when the matched keyframe
+lies within ``--tolerance-m`` of the query frame's odometry position (synthetic traversals share
+one frame).
 """
 
 from __future__ import annotations
@@ -563,8 +565,20 @@ def _startup_errors() -> tuple[type[Exception], ...]:
     return (ValueError, RuntimeError, OSError, ParameterException)
 
 
+def start_localizer(pipe: Pipeline, overrides: Mapping[str, object], map_path: Path) -> Any:
+    """A localizer on ``map_path``, its ``~/reload_map`` answer confirming the map is in use."""
+    try:
+        node = pipe.start("localizer_node", {**overrides, "map_path": str(map_path)})
+    except _startup_errors() as exc:
+        raise DemoError(f"cannot start the localizer: {exc}") from exc
+    loaded, message = pipe.trigger("/localizer_node/reload_map")
+    if not loaded:
+        raise DemoError(f"the localizer cannot use {map_path}: {message}")
+    return node
+
+
 def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
-    """Both phases and the summary; DemoError for unusable inputs or a node that cannot start."""
+    """The three phases and the summary; DemoError for unusable inputs or a node that cannot start."""
     config.validate()
     sample = find_sample(config.bags, config.map_traversal, config.query_traversal)
     truth_map, truth_query = read_truth(sample.map_bag), read_truth(sample.query_bag)
@@ -573,7 +587,6 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
     config.map_path.parent.mkdir(parents=True, exist_ok=True)
     ros_args = ["--params-file", str(config.params_file)] if config.params_file else []
     timings: dict[str, float] = {}
-    startup_errors = _startup_errors()
     with pipeline(ros_args) as pipe:
         started = time.monotonic()
         log(f"starting the scene classifier ({config.backbone}), memorability and mapper nodes ...")
@@ -581,7 +594,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         try:
             for name in ("scene_classifier_node", "memorability_node", "dmc_mapper_node"):
                 workers.append(pipe.start(name, overrides[name]))
-        except startup_errors as exc:  # a node refusing its parameters, a model or map that cannot load
+        except _startup_errors() as exc:  # a node refusing its parameters, a model or map that cannot load
             raise DemoError(f"cannot start the pipeline: {exc}") from exc
         timings["startup_s"] = time.monotonic() - started
         mapping = replay_phase(pipe, sample.map_bag, DECISIONS_TOPIC, f"map {sample.map_bag.name}", config.quiet)
@@ -589,13 +602,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         timings["mapping_s"] = mapping.seconds
 
         started = time.monotonic()
-        try:
-            pipe.start("localizer_node", overrides["localizer_node"])
-        except startup_errors as exc:
-            raise DemoError(f"cannot start the localizer: {exc}") from exc
-        loaded, message = pipe.trigger("/localizer_node/reload_map")
-        if not loaded:
-            raise DemoError(f"the localizer cannot use {config.map_path}: {message}")
+        start_localizer(pipe, overrides["localizer_node"], config.map_path)
         timings["localizer_startup_s"] = time.monotonic() - started
         localizing = replay_phase(pipe, sample.query_bag, MATCH_TOPIC, f"localize {sample.query_bag.name}",
                                   config.quiet)
@@ -606,13 +613,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         chosen = distance_interval_selection(truth_map.path, len(_keyframes(config.map_path)))
         write_distance_map(baseline_path, sample.map_bag, truth_map, chosen)
         pipe.stop(list(pipe.nodes))
-        try:
-            pipe.start("localizer_node", {**overrides["localizer_node"], "map_path": str(baseline_path)})
-        except startup_errors as exc:
-            raise DemoError(f"cannot start the localizer: {exc}") from exc
-        loaded, message = pipe.trigger("/localizer_node/reload_map")
-        if not loaded:
-            raise DemoError(f"the localizer cannot use {baseline_path}: {message}")
+        start_localizer(pipe, overrides["localizer_node"], baseline_path)
         baseline = replay_phase(pipe, sample.query_bag, MATCH_TOPIC, "localize against the distance map",
                                 config.quiet)
         timings["baseline_localization_s"] = baseline.seconds
