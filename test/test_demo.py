@@ -157,6 +157,22 @@ def test_demo_refuses_a_missing_or_incomplete_bags_folder(tmp_path: Path) -> Non
 
 
 @pytest.mark.ros
+def test_demo_stops_at_once_when_no_reference_image_is_readable(tmp_path: Path, small_bags: Path) -> None:
+    bags = tmp_path / "bags"
+    bags.mkdir()
+    for name in ("traversal_0", "traversal_1"):
+        (bags / name).symlink_to(small_bags / name)
+    for cls in ("roundabout", "undefined"):
+        (bags / "scene_classes" / cls).mkdir(parents=True)
+        (bags / "scene_classes" / cls / "example.png").write_bytes(b"not a png")
+    result = run_demo(tmp_path, "--bags", str(bags), "--map", str(tmp_path / "demo.db"), "--backbone", "tiny",
+                      "--quiet")
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert "no usable classes" in result.stderr and "Traceback" not in result.stderr
+    assert "decisions" not in result.stdout  # stopped before replaying anything
+
+
+@pytest.mark.ros
 def test_demo_refuses_to_mix_its_replay_with_another_publisher(tmp_path: Path, small_bags: Path) -> None:
     import rclpy
     from nav_msgs.msg import Odometry

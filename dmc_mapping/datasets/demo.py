@@ -42,6 +42,8 @@ ANSWER_TIMEOUT_S = 120.0
 RECORDER_SETTLE_S = 5.0
 #: the mapper waits this long (wall time) for a frame's scene and memorability results
 JOIN_TIMEOUT_S = 120.0
+#: seconds to wait for a node's first /diagnostics (published once a second)
+DIAGNOSTICS_WAIT_S = 5.0
 
 #: Algorithm 1 thresholds of the demo, chosen on the shipped sample from the per-frame scores that
 #: ``--details`` writes (docs/demo.md): there the biased scene distances of ResNet-152 lie in
@@ -273,6 +275,28 @@ class Recorder:
             time.sleep(0.02)
 
 
+@dataclass
+class DiagnosticsWatcher:
+    """The latest ``/diagnostics`` values of each node, by status name (the node's full name)."""
+
+    latest: dict[str, dict[str, str]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def callback(self, msg: Any) -> None:
+        with self.lock:
+            for status in msg.status:
+                self.latest[status.name] = {kv.key: kv.value for kv in status.values}
+
+    def wait_for(self, name: str, timeout_s: float) -> dict[str, str] | None:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            with self.lock:
+                if name in self.latest:
+                    return dict(self.latest[name])
+            time.sleep(0.05)
+        return None
+
+
 class Pipeline:
     """One rclpy context whose nodes a multi-threaded executor spins in a background thread.
 
@@ -367,6 +391,15 @@ class Pipeline:
             raise DemoError(
                 f"another process on ROS domain {self.context.get_domain_id()} publishes {', '.join(foreign)}: "
                 "its messages would mix with the demo's; stop it or set ROS_DOMAIN_ID to a free domain")
+
+    def watch_diagnostics(self) -> DiagnosticsWatcher:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from dmc_mapping.ros.qos import DIAGNOSTICS_QOS
+
+        watcher = DiagnosticsWatcher()
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", watcher.callback, DIAGNOSTICS_QOS)
+        return watcher
 
     def record(self, topic: str) -> Recorder:
         from diagnostic_msgs.msg import DiagnosticArray
@@ -565,6 +598,15 @@ def _startup_errors() -> tuple[type[Exception], ...]:
     return (ValueError, RuntimeError, OSError, ParameterException)
 
 
+def check_classifier(diagnostics: DiagnosticsWatcher) -> None:
+    """Fail fast when the scene classifier came up without classes (unreadable reference images): it
+    would stay idle, and every frame would wait out the mapper's join timeout."""
+    values = diagnostics.wait_for("/scene_classifier_node", DIAGNOSTICS_WAIT_S)
+    state = (values or {}).get("state", "")
+    if state.startswith("idle"):
+        raise DemoError(f"the scene classifier has no usable classes: {state.removeprefix('idle: ')}")
+
+
 def start_localizer(pipe: Pipeline, overrides: Mapping[str, object], map_path: Path) -> Any:
     """A localizer on ``map_path``, its ``~/reload_map`` answer confirming the map is in use."""
     try:
@@ -588,6 +630,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
     ros_args = ["--params-file", str(config.params_file)] if config.params_file else []
     timings: dict[str, float] = {}
     with pipeline(ros_args) as pipe:
+        diagnostics = pipe.watch_diagnostics()
         started = time.monotonic()
         log(f"starting the scene classifier ({config.backbone}), memorability and mapper nodes ...")
         workers = []
@@ -596,6 +639,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
                 workers.append(pipe.start(name, overrides[name]))
         except _startup_errors() as exc:  # a node refusing its parameters, a model or map that cannot load
             raise DemoError(f"cannot start the pipeline: {exc}") from exc
+        check_classifier(diagnostics)
         timings["startup_s"] = time.monotonic() - started
         mapping = replay_phase(pipe, sample.map_bag, DECISIONS_TOPIC, f"map {sample.map_bag.name}", config.quiet)
         pipe.stop(list(reversed(workers)))  # the mapper closes the map store when destroyed
