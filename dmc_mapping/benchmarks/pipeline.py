@@ -135,14 +135,28 @@ class Probe:
     replayer's publishers live in a participant that has already discovered every node."""
 
     def __init__(self, node: Any) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import Image
 
-        from dmc_mapping.ros.qos import latched_qos
+        from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, latched_qos
 
         self.node = node
         self.keyframes: dict[int, float] = {}
+        self.node_latencies: dict[str, list[float]] = {}  # node -> per-period p50 of its own latency
+        self.recording = False
         self._lock = threading.Lock()
         node.create_subscription(Image, "/visual_map/keyframes", self._keyframe, latched_qos(1000))
+        node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostics, DIAGNOSTICS_QOS)
+
+    def _diagnostics(self, msg: Any) -> None:
+        """Each node's own latency (its processing time; the mapper's: image receipt to decision)."""
+        if not self.recording:
+            return
+        for status in msg.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if "latency_ms_p50" in values:
+                with self._lock:
+                    self.node_latencies.setdefault(status.name.lstrip("/"), []).append(float(values["latency_ms_p50"]))
 
     def _keyframe(self, msg: Any) -> None:
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
@@ -183,8 +197,10 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
                      ) as replayer:
         time.sleep(1.0)  # endpoint matching of the replayer's fresh publishers
         started = time.perf_counter()
+        probe.recording = True
         counts = replayer.run()
-    time.sleep(0.5)  # the last keyframe's publication follows its decision
+    time.sleep(1.0)  # the last keyframe's publication follows its decision; one more statistics period
+    probe.recording = False
     published = [started, *decided[:-1]]
     latencies = []
     for k in range(warmup, len(stamps)):
@@ -201,6 +217,7 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
         "keyframes": len(latencies),
         "latency_ms_p50": statistics.median(latencies) if latencies else float("nan"),
         "latency_ms_max": max(latencies) if latencies else float("nan"),
+        "node_latency_ms_p50": {name: statistics.median(values) for name, values in sorted(probe.node_latencies.items())},
     }
 
 
@@ -410,6 +427,10 @@ def run(args: argparse.Namespace) -> int:
     if separate is not None:
         print(f"separate processes  {separate['fps']:7.2f} fps  overhead ratio {figures['separate_overhead_ratio']:.2f}  "
               f"latency p50 {separate['latency_ms_p50']:.0f} ms  peak RSS {separate['peak_rss_mb']:.0f} MB (sum)")
+    for label, run in (("one process", one), ("separate", separate)):
+        if run is not None and run["node_latency_ms_p50"]:
+            parts = ", ".join(f"{name} {ms:.0f}" for name, ms in run["node_latency_ms_p50"].items())
+            print(f"  {label}: per-node latency p50 (ms): {parts}")
     if one["timeouts"] or (separate and separate["timeouts"]):
         print("warning: some frames timed out in lock-step; raise --timeout-s", file=sys.stderr)
     if args.json:
