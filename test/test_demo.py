@@ -207,6 +207,7 @@ def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path
     assert figures["frames"] == 40
     assert 0 < figures["keyframes"] <= figures["frames"]
     assert figures["decisions"] == 40 and figures["decision_timeouts"] == 0  # one decision per image
+    assert figures["malformed_answers"] == 0
     assert sum(figures["keyframes_by_reason"].values()) == figures["keyframes"]
     assert sum(figures["keyframes_by_true_class"].values()) == figures["keyframes"]
     for key in ("scene_class_inclusion", "distance_baseline_inclusion", "recall_at_1_scene",

@@ -250,7 +250,7 @@ class Recorder:
     """Answers seen on a result topic, by header stamp: (status message, key -> value)."""
 
     answers: dict[int, tuple[str, dict[str, str]]] = field(default_factory=dict)
-    bad: int = 0
+    malformed: int = 0  # messages without a status, ignored
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def callback(self, msg: Any) -> None:
@@ -261,7 +261,7 @@ class Recorder:
             entry = result_values(msg)
         except ValueError:
             with self.lock:
-                self.bad += 1
+                self.malformed += 1
             return
         with self.lock:
             self.answers[stamp_to_ns(msg.header.stamp)] = entry
@@ -454,6 +454,7 @@ class PhaseResult:
     timeouts: int
     seconds: float
     answers: dict[int, tuple[str, dict[str, str]]]
+    malformed: int = 0
 
 
 def replay_phase(pipe: Pipeline, bag: Path, answers_topic: str, label: str, quiet: bool) -> PhaseResult:
@@ -482,8 +483,8 @@ def replay_phase(pipe: Pipeline, bag: Path, answers_topic: str, label: str, quie
                 replayer.close()
     recorder.wait_for(counts.answered, RECORDER_SETTLE_S)
     with recorder.lock:
-        answers = dict(recorder.answers)
-    return PhaseResult(counts.images, counts.answered, counts.timeouts, counts.elapsed_s, answers)
+        answers, malformed = dict(recorder.answers), recorder.malformed
+    return PhaseResult(counts.images, counts.answered, counts.timeouts, counts.elapsed_s, answers, malformed)
 
 
 # ------------------------------------------------------------------------------------- the demo
@@ -784,6 +785,7 @@ def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTr
         "decisions": mapping.answered,
         "decision_outcomes": dict(sorted(decision_outcomes.items())),
         "decision_timeouts": mapping.timeouts,
+        "malformed_answers": mapping.malformed + localizing.malformed,
         "scene_accuracy": correct_class / classified if classified else math.nan,
         "queries": len(outcomes),
         "queries_scene": len(scene_outcomes),
