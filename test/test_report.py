@@ -107,6 +107,7 @@ def test_the_sections_of_the_issue_are_all_there(report):
     settings = {row[0]: row[1] for row in page.tables[-1][1:]}
     assert settings["fingerprint.backbone"] == "synthetic"
     assert "mapping.map_fraction" in settings and "localization.tolerance_m" in settings
+    assert settings["report.seeds"] == "2" and settings["report.tolerance_m"] == "2.0"
     assert (out / "mapping.json").is_file() and (out / "localization_sweep.json").is_file()
 
 

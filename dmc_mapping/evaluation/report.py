@@ -153,7 +153,7 @@ def scene_confusion(cache: Any, experiment: Any) -> tuple[np.ndarray, list[str],
 
 
 def build_report(out_dir: Path, cache: Any, settings: ReportSettings, map_path: Path | None = None,
-                 progress: bool = True, command: str = "") -> Path:
+                 progress: bool = True, arguments: dict[str, Any] | None = None) -> Path:
     """Run the experiments on ``cache`` and write ``out_dir/index.html`` with its PNGs; returns the page."""
     from dmc_mapping.evaluation.localization_sweep import LocalizationSweep, SweepSettings
     from dmc_mapping.evaluation.localization_sweep import format_table as sweep_table
@@ -262,7 +262,7 @@ def build_report(out_dir: Path, cache: Any, settings: ReportSettings, map_path: 
                  _table(["true \\ predicted", *classes], [[c, *map(str, matrix[i])] for i, c in enumerate(classes)])]
 
     # -- settings ---------------------------------------------------------------------------
-    rows = [["command", command or "(library call)"]]
+    rows = _settings_rows("report.", {k: str(v) for k, v in (arguments or {}).items() if v not in (None, False)})
     rows += _settings_rows("fingerprint.", cache.fingerprint)
     rows += _settings_rows("cache.", {k: v for k, v in cache.settings.items() if v not in ("", [], None)})
     rows += _settings_rows("mapping.", mapping["settings"])
@@ -348,7 +348,7 @@ def run(args: argparse.Namespace) -> int:
             sweep=SweepSettings(tolerance_m=args.tolerance_m, search=SearchParams(window=args.window)),
         )
         page = build_report(args.out_dir, cache, settings, args.map, progress=not args.no_progress,
-                            command="dmc-mapping report " + " ".join(sys.argv[2:]))
+                            arguments=vars(args))
     except (CacheError, BagError, SceneClassesError, CheckpointError, MapStoreError, ValueError, RuntimeError) as exc:
         print(f"report: {exc}", file=sys.stderr)
         return 2
