@@ -744,6 +744,8 @@ def _finite_or_none(value: float) -> float | None:
 def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTruth, truth_query: TraversalTruth,
                    mapping: PhaseResult, localizing: PhaseResult, timings: dict[str, float]) -> dict[str, Any]:
     """The demo's figures (fractions in 0..1, NaN as None) from the map file and the recorded answers."""
+    from dmc_mapping.evaluation.localization import summarise
+
     keyframes = _keyframes(config.map_path)
     map_index = truth_map.index_of()
     selected = np.zeros(len(truth_map), dtype=bool)
@@ -766,8 +768,6 @@ def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTr
         if i is not None and predicted:
             classified += 1
             correct_class += predicted == truth_map.labels[i]
-
-    from dmc_mapping.evaluation.localization import summarise
 
     outcomes = query_outcomes(truth_query, localizing.answers, keyframes, config.tolerance_m)
     localization = summarise(outcomes)
