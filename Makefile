@@ -27,7 +27,7 @@ bags: setup
 	$(VENV)/bin/dmc-mapping synth --out bags --overwrite
 
 report: setup
-	$(VENV)/bin/dmc-mapping report out/report
+	$(VENV)/bin/dmc-mapping report out/report --bags bags
 
 bench: setup
 	$(VENV)/bin/dmc-mapping bench
