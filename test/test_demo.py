@@ -208,6 +208,7 @@ def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path
     assert 0 < figures["keyframes"] <= figures["frames"]
     assert figures["decisions"] == 40 and figures["decision_timeouts"] == 0  # one decision per image
     assert figures["malformed_answers"] == 0
+    assert figures["trunk_passes_per_frame"] == 1.0
     assert sum(figures["keyframes_by_reason"].values()) == figures["keyframes"]
     assert sum(figures["keyframes_by_true_class"].values()) == figures["keyframes"]
     for key in ("scene_class_inclusion", "distance_baseline_inclusion", "recall_at_1_scene",
@@ -242,5 +243,7 @@ def test_demo_with_the_real_weights_on_the_shipped_bags(tmp_path: Path, repo_roo
     print(json.dumps(figures, indent=2))
     assert figures["decisions"] == figures["frames"] and figures["matches"] == figures["queries"]
     assert figures["keyframes"] > 0
+    # ResNet-152 runs once per frame for both the scene classifier and ResMem (the shared engine)
+    assert figures["trunk_passes_per_frame"] == 1.0
     # the real embedding must tell the synthetic classes apart far above chance (5 classes: 0.2)
     assert figures["scene_accuracy"] >= 0.5

@@ -599,6 +599,18 @@ def _startup_errors() -> tuple[type[Exception], ...]:
     return (ValueError, RuntimeError, OSError, ParameterException)
 
 
+def shared_engine(config: DemoConfig) -> Any:
+    """The inference engine the scene classifier and the memorability node share, as they asked for it
+    (same backbone, resmem preprocessing, device), already built; None when a params file may have
+    chosen other settings (asking would build another engine)."""
+    if config.params_file is not None:
+        return None
+    from dmc_mapping.models.backbones import BackboneSpec
+    from dmc_mapping.models.engine import get_engine
+
+    return get_engine(BackboneSpec(config.backbone), "resmem", config.device)
+
+
 def check_classifier(diagnostics: DiagnosticsWatcher) -> None:
     """Fail fast when the scene classifier came up without classes (unreadable reference images): it
     would stay idle, and every frame would wait out the mapper's join timeout."""
@@ -642,7 +654,10 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
             raise DemoError(f"cannot start the pipeline: {exc}") from exc
         check_classifier(diagnostics)
         timings["startup_s"] = time.monotonic() - started
+        engine = shared_engine(config)
+        passes_before = engine.pass_count if engine is not None else 0
         mapping = replay_phase(pipe, sample.map_bag, DECISIONS_TOPIC, f"map {sample.map_bag.name}", config.quiet)
+        trunk_passes = engine.pass_count - passes_before if engine is not None else None
         pipe.stop(list(reversed(workers)))  # the mapper closes the map store when destroyed
         timings["mapping_s"] = mapping.seconds
 
@@ -664,6 +679,9 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         timings["baseline_localization_s"] = baseline.seconds
     figures = summarize_demo(config, sample, truth_map, truth_query, mapping, localizing, timings)
     figures.update(baseline_figures(baseline_path, truth_query, baseline, config.tolerance_m))
+    # scene retrieval and ResMem share one engine: one trunk pass per mapped frame, not two
+    figures["trunk_passes_per_frame"] = (round(trunk_passes / mapping.images, 3)
+                                         if trunk_passes is not None and mapping.images else None)
     if config.details_dir is not None:
         write_details(config.details_dir, config, truth_map, mapping, truth_query, localizing)
     return figures
@@ -831,7 +849,8 @@ def format_summary(figures: Mapping[str, Any]) -> str:
         f"  by reason: {counts(figures['keyframes_by_reason'])}",
         f"  by scene class (classifier): {counts(figures['keyframes_by_class'])}",
         f"  by scene class (ground truth): {counts(figures['keyframes_by_true_class'])}",
-        f"  scene classifier accuracy on the mapped traversal: {_percent(figures['scene_accuracy'])}",
+        f"  scene classifier accuracy on the mapped traversal: {_percent(figures['scene_accuracy'])}; "
+        f"ResNet trunk passes per frame (scene retrieval and ResMem together): {figures['trunk_passes_per_frame']}",
         f"scene-class frames included: {_percent(figures['scene_class_inclusion'])} of {figures['scene_frames']} "
         f"(distance-interval map of the same size: {_percent(figures['distance_baseline_inclusion'])})",
         f"localization of {figures['query_traversal']} ({figures['descriptor']}, correct within "
