@@ -72,8 +72,8 @@ dmc_mapper_node:
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)
     undefined_policy: fallthrough             # fallthrough: undefined frames may still be taken | discard: never
     b_mem: -0.5                               # B_mem: s' = s + s*B_mem*mem, -1..1 (negative favours memorable frames)
-    threshold_s: 0.5                          # threshold_S: accept for context when s' is below (scene distance)
-    threshold_mem: 0.7                        # threshold_mem: accept for memorability above this (0..1) ...
+    threshold_s: 0.38                         # threshold_S: accept for context when s' is below (scene distance)
+    threshold_mem: 0.75                       # threshold_mem: accept for memorability above this (0..1) ...
     dist_min: 2.0                             # ... once this many metres were travelled since the last keyframe
     dist_max: 20.0                            # metres without a keyframe after which any frame is taken; 0 = off
     distance_interval: 5.0                    # metres between keyframes of strategy distance

@@ -64,16 +64,22 @@ def _finite(value: float | None) -> float | None:
 
 @dataclass(frozen=True)
 class SamplerParams:
-    """Thresholds of Algorithm 1. Defaults are starting points, not values tuned for a dataset."""
+    """Thresholds of Algorithm 1.
+
+    ``threshold_s`` and ``threshold_mem`` suit the default models (ImageNet ResNet-152 without a
+    head, whose biased scene distances lay in 0.33..0.44 on the sample bags, and the combined
+    memorability, 0.67..0.76 there): about 28 % of the frames become keyframes. Other backbones,
+    heads or data need their own (``dmc-mapping evaluate mapping`` searches them for a map share).
+    """
 
     strategy: Strategy = Strategy.DMC
     undefined_policy: UndefinedPolicy = UndefinedPolicy.FALLTHROUGH
     #: memorability bias: s' = s + s * b_mem * mem; b_mem < 0 favours memorable frames
     b_mem: float = -0.5
     #: accept for context when the (biased) scene score is below this (scores are distances, lower = surer)
-    threshold_s: float = 0.5
+    threshold_s: float = 0.38
     #: accept for memorability when the combined score exceeds this (and dist > dist_min); 0..1
-    threshold_mem: float = 0.7
+    threshold_mem: float = 0.75
     #: metres since the last keyframe before a memorable frame may be taken
     dist_min: float = 2.0
     #: metres since the last keyframe after which any frame is taken (coverage fallback); 0 = off
