@@ -230,3 +230,14 @@ def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node
     assert restarts == [1] and stats.get("time_resets") == 1
     assert tracker.path_position_at(100 * second) is None
     assert tracker.admit(10 * second, 1.5) == (True, 0.0)  # the gate forgot the last processed frame
+
+
+def test_run_node_turns_a_refused_start_up_into_one_line_and_status_1(capsys: pytest.CaptureFixture[str]) -> None:
+    from dmc_mapping.ros.node_main import run_node
+
+    def refuse() -> Node:
+        raise ValueError("threshold must be >= 0")
+
+    assert run_node(refuse, "some_node", args=[]) == 1
+    assert capsys.readouterr().err.strip() == "some_node: cannot start: threshold must be >= 0"
+    assert not rclpy.ok()  # rclpy was shut down again

@@ -13,21 +13,17 @@ from __future__ import annotations
 import colorsys
 import copy
 import math
-import sys
 import time
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image
@@ -57,6 +53,7 @@ from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_m
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.image_conversion import ImageConversionError, message_to_rgb, rgb_to_image
 from dmc_mapping.ros.image_input import TRANSPORTS, image_topic_for
+from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, StampJoin, required_channels
@@ -579,22 +576,7 @@ class DmcMapperNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    rclpy.init(args=args)
-    node: DmcMapperNode | None = None
-    try:
-        node = DmcMapperNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (MapStoreError, ValueError, ParameterException) as error:
-        # A refused start-up (bad parameter, map refused): one clear line instead of a traceback.
-        print(f"{NODE_NAME}: cannot start: {error}", file=sys.stderr, flush=True)
-        return 1
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    return run_node(DmcMapperNode, NODE_NAME, args, refused=(MapStoreError,))
 
 
 if __name__ == "__main__":
