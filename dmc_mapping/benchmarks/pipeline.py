@@ -226,7 +226,7 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
     """The four nodes and a probe on one executor, as ``dmc-mapping run`` does."""
     import rclpy
     from rclpy.context import Context
-    from rclpy.executors import MultiThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.parameter import Parameter
 
@@ -238,7 +238,7 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
     context = Context()
     rclpy.init(context=context)
     nodes = []
-    executor = MultiThreadedExecutor(num_threads=6, context=context)
+    executor = SingleThreadedExecutor(context=context)  # as dmc-mapping run (see nodes/pipeline.py)
     try:
         for name, values in node_parameters(settings, transport, workdir / "one_process.db").items():
             overrides = [Parameter(key, value=value) for key, value in values.items()]

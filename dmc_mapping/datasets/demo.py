@@ -320,9 +320,11 @@ class Pipeline:
         self._start_executor()
 
     def _start_executor(self) -> None:
-        from rclpy.executors import MultiThreadedExecutor
+        from rclpy.executors import SingleThreadedExecutor
 
-        self._executor = MultiThreadedExecutor(num_threads=6, context=self.context)
+        # Single-threaded: the networks run in the nodes' worker threads; rclpy's multi-threaded
+        # executor added about 0.9 s of dispatch latency per frame here (see nodes/pipeline.py).
+        self._executor = SingleThreadedExecutor(context=self.context)
         for node in (self.node, *self._nodes):
             self._executor.add_node(node)
         self._thread = threading.Thread(target=self._spin, args=(self._executor,), name="dmc_demo_executor",
