@@ -39,7 +39,7 @@ from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
-from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
+from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
 
@@ -130,13 +130,6 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
         if not torch.cuda.is_available():
             return "device cuda requested but no CUDA GPU is available"
     return None
-
-
-@dataclass(frozen=True)
-class CameraFrame:
-    header: Header
-    rgb: np.ndarray
-    path_position: float | None  # metres along the odometry path at the image stamp, None without odometry
 
 
 @dataclass(frozen=True)

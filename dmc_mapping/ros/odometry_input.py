@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 
+import numpy as np
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Header
 
@@ -24,6 +26,15 @@ from dmc_mapping.ros.diagnostics import NodeStatistics
 def frame_key(header: Header) -> tuple[int, str]:
     """The shared engine's cache key of a frame: every node of a process must use the same one."""
     return stamp_to_ns(header.stamp), header.frame_id
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """A frame admitted for processing, as a node's worker receives it."""
+
+    header: Header
+    rgb: np.ndarray
+    path_position: float | None  # metres along the odometry path at the image stamp, None without odometry
 
 
 class OdometryTracker:
