@@ -104,7 +104,7 @@ def load_state_dict(path: str | pathlib.Path, prefix: str = "") -> dict[str, tor
     return selected
 
 
-def _load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str, optional_prefix: str = "") -> bool:
+def load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: str, optional_prefix: str = "") -> bool:
     """Load ``state`` into ``model``; every key must match, except a missing ``optional_prefix`` block.
 
     Returns False when the ``optional_prefix`` block (the classifier) was absent from ``state``.
@@ -113,7 +113,7 @@ def _load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: st
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     mismatched = [
-        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+        f"{k}: {tuple(state[k].shape)} vs {tuple(expected[k].shape)}"
         for k in sorted(set(state) & set(expected))
         if tuple(state[k].shape) != tuple(expected[k].shape)
     ]
@@ -127,7 +127,7 @@ def _load_strict(model: nn.Module, state: Mapping[str, torch.Tensor], source: st
         if unexpected:
             parts.append(f"{len(unexpected)} unexpected keys (e.g. {unexpected[:4]})")
         if mismatched:
-            parts.append(f"{len(mismatched)} shape mismatches (e.g. {mismatched[:3]})")
+            parts.append(f"{len(mismatched)} shape mismatches, checkpoint vs model (e.g. {mismatched[:3]})")
         raise CheckpointError(f"{source}: does not fit {type(model).__name__}: " + "; ".join(parts))
     model.load_state_dict(state, strict=not headless)
     return not headless
@@ -211,7 +211,7 @@ def _build_torchvision(arch: str, checkpoint: str) -> Backbone:
         if weight is not None and weight.ndim == 2 and weight.shape[0] != last_layer.out_features:
             # e.g. Places365: the same architecture with a 365-way classifier
             network = models.get_model(arch, weights=None, num_classes=int(weight.shape[0]))
-    has_classifier = _load_strict(network, state, checkpoint, optional_prefix=classifier_prefix)
+    has_classifier = load_strict(network, state, checkpoint, optional_prefix=classifier_prefix)
     if hasattr(network, "layer4"):
         layers: tuple[str, ...] = ("layer3", "layer4")
     elif hasattr(network, "features"):
@@ -228,7 +228,7 @@ def build_backbone(spec: BackboneSpec) -> Backbone:
 
         path = pathlib.Path(spec.checkpoint_path) if spec.checkpoint_path else resmem_checkpoint_path()
         network = resnet152()
-        _load_strict(network, load_state_dict(path, prefix=RESMEM_TRUNK_PREFIX), str(path))
+        load_strict(network, load_state_dict(path, prefix=RESMEM_TRUNK_PREFIX), str(path))
         return Backbone(DEFAULT_BACKBONE, network, ("layer3", "layer4"), has_classifier=True)
     if spec.name == TINY_BACKBONE:
         with torch.random.fork_rng(devices=[]):

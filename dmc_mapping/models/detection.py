@@ -17,7 +17,7 @@ import torch
 from torch import nn
 
 from dmc_mapping.core.memorability import Box, check_image
-from dmc_mapping.models.backbones import CheckpointError, load_state_dict
+from dmc_mapping.models.backbones import load_state_dict, load_strict
 
 DEFAULT_ARCH = "fasterrcnn_mobilenet_v3_large_320_fpn"
 #: torchvision's COCO category ids (91-entry list, as in ``weights.meta["categories"]``) of dynamic objects
@@ -41,16 +41,7 @@ def build_detection_model(weights_path: str | pathlib.Path, arch: str = DEFAULT_
         raise ValueError(f"detector {arch} needs a weights file (nothing is downloaded)")
     state = load_state_dict(weights_path)
     model = models.get_model(arch, weights=None, weights_backbone=None)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    misshapen = [k for k in sorted(set(state) & set(expected)) if state[k].shape != expected[k].shape]
-    if missing or unexpected or misshapen:
-        raise CheckpointError(
-            f"{weights_path}: does not fit {arch}: {len(missing)} missing (e.g. {missing[:3]}), "
-            f"{len(unexpected)} unexpected (e.g. {unexpected[:3]}), {len(misshapen)} misshapen (e.g. {misshapen[:3]})"
-        )
-    model.load_state_dict(state, strict=True)
+    load_strict(model, state, f"{weights_path} ({arch})")
     return model.eval()
 
 

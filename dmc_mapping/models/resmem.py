@@ -25,8 +25,8 @@ from dmc_mapping.models.backbones import (
     DEFAULT_BACKBONE,
     RESMEM_TRUNK_PREFIX,
     BackboneSpec,
-    CheckpointError,
     load_state_dict,
+    load_strict,
     resmem_checkpoint_path,
 )
 from dmc_mapping.models.engine import PREPROCESSINGS, InferenceEngine, TrunkOutput, get_engine
@@ -84,20 +84,7 @@ def load_resmem_head(path: str | pathlib.Path | None = None) -> ResMemHead:
     source = pathlib.Path(path) if path else resmem_checkpoint_path()
     state = {k: v for k, v in load_state_dict(source).items() if not k.startswith(RESMEM_TRUNK_PREFIX)}
     head = ResMemHead()
-    expected = head.state_dict()
-    missing = sorted(set(expected) - set(state))
-    unexpected = sorted(set(state) - set(expected))
-    misshapen = [
-        f"{k}: {tuple(state[k].shape)} vs {tuple(expected[k].shape)}"
-        for k in sorted(set(state) & set(expected))
-        if state[k].shape != expected[k].shape
-    ]
-    if missing or unexpected or misshapen:
-        raise CheckpointError(
-            f"{source}: not a ResMem checkpoint: missing {missing[:4]} ({len(missing)}), "
-            f"unexpected {unexpected[:4]} ({len(unexpected)}), shape mismatches {misshapen[:3]}"
-        )
-    head.load_state_dict(state, strict=True)
+    load_strict(head, state, str(source))
     return head.eval()
 
 
