@@ -59,7 +59,6 @@ def run(args: argparse.Namespace) -> int:
     if args.frames < 1:
         print("dmc-mapping bench memorability: --frames must be >= 1", file=sys.stderr)
         return 2
-    import torch
     from tqdm import tqdm
 
     from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
@@ -68,9 +67,10 @@ def run(args: argparse.Namespace) -> int:
     from dmc_mapping.models.engine import InferenceEngine
     from dmc_mapping.models.heads import SceneEmbedder
     from dmc_mapping.models.resmem import get_resmem_scorer
+    from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
 
     if args.threads > 0:
-        torch.set_num_threads(args.threads)
+        set_torch_threads(args.threads)
     try:
         scorer = get_resmem_scorer(args.device, args.threads)
     except CheckpointError as error:
@@ -142,12 +142,12 @@ def run(args: argparse.Namespace) -> int:
         "frames": args.frames,
         "frame_size": [args.width, args.height],
         "device": str(shared.device),
-        "torch_threads": torch.get_num_threads(),
+        "torch_threads": torch_threads(),
         "hog": "opencv" if hog is not None else "unavailable in this OpenCV",
     }
 
     print(f"memorability stage, {args.frames} frames of {args.width}x{args.height} on {shared.device} "
-          f"({torch.get_num_threads()} torch threads), median ms per frame:")  # fmt: skip
+          f"({torch_threads()} torch threads), median ms per frame:")  # fmt: skip
     for name, summary in figures.items():
         if isinstance(summary, dict) and "median_ms" in summary:
             print(f"  {name:<24} {summary['median_ms']:9.2f}  (min {summary['min_ms']:.2f}, max {summary['max_ms']:.2f})")

@@ -9,10 +9,10 @@ memorability node, the mapper and the localizer (following the live map):
   node runs the networks it needs itself.
 
 Figures: ``pipeline_fps`` (frames per second of the lock-step replay), ``network_fps`` (the same
-frames through the same computations called directly in a loop: trunk, ResMem head, scene
-embedding and classification, entropy, patchnorm; run before and after the one-process pipeline,
-the faster of the two), ``overhead_ratio`` = pipeline / network (goal
-at least 0.9), ``latency_ms_p50`` (image publication to its keyframe's arrival on
+frames through the same computations with the nodes' default settings, called directly in a
+loop: trunk, ResMem head, scene embedding and classification, entropy, HOG staticity, patchnorm;
+run before and after the one-process pipeline, the faster of the two), ``overhead_ratio`` =
+pipeline / network (goal at least 0.9), ``latency_ms_p50`` (image publication to its keyframe's arrival on
 ``/visual_map/keyframes``), ``peak_rss_mb`` (this process; for separate processes the sum of the
 nodes' peaks) and, in one process, ``trunk_passes_per_frame`` (1.0 when the scene classifier and
 the memorability node share the pass). All measured in one run.
@@ -58,6 +58,9 @@ class BenchSettings:
     backbone: str = "resnet152_imagenet"
     device: str = "auto"
     threads: int = 2
+    #: torch threads of each network node in the separate-process run; 0: ``threads`` shared out
+    #: between the two nodes that run a network on every frame at the same time
+    separate_threads: int = 0
     separate: bool = True
     timeout_s: float = 120.0
 
@@ -66,8 +69,17 @@ class BenchSettings:
             raise ValueError(f"--frames must be at least 2, got {self.frames}")
         if self.warmup < 1:
             raise ValueError(f"--warmup must be at least 1, got {self.warmup}")
+        if self.threads < 1 or self.separate_threads < 0:
+            raise ValueError(f"--threads must be >= 1 and --separate-threads >= 0, got {self.threads}, "
+                             f"{self.separate_threads}")
         if not self.scene_classes.is_dir():
             raise ValueError(f"scene classes folder {self.scene_classes} does not exist")
+
+    @property
+    def threads_per_separate_node(self) -> int:
+        """Two processes that each spin a full OpenMP team on every core starve each other (measured
+        on 2 cores: 0.7 fps against 2.9 with one thread each), so by default they share the cores."""
+        return self.separate_threads or max(1, self.threads // 2)
 
 
 # ------------------------------------------------------------------------------------ bags
@@ -115,10 +127,10 @@ def _image_stamp(raw: bytes | memoryview) -> int:
 # ------------------------------------------------------------------------------------ nodes
 
 
-def node_parameters(settings: BenchSettings, transport: str, map_path: Path) -> dict[str, dict[str, Any]]:
+def node_parameters(settings: BenchSettings, transport: str, map_path: Path, threads: int) -> dict[str, dict[str, Any]]:
     """Per node: parameters for a lock-step benchmark (every frame processed, nothing timed out)."""
     common = {"image_transport": transport}
-    network = {"device": settings.device, "threads": settings.threads}
+    network = {"device": settings.device, "threads": threads}
     resmem = settings.backbone == "resnet152_imagenet"
     return {
         "scene_classifier_node": {**common, **network, "scene_classes_dir": str(settings.scene_classes),
@@ -184,31 +196,31 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
             ) -> dict[str, Any]:
     """Replay ``bag`` in lock-step; time the frames after ``warmup``.
 
-    In lock-step the replayer publishes image k right after the decision on image k-1 (the
-    progress callback), so that moment is image k's publication time for the latency."""
+    The replayer's progress callback runs right after it publishes an image: that is the image's
+    publication time for the latency. In lock-step the replay returns once the mapper has decided
+    on the last image, so the timed span runs from image ``warmup``'s publication to that decision."""
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
 
     if not probe.wait_for_nodes(image_topic, timeout_s):
         raise RuntimeError(f"the nodes did not come up within {timeout_s:.0f} s (see their logs)")
     options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=timeout_s, wait_for_subscribers_s=timeout_s,
                             publish_clock=False)
-    decided: list[float] = []
-    with BagReplayer(bag, options, node=probe.node, on_progress=lambda done, total: decided.append(time.perf_counter())
-                     ) as replayer:
+    published: list[float] = []
+    with BagReplayer(bag, options, node=probe.node,
+                     on_progress=lambda done, total: published.append(time.perf_counter())) as replayer:
         time.sleep(1.0)  # endpoint matching of the replayer's fresh publishers
-        started = time.perf_counter()
         probe.recording = True
         counts = replayer.run()
-    time.sleep(1.0)  # the last keyframe's publication follows its decision; one more statistics period
+        finished = time.perf_counter()
+    time.sleep(1.0)  # the last keyframe's arrival; one more statistics period
     probe.recording = False
-    published = [started, *decided[:-1]]
     latencies = []
     for k in range(warmup, len(stamps)):
         arrival = probe.arrival(stamps[k])
         if arrival is not None:
             latencies.append(1e3 * (arrival - published[k]))
     timed = len(stamps) - warmup
-    elapsed = decided[-1] - decided[warmup - 1]
+    elapsed = finished - published[warmup]
     return {
         "frames": timed,
         "answered": counts.answered,
@@ -240,7 +252,7 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
     nodes = []
     executor = SingleThreadedExecutor(context=context)  # as dmc-mapping run (see nodes/pipeline.py)
     try:
-        for name, values in node_parameters(settings, transport, workdir / "one_process.db").items():
+        for name, values in node_parameters(settings, transport, workdir / "one_process.db", settings.threads).items():
             overrides = [Parameter(key, value=value) for key, value in values.items()]
             nodes.append(node_class(name)(context=context, parameter_overrides=overrides))
         probe_node = Node("bench_probe", context=context)
@@ -290,7 +302,8 @@ def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str,
     executor = SingleThreadedExecutor(context=context)
     probe_node = Node("bench_probe", context=context)
     try:
-        for name, values in node_parameters(settings, transport, workdir / "separate.db").items():
+        for name, values in node_parameters(settings, transport, workdir / "separate.db",
+                                             settings.threads_per_separate_node).items():
             command = [sys.executable, "-m", NODE_MODULES[name], "--ros-args"]
             for key, value in values.items():  # ROS parses -p values as YAML: true/false, numbers, strings
                 command += ["-p", f"{key}:={json.dumps(value) if isinstance(value, bool) else value}"]
@@ -325,7 +338,10 @@ def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str,
 
 
 def run_networks(settings: BenchSettings, bag: Path) -> dict[str, Any]:
-    """The per-frame computations of the nodes, called directly on the same frames (one trunk pass)."""
+    """The per-frame computations of the nodes with their default settings, called directly on the
+    same frames: one trunk pass, the ResMem head, the scene embedding and classification, entropy,
+    HOG staticity, the patchnorm descriptor."""
+    from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
     from dmc_mapping.core.localization import PatchNormDescriber
     from dmc_mapping.core.memorability import MemorabilityParams, score_frame
     from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
@@ -340,7 +356,9 @@ def run_networks(settings: BenchSettings, bag: Path) -> dict[str, Any]:
     classifier = SceneClassifier(ReferenceClasses.from_folder(settings.scene_classes,
                                                               lambda images: embedder(engine.trunk(images).pooled)))
     resmem = ResMemScorer(engine, load_resmem_head()) if settings.backbone == "resnet152_imagenet" else None
-    params = MemorabilityParams(w_memorability=1.0 if resmem else 0.0, w_staticity=0.0)
+    detector = HogPeopleDetector() if hog_available() else None  # the memorability node's default detector
+    params = MemorabilityParams(w_memorability=MemorabilityParams().w_memorability if resmem else 0.0,
+                                w_staticity=MemorabilityParams().w_staticity if detector else 0.0)
     patchnorm = PatchNormDescriber()
     frames = [rgb for _, rgb in iter_images(bag)]
     for rgb in frames[: settings.warmup]:  # warm-up, as in the replays
@@ -351,7 +369,7 @@ def run_networks(settings: BenchSettings, bag: Path) -> dict[str, Any]:
         trunk = engine.trunk([rgb], batch_size=1)
         memorability = float(resmem.score_trunk(trunk)[0]) if resmem else None
         classifier.classify_batch(embedder(trunk.pooled))
-        score_frame(rgb, params, memorability)
+        score_frame(rgb, params, memorability, detector)
         patchnorm.describe([rgb])
     elapsed = time.perf_counter() - started
     return {"frames": len(frames), "fps": len(frames) / elapsed, "ms_per_frame": 1e3 * elapsed / len(frames)}
@@ -367,7 +385,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--warmup", type=int, default=3, help="untimed frames replayed first (default %(default)s)")
     parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | tiny (ResMem off)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads per process (default %(default)s)")
+    parser.add_argument("--threads", type=int, default=2,
+                        help="torch threads of the one-process run and the networks alone (default %(default)s)")
+    parser.add_argument("--separate-threads", type=int, default=0,
+                        help="torch threads of each network node in separate processes (default: --threads / 2)")
     parser.add_argument("--no-separate", action="store_true", help="skip the separate-process run")
     parser.add_argument("--timeout-s", type=float, default=120.0, help="lock-step and result-join timeout per frame")
     parser.add_argument("--json", type=Path, help="write the figures here")
@@ -377,12 +398,13 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from dmc_mapping.datasets.bag_io import BagError
+    from dmc_mapping.models.torch_thread import set_torch_threads
 
     settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, args.backbone, args.device,
-                             args.threads, not args.no_separate, args.timeout_s)
+                             args.threads, args.separate_threads, not args.no_separate, args.timeout_s)
     try:
         settings.validate()
-        torch.set_num_threads(max(1, settings.threads))
+        set_torch_threads(max(1, settings.threads))
         with tempfile.TemporaryDirectory(prefix="dmc_bench_pipeline_") as tmp:
             workdir = Path(tmp)
             bag, image_topic, stamps = truncate_bag(settings.bag, workdir, settings.warmup + settings.frames)
@@ -410,7 +432,8 @@ def run(args: argparse.Namespace) -> int:
         "networks": networks,
         "device": str(torch.device("cuda" if torch.cuda.is_available() and settings.device != "cpu" else "cpu")),
         "settings": {"bag": str(settings.bag), "frames": settings.frames, "warmup": settings.warmup,
-                     "backbone": settings.backbone, "threads": settings.threads, "cpus": os.cpu_count()},
+                     "backbone": settings.backbone, "threads": settings.threads,
+                     "separate_threads": settings.threads_per_separate_node, "cpus": os.cpu_count()},
     }
     if separate is not None:
         figures["separate_processes"] = separate

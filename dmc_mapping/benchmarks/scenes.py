@@ -118,6 +118,7 @@ def run(args: argparse.Namespace) -> int:
 
     from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
     from dmc_mapping.models.engine import get_engine
+    from dmc_mapping.models.torch_thread import torch_threads
 
     if args.repeats < 1:
         print("bench scenes: --repeats must be >= 1", file=sys.stderr)
@@ -135,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         for device in [] if args.no_embedding else _devices(args.devices):
             engine = get_engine(spec, args.preprocessing, device, args.threads)
-            report["torch_threads"] = torch.get_num_threads()
+            report["torch_threads"] = torch_threads()
             name = torch.cuda.get_device_name(engine.device) if engine.device.type == "cuda" else "cpu"
             feature_dim = engine.feature_dim
             figures = bench_embedding(engine, args.repeats, args.head_dim)

@@ -413,16 +413,16 @@ class NetworkProducers:
     """
 
     def __init__(self, settings: CacheSettings) -> None:
-        import torch
 
         from dmc_mapping.core.localization import PatchNormDescriber
         from dmc_mapping.core.memorability import MemorabilityParams
         from dmc_mapping.models.backbones import BackboneSpec
         from dmc_mapping.models.engine import get_engine
+        from dmc_mapping.models.torch_thread import set_torch_threads
 
         settings.validate()
         self.settings = settings
-        torch.set_num_threads(max(1, settings.threads))
+        set_torch_threads(max(1, settings.threads))
         self.engine = get_engine(BackboneSpec(settings.backbone, settings.checkpoint_path), settings.preprocessing,
                                  settings.device, settings.threads)
         self.embedder = _embedder(settings, self.engine)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dmc_mapping.core.localization import Metric, PatchNormDescriber, PatchNormParams, l2_normalise
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 if TYPE_CHECKING:
     import torch
@@ -102,6 +103,7 @@ class CnnDescriber:
                 f"backbone {params.backbone} exposes layers {list(engine.backbone.feature_layers)}, not {missing}"
             )
 
+    @on_torch_thread
     def from_trunk(self, trunk: TrunkOutput) -> np.ndarray:
         """[N, D] float32 descriptors from a trunk pass that already ran."""
         pooled = [gem(trunk.feature_maps[layer], self.params.gem_p).cpu().numpy() for layer in self.params.layers]

@@ -18,6 +18,7 @@ from torch import nn
 
 from dmc_mapping.core.memorability import Box, check_image
 from dmc_mapping.models.backbones import load_state_dict, load_strict
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 DEFAULT_ARCH = "fasterrcnn_mobilenet_v3_large_320_fpn"
 #: torchvision's COCO category ids (91-entry list, as in ``weights.meta["categories"]``) of dynamic objects
@@ -31,6 +32,7 @@ def detection_architectures() -> list[str]:
     return sorted(models.list_models(module=models.detection))
 
 
+@on_torch_thread
 def build_detection_model(weights_path: str | pathlib.Path, arch: str = DEFAULT_ARCH) -> nn.Module:
     """``arch`` with the weights of ``weights_path`` (strict), in eval mode on the CPU."""
     from torchvision import models
@@ -65,6 +67,7 @@ class TorchvisionDetector:
     ) -> TorchvisionDetector:
         return cls(build_detection_model(weights_path, arch), score_threshold, device)
 
+    @on_torch_thread
     def __call__(self, image: np.ndarray) -> list[Box]:
         array = check_image(image)
         if min(array.shape[:2]) < MIN_SIDE:

@@ -3,7 +3,8 @@
 Nodes started in one process call ``get_engine(...)`` with the same spec and get the same engine,
 and ``trunk_for_frame(key, image)`` computes a frame's trunk once however many nodes ask for it,
 so the scene classifier and the memorability node share the ResNet-152 pass. Preprocessing lives
-here, in one place, so every consumer sees identical inputs.
+here, in one place, so every consumer sees identical inputs. Building, preprocessing and passes run
+on the process's torch thread (:mod:`dmc_mapping.models.torch_thread`), whichever thread asks.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 import torch
 
 from dmc_mapping.models.backbones import Backbone, BackboneSpec, build_backbone
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -119,6 +121,7 @@ class InferenceEngine:
     and on a few CPU cores concurrent passes only compete for the same cores.
     """
 
+    @on_torch_thread
     def __init__(
         self,
         spec: BackboneSpec,
@@ -145,6 +148,7 @@ class InferenceEngine:
     def feature_dim(self) -> int:
         return self.backbone.feature_dim
 
+    @on_torch_thread
     def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
         """[N, 3, H, W] float batch on the CPU from HxWx3 uint8 RGB frames (any sizes).
 
@@ -170,6 +174,7 @@ class InferenceEngine:
             batch = (batch - self._mean) / self._std
         return batch
 
+    @on_torch_thread
     def trunk(self, images: Sequence[np.ndarray], batch_size: int = 8) -> TrunkOutput:
         """Preprocess and run the trunk over ``images`` in batches of ``batch_size``."""
         if batch_size < 1:
@@ -185,6 +190,7 @@ class InferenceEngine:
             parts.append(TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps)))
         return _concat(parts)
 
+    @on_torch_thread
     def pooled_features(self, images: Sequence[np.ndarray], batch_size: int = 8) -> np.ndarray:
         """[N, feature_dim] float32 pooled features on the CPU: the embedding before any head."""
         return self.trunk(images, batch_size).pooled.float().cpu().numpy()
@@ -255,6 +261,7 @@ _ENGINES: dict[tuple[BackboneSpec, str, str], InferenceEngine] = {}
 _ENGINES_LOCK = threading.Lock()
 
 
+@on_torch_thread
 def get_engine(
     spec: BackboneSpec = BackboneSpec(),  # noqa: B008 - frozen dataclass, safe as a default
     preprocessing: str = "resmem",

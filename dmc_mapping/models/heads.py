@@ -19,6 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from dmc_mapping.models.backbones import CheckpointError
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 HEAD_FORMAT = "dmc_mapping.scene_head"
 HEAD_VERSION = 1
@@ -71,6 +72,7 @@ def save_head(path: str | pathlib.Path, head: ProjectionHead, info: HeadInfo) ->
     tmp.replace(path)
 
 
+@on_torch_thread
 def load_head(
     path: str | pathlib.Path, backbone: str | None = None, feature_dim: int | None = None
 ) -> tuple[ProjectionHead, HeadInfo]:
@@ -124,6 +126,7 @@ class SceneEmbedder:
         """Embedding size, or None without a head (it is then the backbone's feature size)."""
         return None if self.head is None else self.head.out_dim
 
+    @on_torch_thread
     def __call__(self, pooled: torch.Tensor | np.ndarray) -> np.ndarray:
         with torch.inference_mode():
             features = torch.as_tensor(pooled, dtype=torch.float32).to(self.device)

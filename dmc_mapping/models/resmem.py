@@ -30,6 +30,7 @@ from dmc_mapping.models.backbones import (
     resmem_checkpoint_path,
 )
 from dmc_mapping.models.engine import PREPROCESSINGS, InferenceEngine, TrunkOutput, get_engine
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 RESMEM_PREPROCESSING = "resmem"
 RESMEM_INPUT_SIZE = 227  # the conv branch flattens to 256 * 6 * 6 = 9216 only for 227x227 inputs
@@ -75,6 +76,7 @@ class ResMemHead(nn.Module):
         return torch.sigmoid(self.fc12(hidden)).squeeze(1)
 
 
+@on_torch_thread
 def load_resmem_head(path: str | pathlib.Path | None = None) -> ResMemHead:
     """The head with every non-``features.`` entry of a ResMem checkpoint, matched strictly.
 
@@ -102,6 +104,7 @@ class ResMemScorer:
         self.engine = engine
         self.head = head.to(engine.device).eval()
 
+    @on_torch_thread
     def score_trunk(self, trunk: TrunkOutput) -> np.ndarray:
         """[N] float64 memorability of a trunk output's frames (only the head runs)."""
         if trunk.logits is None or trunk.logits.shape[1] != TRUNK_LOGITS:
@@ -126,6 +129,7 @@ _SCORERS: dict[tuple[str, str], ResMemScorer] = {}
 _SCORERS_LOCK = threading.Lock()
 
 
+@on_torch_thread
 def get_resmem_scorer(device: str = "auto", threads: int = 0, checkpoint_path: str = "") -> ResMemScorer:
     """The process's ResMem scorer on the shared ``resnet152_imagenet`` engine (built once).
 

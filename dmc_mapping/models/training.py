@@ -25,6 +25,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassesError, SceneClassifier, read_class_folders
+from dmc_mapping.models.torch_thread import on_torch_thread
 
 MINING = ("random", "semihard")
 
@@ -130,6 +131,7 @@ def _triplets(
     return positives, negatives
 
 
+@on_torch_thread
 def train_head(
     features: np.ndarray,
     labels: np.ndarray,
@@ -215,6 +217,7 @@ class FineTuneResult(TrainingResult):
     backbone_state: dict = field(default_factory=dict)  # the fine-tuned network's state_dict (CPU tensors)
 
 
+@on_torch_thread
 def fine_tune(
     engine: object,
     images: Sequence[np.ndarray],
@@ -324,6 +327,7 @@ def fine_tune(
     return result
 
 
+@on_torch_thread
 def extract_features(
     engine: object, data_dir: str | pathlib.Path, batch_size: int = 8, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray, tuple[str, ...], list]:
