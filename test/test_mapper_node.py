@@ -200,6 +200,19 @@ def test_late_subscriber_receives_keyframes_path_and_markers(in_process) -> None
     assert labels and set(labels) <= {f.scene_class for f in route}
 
 
+def test_the_mapper_wakes_for_deadlines_only_and_the_views_catch_up(in_process) -> None:
+    """No polling: once every frame is decided and the views are out, the mapper's timer is off;
+    a view update held back by the 1 s throttle is still published without any further input."""
+    run = in_process()
+    route = make_route(12)
+    n_keyframes = len(accepted(expected_decisions(route, DMC_PARAMS)))
+    run.play(route)
+    late = Received()
+    run.player.subscribe_map_topics(late)
+    run.harness.spin_until(lambda: late.paths and len(late.paths[-1].poses) == n_keyframes, "the throttled path update")
+    run.harness.spin_until(lambda: run.mapper._deadline_timer.is_canceled(), "the idle mapper's timer to stop")
+
+
 def test_runtime_parameter_change_applies_from_the_next_frame(in_process) -> None:
     run = in_process()
     route = make_route(40)

@@ -18,8 +18,8 @@ from std_msgs.msg import Header
 
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
-from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
-from dmc_mapping.ros.image_input import create_image_subscription, image_topic_for
+from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
+from dmc_mapping.ros.image_input import DecodedFrames, create_image_subscription, image_topic_for
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS
 
@@ -187,6 +187,35 @@ def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport
     assert header.frame_id == "cam"
     np.testing.assert_array_equal(received, rgb)
     assert stats.get("skipped_bad_image") == 1 and stats.get("frames_in") == 2
+
+
+def test_compressed_frames_are_decoded_once_per_process_and_shared_read_only() -> None:
+    from sensor_msgs.msg import CompressedImage
+
+    from dmc_mapping.ros.conversions import ns_to_stamp
+
+    frames = DecodedFrames(size=2)
+    rgb = np.full((8, 8, 3), (10, 200, 30), np.uint8)
+    first = rgb_to_compressed(rgb, Header(frame_id="cam", stamp=ns_to_stamp(1_000)), fmt="png")
+    # a second node's copy of the message (each subscription deserialises its own)
+    again = CompressedImage(header=first.header, format=first.format, data=bytes(first.data))
+    decoded = frames.to_rgb(first)
+    assert frames.to_rgb(again) is decoded and (frames.decoded, frames.shared) == (1, 1)
+    np.testing.assert_array_equal(decoded, rgb)
+    with pytest.raises(ValueError, match="read-only"):
+        decoded[0, 0, 0] = 0
+    # same stamp and camera, other pixels (a second replay): decoded on its own, never mixed up
+    other = rgb_to_compressed(rgb // 2, Header(frame_id="cam", stamp=ns_to_stamp(1_000)), fmt="png")
+    np.testing.assert_array_equal(frames.to_rgb(other), rgb // 2)
+    # a failed decode is not cached: every node that receives it counts its own skip
+    bad = CompressedImage(header=first.header, format="jpeg", data=b"garbage")
+    for _ in range(2):
+        with pytest.raises(ImageConversionError):
+            frames.to_rgb(bad)
+    assert frames.decoded == 2
+    # raw images are converted each time, into arrays the caller owns
+    raw = rgb_to_image(rgb, Header(frame_id="cam"))
+    assert frames.to_rgb(raw) is not frames.to_rgb(raw) and frames.to_rgb(raw).flags.writeable
 
 
 def test_unknown_transport_is_refused() -> None:

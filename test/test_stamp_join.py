@@ -120,6 +120,30 @@ def test_timeout_skips_a_frame_whose_result_never_comes() -> None:
     assert join.counters["timeout"] == 1 and join.counters["skipped_no_scene"] == 1
 
 
+def test_the_next_deadline_is_when_drain_releases_a_frame_without_new_input() -> None:
+    join, clock = make_join(required=(Channel.SCENE,), pose_wait_s=0.1, timeout_s=2.0)
+    assert join.next_deadline_s() is None
+    odometry_until(join, 100 * MS)
+    join.add_image(80 * MS, "waits for its scene result")
+    arrived = clock.now
+    assert join.next_deadline_s() == pytest.approx(arrived + 2.0)
+    clock.now = arrived + 1.99
+    assert join.drain() == []
+    clock.now = arrived + 2.0 + 1e-6
+    (frame,) = join.drain()
+    assert frame.skip_reason is SkipReason.NO_SCENE
+    assert join.next_deadline_s() is None
+    # complete, but newer than the last odometry: released at the pose wait, not the timeout
+    join.add_image(150 * MS, "waits for odometry past it")
+    join.add_result(Channel.SCENE, 150 * MS, "scene")
+    arrived = clock.now
+    assert join.drain() == []
+    assert join.next_deadline_s() == pytest.approx(arrived + 0.1)
+    clock.now = arrived + 0.1 + 1e-6  # a timer fires just after its deadline
+    (frame,) = join.drain()
+    assert frame.ready and join.counters["held_pose"] == 1
+
+
 def test_after_pose_wait_a_complete_frame_settles_for_the_held_pose() -> None:
     """The last frames of a recording, and lock-step replays that hold odometry back until a decision."""
     join, clock = make_join(required=(Channel.SCENE,), pose_wait_s=0.1, timeout_s=5.0)

@@ -51,8 +51,8 @@ from dmc_mapping.core.visual_map import (
 )
 from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_msg, stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
-from dmc_mapping.ros.image_conversion import ImageConversionError, message_to_rgb, rgb_to_image
-from dmc_mapping.ros.image_input import TRANSPORTS, image_topic_for
+from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_image
+from dmc_mapping.ros.image_input import DECODED_FRAMES, TRANSPORTS, image_topic_for
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
@@ -67,8 +67,8 @@ PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
 #: /visual_map/path and /visual_map/markers carry the whole map: republished at most this often
 VIEW_PERIOD_S = 1.0
-#: how often waiting frames are checked against the join's wall-time limits
-DRAIN_PERIOD_S = 0.05
+#: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
+DEADLINE_MARGIN_S = 0.002
 
 #: Camera and odometry: best effort (hears reliable and best-effort publishers alike) but deeper
 #: than the sensor-data default of 5, because the mapper must decide every frame, not the latest.
@@ -217,8 +217,12 @@ class DmcMapperNode(Node):
         self.create_service(Trigger, "~/save_map", self._on_save_map)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
-        # Timeouts are wall time, so the drain timer runs on the steady clock even under use_sim_time.
-        self.create_timer(DRAIN_PERIOD_S, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        # Armed only for the next deadline (a waiting frame's timeout or pose wait, a throttled view
+        # update), so an idle mapper never wakes. Timeouts are wall time: the steady clock, even
+        # under use_sim_time.
+        self._deadline_timer = self.create_timer(
+            1.0, self._on_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False
+        )
 
         self._publish_map_views()
         self._stats.set("keyframes", len(self._map))
@@ -253,6 +257,7 @@ class DmcMapperNode(Node):
         self._join.max_frames = int(values["join_max_frames"])
         self._trajectory.max_jump_m = float(values["max_jump_m"])
         self._store_parameters()
+        self._drain()  # a shorter timeout or fewer required results may release waiting frames now
 
     def _store_parameters(self) -> None:
         self._record_metadata("parameters", dict(self._params.values))
@@ -295,7 +300,7 @@ class DmcMapperNode(Node):
             self._publish_skip(msg.header, PAUSED)
             return
         try:
-            rgb = message_to_rgb(msg)
+            rgb = DECODED_FRAMES.to_rgb(msg)
         except ImageConversionError as error:
             self._stats.warn_throttled(BAD_IMAGE, f"skipping a bad image on {self._image_topic}: {error}")
             self._publish_skip(msg.header, BAD_IMAGE)
@@ -375,6 +380,24 @@ class DmcMapperNode(Node):
         for frame in self._join.drain():
             self._process(frame)
         self._stats.set("pending", len(self._join))
+        self._arm_deadline_timer()
+
+    def _on_deadline(self) -> None:
+        self._publish_views_if_due()
+        self._drain()
+
+    def _arm_deadline_timer(self) -> None:
+        """Wake when something falls due without new input, or cancel the timer if nothing will."""
+        deadlines = [self._join.next_deadline_s()]
+        if self._views_dirty:
+            deadlines.append(self._views_published_at + VIEW_PERIOD_S)
+        due = [deadline for deadline in deadlines if deadline is not None]
+        if not due:
+            self._deadline_timer.cancel()
+            return
+        delay_s = max(min(due) - time.monotonic(), 0.0) + DEADLINE_MARGIN_S
+        self._deadline_timer.timer_period_ns = int(delay_s * 1e9)
+        self._deadline_timer.reset()
         for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
             self._stats.set(f"join_{key}", count)
         self._publish_views_if_due()

@@ -126,8 +126,8 @@ class StampJoin(Generic[ImageT]):
     """Bounded rendezvous of images, odometry and per-frame results; see the module docstring.
 
     Feed it with ``add_image``, ``add_pose`` and ``add_result``, then call ``drain()`` (after each
-    input and periodically, so that timeouts fire) to get the frames that are resolved, in stamp
-    order. Not thread-safe: the owning node serialises its callbacks.
+    input, and at ``next_deadline_s()`` so that timeouts fire) to get the frames that are resolved,
+    in stamp order. Not thread-safe: the owning node serialises its callbacks.
     """
 
     def __init__(
@@ -244,6 +244,18 @@ class StampJoin(Generic[ImageT]):
         self._prune_early()
         out, self._out = self._out, []
         return out
+
+    def next_deadline_s(self) -> float | None:
+        """When ``drain()`` next releases a frame without any new input (the oldest frame's pose
+        wait or timeout, on the join's clock); None while no frame waits. The owner can arm a
+        timer for that moment instead of polling."""
+        if not self._pending:
+            return None
+        frame = self._pending[0]
+        if self._missing(frame, self._locate(frame.stamp_ns)):
+            return frame.arrived_s + self.timeout_s
+        # complete, waiting only for odometry past its stamp (else drain() released it already)
+        return frame.arrived_s + min(self.pose_wait_s, self.timeout_s)
 
     def flush(self) -> list[JoinedFrame[ImageT]]:
         """Give up waiting: emit every pending frame, ready or skipped (shutdown, map save)."""
