@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 import pathlib
-import threading
 
 import numpy as np
 import torch
@@ -58,7 +57,6 @@ class TorchvisionDetector:
         self.score_threshold = float(score_threshold)
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
-        self._lock = threading.Lock()  # detection models keep per-call state (transforms, anchors cache)
 
     @classmethod
     def from_file(
@@ -78,7 +76,7 @@ class TorchvisionDetector:
             array = np.repeat(array, 3, axis=2)
         rgb = np.ascontiguousarray(array[:, :, :3])
         tensor = torch.from_numpy(rgb).permute(2, 0, 1).float().div_(255.0).to(self.device)
-        with self._lock, torch.inference_mode():
+        with torch.inference_mode():  # one call at a time (torch thread): the model keeps per-call state
             output = self.model([tensor])[0]
         boxes = output["boxes"].float().cpu().numpy().reshape(-1, 4)
         labels = output["labels"].cpu().numpy().reshape(-1)

@@ -117,8 +117,8 @@ class _PendingFrame:
 class InferenceEngine:
     """A backbone on a device with its preprocessing, batched forward and a per-frame cache.
 
-    Forward passes are serialised (one at a time): the backbone's stage hooks hold per-pass state,
-    and on a few CPU cores concurrent passes only compete for the same cores.
+    Forward passes run one at a time, on the torch thread: the backbone's stage hooks hold per-pass
+    state, and on a few CPU cores concurrent passes would only compete for the same cores.
     """
 
     @on_torch_thread
@@ -140,7 +140,6 @@ class InferenceEngine:
         self._frame_cache_size = max(1, frame_cache_size)
         self._frames: OrderedDict[Hashable, _PendingFrame] = OrderedDict()
         self._frames_lock = threading.Lock()
-        self._forward_lock = threading.Lock()
         self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
 
@@ -184,7 +183,7 @@ class InferenceEngine:
         parts = []
         for start in range(0, len(images), batch_size):
             inputs = self.preprocess(images[start : start + batch_size]).to(self.device)
-            with self._forward_lock, torch.inference_mode():
+            with torch.inference_mode():
                 out = self.backbone(inputs)
                 self.pass_count += 1
             parts.append(TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps)))
@@ -258,7 +257,6 @@ def resolve_device(device: str) -> torch.device:
 
 
 _ENGINES: dict[tuple[BackboneSpec, str, str], InferenceEngine] = {}
-_ENGINES_LOCK = threading.Lock()
 
 
 @on_torch_thread
@@ -268,7 +266,8 @@ def get_engine(
     device: str = "auto",
     threads: int = 0,
 ) -> InferenceEngine:
-    """The process's engine for (spec, preprocessing, device), built on first use (thread-safe).
+    """The process's engine for (spec, preprocessing, device), built on first use (on the torch
+    thread, so concurrent callers queue and get the same engine).
 
     ``threads`` > 0 sets torch's intra-op thread count, which is process-wide.
     """
@@ -280,11 +279,10 @@ def get_engine(
     if threads > 0:
         torch.set_num_threads(threads)
     key = (spec, preprocessing, str(resolved))
-    with _ENGINES_LOCK:
-        engine = _ENGINES.get(key)
-        if engine is None:
-            # Another preprocessing of the same trunk reuses its weights instead of loading them again.
-            shared = next((e.backbone for (s, _, d), e in _ENGINES.items() if s == spec and d == str(resolved)), None)
-            engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared)
-            _ENGINES[key] = engine
-        return engine
+    engine = _ENGINES.get(key)
+    if engine is None:
+        # Another preprocessing of the same trunk reuses its weights instead of loading them again.
+        shared = next((e.backbone for (s, _, d), e in _ENGINES.items() if s == spec and d == str(resolved)), None)
+        engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared)
+        _ENGINES[key] = engine
+    return engine

@@ -13,7 +13,6 @@ unpickles without ``weights_only``.
 from __future__ import annotations
 
 import pathlib
-import threading
 from collections.abc import Hashable, Sequence
 
 import numpy as np
@@ -126,7 +125,6 @@ class ResMemScorer:
 
 
 _SCORERS: dict[tuple[str, str], ResMemScorer] = {}
-_SCORERS_LOCK = threading.Lock()
 
 
 @on_torch_thread
@@ -138,9 +136,8 @@ def get_resmem_scorer(device: str = "auto", threads: int = 0, checkpoint_path: s
     """
     engine = get_engine(BackboneSpec(DEFAULT_BACKBONE, checkpoint_path), RESMEM_PREPROCESSING, device, threads)
     key = (checkpoint_path, str(engine.device))
-    with _SCORERS_LOCK:
-        scorer = _SCORERS.get(key)
-        if scorer is None:
-            scorer = ResMemScorer(engine, load_resmem_head(checkpoint_path or None))
-            _SCORERS[key] = scorer
-        return scorer
+    scorer = _SCORERS.get(key)
+    if scorer is None:
+        scorer = ResMemScorer(engine, load_resmem_head(checkpoint_path or None))
+        _SCORERS[key] = scorer
+    return scorer
