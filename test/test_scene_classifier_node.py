@@ -123,6 +123,7 @@ class Harness:
 
     def close(self) -> None:
         self.executor.shutdown()
+        self._spin.join(timeout=WAIT_S)  # before the context goes: a spin still running would fail on it
         self.node.destroy_node()
         self.peer.destroy_node()
 
