@@ -8,17 +8,20 @@ memorability node, the mapper and the localizer (following the live map):
 * in **separate processes** (``python -m dmc_mapping.nodes.<node>``, DDS between them), where each
   node runs the networks it needs itself.
 
-Figures: ``pipeline_fps`` (frames per second of the lock-step replay), ``network_fps`` (the same
-frames through the same computations with the nodes' default settings, called directly in a
-loop: trunk, ResMem head, scene embedding and classification, entropy, HOG staticity, patchnorm;
-run before and after the one-process pipeline, the faster of the two), ``overhead_ratio`` =
-pipeline / network (goal at least 0.9), ``latency_ms_p50`` (image publication to its keyframe's arrival on
-``/visual_map/keyframes``), ``peak_rss_mb`` (this process; for separate processes the sum of the
-nodes' peaks) and, in one process, ``trunk_passes_per_frame`` (1.0 when the scene classifier and
-the memorability node share the pass). All measured in one run.
+In one process the nodes stay up for ``rounds`` rounds; each round runs the networks alone (the
+nodes' per-frame computations with their default settings, called directly in a loop on the
+nodes' own engine: trunk, ResMem head, scene embedding and classification, entropy, HOG staticity,
+patchnorm) and then replays the same frames through the pipeline. Alternating keeps a load that
+moves on a shared machine from favouring either side, and the medians over the rounds are the
+figures: ``pipeline_fps``, ``network_fps``, ``overhead_ratio`` (the median of the rounds' pipeline /
+network ratios; goal at least 0.9), ``latency_ms_p50`` (an image's publication to its
+keyframe's arrival on ``/visual_map/keyframes``), ``peak_rss_mb`` (this process; for separate
+processes the sum of the nodes' peaks) and ``trunk_passes_per_frame`` (1.0 when the scene
+classifier and the memorability node share the pass). All measured in one run.
 
-A warm-up replay of the first frames precedes each timed replay, so model loading and reference
-embedding are not timed.
+Each round's copy of the frames continues the previous copy's stamps, so the running nodes see one
+recording. The first ``warmup`` frames of every replay and every networks-alone loop are run but
+not timed, so model loading and reference embedding are not timed either.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import os
 import resource
 import signal
 import statistics
+import struct
 import subprocess
 import sys
 import tempfile
@@ -39,6 +43,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+from tqdm import tqdm
 
 OVERHEAD_GOAL = 0.9
 NODE_MODULES = {
@@ -53,11 +59,12 @@ NODE_MODULES = {
 class BenchSettings:
     bag: Path
     scene_classes: Path
-    frames: int = 30
+    frames: int = 20
     warmup: int = 3
     backbone: str = "resnet152_imagenet"
     device: str = "auto"
     threads: int = 2
+    rounds: int = 5
     #: torch threads of each network node in the separate-process run; 0: ``threads`` shared out
     #: between the two nodes that run a network on every frame at the same time
     separate_threads: int = 0
@@ -69,6 +76,8 @@ class BenchSettings:
             raise ValueError(f"--frames must be at least 2, got {self.frames}")
         if self.warmup < 1:
             raise ValueError(f"--warmup must be at least 1, got {self.warmup}")
+        if self.rounds < 1:
+            raise ValueError(f"--rounds must be at least 1, got {self.rounds}")
         if self.threads < 1 or self.separate_threads < 0:
             raise ValueError(f"--threads must be >= 1 and --separate-threads >= 0, got {self.threads}, "
                              f"{self.separate_threads}")
@@ -85,43 +94,78 @@ class BenchSettings:
 # ------------------------------------------------------------------------------------ bags
 
 
-def truncate_bag(bag: Path, out: Path, frames: int) -> tuple[Path, str, list[int]]:
-    """Copy the first ``frames`` frames (raw CDR; each keeps the odometry and labels written before
-    its image). Returns the copy, its image topic and the image stamps in order."""
+@dataclass(frozen=True)
+class BagCopy:
+    path: Path
+    stamps: list[int]  # image header stamps, in order
+
+
+def copy_rounds(bag: Path, out: Path, frames: int, rounds: int) -> tuple[str, list[BagCopy]]:
+    """The first ``frames`` images of ``bag`` with their odometry (raw CDR), ``rounds`` times.
+
+    Each copy's stamps continue one frame period after the previous copy's last, so the nodes, kept
+    running from round to round, see one continuous recording: no time jump, and no frame key the
+    engine has already cached. Returns the image topic and the copies."""
     from rosbags.rosbag2 import Writer
 
     from dmc_mapping.datasets.bag_io import open_reader, summarize, typestore
 
-    image_topic = summarize(bag).image_topic
-    assert image_topic is not None
-    path = out / "frames"
-    writer = Writer(path, version=9)
-    writer.open()
-    connections: dict[str, Any] = {}
-    stamps: list[int] = []
+    summary = summarize(bag)
+    if summary.image_topic is None:
+        raise ValueError(f"bag {bag} has no image topic")
+    topics = {summary.image_topic, *([summary.odom_topic] if summary.odom_topic else [])}
+    messages: list[tuple[str, str, int, bytes]] = []
+    image_stamps: list[int] = []
     reader = open_reader(bag)
     try:
         for connection, timestamp, raw in reader.messages():
-            if len(stamps) >= frames:
-                break
-            if connection.topic not in connections:
-                connections[connection.topic] = writer.add_connection(connection.topic, connection.msgtype,
-                                                                      typestore=typestore())
-            writer.write(connections[connection.topic], timestamp, raw)
-            if connection.topic == image_topic:
-                stamps.append(_image_stamp(raw))
+            if connection.topic not in topics:
+                continue
+            if connection.topic == summary.image_topic:
+                if len(image_stamps) == frames:
+                    break
+                image_stamps.append(_header_stamp(raw))
+            messages.append((connection.topic, connection.msgtype, timestamp, bytes(raw)))
     finally:
         reader.close()
-        writer.close()
-    if len(stamps) < frames:
-        raise ValueError(f"bag {bag} has {len(stamps)} images, fewer than the {frames} asked for (warm-up included)")
-    return path, image_topic, stamps
+    if len(image_stamps) < max(frames, 2):
+        raise ValueError(f"bag {bag} has {len(image_stamps)} images, fewer than the {frames} asked for (warm-up included)")
+    period = (image_stamps[-1] - image_stamps[0]) // (len(image_stamps) - 1)
+    recorded = max(m[2] for m in messages) - min(m[2] for m in messages)  # bag time
+    step = max(recorded, image_stamps[-1] - image_stamps[0]) + period  # stamps may differ from bag time
+    copies = []
+    for index in range(rounds):
+        offset = index * step
+        path = out / f"frames_{index}"
+        writer = Writer(path, version=9)
+        writer.open()
+        connections: dict[str, Any] = {}
+        try:
+            for topic, msgtype, timestamp, raw in messages:
+                if topic not in connections:
+                    connections[topic] = writer.add_connection(topic, msgtype, typestore=typestore())
+                writer.write(connections[topic], timestamp + offset, _shift_header_stamp(raw, offset))
+        finally:
+            writer.close()
+        copies.append(BagCopy(path, [stamp + offset for stamp in image_stamps]))
+    return summary.image_topic, copies
 
 
-def _image_stamp(raw: bytes | memoryview) -> int:
+def _header_stamp(raw: bytes | memoryview) -> int:
+    """Header stamp of a serialised message that starts with a std_msgs/Header (images, odometry)."""
     from dmc_mapping.datasets.replay import BagReplayer
 
     return BagReplayer._image_stamp(raw)
+
+
+def _shift_header_stamp(raw: bytes, offset_ns: int) -> bytes:
+    """``raw`` with its header stamp moved by ``offset_ns`` (CDR: 4-byte encapsulation, then
+    ``int32 sec``, ``uint32 nanosec``; byte 1 gives the endianness)."""
+    order = "<" if raw[1:2] == b"\x01" else ">"
+    sec, nanosec = divmod(_header_stamp(raw) + offset_ns, 1_000_000_000)
+    shifted = bytearray(raw)
+    struct.pack_into(order + "iI", shifted, 4, sec, nanosec)
+    return bytes(shifted)
 
 
 # ------------------------------------------------------------------------------------ nodes
@@ -140,6 +184,14 @@ def node_parameters(settings: BenchSettings, transport: str, map_path: Path, thr
                             "join_timeout_s": settings.timeout_s},
         "localizer_node": {**common, "follow_live_map": True, "descriptor": "patchnorm"},
     }
+
+
+def probe_node_for(context: Any) -> Any:
+    """The node of the probe and the replayer: the camera side, not part of the pipeline, so it
+    carries no parameter services or rosout (entities the executor would scan on every wake-up)."""
+    from rclpy.node import Node
+
+    return Node("bench_probe", context=context, start_parameter_services=False, enable_rosout=False)
 
 
 class Probe:
@@ -192,9 +244,8 @@ class Probe:
             return self.keyframes.get(stamp)
 
 
-def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, probe: Probe, timeout_s: float,
-            ) -> dict[str, Any]:
-    """Replay ``bag`` in lock-step; time the frames after ``warmup``.
+def measure(copy: BagCopy, image_topic: str, warmup: int, probe: Probe, timeout_s: float) -> dict[str, Any]:
+    """Replay a bag copy in lock-step; time the frames after ``warmup``.
 
     The replayer's progress callback runs right after it publishes an image: that is the image's
     publication time for the latency. In lock-step the replay returns once the mapper has decided
@@ -206,7 +257,7 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
     options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=timeout_s, wait_for_subscribers_s=timeout_s,
                             publish_clock=False)
     published: list[float] = []
-    with BagReplayer(bag, options, node=probe.node,
+    with BagReplayer(copy.path, options, node=probe.node,
                      on_progress=lambda done, total: published.append(time.perf_counter())) as replayer:
         time.sleep(1.0)  # endpoint matching of the replayer's fresh publishers
         probe.recording = True
@@ -215,17 +266,30 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
     time.sleep(1.0)  # the last keyframe's arrival; one more statistics period
     probe.recording = False
     latencies = []
-    for k in range(warmup, len(stamps)):
-        arrival = probe.arrival(stamps[k])
+    for k in range(warmup, len(copy.stamps)):
+        arrival = probe.arrival(copy.stamps[k])
         if arrival is not None:
             latencies.append(1e3 * (arrival - published[k]))
-    timed = len(stamps) - warmup
+    timed = len(copy.stamps) - warmup
     elapsed = finished - published[warmup]
     return {
         "frames": timed,
         "answered": counts.answered,
         "timeouts": counts.timeouts,
         "fps": timed / elapsed if elapsed > 0 else float("nan"),
+        "latencies_ms": latencies,
+    }
+
+
+def summarise_replays(replays: Sequence[dict[str, Any]], probe: Probe) -> dict[str, Any]:
+    """One figure set for several replays: the median fps, the latency over all their keyframes."""
+    latencies = [ms for replay in replays for ms in replay["latencies_ms"]]
+    return {
+        "frames": sum(replay["frames"] for replay in replays),
+        "answered": sum(replay["answered"] for replay in replays),
+        "timeouts": sum(replay["timeouts"] for replay in replays),
+        "fps": statistics.median(replay["fps"] for replay in replays),
+        "fps_per_replay": [replay["fps"] for replay in replays],
         "keyframes": len(latencies),
         "latency_ms_p50": statistics.median(latencies) if latencies else float("nan"),
         "latency_ms_max": max(latencies) if latencies else float("nan"),
@@ -233,13 +297,14 @@ def measure(bag: Path, image_topic: str, stamps: Sequence[int], warmup: int, pro
     }
 
 
-def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps: Sequence[int], workdir: Path,
-                    ) -> dict[str, Any]:
-    """The four nodes and a probe on one executor, as ``dmc-mapping run`` does."""
+def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[BagCopy], workdir: Path,
+                    networks: NetworksAlone) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The four nodes and a probe on one executor, as ``dmc-mapping run`` does; in each round the
+    networks alone, then the pipeline, on the round's copy of the frames. Returns the pipeline's
+    figures and the networks-alone figures."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.parameter import Parameter
 
     from dmc_mapping.models.backbones import BackboneSpec
@@ -255,7 +320,7 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
         for name, values in node_parameters(settings, transport, workdir / "one_process.db", settings.threads).items():
             overrides = [Parameter(key, value=value) for key, value in values.items()]
             nodes.append(node_class(name)(context=context, parameter_overrides=overrides))
-        probe_node = Node("bench_probe", context=context)
+        probe_node = probe_node_for(context)
         nodes.append(probe_node)
         probe = Probe(probe_node)
         for node in nodes:
@@ -263,17 +328,24 @@ def run_one_process(settings: BenchSettings, bag: Path, image_topic: str, stamps
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
         engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device)  # the nodes' shared engine
-        passes = engine.pass_count
-        result = measure(bag, image_topic, stamps, settings.warmup, probe, settings.timeout_s)
+        alone, replays, passes = [], [], 0
+        for copy in tqdm(copies, desc="bench pipeline rounds", unit="round"):
+            alone.append(networks.measure(copy.path, settings.warmup))
+            before = engine.pass_count
+            replays.append(measure(copy, image_topic, settings.warmup, probe, settings.timeout_s))
+            passes += engine.pass_count - before
+        result = summarise_replays(replays, probe)
         # one pass per frame when the scene classifier and memorability share the trunk
-        result["trunk_passes_per_frame"] = (engine.pass_count - passes) / len(stamps)
+        result["trunk_passes_per_frame"] = passes / sum(len(copy.stamps) for copy in copies)
     finally:
         executor.shutdown()
         for node in nodes:
             node.destroy_node()
         rclpy.try_shutdown(context=context)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    return result
+    fps = [block["fps"] for block in alone]
+    return result, {"frames": alone[0]["frames"], "fps": statistics.median(fps), "fps_per_round": fps,
+                    "ms_per_frame": 1e3 / statistics.median(fps)}
 
 
 def _peak_rss_mb(pid: int) -> float:
@@ -286,13 +358,11 @@ def _peak_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str, stamps: Sequence[int],
-                           workdir: Path) -> dict[str, Any]:
+def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagCopy, workdir: Path) -> dict[str, Any]:
     """Each node in its own ``python -m`` process; replayer and probe here."""
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
 
     transport = "compressed" if image_topic.endswith("/compressed") else "raw"
     processes: dict[str, subprocess.Popen] = {}
@@ -300,7 +370,7 @@ def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str,
     context = Context()
     rclpy.init(context=context)
     executor = SingleThreadedExecutor(context=context)
-    probe_node = Node("bench_probe", context=context)
+    probe_node = probe_node_for(context)
     try:
         for name, values in node_parameters(settings, transport, workdir / "separate.db",
                                              settings.threads_per_separate_node).items():
@@ -313,7 +383,7 @@ def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str,
         executor.add_node(probe_node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
-        result = measure(bag, image_topic, stamps, settings.warmup, probe, settings.timeout_s)
+        result = summarise_replays([measure(copy, image_topic, settings.warmup, probe, settings.timeout_s)], probe)
         peaks = {name: _peak_rss_mb(p.pid) for name, p in processes.items()}
     finally:
         for process in processes.values():
@@ -337,42 +407,51 @@ def run_separate_processes(settings: BenchSettings, bag: Path, image_topic: str,
 # ------------------------------------------------------------------------------------ networks
 
 
-def run_networks(settings: BenchSettings, bag: Path) -> dict[str, Any]:
-    """The per-frame computations of the nodes with their default settings, called directly on the
-    same frames: one trunk pass, the ResMem head, the scene embedding and classification, entropy,
-    HOG staticity, the patchnorm descriptor."""
-    from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
-    from dmc_mapping.core.localization import PatchNormDescriber
-    from dmc_mapping.core.memorability import MemorabilityParams, score_frame
-    from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
-    from dmc_mapping.datasets.bag_io import iter_images
-    from dmc_mapping.models.backbones import BackboneSpec
-    from dmc_mapping.models.engine import get_engine
-    from dmc_mapping.models.heads import SceneEmbedder
-    from dmc_mapping.models.resmem import ResMemScorer, load_resmem_head
+class NetworksAlone:
+    """The per-frame computations of the nodes with their default settings, called directly in a
+    loop on the nodes' own engine: one trunk pass, the ResMem head, the scene embedding and
+    classification, entropy, HOG staticity, the patchnorm descriptor."""
 
-    engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device, settings.threads)
-    embedder = SceneEmbedder(None, engine.device)
-    classifier = SceneClassifier(ReferenceClasses.from_folder(settings.scene_classes,
-                                                              lambda images: embedder(engine.trunk(images).pooled)))
-    resmem = ResMemScorer(engine, load_resmem_head()) if settings.backbone == "resnet152_imagenet" else None
-    detector = HogPeopleDetector() if hog_available() else None  # the memorability node's default detector
-    params = MemorabilityParams(w_memorability=MemorabilityParams().w_memorability if resmem else 0.0,
-                                w_staticity=MemorabilityParams().w_staticity if detector else 0.0)
-    patchnorm = PatchNormDescriber()
-    frames = [rgb for _, rgb in iter_images(bag)]
-    for rgb in frames[: settings.warmup]:  # warm-up, as in the replays
-        engine.trunk([rgb], batch_size=1)
-    frames = frames[settings.warmup :]
-    started = time.perf_counter()
-    for rgb in frames:
-        trunk = engine.trunk([rgb], batch_size=1)
-        memorability = float(resmem.score_trunk(trunk)[0]) if resmem else None
-        classifier.classify_batch(embedder(trunk.pooled))
-        score_frame(rgb, params, memorability, detector)
-        patchnorm.describe([rgb])
-    elapsed = time.perf_counter() - started
-    return {"frames": len(frames), "fps": len(frames) / elapsed, "ms_per_frame": 1e3 * elapsed / len(frames)}
+    def __init__(self, settings: BenchSettings) -> None:
+        from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
+        from dmc_mapping.core.localization import PatchNormDescriber
+        from dmc_mapping.core.memorability import MemorabilityParams
+        from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
+        from dmc_mapping.models.backbones import BackboneSpec
+        from dmc_mapping.models.engine import get_engine
+        from dmc_mapping.models.heads import SceneEmbedder
+        from dmc_mapping.models.resmem import get_resmem_scorer
+
+        self.engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device, settings.threads)
+        self.embedder = SceneEmbedder(None, self.engine.device)
+        self.classifier = SceneClassifier(ReferenceClasses.from_folder(
+            settings.scene_classes, lambda images: self.embedder(self.engine.trunk(images).pooled)))
+        resmem = settings.backbone == "resnet152_imagenet"  # the memorability node's scorer, not a second head
+        self.resmem = get_resmem_scorer(settings.device, settings.threads) if resmem else None
+        self.detector = HogPeopleDetector() if hog_available() else None  # the memorability node's default
+        defaults = MemorabilityParams()
+        self.params = MemorabilityParams(w_memorability=defaults.w_memorability if self.resmem else 0.0,
+                                         w_staticity=defaults.w_staticity if self.detector else 0.0)
+        self.patchnorm = PatchNormDescriber()
+
+    def measure(self, bag: Path, warmup: int) -> dict[str, Any]:
+        """fps over the frames of ``bag`` after ``warmup`` (those run first, untimed, as in the replays)."""
+        from dmc_mapping.core.memorability import score_frame
+        from dmc_mapping.datasets.bag_io import iter_images
+
+        frames = [rgb for _, rgb in iter_images(bag)]
+        for rgb in frames[:warmup]:
+            self.engine.trunk([rgb], batch_size=1)
+        frames = frames[warmup:]
+        started = time.perf_counter()
+        for rgb in frames:
+            trunk = self.engine.trunk([rgb], batch_size=1)
+            memorability = float(self.resmem.score_trunk(trunk)[0]) if self.resmem else None
+            self.classifier.classify_batch(self.embedder(trunk.pooled))
+            score_frame(rgb, self.params, memorability, self.detector)
+            self.patchnorm.describe([rgb])
+        elapsed = time.perf_counter() - started
+        return {"frames": len(frames), "fps": len(frames) / elapsed}
 
 
 # ------------------------------------------------------------------------------------ CLI
@@ -381,10 +460,12 @@ def run_networks(settings: BenchSettings, bag: Path) -> dict[str, Any]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bag", type=Path, default=Path("bags/traversal_0"), help="bag to replay (default %(default)s)")
     parser.add_argument("--scene-classes", type=Path, default=Path("bags/scene_classes"))
-    parser.add_argument("--frames", type=int, default=30, help="timed frames (default %(default)s)")
+    parser.add_argument("--frames", type=int, default=20, help="timed frames per round (default %(default)s)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed frames replayed first (default %(default)s)")
     parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | tiny (ResMem off)")
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
+    parser.add_argument("--rounds", type=int, default=5,
+                        help="rounds of networks alone then pipeline, alternating (default %(default)s)")
     parser.add_argument("--threads", type=int, default=2,
                         help="torch threads of the one-process run and the networks alone (default %(default)s)")
     parser.add_argument("--separate-threads", type=int, default=0,
@@ -401,37 +482,37 @@ def run(args: argparse.Namespace) -> int:
     from dmc_mapping.models.torch_thread import set_torch_threads
 
     settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, args.backbone, args.device,
-                             args.threads, args.separate_threads, not args.no_separate, args.timeout_s)
+                             args.threads, args.rounds, args.separate_threads, not args.no_separate, args.timeout_s)
     try:
         settings.validate()
         set_torch_threads(max(1, settings.threads))
         with tempfile.TemporaryDirectory(prefix="dmc_bench_pipeline_") as tmp:
             workdir = Path(tmp)
-            bag, image_topic, stamps = truncate_bag(settings.bag, workdir, settings.warmup + settings.frames)
-            # the networks alone before and after the pipeline: on a shared machine the load moves,
-            # and bracketing the pipeline shows how much. Both are reported; the faster (the less
-            # disturbed) is the reference, which makes the overhead ratio conservative.
-            before = run_networks(settings, bag)
-            one = run_one_process(settings, bag, image_topic, stamps, workdir)
-            after = run_networks(settings, bag)
-            networks = {"frames": before["frames"], "fps": max(before["fps"], after["fps"]),
-                        "fps_before": before["fps"], "fps_after": after["fps"]}
-            networks["ms_per_frame"] = 1e3 / networks["fps"]
-            separate = run_separate_processes(settings, bag, image_topic, stamps, workdir) if settings.separate else None
+            image_topic, copies = copy_rounds(settings.bag, workdir, settings.warmup + settings.frames, settings.rounds)
+            # built before the nodes, so its reference embedding is not in the pipeline's peak memory
+            reference = NetworksAlone(settings)
+            one, networks = run_one_process(settings, image_topic, copies, workdir, reference)
+            separate = run_separate_processes(settings, image_topic, copies[0], workdir) if settings.separate else None
     except (BagError, ValueError, RuntimeError) as exc:
         print(f"bench pipeline: {exc}", file=sys.stderr)
         return 2
+    rounds = [{"network_fps": alone, "pipeline_fps": piped, "overhead_ratio": piped / alone}
+              for alone, piped in zip(networks["fps_per_round"], one["fps_per_replay"], strict=True)]
     figures: dict[str, Any] = {
         "pipeline_fps": one["fps"],
         "network_fps": networks["fps"],
-        "overhead_ratio": one["fps"] / networks["fps"],
+        # each round compares the two side by side in time: the median of those pairs, not a ratio
+        # of medians taken at different moments of a moving load
+        "overhead_ratio": statistics.median(r["overhead_ratio"] for r in rounds),
         "overhead_goal": OVERHEAD_GOAL,
         "latency_ms_p50": one["latency_ms_p50"],
         "peak_rss_mb": one["peak_rss_mb"],
+        "rounds": rounds,
         "one_process": one,
         "networks": networks,
         "device": str(torch.device("cuda" if torch.cuda.is_available() and settings.device != "cpu" else "cpu")),
         "settings": {"bag": str(settings.bag), "frames": settings.frames, "warmup": settings.warmup,
+                     "rounds": settings.rounds,
                      "backbone": settings.backbone, "threads": settings.threads,
                      "separate_threads": settings.threads_per_separate_node, "cpus": os.cpu_count()},
     }
@@ -441,9 +522,11 @@ def run(args: argparse.Namespace) -> int:
         figures["separate_overhead_ratio"] = separate["fps"] / networks["fps"]
         figures["separate_latency_ms_p50"] = separate["latency_ms_p50"]
         figures["separate_peak_rss_mb"] = separate["peak_rss_mb"]
-    print(f"frames: {one['frames']} timed after {settings.warmup} warm-up ({settings.backbone}, {figures['device']})")
-    print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame; "
-          f"{networks['fps_before']:.2f} before, {networks['fps_after']:.2f} after the pipeline)")
+    print(f"{settings.rounds} rounds of {settings.frames} frames timed after {settings.warmup} warm-up "
+          f"({settings.backbone}, {figures['device']}); medians over the rounds:")
+    print("  rounds, networks alone / one process: "
+          + "; ".join(f"{r['network_fps']:.2f} / {r['pipeline_fps']:.2f} fps ({r['overhead_ratio']:.2f})" for r in rounds))
+    print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame)")
     print(f"one process         {one['fps']:7.2f} fps  overhead ratio {figures['overhead_ratio']:.2f} "
           f"(goal >= {OVERHEAD_GOAL})  latency p50 {one['latency_ms_p50']:.0f} ms  peak RSS {one['peak_rss_mb']:.0f} MB"
           f"  trunk passes/frame {one['trunk_passes_per_frame']:.2f}")
