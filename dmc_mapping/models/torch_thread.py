@@ -8,8 +8,10 @@ in a futex sleep and wake-up. On 2 cores a 160 ms pass took 300 ms that way (24 
 switches for 12 frames against 1 with a single team). Loading and inference therefore go through
 :func:`on_torch_thread`, which runs them on one long-lived thread, so the process keeps one team.
 
-Calls made on the torch thread itself run inline, so decorated functions may call each other.
-Exceptions reach the caller unchanged. Computations queue one behind the other, which is what a
+Calls made on the torch thread itself run inline, so decorated functions may call each other;
+but a function running there must never wait for torch work another thread has queued (it would
+wait behind itself), which is why ``InferenceEngine.trunk_for_frame`` is not decorated: its waiting
+happens on the caller's thread. Exceptions reach the caller unchanged. Computations queue one behind the other, which is what a
 few CPU cores or one GPU want anyway. The thread is a daemon: Ctrl+C during a long computation
 (training) ends the process instead of waiting for the computation to finish.
 """
