@@ -40,6 +40,9 @@ class ReplayOptions:
     publish_clock: bool = True
     reliable: bool = False              # publish sensor topics reliably even without lock-step
     wait_for_subscribers_s: float = 5.0  # before the first message, wait this long for an image subscriber
+    #: once they are seen, wait this long more: a subscriber's side of a match can lag the
+    #: publisher's, and a message sent in that gap is lost on a best-effort subscription
+    settle_s: float = 0.5
 
     def validate(self) -> None:
         if not self.rate >= 0.0:
@@ -48,6 +51,8 @@ class ReplayOptions:
             raise ValueError(f"lock-step timeout {self.lockstep_timeout_s!r} must be > 0 s")
         if not self.wait_for_subscribers_s >= 0.0:
             raise ValueError(f"subscriber wait {self.wait_for_subscribers_s!r} must be >= 0 s")
+        if not self.settle_s >= 0.0:
+            raise ValueError(f"settle time {self.settle_s!r} must be >= 0 s")
 
 
 @dataclass
@@ -176,14 +181,14 @@ class BagReplayer:
 
     def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None) -> bool:
         """Wait until the given bag topics (default: the image topic) have a subscriber each, and,
-        in lock-step, the decisions topic a publisher; False after ``timeout_s``."""
+        in lock-step, our decisions subscription a matched publisher; False after ``timeout_s``."""
         wanted = [self.summary.image_topic or ""] if topics is None else list(topics)
         publishers = [self._publishers.get(t) or (self._clock if t == CLOCK_TOPIC else None) for t in wanted]
         deadline = time.monotonic() + timeout_s
         while True:
             ready = all(p is not None and p.get_subscription_count() > 0 for p in publishers)
             if self._decisions is not None:
-                ready = ready and self.node.count_publishers(self.options.decisions_topic) > 0
+                ready = ready and self._decisions.get_publisher_count() > 0
             if ready:
                 return True
             if time.monotonic() >= deadline:
@@ -196,9 +201,12 @@ class BagReplayer:
         from rosgraph_msgs.msg import Clock
 
         options = self.options
-        if options.wait_for_subscribers_s > 0 and not self.wait_for_subscribers(options.wait_for_subscribers_s):
-            self.node.get_logger().warning(f"no subscriber for {self.summary.image_topic} after "
-                                           f"{options.wait_for_subscribers_s:.1f} s; replaying anyway")
+        if options.wait_for_subscribers_s > 0:
+            if self.wait_for_subscribers(options.wait_for_subscribers_s):
+                time.sleep(options.settle_s)
+            else:
+                self.node.get_logger().warning(f"no subscriber for {self.summary.image_topic} after "
+                                               f"{options.wait_for_subscribers_s:.1f} s; replaying anyway")
         image_topic = self.summary.image_topic
         images_total = self.summary.topics[image_topic][1] if image_topic else 0
         counts = self.counts
@@ -319,6 +327,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reliable", action="store_true", help="publish images and odometry reliably without lock-step")
     parser.add_argument("--wait-subscribers", type=float, default=d.wait_for_subscribers_s,
                         help="seconds to wait for an image subscriber before starting (default %(default)s)")
+    parser.add_argument("--settle", type=float, default=d.settle_s,
+                        help="seconds to wait once subscribers are seen, for their side of the match (default %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -329,7 +339,7 @@ def run(args: argparse.Namespace) -> int:
         options = ReplayOptions(rate=args.rate, lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
                                 decisions_topic=args.decisions_topic, remaps=dict(parse_remap(r) for r in args.remap),
                                 publish_clock=args.clock, reliable=args.reliable,
-                                wait_for_subscribers_s=args.wait_subscribers)
+                                wait_for_subscribers_s=args.wait_subscribers, settle_s=args.settle)
         options.validate()
         summarize(args.bag)
     except (ValueError, BagError) as exc:

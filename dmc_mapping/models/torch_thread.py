@@ -11,9 +11,9 @@ switches for 12 frames against 1 with a single team). Loading and inference ther
 Calls made on the torch thread itself run inline, so decorated functions may call each other;
 but a function running there must never wait for torch work another thread has queued (it would
 wait behind itself), which is why ``InferenceEngine.trunk_for_frame`` is not decorated: its waiting
-happens on the caller's thread. Exceptions reach the caller unchanged. Computations queue one behind the other, which is what a
-few CPU cores or one GPU want anyway. The thread is a daemon: Ctrl+C during a long computation
-(training) ends the process instead of waiting for the computation to finish.
+happens on the caller's thread. Exceptions reach the caller unchanged. Computations queue one
+behind the other, which is what a few CPU cores or one GPU want anyway. The thread is a daemon:
+Ctrl+C during a long computation (training) ends the process instead of waiting for it to finish.
 """
 
 from __future__ import annotations
