@@ -221,7 +221,7 @@ class DmcMapperNode(Node):
         # update), so an idle mapper never wakes. Timeouts are wall time: the steady clock, even
         # under use_sim_time.
         self._deadline_timer = self.create_timer(
-            1.0, self._on_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False
+            1.0, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False
         )
 
         self._publish_map_views()
@@ -377,14 +377,14 @@ class DmcMapperNode(Node):
     # --- decisions ------------------------------------------------------------------------
 
     def _drain(self) -> None:
+        """Decide what the join releases, publish the views if due, and wake again at the next deadline."""
         for frame in self._join.drain():
             self._process(frame)
         self._stats.set("pending", len(self._join))
-        self._arm_deadline_timer()
-
-    def _on_deadline(self) -> None:
+        for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
+            self._stats.set(f"join_{key}", count)
         self._publish_views_if_due()
-        self._drain()
+        self._arm_deadline_timer()
 
     def _arm_deadline_timer(self) -> None:
         """Wake when something falls due without new input, or cancel the timer if nothing will."""
@@ -398,9 +398,6 @@ class DmcMapperNode(Node):
         delay_s = max(min(due) - time.monotonic(), 0.0) + DEADLINE_MARGIN_S
         self._deadline_timer.timer_period_ns = int(delay_s * 1e9)
         self._deadline_timer.reset()
-        for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
-            self._stats.set(f"join_{key}", count)
-        self._publish_views_if_due()
 
     def _process(self, frame: JoinedFrame[CameraFrame]) -> None:
         header = frame.image.header
