@@ -15,8 +15,7 @@ from pathlib import Path
 import pytest
 
 from dmc_mapping.benchmarks.pipeline import copy_rounds
-from dmc_mapping.datasets.bag_io import iter_images, open_reader
-from dmc_mapping.datasets.replay import BagReplayer
+from dmc_mapping.datasets.bag_io import iter_images, open_reader, raw_header_stamp
 
 
 def test_round_copies_continue_the_stamps_and_keep_the_frames(repo_root: Path, tmp_path: Path) -> None:
@@ -32,7 +31,7 @@ def test_round_copies_continue_the_stamps_and_keep_the_frames(repo_root: Path, t
         try:
             seen = {c.topic: [] for c in reader.connections}
             for connection, timestamp, raw in reader.messages():
-                seen[connection.topic].append((timestamp, BagReplayer._image_stamp(raw)))
+                seen[connection.topic].append((timestamp, raw_header_stamp(raw)))
         finally:
             reader.close()
         assert set(seen) == {"/camera/image_raw/compressed", "/odom"}

@@ -33,7 +33,6 @@ import os
 import resource
 import signal
 import statistics
-import struct
 import subprocess
 import sys
 import tempfile
@@ -108,7 +107,7 @@ def copy_rounds(bag: Path, out: Path, frames: int, rounds: int) -> tuple[str, li
     engine has already cached. Returns the image topic and the copies."""
     from rosbags.rosbag2 import Writer
 
-    from dmc_mapping.datasets.bag_io import open_reader, summarize, typestore
+    from dmc_mapping.datasets.bag_io import open_reader, raw_header_stamp, summarize, typestore, with_raw_header_stamp
 
     summary = summarize(bag)
     if summary.image_topic is None:
@@ -124,7 +123,7 @@ def copy_rounds(bag: Path, out: Path, frames: int, rounds: int) -> tuple[str, li
             if connection.topic == summary.image_topic:
                 if len(image_stamps) == frames:
                     break
-                image_stamps.append(_header_stamp(raw))
+                image_stamps.append(raw_header_stamp(raw))
             messages.append((connection.topic, connection.msgtype, timestamp, bytes(raw)))
     finally:
         reader.close()
@@ -144,28 +143,12 @@ def copy_rounds(bag: Path, out: Path, frames: int, rounds: int) -> tuple[str, li
             for topic, msgtype, timestamp, raw in messages:
                 if topic not in connections:
                     connections[topic] = writer.add_connection(topic, msgtype, typestore=typestore())
-                writer.write(connections[topic], timestamp + offset, _shift_header_stamp(raw, offset))
+                writer.write(connections[topic], timestamp + offset,
+                             with_raw_header_stamp(raw, raw_header_stamp(raw) + offset))
         finally:
             writer.close()
         copies.append(BagCopy(path, [stamp + offset for stamp in image_stamps]))
     return summary.image_topic, copies
-
-
-def _header_stamp(raw: bytes | memoryview) -> int:
-    """Header stamp of a serialised message that starts with a std_msgs/Header (images, odometry)."""
-    from dmc_mapping.datasets.replay import BagReplayer
-
-    return BagReplayer._image_stamp(raw)
-
-
-def _shift_header_stamp(raw: bytes, offset_ns: int) -> bytes:
-    """``raw`` with its header stamp moved by ``offset_ns`` (CDR: 4-byte encapsulation, then
-    ``int32 sec``, ``uint32 nanosec``; byte 1 gives the endianness)."""
-    order = "<" if raw[1:2] == b"\x01" else ">"
-    sec, nanosec = divmod(_header_stamp(raw) + offset_ns, 1_000_000_000)
-    shifted = bytearray(raw)
-    struct.pack_into(order + "iI", shifted, 4, sec, nanosec)
-    return bytes(shifted)
 
 
 # ------------------------------------------------------------------------------------ nodes
@@ -259,8 +242,7 @@ def measure(copy: BagCopy, image_topic: str, warmup: int, probe: Probe, timeout_
     published: list[float] = []
     with BagReplayer(copy.path, options, node=probe.node,
                      on_progress=lambda done, total: published.append(time.perf_counter())) as replayer:
-        time.sleep(1.0)  # endpoint matching of the replayer's fresh publishers
-        probe.recording = True
+        probe.recording = True  # the replayer itself waits for its publishers' matches before the first image
         counts = replayer.run()
         finished = time.perf_counter()
     time.sleep(1.0)  # the last keyframe's arrival; one more statistics period

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import functools
 import shutil
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +58,26 @@ def header(stamp_ns: int, frame_id: str) -> Any:
 def stamp_of(msg: Any) -> int:
     """Header stamp of a deserialised rosbags message, in ns."""
     return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+
+
+def _cdr_byte_order(raw: bytes | memoryview) -> str:
+    """CDR starts with a 4-byte encapsulation header whose byte 1 is 1 for little-endian data."""
+    return "<" if bytes(raw[1:2]) == b"\x01" else ">"
+
+
+def raw_header_stamp(raw: bytes | memoryview) -> int:
+    """Header stamp (ns) of a serialised message that starts with a ``std_msgs/Header`` (images,
+    odometry, diagnostics) without deserialising the rest: ``int32 sec``, ``uint32 nanosec`` at 4."""
+    sec, nanosec = struct.unpack_from(_cdr_byte_order(raw) + "iI", raw, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def with_raw_header_stamp(raw: bytes | memoryview, stamp_ns: int) -> bytes:
+    """A copy of such a serialised message with its header stamp set to ``stamp_ns``."""
+    sec, nanosec = divmod(stamp_ns, 1_000_000_000)
+    changed = bytearray(raw)
+    struct.pack_into(_cdr_byte_order(raw) + "iI", changed, 4, sec, nanosec)
+    return bytes(changed)
 
 
 def image_message(rgb: np.ndarray, stamp_ns: int, frame_id: str) -> Any:

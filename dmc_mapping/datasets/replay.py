@@ -13,7 +13,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
-import struct
 import sys
 import threading
 import time
@@ -22,7 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dmc_mapping.datasets.bag_io import IMAGE_TYPES, ODOM_TYPE, BagError, open_reader, summarize
+from dmc_mapping.datasets.bag_io import IMAGE_TYPES, ODOM_TYPE, BagError, open_reader, raw_header_stamp, summarize
 
 DECISIONS_TOPIC = "/visual_map/decisions"
 CLOCK_TOPIC = "/clock"
@@ -243,7 +242,7 @@ class BagReplayer:
                         continue
                     counts.images += 1
                     if options.lockstep:
-                        unanswered = self._image_stamp(raw)
+                        unanswered = raw_header_stamp(raw)
                     if self.on_progress is not None:
                         self.on_progress(counts.images, images_total)
                 if unanswered is not None:
@@ -254,17 +253,6 @@ class BagReplayer:
             reader.close()
             counts.elapsed_s = time.monotonic() - started
         return counts
-
-    @staticmethod
-    def _image_stamp(raw: bytes | memoryview) -> int:
-        """Header stamp of a serialised Image/CompressedImage without deserialising the pixels.
-
-        CDR: a 4-byte encapsulation header (byte 1: 0 big-, 1 little-endian), then the header's
-        ``int32 sec``, ``uint32 nanosec``.
-        """
-        order = "<" if bytes(raw[1:2]) == b"\x01" else ">"
-        sec, nanosec = struct.unpack_from(order + "iI", raw, 4)
-        return sec * 1_000_000_000 + nanosec
 
     def _wait_for_answer(self, stamp_ns: int) -> float:
         start = time.monotonic()

@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from dmc_mapping.models.backbones import Backbone, BackboneSpec, build_backbone
-from dmc_mapping.models.torch_thread import on_torch_thread
+from dmc_mapping.models.torch_thread import on_torch_thread, set_torch_threads
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -277,7 +277,7 @@ def get_engine(
         raise ValueError(f"threads must be >= 0, got {threads}")
     resolved = resolve_device(device)
     if threads > 0:
-        torch.set_num_threads(threads)
+        set_torch_threads(threads)
     key = (spec, preprocessing, str(resolved))
     engine = _ENGINES.get(key)
     if engine is None:
