@@ -33,7 +33,8 @@ APPLICATION_ID = 0x444D4331
 METADATA_POSE_FRAME = "pose_frame_id"
 #: the values of a ``/visual_map/keyframe_info`` status, in this order
 KEYFRAME_INFO_KEYS = (
-    "id", "scene_class", "score", "memorability", "reason", "distance_since_last", "x", "y", "z", "path_position",
+    "id", "scene_class", "score", "memorability", "reason", "distance_since_last", "x", "y", "z",
+    "qx", "qy", "qz", "qw", "path_position",
 )
 
 ImageFormat = Literal["png", "jpeg", "zstd"]
@@ -113,9 +114,8 @@ class Keyframe:
 
 def keyframe_info(kf: Keyframe) -> dict[str, object]:
     """The ``/visual_map/keyframe_info`` values of a keyframe, shared by the mapper and the exporter."""
-    x, y, z = kf.position
-    values = (kf.id, kf.scene_class, kf.score, kf.memorability, kf.reason, kf.distance_since_last, x, y, z,
-              kf.path_position)
+    values = (kf.id, kf.scene_class, kf.score, kf.memorability, kf.reason, kf.distance_since_last,
+              *kf.position, *kf.orientation, kf.path_position)
     return dict(zip(KEYFRAME_INFO_KEYS, values, strict=True))
 
 
