@@ -1,56 +1,145 @@
-"""Start the four dmc_mapping nodes with the package's parameter file (full ROS 2 installs).
+"""Start the four dmc_mapping nodes (full ROS 2 installs), optionally in a namespace.
 
     ros2 launch dmc_mapping dmc_mapping.launch.py
-    ros2 launch dmc_mapping dmc_mapping.launch.py params_file:=/path/to/my.yaml use_sim_time:=true
-    ros2 launch dmc_mapping dmc_mapping.launch.py map_path:=maps/run2.db image_topic:=/front/image_raw
+    ros2 launch dmc_mapping dmc_mapping.launch.py namespace:=robot1 use_sim_time:=true
+    ros2 launch dmc_mapping dmc_mapping.launch.py params_file:=my.yaml map_path:=maps/run2.db managed:=true
 
-Each node runs in its own process, so each computes its own backbone pass; `dmc-mapping run`
+Every topic of the nodes is relative, so ``namespace`` moves all of them (``/robot1/camera/image_raw``,
+``/robot1/visual_map/keyframes``, ...). ``map_path`` is the one map of the mapper and the localizer.
+An argument left empty keeps the params file's value. With ``managed:=true`` the mapper and the
+localizer are lifecycle nodes that wait, unconfigured, for a lifecycle manager (or
+``ros2 lifecycle set``) to configure and activate them.
+
+The params file's node sections are read here and handed to each node as its own parameters, so a
+file keyed by plain node names (``dmc_mapper_node:``) also applies inside a namespace.
+
+Each node runs in its own process, so each computes its own backbone pass; ``dmc-mapping run``
 puts them in one process with one shared inference engine instead.
 """
 
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 
+import yaml
 from ament_index_python.packages import get_package_share_directory
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, GroupAction, OpaqueFunction
+from launch.launch_context import LaunchContext
 from launch.launch_description import LaunchDescription
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node, PushRosNamespace
 from launch_ros.parameter_descriptions import ParameterValue
 
 PACKAGE = "dmc_mapping"
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
+#: the managed (lifecycle) executables that replace these nodes with managed:=true
+LIFECYCLE_EXECUTABLES = {"dmc_mapper_node": "dmc_mapper_lifecycle_node", "localizer_node": "localizer_lifecycle_node"}
+#: nodes that read or write the map store: all get the same map_path
+MAP_NODES = ("dmc_mapper_node", "localizer_node")
+DEFAULT_MAP_PATH = "maps/visual_map.db"  # the nodes' own default
+
+#: launch argument -> (default, description)
+ARGUMENTS = {
+    "namespace": ("", "namespace of every node and topic (empty: none)"),
+    "params_file": ("", "node parameters (YAML); empty: the package's config/dmc_mapping.yaml"),
+    "map_path": ("", "map store of the mapper and the localizer; empty: the params file's mapper map_path"),
+    "scene_classes_dir": ("", "folder of <class>/*.png|jpg reference images; empty: the params file's"),
+    "image_topic": ("", "camera topic, relative to the namespace (e.g. camera/image_raw); empty: the params file's"),
+    "odom_topic": ("", "odometry topic (e.g. odom); empty: the params file's"),
+    "image_transport": ("auto", "auto (whichever of raw or compressed has publishers) | raw | compressed"),
+    "use_sim_time": ("false", "follow /clock (bag replay)"),
+    "managed": ("false", "true: mapper and localizer as lifecycle nodes"),
+}
+#: parameters set from the launch argument of the same name, when it is not empty, per node
+NODE_ARGUMENTS = {
+    "scene_classes_dir": ("scene_classifier_node",),
+    "image_topic": NODES,
+    "odom_topic": NODES,
+    "image_transport": NODES,
+}
+
+
+def is_true(value: str) -> bool:
+    """A launch argument read as a boolean the way ROS parameters spell it; anything else is refused."""
+    lowered = value.strip().lower()
+    if lowered not in ("true", "false", "1", "0", "yes", "no"):
+        raise ValueError(f"{value!r} is not a boolean (true or false)")
+    return lowered in ("true", "1", "yes")
+
+
+def file_parameters(params: Mapping[str, object], node: str, namespace: str) -> dict[str, object]:
+    """The ``ros__parameters`` a params file gives ``node`` in ``namespace``, as rcl would match them:
+    ``/**`` first, then ``/**/node``, ``node`` / ``/node``, and the fully qualified name last (wins)."""
+    relative_namespace = namespace.strip("/")
+    full_name = f"/{relative_namespace}/{node}" if relative_namespace else f"/{node}"
+    keys = ("/**", f"/**/{node}", node, f"/{node}", full_name)
+    merged: dict[str, object] = {}
+    for key in dict.fromkeys(keys):
+        section = params.get(key)
+        if isinstance(section, Mapping):
+            merged.update(section.get("ros__parameters") or {})
+    return merged
+
+
+def node_parameters(node: str, values: Mapping[str, str], params: Mapping[str, object]) -> dict[str, object]:
+    """One node's parameters: its params-file section with the launch arguments laid over it."""
+    namespace = values["namespace"]
+    parameters = file_parameters(params, node, namespace)
+    for name, nodes in NODE_ARGUMENTS.items():
+        if node in nodes and values[name]:
+            parameters[name] = values[name]
+    if node in MAP_NODES:
+        parameters["map_path"] = shared_map_path(values, params)
+    parameters["use_sim_time"] = is_true(values["use_sim_time"])
+    return parameters
+
+
+def shared_map_path(values: Mapping[str, str], params: Mapping[str, object]) -> str:
+    """The launch argument, else the mapper's map_path in the params file, else the nodes' default."""
+    if values["map_path"]:
+        return values["map_path"]
+    mapper = file_parameters(params, "dmc_mapper_node", values["namespace"])
+    return str(mapper.get("map_path") or DEFAULT_MAP_PATH)
+
+
+def _launch_setup(context: LaunchContext) -> list:
+    values = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
+    params_file = values["params_file"] or os.path.join(
+        get_package_share_directory(PACKAGE), "config", "dmc_mapping.yaml"
+    )
+    with open(params_file, encoding="utf-8") as stream:
+        params = yaml.safe_load(stream) or {}
+    if not isinstance(params, Mapping):
+        raise ValueError(f"{params_file}: not a ROS 2 parameters file (its top level is not a mapping)")
+    managed = is_true(values["managed"])
+    nodes = []
+    for name in NODES:
+        lifecycle = managed and name in LIFECYCLE_EXECUTABLES
+        parameters = {
+            # strings stay strings (launch_ros would read "1.0" or "true" as YAML otherwise)
+            key: ParameterValue(value, value_type=str) if isinstance(value, str) else value
+            for key, value in node_parameters(name, values, params).items()
+        }
+        node_class = LifecycleNode if lifecycle else Node
+        nodes.append(
+            node_class(
+                package=PACKAGE,
+                executable=LIFECYCLE_EXECUTABLES[name] if lifecycle else name,
+                name=name,
+                namespace="",  # relative: the pushed namespace applies
+                output="screen",
+                emulate_tty=True,
+                parameters=[parameters],
+            )
+        )
+    scope = [PushRosNamespace(values["namespace"])] if values["namespace"] else []
+    return [GroupAction([*scope, *nodes])]
 
 
 def generate_launch_description() -> LaunchDescription:
-    default_params = os.path.join(get_package_share_directory(PACKAGE), "config", "dmc_mapping.yaml")
     arguments = [
-        DeclareLaunchArgument("params_file", default_value=default_params, description="node parameters (YAML)"),
-        DeclareLaunchArgument("use_sim_time", default_value="false", description="follow /clock (bag replay)"),
-        DeclareLaunchArgument("image_topic", default_value="/camera/image_raw", description="camera topic"),
-        DeclareLaunchArgument("odom_topic", default_value="/odom", description="odometry topic"),
-        DeclareLaunchArgument("map_path", default_value="maps/visual_map.db", description="map store the mapper writes"),
+        DeclareLaunchArgument(name, default_value=default, description=description)
+        for name, (default, description) in ARGUMENTS.items()
     ]
-    # Every node reads the camera and odometry itself (DDS fans the topics out).
-    common = {
-        "use_sim_time": ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool),
-        "image_topic": LaunchConfiguration("image_topic"),
-        "odom_topic": LaunchConfiguration("odom_topic"),
-    }
-    nodes = []
-    for name in NODES:
-        overrides = dict(common)
-        if name == "dmc_mapper_node":
-            overrides["map_path"] = LaunchConfiguration("map_path")
-        nodes.append(
-            Node(
-                package=PACKAGE,
-                executable=name,
-                name=name,
-                output="screen",
-                emulate_tty=True,
-                parameters=[LaunchConfiguration("params_file"), overrides],
-            )
-        )
-    return LaunchDescription([*arguments, *nodes])
+    return LaunchDescription([*arguments, OpaqueFunction(function=_launch_setup)])
