@@ -86,6 +86,8 @@ class CnnDescriber:
         device: str = "auto",
         threads: int = 0,
         engine: InferenceEngine | None = None,
+        backend: str = "torch",
+        precision: str = "fp32",
     ) -> None:
         params.validate()
         self.params = params
@@ -95,13 +97,12 @@ class CnnDescriber:
             from dmc_mapping.models.backbones import BackboneSpec
             from dmc_mapping.models.engine import get_engine
 
-            engine = get_engine(BackboneSpec(params.backbone, params.checkpoint_path), params.preprocessing, device, threads)
+            spec = BackboneSpec(params.backbone, params.checkpoint_path)
+            engine = get_engine(spec, params.preprocessing, device, threads, backend, precision)
         self.engine = engine
-        missing = [layer for layer in params.layers if layer not in engine.backbone.feature_layers]
+        missing = [layer for layer in params.layers if layer not in engine.feature_layers]
         if missing:
-            raise ValueError(
-                f"backbone {params.backbone} exposes layers {list(engine.backbone.feature_layers)}, not {missing}"
-            )
+            raise ValueError(f"backbone {params.backbone} exposes layers {list(engine.feature_layers)}, not {missing}")
 
     @on_torch_thread
     def from_trunk(self, trunk: TrunkOutput) -> np.ndarray:
@@ -126,10 +127,13 @@ def create_describer(
     cnn: CnnDescriptorParams = CnnDescriptorParams(),
     device: str = "auto",
     threads: int = 0,
+    backend: str = "torch",
+    precision: str = "fp32",
 ) -> PatchNormDescriber | CnnDescriber:
-    """The describer a ``descriptor: patchnorm|cnn`` setting names (torch only for cnn)."""
+    """The describer a ``descriptor: patchnorm|cnn`` setting names (a network only for cnn, run by
+    ``backend`` as in ``engine.get_engine``)."""
     if kind == "patchnorm":
         return PatchNormDescriber(patchnorm)
     if kind == "cnn":
-        return CnnDescriber(cnn, device=device, threads=threads)
+        return CnnDescriber(cnn, device=device, threads=threads, backend=backend, precision=precision)
     raise ValueError(f"unknown descriptor {kind!r}: use one of {DESCRIPTOR_KINDS}")

@@ -3,8 +3,11 @@
 Nodes started in one process call ``get_engine(...)`` with the same spec and get the same engine,
 and ``trunk_for_frame(key, image)`` computes a frame's trunk once however many nodes ask for it,
 so the scene classifier and the memorability node share the ResNet-152 pass. Preprocessing lives
-here, in one place, so every consumer sees identical inputs. Building, preprocessing and passes run
-on the process's torch thread (:mod:`dmc_mapping.models.torch_thread`), whichever thread asks.
+here, in one place, so every consumer sees identical inputs. The pass itself runs in torch eager
+(the reference) or in a graph exported to OpenVINO or ONNX Runtime
+(:mod:`dmc_mapping.models.inference_backends`); either way the engine hands out the same
+``TrunkOutput`` of torch tensors. Building, preprocessing and passes run on the process's torch
+thread (:mod:`dmc_mapping.models.torch_thread`), whichever thread asks.
 """
 
 from __future__ import annotations
@@ -19,6 +22,15 @@ import numpy as np
 import torch
 
 from dmc_mapping.models.backbones import Backbone, BackboneSpec, build_backbone
+from dmc_mapping.models.inference_backends import (
+    INPUTS,
+    LOGITS,
+    POOLED,
+    GraphRunner,
+    TrunkInterface,
+    check_precision,
+    resolve_backend,
+)
 from dmc_mapping.models.torch_thread import on_torch_thread, set_torch_threads
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -114,11 +126,21 @@ class _PendingFrame:
         self.error: BaseException | None = None
 
 
+@dataclass(frozen=True)
+class ExportedTrunk:
+    """A trunk graph compiled for an exported backend, with what it returns."""
+
+    runner: GraphRunner
+    interface: TrunkInterface
+    precision: str = "fp32"
+
+
 class InferenceEngine:
     """A backbone on a device with its preprocessing, batched forward and a per-frame cache.
 
     Forward passes run one at a time, on the torch thread: the backbone's stage hooks hold per-pass
-    state, and on a few CPU cores concurrent passes would only compete for the same cores.
+    state, and on a few CPU cores concurrent passes would only compete for the same cores. With
+    ``exported`` the passes run in that graph and ``backbone`` is None (no torch weights held).
     """
 
     @on_torch_thread
@@ -129,11 +151,26 @@ class InferenceEngine:
         preprocessing: Preprocessing,
         frame_cache_size: int = 16,
         backbone: Backbone | None = None,
+        exported: ExportedTrunk | None = None,
     ) -> None:
         self.spec = spec
         self.device = device
         self.preprocessing = preprocessing
-        self.backbone = (backbone or build_backbone(spec)).to(device).eval().requires_grad_(False)
+        self.exported = exported
+        if exported is None:
+            self.backbone: Backbone | None = (backbone or build_backbone(spec)).to(device).eval().requires_grad_(False)
+            self.backend = "torch"
+            self.precision = "fp32"
+            self.interface = TrunkInterface(
+                self.backbone.feature_layers, self.backbone.has_classifier, self.backbone.feature_dim
+            )
+        else:
+            if device.type != "cpu":
+                raise ValueError(f"an exported trunk runs on the CPU, not {device}")
+            self.backbone = None
+            self.backend = exported.runner.backend
+            self.precision = exported.precision
+            self.interface = exported.interface
         self.pass_count = 0
         #: frames whose key was cached with other pixels (e.g. two replays with the same stamps)
         self.key_collisions = 0
@@ -145,7 +182,16 @@ class InferenceEngine:
 
     @property
     def feature_dim(self) -> int:
-        return self.backbone.feature_dim
+        return self.interface.feature_dim
+
+    @property
+    def feature_layers(self) -> tuple[str, ...]:
+        """The stages whose maps every ``TrunkOutput`` carries."""
+        return self.interface.feature_layers
+
+    @property
+    def has_classifier(self) -> bool:
+        return self.interface.has_classifier
 
     @on_torch_thread
     def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
@@ -183,11 +229,20 @@ class InferenceEngine:
         parts = []
         for start in range(0, len(images), batch_size):
             inputs = self.preprocess(images[start : start + batch_size]).to(self.device)
+            parts.append(self._forward(inputs))
+            self.pass_count += 1
+        return _concat(parts)
+
+    def _forward(self, inputs: torch.Tensor) -> TrunkOutput:
+        if self.exported is None:
+            assert self.backbone is not None
             with torch.inference_mode():
                 out = self.backbone(inputs)
-                self.pass_count += 1
-            parts.append(TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps)))
-        return _concat(parts)
+            return TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps))
+        outputs = self.exported.runner.run({INPUTS: inputs.numpy()})
+        logits = torch.from_numpy(outputs[LOGITS]) if self.interface.has_classifier else None
+        maps = {layer: torch.from_numpy(outputs[layer]) for layer in self.interface.feature_layers}
+        return TrunkOutput(inputs, torch.from_numpy(outputs[POOLED]), logits, maps)
 
     @on_torch_thread
     def pooled_features(self, images: Sequence[np.ndarray], batch_size: int = 8) -> np.ndarray:
@@ -256,7 +311,7 @@ def resolve_device(device: str) -> torch.device:
     raise ValueError(f"unknown device {device!r}: use auto, cpu or cuda")
 
 
-_ENGINES: dict[tuple[BackboneSpec, str, str], InferenceEngine] = {}
+_ENGINES: dict[tuple[BackboneSpec, str, str, str, str], InferenceEngine] = {}
 
 
 @on_torch_thread
@@ -265,24 +320,51 @@ def get_engine(
     preprocessing: str = "resmem",
     device: str = "auto",
     threads: int = 0,
+    backend: str = "torch",
+    precision: str = "fp32",
 ) -> InferenceEngine:
-    """The process's engine for (spec, preprocessing, device), built on first use (on the torch
-    thread, so concurrent callers queue and get the same engine).
+    """The process's engine for (spec, preprocessing, device, backend, precision), built on first
+    use (on the torch thread, so concurrent callers queue and get the same engine).
 
-    ``threads`` > 0 sets torch's intra-op thread count, which is process-wide.
+    ``threads`` > 0 sets torch's intra-op thread count, which is process-wide, and the exported
+    backend's thread count. ``backend``: ``torch`` (the reference, the default here so callers that
+    do not choose keep torch), ``openvino``, ``onnxruntime`` or ``auto`` (OpenVINO on the CPU, torch
+    on CUDA). ``precision`` ``int8`` loads the quantized OpenVINO trunk that ``export-models
+    --precision int8`` left in the cache, and refuses when there is none within its accuracy budget.
+    An exported trunk comes from the export cache (exported there on first use).
     """
     if preprocessing not in PREPROCESSINGS:
         raise ValueError(f"unknown preprocessing {preprocessing!r}: use one of {sorted(PREPROCESSINGS)}")
     if threads < 0:
         raise ValueError(f"threads must be >= 0, got {threads}")
     resolved = resolve_device(device)
+    chosen = resolve_backend(backend, resolved.type)
+    precision = check_precision(chosen, precision)
     if threads > 0:
         set_torch_threads(threads)
-    key = (spec, preprocessing, str(resolved))
+    key = (spec, preprocessing, str(resolved), chosen, precision)
     engine = _ENGINES.get(key)
     if engine is None:
-        # Another preprocessing of the same trunk reuses its weights instead of loading them again.
-        shared = next((e.backbone for (s, _, d), e in _ENGINES.items() if s == spec and d == str(resolved)), None)
-        engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared)
+        # Another preprocessing or backend of the same trunk reuses its torch weights instead of loading them again.
+        shared = next((e.backbone for (s, _, d, _, _), e in _ENGINES.items()
+                       if s == spec and d == str(resolved) and e.backbone is not None), None)  # fmt: skip
+        exported = None
+        if chosen != "torch":
+            exported = _exported_trunk(spec, PREPROCESSINGS[preprocessing], chosen, precision, threads, shared)
+        engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared, exported=exported)
         _ENGINES[key] = engine
     return engine
+
+
+def _exported_trunk(
+    spec: BackboneSpec, preprocessing: Preprocessing, backend: str, precision: str, threads: int, backbone: Backbone | None
+) -> ExportedTrunk:
+    if precision == "int8":
+        from dmc_mapping.models.quantization import load_int8_trunk
+
+        runner, interface = load_int8_trunk(spec, preprocessing, threads)
+        return ExportedTrunk(runner, interface, "int8")
+    from dmc_mapping.models.exported_graphs import load_trunk
+
+    runner, interface, _entry = load_trunk(spec, preprocessing, backend, threads, backbone)
+    return ExportedTrunk(runner, interface)

@@ -5,7 +5,8 @@ on the same 227x227 input in [0, 1], concatenated (9216 + 1000) into fc6..fc12 a
 The ResNet-152 part is the engine's ``resnet152_imagenet`` backbone (the ``features.*`` entries of
 resmem's ``model.pt``), so ``ResMemHead`` holds the rest, loaded strictly from the same file with
 ``weights_only=True``. With the "resmem" preprocessing the engine's ``TrunkOutput`` carries both
-inputs the head needs: ``logits`` and the preprocessed batch ``inputs``. We do not instantiate
+inputs the head needs: ``logits`` and the preprocessed batch ``inputs``. On an engine with an
+exported backend the head runs as an exported graph of the same backend, always FP32. We do not instantiate
 the package's own ``ResMem`` class: its constructor asks torchvision for downloadable weights and
 unpickles without ``weights_only``.
 """
@@ -29,6 +30,7 @@ from dmc_mapping.models.backbones import (
     resmem_checkpoint_path,
 )
 from dmc_mapping.models.engine import PREPROCESSINGS, InferenceEngine, TrunkOutput, get_engine
+from dmc_mapping.models.inference_backends import INPUTS, MEMORABILITY, TRUNK_LOGITS_INPUT, GraphRunner
 from dmc_mapping.models.torch_thread import on_torch_thread
 
 RESMEM_PREPROCESSING = "resmem"
@@ -90,18 +92,22 @@ def load_resmem_head(path: str | pathlib.Path | None = None) -> ResMemHead:
 
 
 class ResMemScorer:
-    """ResMem scores from an engine's trunk; the trunk pass is shared with any other consumer."""
+    """ResMem scores from an engine's trunk; the trunk pass is shared with any other consumer.
 
-    def __init__(self, engine: InferenceEngine, head: ResMemHead) -> None:
+    ``head`` is the torch module, or the runner of its exported graph (:func:`get_resmem_scorer`
+    picks the engine's backend).
+    """
+
+    def __init__(self, engine: InferenceEngine, head: ResMemHead | GraphRunner) -> None:
         expected = PREPROCESSINGS[RESMEM_PREPROCESSING]
         if engine.preprocessing != expected:
             raise ValueError(
                 f"ResMem needs the 'resmem' preprocessing {expected}, the engine has {engine.preprocessing}"
             )
-        if not engine.backbone.has_classifier:
+        if not engine.has_classifier:
             raise ValueError(f"ResMem needs a trunk with {TRUNK_LOGITS} classifier logits; {engine.spec.name} has none")
         self.engine = engine
-        self.head = head.to(engine.device).eval()
+        self.head = head.to(engine.device).eval() if isinstance(head, ResMemHead) else head
 
     @on_torch_thread
     def score_trunk(self, trunk: TrunkOutput) -> np.ndarray:
@@ -111,6 +117,9 @@ class ResMemScorer:
         size = tuple(trunk.inputs.shape[-2:])
         if size != (RESMEM_INPUT_SIZE, RESMEM_INPUT_SIZE):
             raise ValueError(f"ResMem needs {RESMEM_INPUT_SIZE}x{RESMEM_INPUT_SIZE} inputs, got {size}")
+        if not isinstance(self.head, ResMemHead):
+            feed = {INPUTS: trunk.inputs.cpu().numpy(), TRUNK_LOGITS_INPUT: trunk.logits.cpu().numpy()}
+            return self.head.run(feed)[MEMORABILITY].astype(np.float64)
         with torch.inference_mode():
             scores = self.head(trunk.inputs.to(self.engine.device), trunk.logits.to(self.engine.device))
         return scores.double().cpu().numpy()
@@ -124,20 +133,38 @@ class ResMemScorer:
         return self.score_trunk(self.engine.trunk(images, batch_size=batch_size))
 
 
-_SCORERS: dict[tuple[str, str], ResMemScorer] = {}
+_SCORERS: dict[tuple[str, str, str, str], ResMemScorer] = {}
 
 
 @on_torch_thread
-def get_resmem_scorer(device: str = "auto", threads: int = 0, checkpoint_path: str = "") -> ResMemScorer:
+def get_resmem_scorer(
+    device: str = "auto", threads: int = 0, checkpoint_path: str = "", backend: str = "torch", precision: str = "fp32"
+) -> ResMemScorer:
     """The process's ResMem scorer on the shared ``resnet152_imagenet`` engine (built once).
 
     ``checkpoint_path`` empty uses the resmem package's ``model.pt`` for trunk and head alike,
-    which is what makes the engine the one the scene classifier uses by default.
+    which is what makes the engine the one the scene classifier uses by default. ``backend`` and
+    ``precision`` choose the engine as in ``get_engine``; the head follows the engine's backend.
     """
-    engine = get_engine(BackboneSpec(DEFAULT_BACKBONE, checkpoint_path), RESMEM_PREPROCESSING, device, threads)
-    key = (checkpoint_path, str(engine.device))
+    engine = get_engine(
+        BackboneSpec(DEFAULT_BACKBONE, checkpoint_path), RESMEM_PREPROCESSING, device, threads, backend, precision
+    )
+    key = (checkpoint_path, str(engine.device), engine.backend, engine.precision)
     scorer = _SCORERS.get(key)
     if scorer is None:
-        scorer = ResMemScorer(engine, load_resmem_head(checkpoint_path or None))
+        scorer = ResMemScorer(engine, _head_for(engine, checkpoint_path, threads))
         _SCORERS[key] = scorer
     return scorer
+
+
+def _head_for(engine: InferenceEngine, checkpoint_path: str, threads: int) -> ResMemHead | GraphRunner:
+    if engine.backend == "torch":
+        return load_resmem_head(checkpoint_path or None)
+    from dmc_mapping.models.export_cache import checkpoint_sha256
+    from dmc_mapping.models.exported_graphs import load_resmem_head_graph
+
+    source = pathlib.Path(checkpoint_path) if checkpoint_path else resmem_checkpoint_path()
+    runner, _entry = load_resmem_head_graph(
+        lambda: load_resmem_head(source), checkpoint_sha256(source), RESMEM_INPUT_SIZE, engine.backend, threads
+    )
+    return runner
