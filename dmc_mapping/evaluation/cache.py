@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import shutil
 import sys
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
@@ -46,9 +47,19 @@ THUMBNAIL_HEIGHT = 72
 # ------------------------------------------------------------------------------------ producers
 
 
+#: settings the fingerprint names through its own entries (digests of their files, engine details)
+FINGERPRINTED_SETTINGS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocessing", "resmem", "staticity",
+                                    "descriptors"})
+#: settings that change how fast the scores come or which frames are kept, never a frame's scores: the
+#: header's ``settings`` records them, and caches that differ in them may still be merged
+SETTINGS_OUTSIDE_FINGERPRINT = frozenset({"device", "threads", "batch_size", "thumbnail_height", "max_jump_m"})
+
+
 @dataclass(frozen=True)
 class CacheSettings:
-    """What produces the cached scores (every field enters the fingerprint)."""
+    """What produces the cached scores. Every engine (local, each Ray worker) builds its producers
+    from this one object, so a field added here reaches them all; a field in neither set above
+    enters the fingerprint as its value."""
 
     backbone: str = "resnet152_imagenet"
     checkpoint_path: str = ""
@@ -156,6 +167,8 @@ class NetworkProducers:
             "reference_classes": folder_digest(scene_classes)[:16] if scene_classes else "none",
             "memorability": f"{resmem}; staticity {'hog' if self.detector else 'off'}; {self.memorability_params}",
             "descriptors": ",".join(self.descriptor_metrics()),
+            **{name: str(value) for name, value in sorted(s.__dict__.items())
+               if name not in FINGERPRINTED_SETTINGS | SETTINGS_OUTSIDE_FINGERPRINT},
         }
 
     def descriptor_metrics(self) -> dict[str, str]:
@@ -222,7 +235,7 @@ def _cnn_describer(settings: CacheSettings, engine: Any) -> Any:
 
 
 @dataclass
-class _Frame:
+class PosedFrame:
     index: int
     stamp_ns: int
     image: np.ndarray
@@ -230,8 +243,8 @@ class _Frame:
     path_position: float
 
 
-def _bag_frames(bag: Path, skipped: Counter[str], max_jump_m: float) -> Iterator[_Frame]:
-    """Every image of a bag with its interpolated pose; frames without one are counted, not yielded."""
+def bag_trajectory(bag: Path, skipped: Counter[str], max_jump_m: float) -> Any:
+    """The bag's odometry as a Trajectory (glitches counted in ``skipped`` as ``odometry_<reason>``)."""
     from dmc_mapping.core.trajectory import PoseSample, Trajectory
     from dmc_mapping.datasets import bag_io
 
@@ -242,22 +255,48 @@ def _bag_frames(bag: Path, skipped: Counter[str], max_jump_m: float) -> Iterator
         trajectory.add(PoseSample(bag_io.stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
     for reason, count in trajectory.skipped.items():
         skipped[f"odometry_{reason}"] += count
+    return trajectory
+
+
+def _bag_frames(bag: Path, skipped: Counter[str], max_jump_m: float) -> Iterator[PosedFrame]:
+    """Every image of a bag with its interpolated pose; frames without one are counted, not yielded."""
+    from dmc_mapping.datasets import bag_io
+
+    trajectory = bag_trajectory(bag, skipped, max_jump_m)
+    summary = bag_io.summarize(bag)
     for index, (_, _, msg) in enumerate(bag_io.iter_messages(bag, (summary.image_topic,))):
-        stamp = bag_io.stamp_of(msg)
-        try:
-            image = bag_io.decode_image(msg)
-        except ValueError:
-            skipped["bad_image"] += 1
-            continue
-        pose = trajectory.pose_at(stamp)
-        path = trajectory.path_position_at(stamp)
-        if pose is None or path is None:
-            skipped["no_pose"] += 1
-            continue
-        yield _Frame(index, stamp, image, pose.position, float(path))
+        frame = posed_frame(index, msg, pose_at(trajectory, bag_io.stamp_of(msg)), skipped)
+        if frame is not None:
+            yield frame
 
 
-def _bag_labels(bag: Path, labels_csv: Path | None) -> tuple[Any, str]:
+#: a frame's odometry position and path position, or None where the trajectory does not cover it
+FramePose = tuple[tuple[float, float, float], float] | None
+
+
+def pose_at(trajectory: Any, stamp_ns: int) -> FramePose:
+    pose = trajectory.pose_at(stamp_ns)
+    path = trajectory.path_position_at(stamp_ns)
+    return None if pose is None or path is None else (pose.position, float(path))
+
+
+def posed_frame(index: int, msg: Any, pose: FramePose, skipped: Counter[str]) -> PosedFrame | None:
+    """One image message decoded with its pose, or None counted in ``skipped`` (a bad image first,
+    then a missing pose: every engine counts in this order, so their skip counts agree)."""
+    from dmc_mapping.datasets import bag_io
+
+    try:
+        image = bag_io.decode_image(msg)
+    except ValueError:
+        skipped["bad_image"] += 1
+        return None
+    if pose is None:
+        skipped["no_pose"] += 1
+        return None
+    return PosedFrame(index, bag_io.stamp_of(msg), image, pose[0], pose[1])
+
+
+def bag_labels(bag: Path, labels_csv: Path | None) -> tuple[Any, str]:
     """A ``label(frame_index, stamp_ns) -> str`` for a bag, and where the labels came from."""
     from dmc_mapping.datasets import bag_io
     from dmc_mapping.datasets.labels import read_labels
@@ -280,6 +319,12 @@ def thumbnail(image: np.ndarray, height: int, width: int) -> np.ndarray:
     import cv2
 
     return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def thumbnail_size(image_shape: tuple[int, ...], height: int) -> tuple[int, int]:
+    """(height, width) of every thumbnail of a cache, from its first frame's aspect ratio."""
+    h, w = image_shape[:2]
+    return height, max(8, round(height * w / h))
 
 
 def scene_distances(producers: NetworkProducers, scene_classes: Path | None) -> tuple[list[str], Any]:
@@ -308,18 +353,13 @@ def build_cache(
 
     from dmc_mapping.datasets import bag_io
 
-    labels = list(labels) if labels is not None else [None] * len(bags)
-    names = list(names) if names is not None else [Path(b).name for b in bags]
-    if len(labels) != len(bags) or len(names) != len(bags):
-        raise ValueError("give one labels csv (or none at all) and one name per bag")
-    if len(set(names)) != len(names):
-        raise ValueError(f"traversal names repeat: {names} (name the bags apart)")
+    labels, names = traversal_inputs(bags, labels, names)
     classes, classifier = scene_distances(producers, scene_classes)
     settings = producers.settings
     cache: ScoreCache | None = None
     for bag, labels_csv, name in zip(bags, labels, names, strict=True):
         bag = Path(bag)
-        label_of, labels_source = _bag_labels(bag, labels_csv)
+        label_of, labels_source = bag_labels(bag, labels_csv)
         total = bag_io.summarize(bag)
         image_count = total.topics[total.image_topic][1]
         skipped: Counter[str] = Counter()
@@ -327,26 +367,10 @@ def build_cache(
         frame_labels: list[str] = []
         thumb_size: tuple[int, int] | None = None if cache is None else cache.arrays["thumbnails"].shape[1:3]
         with tqdm(total=image_count, desc=f"cache {name}", unit="frame", disable=not progress) as bar:
-            for batch in _batched(_bag_frames(bag, skipped, settings.max_jump_m), settings.batch_size):
+            for batch in batched(_bag_frames(bag, skipped, settings.max_jump_m), settings.batch_size):
                 if thumb_size is None:
-                    h, w = batch[0].image.shape[:2]
-                    thumb_size = (settings.thumbnail_height, max(8, round(settings.thumbnail_height * w / h)))
-                scores = producers.score([f.image for f in batch])
-                results = classifier.classify_batch(scores.embedding) if classifier is not None else []
-                distances = np.asarray([[r.distances[c] for c in classes] for r in results]).reshape(len(batch), -1)
-                part = {
-                    "stamp_ns": np.asarray([f.stamp_ns for f in batch], np.int64),
-                    "position": np.asarray([f.position for f in batch], np.float64),
-                    "path_position": np.asarray([f.path_position for f in batch]),
-                    "scene_distances": distances.astype(np.float32).reshape(len(batch), len(classes)),
-                    "scene_embedding": scores.embedding,
-                    "memorability": scores.memorability,
-                    "entropy": scores.entropy,
-                    "staticity": scores.staticity,
-                    "memorability_score": scores.score,
-                    "thumbnails": np.stack([thumbnail(f.image, *thumb_size) for f in batch]),
-                    **{DESCRIPTOR_PREFIX + n: v for n, v in scores.descriptors.items()},
-                }
+                    thumb_size = thumbnail_size(batch[0].image.shape, settings.thumbnail_height)
+                part = score_batch(producers, classifier, classes, batch, thumb_size)
                 for key, value in part.items():
                     columns.setdefault(key, []).append(value)
                 frame_labels += [label_of(f.index, f.stamp_ns) for f in batch]
@@ -356,8 +380,7 @@ def build_cache(
         rows = {key: np.concatenate(parts) for key, parts in columns.items()}
         if cache is None:
             cache = ScoreCache.empty(producers.fingerprint(scene_classes), classes, producers.descriptor_metrics(),
-                                     {**_settings_dict(settings), "notes": producers.notes,
-                                      "scene_classes": str(scene_classes or "")},
+                                     settings_header(settings, producers.notes, scene_classes),
                                      rows["scene_embedding"].shape[1], thumb_size)  # type: ignore[arg-type]
         info = TraversalInfo(name, str(bag), len(frame_labels), dict(skipped), labels_source)
         cache.add_traversal(info, rows, frame_labels)
@@ -365,8 +388,41 @@ def build_cache(
     return cache
 
 
-def _batched(frames: Iterable[_Frame], size: int) -> Iterator[list[_Frame]]:
-    batch: list[_Frame] = []
+def traversal_inputs(bags: Sequence[Path], labels: Sequence[Path | None] | None,
+                     names: Sequence[str] | None) -> tuple[list[Path | None], list[str]]:
+    """One labels csv (or None) and one distinct traversal name per bag (default: the bag's folder name)."""
+    labels = list(labels) if labels is not None else [None] * len(bags)
+    names = list(names) if names is not None else [Path(b).name for b in bags]
+    if len(labels) != len(bags) or len(names) != len(bags):
+        raise ValueError("give one labels csv (or none at all) and one name per bag")
+    if len(set(names)) != len(names):
+        raise ValueError(f"traversal names repeat: {names} (name the bags apart)")
+    return labels, names
+
+
+def score_batch(producers: NetworkProducers, classifier: Any, classes: Sequence[str], batch: Sequence[PosedFrame],
+                thumb_size: tuple[int, int]) -> dict[str, np.ndarray]:
+    """A batch's rows of every per-frame array but the labels (the one scoring step of every engine)."""
+    scores = producers.score([f.image for f in batch])
+    results = classifier.classify_batch(scores.embedding) if classifier is not None else []
+    distances = np.asarray([[r.distances[c] for c in classes] for r in results]).reshape(len(batch), -1)
+    return {
+        "stamp_ns": np.asarray([f.stamp_ns for f in batch], np.int64),
+        "position": np.asarray([f.position for f in batch], np.float64),
+        "path_position": np.asarray([f.path_position for f in batch]),
+        "scene_distances": distances.astype(np.float32).reshape(len(batch), len(classes)),
+        "scene_embedding": scores.embedding,
+        "memorability": scores.memorability,
+        "entropy": scores.entropy,
+        "staticity": scores.staticity,
+        "memorability_score": scores.score,
+        "thumbnails": np.stack([thumbnail(f.image, *thumb_size) for f in batch]),
+        **{DESCRIPTOR_PREFIX + n: v for n, v in scores.descriptors.items()},
+    }
+
+
+def batched(frames: Iterable[PosedFrame], size: int) -> Iterator[list[PosedFrame]]:
+    batch: list[PosedFrame] = []
     for frame in frames:
         batch.append(frame)
         if len(batch) == size:
@@ -376,14 +432,22 @@ def _batched(frames: Iterable[_Frame], size: int) -> Iterator[list[_Frame]]:
         yield batch
 
 
-def _settings_dict(settings: CacheSettings) -> dict[str, Any]:
-    return {key: list(value) if isinstance(value, tuple) else value for key, value in settings.__dict__.items()}
+def settings_header(settings: CacheSettings, notes: Sequence[str], scene_classes: Path | None) -> dict[str, Any]:
+    """The header's ``settings``: every setting (JSON types), the producers' notes, the class folder."""
+    values = {key: list(value) if isinstance(value, tuple) else value for key, value in settings.__dict__.items()}
+    return {**values, "notes": list(notes), "scene_classes": str(scene_classes or "")}
 
 
 # ------------------------------------------------------------------------------------ CLI
 
 
+#: the options that only ``--engine ray`` reads
+RAY_OPTIONS = ("address", "workers", "num_gpus_per_worker", "chunk_frames", "chunks")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from dmc_mapping.evaluation.ray_engine import RayOptions
+
     d = CacheSettings()
     parser.add_argument("bags", nargs="+", type=Path, help="traversal bags (rosbag2 folders)")
     parser.add_argument("--out", type=Path, required=True, help="the cache file to write (.npz)")
@@ -405,6 +469,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--append", action="store_true", help="add the traversals to an existing cache (same settings)")
     mode.add_argument("--overwrite", action="store_true", help="replace an existing cache")
+    ray = parser.add_argument_group("Ray (--engine ray; docs/ray.md)")
+    ray.add_argument("--engine", default="local", choices=("local", "ray"),
+                     help="local: this process (default); ray: chunks of frames scored by the workers of a Ray cluster")
+    ray.add_argument("--address", help="the Ray cluster to join (ray://host:10001, host:6379 or auto; "
+                     "default: a Ray instance on this machine, for this run)")
+    ray.add_argument("--workers", type=int, help="Ray workers, each with its own networks (default: as many as fit)")
+    ray.add_argument("--num-gpus-per-worker", type=float, help="GPUs per Ray worker (fractions share one; default 0)")
+    ray.add_argument("--chunk-frames", type=int, help=f"images per chunk (default {RayOptions().chunk_frames}, "
+                     "rounded up to whole batches)")
+    ray.add_argument("--chunks", type=Path, help="folder of the finished chunks, kept until the cache is written "
+                     "so a killed run resumes (default: <out>.chunks)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -425,19 +500,32 @@ def run(args: argparse.Namespace) -> int:
         staticity=args.staticity, descriptors=tuple(d.strip() for d in args.descriptors.split(",") if d.strip()),
         max_jump_m=args.max_jump_m,
     )
+    if args.engine == "local":
+        given = [f"--{name.replace('_', '-')}" for name in RAY_OPTIONS if getattr(args, name) is not None]
+        if given:
+            print(f"evaluate cache: {', '.join(given)} only apply with --engine ray", file=sys.stderr)
+            return 2
     try:
         existing = ScoreCache.load(args.out) if args.append and args.out.exists() else None
-        producers = NetworkProducers(settings)
-        if existing is not None:  # refuse before spending minutes on the networks
-            existing.check_fingerprint(producers.fingerprint(args.scene_classes))
-        cache = build_cache(args.bags, producers, args.scene_classes, args.labels)
+        if args.engine == "ray":
+            cache = _build_on_ray(args, settings, existing)
+        else:
+            producers = NetworkProducers(settings)
+            if existing is not None:  # refuse before spending minutes on the networks
+                existing.check_fingerprint(producers.fingerprint(args.scene_classes))
+            cache = build_cache(args.bags, producers, args.scene_classes, args.labels)
+        notes = cache.settings["notes"]
         if existing is not None:
             cache = existing.merge(cache)
         cache.save(args.out)
     except (CacheError, BagError, LabelError, SceneClassesError, CheckpointError, ValueError, RuntimeError) as exc:
         print(f"evaluate cache: {exc}", file=sys.stderr)
         return 2
-    for note in producers.notes:
+    if args.engine == "ray":
+        from dmc_mapping.evaluation.ray_engine import RayOptions, chunks_folder
+
+        shutil.rmtree(chunks_folder(args.out, RayOptions(chunks_dir=args.chunks)), ignore_errors=True)
+    for note in notes:
         print(f"note: {note}")
     for name in cache.traversal_names:
         info = cache.traversal_info(name)
@@ -445,3 +533,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"{name}: {info['frames']} frames (skipped: {skipped}; labels: {info['labels_source'] or 'none'})")
     print(f"wrote {args.out} ({len(cache)} frames, classes: {', '.join(cache.classes) or 'none'})")
     return 0
+
+
+def _build_on_ray(args: argparse.Namespace, settings: CacheSettings, existing: ScoreCache | None) -> ScoreCache:
+    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray, chunks_folder
+
+    defaults = RayOptions()
+    options = RayOptions(
+        address=args.address or "", workers=args.workers if args.workers is not None else defaults.workers,
+        num_gpus_per_worker=args.num_gpus_per_worker if args.num_gpus_per_worker is not None
+        else defaults.num_gpus_per_worker,
+        chunk_frames=args.chunk_frames or defaults.chunk_frames, chunks_dir=args.chunks,
+    )
+    cache, stats = build_cache_on_ray(args.bags, settings, args.out, args.scene_classes, args.labels,
+                                      options=options, existing=existing)
+    print(f"ray: {stats.chunks} chunks, {stats.computed} scored by {stats.workers} workers, {stats.resumed} resumed "
+          f"from {chunks_folder(args.out, options)}")
+    return cache
