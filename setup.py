@@ -19,8 +19,8 @@ setup(
     # rclpy and the ROS message packages come from the ROS distribution (package.xml) or,
     # in a plain virtual environment, from requirements.txt: never from install_requires.
     install_requires=["setuptools", "numpy", "pyyaml", "tqdm"],
-    # evaluate cache --engine ray (docs/ray.md); ray[default] brings the dashboard and the cluster
-    # launcher a head node wants; the pinned environment holds the bare ray the command needs
+    # evaluate cache --engine ray (docs/ray.md); ray[default] adds grpcio (ray:// client addresses)
+    # and the dashboard a cluster wants; the pinned environment holds the bare ray the tests need
     extras_require={"ray": ["ray[default]==2.61.0"]},
     zip_safe=True,
     maintainer="dmc_mapping developers",
