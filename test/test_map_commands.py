@@ -13,6 +13,7 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from dmc_mapping.cli import main
+from dmc_mapping.core.map_views import GREY, class_colour, marker_view
 from dmc_mapping.core.visual_map import KEYFRAME_INFO_KEYS, Keyframe, VisualMap
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -114,10 +115,22 @@ def test_export_reads_back_identically(map_file: Path, tmp_path: Path, storage: 
             ("x", kf.position[0]),
             ("y", kf.position[1]),
             ("z", kf.position[2]),
+            ("qx", kf.orientation[0]),
+            ("qy", kf.orientation[1]),
+            ("qz", kf.orientation[2]),
+            ("qw", kf.orientation[3]),
             ("path_position", kf.path_position),
         ):
             got = float(values[key])
             assert (math.isnan(got) and math.isnan(expected)) or got == expected, key
+
+    poses = messages["/visual_map/keyframe_poses"]
+    assert len(poses) == len(originals)
+    for (timestamp, msg), kf in zip(poses, originals, strict=True):
+        assert timestamp == kf.stamp_ns == stamp_ns(msg.header)  # pairs with the image by exact stamp
+        assert msg.header.frame_id == "map"
+        p, q = msg.pose.position, msg.pose.orientation
+        assert (p.x, p.y, p.z) == kf.position and (q.x, q.y, q.z, q.w) == kf.orientation
 
     ((timestamp, path),) = messages["/visual_map/path"]
     assert timestamp == originals[0].stamp_ns
@@ -146,7 +159,9 @@ def test_export_refuses_an_existing_output_and_a_missing_map(tmp_path: Path, map
     out = tmp_path / "exists"
     out.mkdir()
     assert main(["map", "export", str(map_file), str(out)]) == 1
-    assert "exists already" in capsys.readouterr().err
+    assert "already exists (use --overwrite" in capsys.readouterr().err
+    assert main(["map", "export", str(map_file), str(out), "--overwrite"]) == 0
+    assert len(read_bag(out)["/visual_map/keyframes"]) == 4
     assert main(["map", "export", str(tmp_path / "nope.db"), str(tmp_path / "b")]) == 1
     assert "no such map" in capsys.readouterr().err
 
@@ -190,3 +205,79 @@ def test_info_reports_a_corrupt_map_without_a_traceback(tmp_path: Path, capsys) 
     bad.write_bytes(b"\x00" * 4096)
     assert main(["map", "info", str(bad)]) == 1
     assert "bad.db" in capsys.readouterr().err
+
+
+def test_export_markers_colour_keyframes_by_class_and_label_class_changes(map_file: Path, tmp_path: Path) -> None:
+    bag = tmp_path / "markers"
+    assert main(["map", "export", str(map_file), str(bag), "--marker-scale", "0.5"]) == 0
+    ((timestamp, array),) = read_bag(bag)["/visual_map/markers"]
+    originals = keyframes()
+    assert timestamp == originals[0].stamp_ns
+    clear, spheres, *labels = array.markers
+    assert clear.action == clear.DELETEALL
+    assert spheres.type == spheres.SPHERE_LIST and spheres.header.frame_id == "map"
+    assert spheres.scale.x == spheres.scale.y == spheres.scale.z == 0.5
+    assert [(p.x, p.y, p.z) for p in spheres.points] == [kf.position for kf in originals]
+    colours = [(c.r, c.g, c.b, c.a) for c in spheres.colors]  # ColorRGBA is float32
+    for colour, kf in zip(colours, originals, strict=True):
+        assert colour == pytest.approx(class_colour(kf.scene_class), abs=1e-6)
+    assert colours[0] == colours[3] != colours[1]  # same class, same colour
+    assert colours[2] == pytest.approx(GREY)  # undefined is grey
+    # tunnel, station, undefined, tunnel: every keyframe starts a new stretch, so each has a label
+    assert [(m.type, m.text, m.id) for m in labels] == [
+        (spheres.TEXT_VIEW_FACING, kf.scene_class, i) for i, kf in enumerate(originals)
+    ]
+    assert labels[1].pose.position.z == pytest.approx(originals[1].position[2] + 2.0 * 0.5)
+    assert labels[1].scale.z == pytest.approx(1.5 * 0.5)
+
+
+def test_export_records_latched_qos_for_a_player(map_file: Path, tmp_path: Path) -> None:
+    """ros2 bag play re-offers a topic with the recorded QoS: the map's topics must read as latched."""
+    bag = tmp_path / "qos"
+    assert main(["map", "export", str(map_file), str(bag)]) == 0
+    with Reader(bag) as reader:
+        profiles = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert set(profiles) == {"/visual_map/keyframes", "/visual_map/keyframe_poses", "/visual_map/keyframe_info",
+                             "/visual_map/path", "/visual_map/markers"}
+    for topic, (profile,) in profiles.items():
+        assert profile.durability.name == "TRANSIENT_LOCAL" and profile.reliability.name == "RELIABLE", topic
+        assert profile.depth == (1 if topic in ("/visual_map/path", "/visual_map/markers") else 100), topic
+
+
+def test_export_compressed_writes_jpeg_and_lossless_16_bit(map_file: Path, tmp_path: Path) -> None:
+    import cv2
+
+    bag = tmp_path / "compressed"
+    assert main(["map", "export", str(map_file), str(bag), "--compressed", "--jpeg-quality", "95"]) == 0
+    messages = read_bag(bag)
+    assert "/visual_map/keyframes" not in messages
+    images = messages["/visual_map/keyframes/compressed"]
+    originals = keyframes()
+    assert [t for t, _ in images] == [kf.stamp_ns for kf in originals]
+    formats = [msg.format for _, msg in images]
+    assert formats == ["rgb8; jpeg compressed bgr8", "mono8; jpeg compressed mono8", "mono16; png compressed mono16",
+                       "rgb8; jpeg compressed bgr8"]
+    decoded = [cv2.imdecode(np.asarray(msg.data, np.uint8), cv2.IMREAD_UNCHANGED) for _, msg in images]
+    np.testing.assert_array_equal(decoded[2], originals[2].image)  # 16-bit mono: PNG, exact
+    assert decoded[0].shape == originals[0].image.shape and decoded[1].shape == originals[1].image.shape
+    assert len(messages["/visual_map/keyframe_poses"]) == len(originals)
+    assert main(["map", "export", str(map_file), str(tmp_path / "q"), "--compressed", "--jpeg-quality", "0"]) == 1
+
+
+def test_marker_view_is_the_mappers_picture() -> None:
+    """One rule for the live markers and the export: the mapper's colours are map_views' colours."""
+    from dmc_mapping.nodes.dmc_mapper_node import class_colour as mapper_colour
+
+    for label in ("tunnel", "station", "corridor", "undefined", "unclassified"):
+        c = mapper_colour(label)
+        assert (c.r, c.g, c.b, c.a) == pytest.approx(class_colour(label))
+    assert class_colour("tunnel") == class_colour("tunnel") != class_colour("station")
+    view = marker_view([(0, 0, 0), (1, 0, 0), (2, 0, 0), (3, 0, 1)], ["a", "a", "b", "a"], scale=2.0)
+    assert [(label.keyframe_index, label.text, label.position) for label in view.labels] == [
+        (0, "a", (0.0, 0.0, 4.0)), (2, "b", (2.0, 0.0, 4.0)), (3, "a", (3.0, 0.0, 5.0))
+    ]
+    assert view.sphere_diameter == 2.0 and view.text_height == 3.0
+    with pytest.raises(ValueError, match="2 positions but 1 classes"):
+        marker_view([(0, 0, 0), (1, 0, 0)], ["a"])
+    with pytest.raises(ValueError, match="positive"):
+        marker_view([], [], scale=0.0)

@@ -1,7 +1,8 @@
 """``dmc-mapping map info|export``: inspect a map store, or write it as a rosbag2 bag.
 
-The export builds ROS messages with the rosbags typestore (no rclpy), so a map can be opened in
-Foxglove or replayed with ``ros2 bag play`` on a machine without the package's nodes.
+This module is the command line; the bag writing lives in ``datasets/map_export.py`` beside the
+other bag code (rosbags messages, no rclpy, so a map opens in Foxglove or plays with ``ros2 bag
+play`` on a machine without the package's nodes).
 """
 
 from __future__ import annotations
@@ -13,24 +14,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
-import numpy as np
+from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, SCHEMA_VERSION, MapStoreError, VisualMap
 
-from dmc_mapping.core.visual_map import (
-    METADATA_POSE_FRAME,
-    SCHEMA_VERSION,
-    Keyframe,
-    MapStoreError,
-    VisualMap,
-    keyframe_info,
-)
-
-KEYFRAMES_TOPIC = "/visual_map/keyframes"
-KEYFRAME_INFO_TOPIC = "/visual_map/keyframe_info"
-PATH_TOPIC = "/visual_map/path"
-#: the DiagnosticStatus name of a keyframe_info message (the mapper's node name)
-KEYFRAME_INFO_STATUS_NAME = "dmc_mapper_node"
-DEFAULT_POSE_FRAME = "odom"
-KEYFRAME_HISTORY = 100  # depth of the latched keyframe topics, as the mapper offers them
 _NS_PER_S = 1_000_000_000
 
 
@@ -39,32 +24,36 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     info = sub.add_parser("info", help="counts by scene class and reason, extent, path length, metadata")
     info.add_argument("map", type=Path, help="map store file (.db)")
     info.add_argument("--json", action="store_true", help="print the summary as JSON")
-    export = sub.add_parser("export", help="write the map as a rosbag2 bag (keyframes, keyframe info, path)")
+    export = sub.add_parser(
+        "export", help="write the map as a rosbag2 bag (keyframes, keyframe poses and info, path, markers)"
+    )
     export.add_argument("map", type=Path, help="map store file (.db)")
-    export.add_argument("out", type=Path, help="bag folder to create (must not exist)")
+    export.add_argument("out", type=Path, help="bag folder to create")
     export.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap", help="rosbag2 storage plugin")
     export.add_argument(
         "--pose-frame",
         default=None,
-        help=f"frame of the keyframe poses (default: metadata {METADATA_POSE_FRAME!r}, else {DEFAULT_POSE_FRAME!r})",
+        help=f"frame of the keyframe poses (default: metadata {METADATA_POSE_FRAME!r}, else 'odom')",
     )
+    export.add_argument("--compressed", action="store_true",
+                        help="images as sensor_msgs/CompressedImage on /visual_map/keyframes/compressed (JPEG)")
+    export.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of --compressed (1..100)")
+    export.add_argument("--marker-scale", type=float, default=1.0, help="keyframe sphere diameter (m) of the markers")
+    export.add_argument("--overwrite", action="store_true", help="replace an existing bag folder")
 
 
 def run(args: argparse.Namespace) -> int:
+    from dmc_mapping.datasets.map_export import ExportError
+
     try:
         if args.action == "info":
             summary = summarise(args.map)
             print(json.dumps(summary, indent=2) if args.json else format_summary(summary))
             return 0
-        written, skipped = export_bag(args.map, args.out, storage=args.storage, pose_frame=args.pose_frame)
+        return _export(args)
     except (MapStoreError, ExportError) as exc:
         print(f"dmc-mapping map {args.action}: error: {exc}", file=sys.stderr)
         return 1
-    print(f"wrote {written} keyframes to {args.out} ({args.storage})")
-    if skipped:
-        print(f"dmc-mapping map export: skipped {skipped} unreadable keyframes (see warnings above)", file=sys.stderr)
-        return 1
-    return 0
 
 
 # --- info --------------------------------------------------------------------------------------
@@ -144,140 +133,17 @@ def format_summary(summary: dict[str, object]) -> str:
 # --- export ------------------------------------------------------------------------------------
 
 
-class ExportError(RuntimeError):
-    """The bag cannot be written (the output exists, rosbags is missing, a write failed)."""
+def _export(args: argparse.Namespace) -> int:
+    from dmc_mapping.datasets.map_export import export_map
 
-
-def format_value(value: object) -> str:
-    """Same rule as the live topic (ros.diagnostics.format_value): floats at full precision."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, float):
-        return repr(value)
-    return str(value)
-
-
-class MessageFactory:
-    """ROS 2 Jazzy messages of the map's topics, built with a rosbags typestore (no rclpy)."""
-
-    def __init__(self) -> None:
-        from rosbags.typesys import Stores, get_typestore
-
-        self.typestore = get_typestore(Stores.ROS2_JAZZY)
-        self._types = self.typestore.types
-
-    def header(self, stamp_ns: int, frame_id: str):
-        sec, nanosec = divmod(int(stamp_ns), _NS_PER_S)
-        return self._types["std_msgs/msg/Header"](
-            stamp=self._types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec), frame_id=frame_id
-        )
-
-    def image(self, kf: Keyframe):
-        image = kf.image
-        height, width = image.shape[:2]
-        if image.ndim == 3:
-            encoding, step = "rgb8", 3 * width
-        elif image.dtype == np.uint16:
-            encoding, step = "mono16", 2 * width
-        else:
-            encoding, step = "mono8", width
-        data = np.frombuffer(np.ascontiguousarray(image).astype(image.dtype.newbyteorder("<")).tobytes(), np.uint8)
-        return self._types["sensor_msgs/msg/Image"](
-            header=self.header(kf.stamp_ns, kf.frame_id), height=height, width=width, encoding=encoding,
-            is_bigendian=0, step=step, data=data,
-        )
-
-    def keyframe_info(self, kf: Keyframe):
-        key_value = self._types["diagnostic_msgs/msg/KeyValue"]
-        status_type = self._types["diagnostic_msgs/msg/DiagnosticStatus"]
-        status = status_type(
-            level=status_type.OK, name=KEYFRAME_INFO_STATUS_NAME, message=kf.scene_class, hardware_id="",
-            values=[key_value(key=k, value=format_value(v)) for k, v in keyframe_info(kf).items()],
-        )
-        return self._types["diagnostic_msgs/msg/DiagnosticArray"](
-            header=self.header(kf.stamp_ns, kf.frame_id), status=[status]
-        )
-
-    def path(self, keyframes: list[Keyframe], stamp_ns: int, frame_id: str):
-        t = self._types
-        poses = [
-            t["geometry_msgs/msg/PoseStamped"](
-                header=self.header(kf.stamp_ns, frame_id),
-                pose=t["geometry_msgs/msg/Pose"](
-                    position=t["geometry_msgs/msg/Point"](x=kf.position[0], y=kf.position[1], z=kf.position[2]),
-                    orientation=t["geometry_msgs/msg/Quaternion"](
-                        x=kf.orientation[0], y=kf.orientation[1], z=kf.orientation[2], w=kf.orientation[3]
-                    ),
-                ),
-            )
-            for kf in keyframes
-        ]
-        return t["nav_msgs/msg/Path"](header=self.header(stamp_ns, frame_id), poses=poses)
-
-    def serialize(self, message) -> bytes:
-        return bytes(self.typestore.serialize_cdr(message, message.__msgtype__))
-
-
-def _latched_qos(depth: int):
-    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
-
-    infinite = QosTime(2147483647, 4294967295)  # rosbag2's spelling of "no deadline/lifespan"
-    return [
-        Qos(QosHistory.KEEP_LAST, depth, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, infinite, infinite,
-            QosLiveliness.AUTOMATIC, infinite, avoid_ros_namespace_conventions=False)
-    ]
-
-
-def export_bag(
-    map_path: Path, out: Path, storage: str = "mcap", pose_frame: str | None = None, progress: bool = True
-) -> tuple[int, int]:
-    """Write every keyframe as Image + keyframe info at its own stamp, and one Path of all keyframe poses
-    at the first keyframe's stamp (so a player shows the whole map from the start).
-
-    Returns (keyframes written, unreadable keyframes skipped).
-    """
-    from tqdm import tqdm
-
-    try:
-        from rosbags.rosbag2 import StoragePlugin, Writer, WriterError
-    except ImportError as exc:  # a full ROS install without the pip extras
-        raise ExportError("map export needs the rosbags package (pip install rosbags)") from exc
-    if out.exists():
-        raise ExportError(f"{out}: exists already; choose a new bag folder")
-    factory = MessageFactory()
-    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    written, skipped = 0, 0
-    with VisualMap.open(map_path) as store:
-        metadata = store.metadata()
-        frame = pose_frame or str(metadata.get(METADATA_POSE_FRAME, DEFAULT_POSE_FRAME))
-        headers = list(store.iter_keyframes(with_images=False))
-        try:
-            with Writer(out, version=9, storage_plugin=plugin) as writer:
-                writer.set_custom_data("dmc_mapping.metadata", json.dumps(metadata))
-                kwargs = {"typestore": factory.typestore}
-                images = writer.add_connection(
-                    KEYFRAMES_TOPIC, "sensor_msgs/msg/Image", offered_qos_profiles=_latched_qos(KEYFRAME_HISTORY), **kwargs
-                )
-                infos = writer.add_connection(
-                    KEYFRAME_INFO_TOPIC, "diagnostic_msgs/msg/DiagnosticArray",
-                    offered_qos_profiles=_latched_qos(KEYFRAME_HISTORY), **kwargs,
-                )
-                path = writer.add_connection(
-                    PATH_TOPIC, "nav_msgs/msg/Path", offered_qos_profiles=_latched_qos(1), **kwargs
-                )
-                if headers:
-                    first = min(kf.stamp_ns for kf in headers)
-                    writer.write(path, first, factory.serialize(factory.path(headers, first, frame)))
-                for header in tqdm(headers, desc="export", unit="kf", disable=not progress):
-                    try:
-                        kf = store.get(header.id)
-                    except MapStoreError as exc:
-                        print(f"warning: {exc}", file=sys.stderr)
-                        skipped += 1
-                        continue
-                    writer.write(images, kf.stamp_ns, factory.serialize(factory.image(kf)))
-                    writer.write(infos, kf.stamp_ns, factory.serialize(factory.keyframe_info(kf)))
-                    written += 1
-        except (WriterError, OSError) as exc:
-            raise ExportError(f"{out}: cannot write the bag ({exc})") from exc
-    return written, skipped
+    result = export_map(
+        args.map, args.out, storage=args.storage, pose_frame=args.pose_frame, compressed=args.compressed,
+        jpeg_quality=args.jpeg_quality, marker_scale=args.marker_scale, overwrite=args.overwrite,
+    )
+    topics = ", ".join(f"{topic} {count}" for topic, count in sorted(result.messages.items()))
+    print(f"wrote {result.keyframes} keyframes to {args.out} ({args.storage}): {topics or 'no messages'}")
+    if result.skipped:
+        print(f"dmc-mapping map export: skipped {len(result.skipped)} unreadable keyframes (see warnings above)",
+              file=sys.stderr)
+        return 1
+    return 0

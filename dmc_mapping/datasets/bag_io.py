@@ -157,6 +157,17 @@ def remove_output(path: Path, overwrite: bool) -> None:
             path.unlink()
 
 
+def latched_qos_profiles(depth: int) -> list:
+    """rosbag2's offered-QoS record of a reliable, transient-local publisher keeping ``depth`` messages."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    infinite = QosTime(2147483647, 4294967295)  # rosbag2's spelling of "no deadline/lifespan"
+    return [
+        Qos(QosHistory.KEEP_LAST, max(1, int(depth)), QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL,
+            infinite, infinite, QosLiveliness.AUTOMATIC, infinite, avoid_ros_namespace_conventions=False)
+    ]
+
+
 class BagWriter:
     """One dataset bag: images, odometry and labels, with counts; a failed write leaves no bag."""
 
@@ -195,6 +206,18 @@ class BagWriter:
             self._writer.close()
         finally:
             shutil.rmtree(self.path, ignore_errors=True)
+
+    def declare_topic(self, topic: str, msgtype: str, offered_qos: list | None = None) -> None:
+        """Register a topic before its first message, with the QoS a player should offer (``ros2 bag
+        play`` republishes a latched topic as transient local only when the bag says so)."""
+        if topic in self._connections:
+            raise BagError(f"{self.path}: topic {topic} is declared already")
+        qos = {} if offered_qos is None else {"offered_qos_profiles": offered_qos}
+        self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore(), **qos)
+
+    def set_custom_data(self, key: str, value: str) -> None:
+        """A key/value string kept in the bag's metadata.yaml (``custom_data``)."""
+        self._writer.set_custom_data(key, value)
 
     def write(self, topic: str, msgtype: str, stamp_ns: int, msg: Any) -> None:
         if topic not in self._connections:
