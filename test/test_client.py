@@ -348,3 +348,54 @@ def test_the_documented_example_node_keeps_the_keyframes(ros: tuple, repo_root: 
     spin_until(executor, lambda: store.listener.counts()["complete"] == 4, "four records")
     assert sorted(store.keyframes) == [kf.id for kf in originals]
     same(store.keyframes[2], originals[1])
+
+
+@pytest.mark.ros
+def test_an_exported_map_played_back_reads_like_the_map_file(ros: tuple, tmp_path: Path) -> None:
+    """``map export`` and the listener agree: the bag's keyframe topics, published as recorded (raw
+    CDR, latched, before the consumer starts, as ``ros2 bag play`` would), give read_map's records."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.node import Node
+    from rosbags.rosbag2 import Reader
+    from sensor_msgs.msg import Image
+
+    from dmc_mapping.client import KeyframeListener
+    from dmc_mapping.datasets.map_export import export_map
+    from dmc_mapping.ros.qos import latched_qos
+
+    context, executor = ros
+    path, bag = tmp_path / "map.db", tmp_path / "bag"
+    mono16 = np.arange(12 * 16, dtype=np.uint16).reshape(12, 16) * 300
+    with VisualMap.open(path, "create", image_format="png") as store:
+        store.set_metadata("pose_frame_id", "map")
+        for i, image in enumerate((None, mono16, None)):
+            kf = stored_keyframe(i, image)
+            kf.id = None
+            store.append(kf)
+    export_map(path, bag, progress=False)
+    player = Node("player", context=context)
+    types = {"sensor_msgs/msg/Image": Image, "geometry_msgs/msg/PoseStamped": PoseStamped,
+             "diagnostic_msgs/msg/DiagnosticArray": DiagnosticArray}
+    publishers = {}
+    with Reader(bag) as reader:
+        for connection, _, raw in reader.messages():
+            if connection.msgtype in types:
+                if connection.topic not in publishers:
+                    publishers[connection.topic] = player.create_publisher(
+                        types[connection.msgtype], connection.topic, latched_qos(100))
+                publishers[connection.topic].publish(bytes(raw))
+    assert set(publishers) == {"/visual_map/keyframes", "/visual_map/keyframe_poses", "/visual_map/keyframe_info"}
+    consumer = Node("consumer", context=context)
+    for node in (player, consumer):
+        executor.add_node(node)
+    listener = KeyframeListener(consumer)
+    heard = sorted(itertools.islice(listener.records(idle_timeout_s=WAIT_S, executor=executor), 3), key=lambda r: r.id)
+    for record, expected in zip(heard, read_map(path), strict=True):
+        np.testing.assert_array_equal(record.image, expected.image)
+        assert record.position == expected.position and record.orientation == expected.orientation
+        assert (record.id, record.stamp_ns, record.frame_id, record.pose_frame_id, record.scene_class, record.reason) \
+            == (expected.id, expected.stamp_ns, expected.frame_id, expected.pose_frame_id, expected.scene_class,
+                expected.reason)
+        for name in ("score", "memorability", "distance_since_last", "path_position"):
+            assert getattr(record, name) == pytest.approx(getattr(expected, name), nan_ok=True), name
