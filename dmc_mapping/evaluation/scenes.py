@@ -30,6 +30,7 @@ from dmc_mapping.core.scene_retrieval import (
     RetrievalParams,
     SceneClassifier,
 )
+from dmc_mapping.models.inference_backends import add_inference_arguments
 
 
 @dataclass(frozen=True)
@@ -290,6 +291,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preprocessing", default="resmem", choices=("resmem", "imagenet"))
     parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_inference_arguments(parser)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument(
         "--aggregation",
@@ -365,7 +367,7 @@ def run(args: argparse.Namespace) -> int:
             p.validate()
         labels = _labels(args)
         spec = BackboneSpec(args.backbone, args.checkpoint_path)
-        engine = get_engine(spec, args.preprocessing, args.device, args.threads)
+        engine = get_engine(spec, args.preprocessing, args.device, args.threads, args.inference_backend, args.precision)
         head = load_head(args.head, backbone=spec.name, feature_dim=engine.feature_dim)[0] if args.head else None
         embedder = SceneEmbedder(head, engine.device)
 
@@ -392,7 +394,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{missing} labelled frames are not in {source}", file=sys.stderr)
     counts = {c: data.labels.count(c) for c in sorted(set(data.labels))}
     print(f"{source}: {len(data.labels)} labelled frames {counts}; {spec.describe()}, {args.preprocessing}, "
-          f"head {args.head or 'none'}; {args.sections} sequential sections")  # fmt: skip
+          f"{engine.backend} {engine.precision}, head {args.head or 'none'}; "
+          f"{args.sections} sequential sections")  # fmt: skip
     for evaluation in evaluations:
         _print_table(evaluation)
     if args.plot is not None:
@@ -408,6 +411,8 @@ def run(args: argparse.Namespace) -> int:
             "checkpoint_path": spec.checkpoint_path,
             "head": args.head,
             "preprocessing": args.preprocessing,
+            "inference_backend": engine.backend,
+            "precision": engine.precision,
             "sections": args.sections,
             "undefined_max": args.undefined_max,
             "rejection": args.rejection,

@@ -1,0 +1,254 @@
+"""INT8 for the OpenVINO trunk: NNCF post-training quantization, kept only within an accuracy budget.
+
+Naive INT8 (NNCF defaults, 45 frames) ran ResNet-152 3x faster here but moved ResMem by up to 0.085
+(its scores on the sample spread over ~0.1) and the scene embedding down to cosine 0.944. So an
+INT8 trunk is measured against the FP32 one on held-back frames (never the calibration frames) and
+cached only if it meets :data:`BUDGET`; attempts go from plain quantization towards more layers in
+FP32 (ignored scopes: the classifier, which ResMem reads, then the last stage, whose pooled output
+is the scene embedding). The ResMem head is never quantized: it stays an FP32 graph of its own.
+When no attempt meets the budget, :func:`quantize_trunk` returns the figures of each attempt and
+nothing is cached, so ``precision: int8`` refuses with them instead of running a degraded model.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dmc_mapping.models import export_cache
+from dmc_mapping.models.backbones import BackboneSpec
+from dmc_mapping.models.engine import ExportedTrunk, InferenceEngine, Preprocessing
+from dmc_mapping.models.exported_graphs import load_trunk, trunk_fields
+from dmc_mapping.models.inference_backends import OPENVINO_FILE, GraphRunner, OpenVinoRunner, TrunkInterface
+
+
+@dataclass(frozen=True)
+class AccuracyBudget:
+    """How far a faster backend may move the outputs the nodes use, measured against FP32 torch/OpenVINO."""
+
+    pooled_cosine_p5: float = 0.995  # 5th percentile of per-frame cosine(pooled, reference pooled), at least
+    memorability_abs_delta_p95: float = 0.01  # 95th percentile of |ResMem - reference ResMem|, at most
+    scene_top1_agreement: float = 0.98  # share of frames given the reference's scene class, at least
+
+
+BUDGET = AccuracyBudget()
+
+
+@dataclass(frozen=True)
+class AccuracyFigures:
+    """A candidate's outputs measured against the reference on the same frames."""
+
+    pooled_cosine_p5: float
+    memorability_abs_delta_p95: float | None  # None without a classifier (no ResMem)
+    scene_top1_agreement: float | None  # None without scene classes
+    frames: int
+
+    def within(self, budget: AccuracyBudget = BUDGET) -> bool:
+        delta, agreement = self.memorability_abs_delta_p95, self.scene_top1_agreement
+        return (
+            self.pooled_cosine_p5 >= budget.pooled_cosine_p5
+            and (delta is None or delta <= budget.memorability_abs_delta_p95)
+            and (agreement is None or agreement >= budget.scene_top1_agreement)
+        )
+
+    def describe(self) -> str:
+        parts = [f"pooled cosine p5 {self.pooled_cosine_p5:.4f} (>= {BUDGET.pooled_cosine_p5})"]
+        if self.memorability_abs_delta_p95 is not None:
+            limit = BUDGET.memorability_abs_delta_p95
+            parts.append(f"ResMem |delta| p95 {self.memorability_abs_delta_p95:.4f} (<= {limit})")
+        if self.scene_top1_agreement is not None:
+            parts.append(f"scene top-1 agreement {self.scene_top1_agreement:.3f} (>= {BUDGET.scene_top1_agreement})")
+        return ", ".join(parts) + f" on {self.frames} held-back frames"
+
+
+def cosine_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Per-row cosine similarity of two [N, D] arrays (a zero row against a zero row counts as 1)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.shape != b.shape or a.ndim != 2:
+        raise ValueError(f"expected two [N, D] arrays of one shape, got {a.shape} and {b.shape}")
+    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
+    dots = np.einsum("ij,ij->i", a, b)
+    both_zero = (np.linalg.norm(a, axis=1) == 0) & (np.linalg.norm(b, axis=1) == 0)
+    return np.where(both_zero, 1.0, dots / np.where(norms > 0, norms, 1.0))
+
+
+def compare_outputs(
+    reference_pooled: np.ndarray,
+    pooled: np.ndarray,
+    reference_memorability: np.ndarray | None = None,
+    memorability: np.ndarray | None = None,
+    reference_labels: Sequence[str] | None = None,
+    labels: Sequence[str] | None = None,
+) -> AccuracyFigures:
+    """The budget's three figures for one candidate against its reference on the same frames."""
+    cosine = cosine_rows(reference_pooled, pooled)
+    if cosine.size == 0:
+        raise ValueError("no frames to compare")
+    delta = None
+    if reference_memorability is not None and memorability is not None:
+        delta = float(np.percentile(np.abs(np.asarray(memorability) - np.asarray(reference_memorability)), 95))
+    agreement = None
+    if reference_labels is not None and labels is not None:
+        if len(labels) != len(reference_labels):
+            raise ValueError(f"{len(labels)} labels against {len(reference_labels)} reference labels")
+        agreement = float(np.mean([a == b for a, b in zip(labels, reference_labels, strict=True)]))
+    return AccuracyFigures(float(np.percentile(cosine, 5)), delta, agreement, int(cosine.size))
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the budget compares, from one engine on the held-back frames."""
+
+    pooled: np.ndarray  # [N, D]
+    memorability: np.ndarray | None  # [N], None without a ResMem head
+    labels: list[str] | None  # scene class per frame, None without reference classes
+
+
+def measure(
+    engine: InferenceEngine,
+    frames: Sequence[np.ndarray],
+    resmem_head: Any = None,
+    reference_images: Mapping[str, Sequence[np.ndarray]] | None = None,
+    batch_size: int = 8,
+) -> Measurement:
+    """Pooled features, ResMem (``resmem_head``: a ``ResMemHead`` or head runner) and the scene label
+    (mean-distance rule, references embedded by the same engine, as the node does) of ``frames``."""
+    from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
+    from dmc_mapping.models.heads import SceneEmbedder
+    from dmc_mapping.models.resmem import ResMemScorer
+
+    trunk = engine.trunk(list(frames), batch_size=batch_size)
+    pooled = trunk.pooled.float().cpu().numpy()
+    memorability = ResMemScorer(engine, resmem_head).score_trunk(trunk) if resmem_head is not None else None
+    labels = None
+    if reference_images:
+        embedder = SceneEmbedder()
+        references = ReferenceClasses.from_images(
+            reference_images, lambda images: embedder(engine.trunk(images, batch_size=batch_size).pooled)
+        )
+        labels = [r.label for r in SceneClassifier(references).classify_batch(embedder(pooled))]
+    return Measurement(pooled, memorability, labels)
+
+
+def compare(reference: Measurement, candidate: Measurement) -> AccuracyFigures:
+    return compare_outputs(reference.pooled, candidate.pooled, reference.memorability, candidate.memorability,
+                           reference.labels, candidate.labels)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Attempt:
+    """One quantization configuration: which node-name patterns stay FP32, and the NNCF preset."""
+
+    name: str
+    ignored_patterns: tuple[str, ...] = ()
+    preset: str = "performance"  # or "mixed": asymmetric activations, better for post-ReLU maps
+
+
+#: from the fastest to the most conservative (patterns match the exported trunk's ONNX node names)
+ATTEMPTS = (
+    Attempt("int8 everywhere", ()),
+    Attempt("mixed preset, classifier fp32", (r".*/fc/.*",), "mixed"),
+    Attempt("mixed preset, classifier and layer4 fp32", (r".*/fc/.*", r".*/layer4/.*"), "mixed"),
+)
+
+
+@dataclass
+class QuantizationResult:
+    """Every attempt's figures; ``chosen`` is the first within budget (None: INT8 refused)."""
+
+    attempts: list[dict[str, Any]] = field(default_factory=list)
+    chosen: str | None = None
+    entry: export_cache.CacheEntry | None = None
+
+    def refusal(self) -> str:
+        tried = "; ".join(f"{a['attempt']}: {a['describe']}" for a in self.attempts) or "no attempt ran"
+        return f"INT8 refused, no configuration met the accuracy budget ({tried})"
+
+
+def int8_fields(spec: BackboneSpec, preprocessing: Preprocessing) -> dict[str, Any]:
+    return trunk_fields(spec, preprocessing, "openvino", "int8")
+
+
+def load_int8_trunk(
+    spec: BackboneSpec, preprocessing: Preprocessing, threads: int = 0
+) -> tuple[GraphRunner, TrunkInterface]:
+    """The cached INT8 trunk that met the budget; refuses (saying how to build one) when there is none."""
+    entry = export_cache.lookup(int8_fields(spec, preprocessing))
+    if entry is None or not entry.meta.get("within_budget"):
+        raise RuntimeError(
+            f"no INT8 trunk for {spec.describe()} within the accuracy budget in {export_cache.exports_dir()}: "
+            "build one with `dmc-mapping export-models --precision int8 --calibration BAG` (it refuses, with "
+            "the measured figures, when INT8 cannot meet the budget), or use precision fp32"
+        )
+    return OpenVinoRunner(entry.file(OPENVINO_FILE), threads), TrunkInterface.from_meta(entry.meta)
+
+
+def _nncf_quantize(xml: pathlib.Path, calibration: np.ndarray, attempt: Attempt) -> Any:
+    import nncf
+    import openvino as ov
+
+    model = ov.Core().read_model(str(xml))
+    dataset = nncf.Dataset([calibration[i : i + 1] for i in range(len(calibration))])
+    preset = nncf.QuantizationPreset.MIXED if attempt.preset == "mixed" else nncf.QuantizationPreset.PERFORMANCE
+    kwargs: dict[str, Any] = {"subset_size": len(calibration), "preset": preset, "fast_bias_correction": True}
+    if attempt.ignored_patterns:
+        kwargs["ignored_scope"] = nncf.IgnoredScope(patterns=list(attempt.ignored_patterns), validate=False)
+    return nncf.quantize(model, dataset, **kwargs)
+
+
+def quantize_trunk(
+    fp32_engine: InferenceEngine,
+    calibration_inputs: np.ndarray,
+    heldout_frames: Sequence[np.ndarray],
+    resmem_head: Any = None,
+    reference_images: Mapping[str, Sequence[np.ndarray]] | None = None,
+    attempts: Sequence[Attempt] = ATTEMPTS,
+    threads: int = 0,
+    progress: Callable[[str], None] = print,
+) -> QuantizationResult:
+    """Quantize ``fp32_engine``'s OpenVINO trunk with each attempt until one meets the budget on
+    ``heldout_frames`` against the FP32 engine; cache that one, or nothing.
+
+    ``calibration_inputs`` is the preprocessed [N, 3, H, W] calibration batch (never held-back frames).
+    """
+    import openvino as ov
+
+    if fp32_engine.backend != "openvino" or fp32_engine.precision != "fp32":
+        raise ValueError(f"INT8 starts from the FP32 OpenVINO trunk, not {fp32_engine.backend} {fp32_engine.precision}")
+    if len(calibration_inputs) == 0 or not heldout_frames:
+        raise ValueError("INT8 needs calibration frames and held-back frames")
+    spec, preprocessing = fp32_engine.spec, fp32_engine.preprocessing
+    _runner, _interface, fp32_entry = load_trunk(spec, preprocessing, "openvino", threads)
+    reference = measure(fp32_engine, heldout_frames, resmem_head, reference_images)
+    result = QuantizationResult()
+    for attempt in attempts:
+        progress(f"INT8 attempt '{attempt.name}': quantizing with {len(calibration_inputs)} calibration frames")
+        quantized = _nncf_quantize(fp32_entry.file(OPENVINO_FILE), calibration_inputs, attempt)
+        with tempfile.TemporaryDirectory(prefix="dmc_int8_") as staging:
+            xml = pathlib.Path(staging) / OPENVINO_FILE
+            ov.save_model(quantized, str(xml), compress_to_fp16=False)
+            exported = ExportedTrunk(OpenVinoRunner(xml, threads), fp32_engine.interface, "int8")
+            candidate = InferenceEngine(spec, fp32_engine.device, preprocessing, exported=exported)
+            figures = compare(reference, measure(candidate, heldout_frames, resmem_head, reference_images))
+        kept = figures.within()
+        result.attempts.append({"attempt": attempt.name, **asdict(figures), "within_budget": kept,
+                                "describe": figures.describe()})  # fmt: skip
+        progress(f"INT8 attempt '{attempt.name}': {figures.describe()} -> {'kept' if kept else 'over budget'}")
+        if kept:
+            meta = {**fp32_engine.interface.as_meta(), "within_budget": True, "attempt": asdict(attempt),
+                    "figures": asdict(figures), "calibration_frames": len(calibration_inputs)}  # fmt: skip
+
+            def write(folder: pathlib.Path, model: Any = quantized, meta: dict[str, Any] = meta) -> dict[str, Any]:
+                ov.save_model(model, str(folder / OPENVINO_FILE), compress_to_fp16=False)
+                return meta
+
+            result.entry = export_cache.store(int8_fields(spec, preprocessing), write, f"the INT8 {spec.describe()} trunk")
+            result.chosen = attempt.name
+            break
+    return result
