@@ -54,20 +54,25 @@ memorability_node:
     time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
 # memorability_node: END
 
-# dmc_mapper_node: BEGIN (owned by the mapper work)
+# dmc_mapper_node: BEGIN
 dmc_mapper_node:
   ros__parameters:
-    # --- inputs (read-only: subscribed once at start-up) ---
-    image_topic: /camera/image_raw            # camera topic; compressed transport reads <topic>/compressed
-    image_transport: raw                      # raw (sensor_msgs/Image) | compressed (sensor_msgs/CompressedImage)
-    odom_topic: /odom                         # nav_msgs/Odometry, interpolated at each image stamp
-    scene_topic: /scene_classifier/scene      # per-frame scene results (DiagnosticArray, image stamp)
-    memorability_topic: /memorability/score   # per-frame memorability results (DiagnosticArray, image stamp)
+    # --- inputs (read-only: subscribed once at start-up; names are relative to the node's namespace) ---
+    image_topic: camera/image_raw             # camera topic; compressed transport reads <topic>/compressed
+    image_transport: auto                     # auto (whichever has publishers) | raw (Image) | compressed
+    max_image_pixels: 8847360                 # frames larger than this (4096x2160) are refused before decoding
+    odom_topic: odom                          # nav_msgs/Odometry, interpolated at each image stamp
+    scene_topic: scene_classifier/scene       # per-frame scene results (DiagnosticArray, image stamp)
+    memorability_topic: memorability/score    # per-frame memorability results (DiagnosticArray, image stamp)
     # --- map store (read-only) ---
     map_path: maps/visual_map.db              # SQLite map store; each keyframe is committed before it is announced
+    save_path: ""                             # ~/save_map writes a consistent copy here; "": checkpoint map_path
+    reset_discards: false                     # ~/reset keeps the old map as <name>.<time>.db unless true
     map_mode: append                          # append: open (or create) and add | create: refuse a non-empty map
     image_format: zstd                        # keyframe image encoding: zstd | png (both lossless) | jpeg
-    keyframe_history: 100                     # keyframes a late /visual_map/keyframes subscriber receives
+    keyframe_history: 100                     # keyframes a late visual_map/keyframes subscriber receives
+    map_queue_size: 100                       # frames waiting for their decision while the map file is busy
+    map_busy_timeout_s: 2.0                   # s a keyframe write waits for another process's lock (then map_busy)
     # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)
     undefined_policy: fallthrough             # fallthrough: undefined frames may still be taken | discard: never
@@ -78,15 +83,17 @@ dmc_mapper_node:
     dist_max: 20.0                            # metres without a keyframe after which any frame is taken; 0 = off
     distance_interval: 5.0                    # metres between keyframes of strategy distance
     # --- joining and robustness ---
-    join_timeout_s: 2.0                       # wall seconds a frame waits for its results/pose before it is skipped
+    join_timeout_s: 2.0                       # wall seconds a frame waits for its results/pose, then is decided
+                                              # by the branches it has inputs for (no pose: skipped)
     join_pose_wait_s: 0.1                     # wall seconds a complete frame waits for odometry past its stamp
                                               # before taking the last pose held (lock-step replays need it)
-    join_max_frames: 60                       # frames waiting at once; the oldest is skipped (evicted) beyond this
-    require_all_results: false                # wait for scene and memorability whatever the strategy
+    join_max_frames: 60                       # frames waiting at once; the oldest is decided (or skipped) beyond this
+    require_all_results: false                # strict: wait for scene and memorability and skip frames lacking one
+    max_future_s: 10.0                        # stamps further ahead of the newest odometry are refused; 0 = off
     max_jump_m: 50.0                          # odometry steps longer than this are skipped as glitches
     time_jump_reset_s: 2.0                    # a stamp this much older than the newest = time restarted (looped bag)
     # --- visualisation ---
-    marker_scale: 1.0                         # keyframe sphere diameter (m) on /visual_map/markers
+    marker_scale: 1.0                         # keyframe sphere diameter (m) on visual_map/markers
 # dmc_mapper_node: END
 
 # localizer_node: BEGIN (owned by the localizer work)

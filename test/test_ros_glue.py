@@ -159,14 +159,14 @@ def test_latest_only_worker_drops_waiting_frames_and_survives_errors(node: Node)
     worker.submit(5)
     assert _wait_for(lambda: seen == [0, 3, 5])
     worker.stop()
-    assert stats.get("dropped") == 2
+    assert stats.get("dropped_by_queue") == 2
 
 
 @pytest.mark.parametrize("transport", ["raw", "compressed"])
 def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport: str) -> None:
     stats = NodeStatistics(node)
     frames: list[tuple[Header, np.ndarray]] = []
-    create_image_subscription(node, "/cam", transport, lambda h, rgb: frames.append((h, rgb)), stats, RESULT_QOS)
+    create_image_subscription(node, "/cam", transport, lambda h, rgb: frames.append((h, rgb)), stats)
     topic = image_topic_for("/cam", transport)
     rgb = np.full((8, 8, 3), (10, 200, 30), np.uint8)
     if transport == "raw":

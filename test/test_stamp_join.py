@@ -105,8 +105,8 @@ def test_frame_waits_for_odometry_past_its_stamp() -> None:
     assert join.counters["held_pose"] == 0
 
 
-def test_timeout_skips_a_frame_whose_result_never_comes() -> None:
-    join, clock = make_join(timeout_s=2.0)
+def test_strict_timeout_skips_a_frame_whose_result_never_comes() -> None:
+    join, clock = make_join(timeout_s=2.0, degrade=False)
     odometry_until(join, 400 * MS)
     join.add_image(100 * MS, "img")
     join.add_result(Channel.MEMORABILITY, 100 * MS, 0.5)
@@ -121,7 +121,7 @@ def test_timeout_skips_a_frame_whose_result_never_comes() -> None:
 
 
 def test_the_next_deadline_is_when_drain_releases_a_frame_without_new_input() -> None:
-    join, clock = make_join(required=(Channel.SCENE,), pose_wait_s=0.1, timeout_s=2.0)
+    join, clock = make_join(required=(Channel.SCENE,), pose_wait_s=0.1, timeout_s=2.0, degrade=False)
     assert join.next_deadline_s() is None
     odometry_until(join, 100 * MS)
     join.add_image(80 * MS, "waits for its scene result")
@@ -189,7 +189,7 @@ def test_image_before_the_first_odometry_is_skipped_as_soon_as_odometry_passes_i
 
 
 def test_a_newer_result_means_the_producer_skipped_the_waiting_frame() -> None:
-    join, _ = make_join(timeout_s=60.0)
+    join, _ = make_join(timeout_s=60.0, degrade=False)
     odometry_until(join, 1000 * MS)
     join.add_image(100 * MS, "a")
     join.add_result(Channel.SCENE, 100 * MS, "scene a")
@@ -206,7 +206,7 @@ def test_a_newer_result_means_the_producer_skipped_the_waiting_frame() -> None:
 
 
 def test_an_overtaken_older_frame_leaves_skipped_just_before_the_newer_one() -> None:
-    join, clock = make_join(timeout_s=1.0)
+    join, clock = make_join(timeout_s=1.0, degrade=False)
     odometry_until(join, 1000 * MS)
     join.add_image(100 * MS, "a")
     join.add_image(200 * MS, "b")
@@ -219,8 +219,8 @@ def test_an_overtaken_older_frame_leaves_skipped_just_before_the_newer_one() -> 
     assert [(f.stamp_ns, f.ready) for f in out] == [(100 * MS, False), (200 * MS, True)]
 
 
-def test_full_buffer_evicts_the_oldest_frames_and_counts_them() -> None:
-    join, _ = make_join(max_frames=3, timeout_s=60.0)
+def test_strict_full_buffer_evicts_the_oldest_frames_and_counts_them() -> None:
+    join, _ = make_join(max_frames=3, timeout_s=60.0, degrade=False)
     odometry_until(join, 1000 * MS)
     for i in range(1, 6):
         join.add_image(i * 100 * MS, f"img{i}")
@@ -277,7 +277,7 @@ def test_old_and_duplicate_images_are_skipped_at_once() -> None:
 
 
 def test_late_duplicate_and_orphan_results_are_counted_not_matched() -> None:
-    join, clock = make_join(timeout_s=1.0)
+    join, clock = make_join(timeout_s=1.0, degrade=False)
     odometry_until(join, 1000 * MS)
     join.add_image(100 * MS, "a")
     join.add_result(Channel.SCENE, 100 * MS, "scene")
@@ -298,16 +298,93 @@ def test_late_duplicate_and_orphan_results_are_counted_not_matched() -> None:
     assert join.early_results == 0
 
 
-def test_early_results_are_bounded() -> None:
+def test_early_results_are_bounded_and_the_farthest_future_goes_first() -> None:
     join, _ = make_join(max_frames=2, max_early_results=3)
+    odometry_until(join, 1000 * MS)
     for i in range(10):
-        join.add_result(Channel.SCENE, i * MS, "scene")
+        join.add_result(Channel.SCENE, (900 - i) * MS, "bogus, far ahead")
+    join.add_result(Channel.SCENE, 100 * MS, "real")
     assert join.early_results == 3
-    assert join.counters["orphan_result"] == 7
+    assert join.counters["orphan_result"] == 8
+    join.add_image(100 * MS, "a")
+    join.add_result(Channel.MEMORABILITY, 100 * MS, 0.5)
+    (a,) = join.drain()
+    assert a.ready and a.result(Channel.SCENE) == "real"
+
+
+def test_a_timed_out_frame_is_decided_by_the_branches_it_has() -> None:
+    join, clock = make_join(timeout_s=2.0)
+    odometry_until(join, 400 * MS)
+    join.add_image(100 * MS, "img")
+    join.add_result(Channel.MEMORABILITY, 100 * MS, 0.5)
+    clock.now += 2.1
+    (frame,) = join.drain()
+    assert frame.ready and frame.missing == ("scene",)
+    assert frame.result(Channel.MEMORABILITY) == 0.5
+    assert join.counters["decided_without_scene"] == 1 and join.counters["timeout"] == 1
+
+
+def test_a_silent_channel_holds_no_frame_until_it_speaks_again() -> None:
+    """The scene classifier is down: after one timeout, frames are decided as they come."""
+    join, clock = make_join(timeout_s=2.0)
+    odometry_until(join, 2000 * MS)
+    join.add_image(100 * MS, "first")
+    join.add_result(Channel.MEMORABILITY, 100 * MS, 0.5)
+    clock.now += 2.1
+    assert stamps(join.drain()) == [100 * MS]
+    join.add_image(200 * MS, "second")
+    join.add_result(Channel.MEMORABILITY, 200 * MS, 0.5)
+    (second,) = join.drain()  # no wait: the scene channel is silent
+    assert second.ready and second.missing == ("scene",)
+    join.add_image(300 * MS, "third")
+    join.add_result(Channel.SCENE, 300 * MS, "back")  # the classifier is back: frames wait for it again
+    join.add_image(400 * MS, "fourth")
+    join.add_result(Channel.MEMORABILITY, 400 * MS, 0.5)
+    (third,) = join.drain()  # overtaken: memorability of 400 came, 300's never will
+    assert third.ready and third.missing == ("memorability",)
+    assert join.drain() == []  # fourth waits for its scene result
+    join.add_result(Channel.SCENE, 400 * MS, "scene")
+    (fourth,) = join.drain()
+    assert fourth.ready and fourth.missing == ()
+
+
+def test_a_full_buffer_decides_its_oldest_frame_when_it_has_a_pose() -> None:
+    join, _ = make_join(max_frames=3, timeout_s=60.0)
+    odometry_until(join, 1000 * MS)
+    for i in range(1, 6):
+        join.add_image(i * 100 * MS, f"img{i}")
+    out = join.drain()
+    assert stamps(out) == [100 * MS, 200 * MS]
+    assert all(f.ready and f.missing == ("memorability", "scene") for f in out)
+    assert join.counters["evicted"] == 2 and join.counters["skipped_evicted"] == 0
+
+
+def test_stamps_far_ahead_of_odometry_are_refused() -> None:
+    join, _ = make_join(required=(Channel.SCENE,), max_future_s=10.0)
+    odometry_until(join, 1000 * MS)
+    join.add_image(3600 * 10**9, "an hour ahead")
+    join.add_result(Channel.SCENE, 3600 * 10**9, "an hour ahead")
+    (bogus,) = join.drain()
+    assert bogus.skip_reason is SkipReason.FUTURE_STAMP
+    assert join.counters["future_result"] == 1 and join.early_results == 0
+    join.add_image(500 * MS, "real")  # not out of order: the bogus stamp never became the newest
+    join.add_result(Channel.SCENE, 500 * MS, "scene")
+    (real,) = join.drain()
+    assert real.ready
+
+
+def test_before_any_odometry_the_clock_is_the_reference_for_future_stamps() -> None:
+    now = [0]
+    join, _ = make_join(required=(), max_future_s=10.0, now_ns=lambda: now[0])
+    join.add_image(3600 * 10**9, "no reference yet: accepted")
+    assert join.drain() == []
+    now[0] = 100 * 10**9
+    join.add_image(3700 * 10**9, "an hour ahead of the clock")
+    assert [f.skip_reason for f in join.drain()] == [SkipReason.FUTURE_STAMP]
 
 
 def test_flush_emits_every_pending_frame_and_reset_forgets_everything() -> None:
-    join, _ = make_join(timeout_s=60.0)
+    join, _ = make_join(timeout_s=60.0, degrade=False)
     odometry_until(join, 1000 * MS)
     join.add_image(100 * MS, "a")
     join.add_image(200 * MS, "b")
@@ -333,6 +410,8 @@ def test_invalid_construction_is_refused() -> None:
         StampJoin(Trajectory(), timeout_s=0.0)
     with pytest.raises(ValueError, match="pose_wait_s"):
         StampJoin(Trajectory(), pose_wait_s=-1.0)
+    with pytest.raises(ValueError, match="max_future_s"):
+        StampJoin(Trajectory(), max_future_s=-1.0)
 
 
 @st.composite
@@ -351,15 +430,17 @@ def interleavings(draw):
     ticks = draw(st.lists(st.floats(min_value=0.0, max_value=0.6), min_size=len(order), max_size=len(order)))
     strategy = draw(st.sampled_from(list(Strategy)))
     max_frames = draw(st.integers(min_value=1, max_value=6))
-    return frames, order, ticks, strategy, max_frames
+    degrade = draw(st.booleans())
+    return frames, order, ticks, strategy, max_frames, degrade
 
 
 @settings(max_examples=150, deadline=None)
 @given(interleavings())
 def test_every_image_leaves_exactly_once_and_ready_means_complete(case) -> None:
-    frames, order, ticks, strategy, max_frames = case
+    """Strict: ready means every required result. Degraded: ready names what it lacks in ``missing``."""
+    frames, order, ticks, strategy, max_frames, degrade = case
     required = required_channels(strategy)
-    join, clock = make_join(required=required, max_frames=max_frames, timeout_s=1.0)
+    join, clock = make_join(required=required, max_frames=max_frames, timeout_s=1.0, degrade=degrade)
     odometry_until(join, 2000 * MS)
     out: list[JoinedFrame] = []
     for (kind, i), tick in zip(order, ticks, strict=True):
@@ -374,7 +455,10 @@ def test_every_image_leaves_exactly_once_and_ready_means_complete(case) -> None:
 
     assert sorted(f.image for f in out) == [i for i, _, _ in frames]
     ready = [f for f in out if f.ready]
-    assert all(required <= f.results.keys() for f in ready)
+    for frame in ready:
+        absent = {str(c) for c in required - frame.results.keys()}
+        assert set(frame.missing) == absent and "pose" not in frame.missing
+        assert degrade or not absent
     assert stamps(ready) == sorted(stamps(ready))
     published = {
         i: {c for c, has in ((Channel.SCENE, has_scene), (Channel.MEMORABILITY, has_mem)) if has}

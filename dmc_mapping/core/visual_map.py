@@ -95,6 +95,14 @@ class MapStoreError(RuntimeError):
     """The map file cannot be opened, read or written; the message names the file."""
 
 
+class MapBusyError(MapStoreError):
+    """Another connection held the file's lock for longer than the busy timeout; nothing was written."""
+
+
+#: seconds a write waits for another connection's lock before it gives up (MapBusyError)
+DEFAULT_BUSY_TIMEOUT_S = 10.0
+
+
 @dataclass
 class Keyframe:
     stamp_ns: int
@@ -206,6 +214,13 @@ def decode_image(data: bytes, image_format: str, height: int, width: int, channe
 # --- rows --------------------------------------------------------------------------------------
 
 
+def _is_busy(error: sqlite3.OperationalError) -> bool:
+    code = getattr(error, "sqlite_errorcode", None)
+    if code is not None:
+        return code & 0xFF in (sqlite3.SQLITE_BUSY, sqlite3.SQLITE_LOCKED)
+    return "locked" in str(error) or "busy" in str(error)
+
+
 def _to_db_float(value: float, name: str) -> float | None:
     """SQLite has no NaN: a missing score is NULL."""
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
@@ -280,9 +295,11 @@ class VisualMap:
         mode: OpenMode = "read",
         image_format: str = "png",
         synchronous: Literal["NORMAL", "FULL"] = "NORMAL",
+        busy_timeout_s: float = DEFAULT_BUSY_TIMEOUT_S,
     ) -> VisualMap:
         """Open a map: "read" an existing one, "append" to one (created if missing), or "create" a new one
-        ("create" refuses a map that already holds keyframes)."""
+        ("create" refuses a map that already holds keyframes). A write waits ``busy_timeout_s`` for
+        another connection's lock, then raises MapBusyError."""
         if mode not in ("read", "append", "create"):
             raise ValueError(f"mode: {mode!r} is not one of read, append, create")
         if image_format not in IMAGE_FORMATS:
@@ -298,7 +315,7 @@ class VisualMap:
         try:
             if not exists:
                 path.parent.mkdir(parents=True, exist_ok=True)
-            conn = cls._connect(path, writable=mode != "read")
+            conn = cls._connect(path, writable=mode != "read", busy_timeout_s=busy_timeout_s)
         except (OSError, sqlite3.Error) as exc:
             raise MapStoreError(f"{path}: cannot open ({exc})") from exc
         try:
@@ -325,9 +342,9 @@ class VisualMap:
         return cls(conn, path, writable=mode != "read", image_format=image_format)
 
     @staticmethod
-    def _connect(path: Path, writable: bool) -> sqlite3.Connection:
+    def _connect(path: Path, writable: bool, busy_timeout_s: float) -> sqlite3.Connection:
         # Autocommit mode: transactions are explicit, one per keyframe.
-        kwargs = {"check_same_thread": False, "isolation_level": None, "timeout": 10.0}
+        kwargs = {"check_same_thread": False, "isolation_level": None, "timeout": float(busy_timeout_s)}
         if writable:
             conn = sqlite3.connect(path, **kwargs)
         else:
@@ -389,6 +406,8 @@ class VisualMap:
                 if conn.in_transaction:
                     with suppress(sqlite3.Error):
                         conn.execute("ROLLBACK")
+                if isinstance(exc, sqlite3.OperationalError) and _is_busy(exc):
+                    raise MapBusyError(f"{self.path}: cannot {action}: another process holds the lock ({exc})") from exc
                 if isinstance(exc, sqlite3.Error):
                     raise MapStoreError(f"{self.path}: cannot {action} ({exc})") from exc
                 raise
@@ -497,6 +516,25 @@ class VisualMap:
                 self._connection().execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchone()
             except sqlite3.Error as exc:
                 raise MapStoreError(f"{self.path}: cannot checkpoint ({exc})") from exc
+
+    def backup_to(self, target: Path) -> None:
+        """A consistent copy of the whole map at ``target`` (SQLite's online backup: writers may go on)."""
+        target = Path(target)
+        if target.resolve() == self.path.resolve():
+            raise MapStoreError(f"{target}: cannot back a map up onto itself")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        partial = target.with_name(target.name + ".partial")
+        with self._lock:
+            try:
+                copy = sqlite3.connect(partial)
+                try:
+                    self._connection().backup(copy)
+                finally:
+                    copy.close()
+                partial.replace(target)
+            except sqlite3.Error as exc:
+                partial.unlink(missing_ok=True)
+                raise MapStoreError(f"{self.path}: cannot back up to {target} ({exc})") from exc
 
     # --- descriptors -------------------------------------------------------------------------
 

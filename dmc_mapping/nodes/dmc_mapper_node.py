@@ -2,10 +2,14 @@
 
 Images, odometry and the scene / memorability results are paired by image stamp
 (``ros.stamp_join``); each joined frame gets one decision from ``core.sampling.KeyframeSampler``.
+A frame whose scene or memorability result does not come is still decided by the branches it has
+inputs for (distance coverage never depends on the networks), unless ``require_all_results``.
+Decisions and map writes run in stamp order on one worker thread (``ros.frame_worker.OrderedWorker``),
+so a map file locked by another process holds up neither the executor nor the other frames' answers.
 An accepted keyframe is written to the map store first and announced afterwards, so everything
 this node publishes as accepted is already durable on disk. Every frame that comes in gets exactly
-one message on ``/visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
-what lets a bag replay run in lock-step with the mapper.
+one message on ``visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
+what lets a bag replay run in lock-step with the mapper. Every name is relative (``__ns`` moves them).
 """
 
 from __future__ import annotations
@@ -13,7 +17,9 @@ from __future__ import annotations
 import colorsys
 import copy
 import math
+import threading
 import time
+import unicodedata
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +31,7 @@ from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
-from sensor_msgs.msg import CompressedImage, Image
+from sensor_msgs.msg import Image
 from std_msgs.msg import ColorRGBA, Header
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
@@ -45,18 +50,30 @@ from dmc_mapping.core.visual_map import (
     IMAGE_FORMATS,
     METADATA_POSE_FRAME,
     Keyframe,
+    MapBusyError,
     MapStoreError,
     VisualMap,
     keyframe_info,
 )
 from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_msg, stamp_to_ns
-from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
-from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_image
-from dmc_mapping.ros.image_input import DECODED_FRAMES, TRANSPORTS, image_topic_for
+from dmc_mapping.ros.diagnostics import (
+    ERROR,
+    WARN,
+    Health,
+    NodeStatistics,
+    Period,
+    result_array,
+    result_values,
+    transport_health,
+)
+from dmc_mapping.ros.frame_worker import OrderedWorker
+from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, rgb_to_image
+from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
-from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, StampJoin, required_channels
+from dmc_mapping.ros.sensor_subscription import SensorSubscription
+from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
 
 NODE_NAME = "dmc_mapper_node"
 #: scene class stored for a keyframe whose frame had no scene result (e.g. ``strategy: distance``)
@@ -65,14 +82,13 @@ UNCLASSIFIED = "unclassified"
 BAD_IMAGE = "bad_image"
 PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
+MAP_BUSY = "map_busy"
+#: a scene label longer than this, or with a control character, is refused at the boundary
+MAX_LABEL_LENGTH = 128
 #: /visual_map/path and /visual_map/markers carry the whole map: republished at most this often
 VIEW_PERIOD_S = 1.0
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
-
-#: Camera and odometry: best effort (hears reliable and best-effort publishers alike) but deeper
-#: than the sensor-data default of 5, because the mapper must decide every frame, not the latest.
-INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)
 
 _DEFAULTS = SamplerParams()
 SAMPLER_FIELDS = ("strategy", "undefined_policy", "b_mem", "threshold_s", "threshold_mem", "dist_min", "dist_max",
@@ -80,23 +96,33 @@ SAMPLER_FIELDS = ("strategy", "undefined_policy", "b_mem", "threshold_s", "thres
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (fixed for the node's lifetime: topics are subscribed once) ---
-    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+    ParamSpec("image_topic", "camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
-    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
-              choices=TRANSPORTS, read_only=True),
-    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry interpolated at each image stamp.", read_only=True),
-    ParamSpec("scene_topic", "/scene_classifier/scene", "Per-frame scene results (DiagnosticArray).", read_only=True),
-    ParamSpec("memorability_topic", "/memorability/score", "Per-frame memorability results (DiagnosticArray).",
+    ParamSpec("image_transport", "auto", "auto: whichever of raw and compressed has publishers; raw: "
+              "sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.", choices=TRANSPORTS, read_only=True),
+    ParamSpec("max_image_pixels", DEFAULT_MAX_IMAGE_PIXELS, "Frames larger than this (width x height, read from "
+              "the header before decoding) are refused as bad_image.", min=1, max=2**31 - 1),
+    ParamSpec("odom_topic", "odom", "nav_msgs/Odometry interpolated at each image stamp.", read_only=True),
+    ParamSpec("scene_topic", "scene_classifier/scene", "Per-frame scene results (DiagnosticArray).", read_only=True),
+    ParamSpec("memorability_topic", "memorability/score", "Per-frame memorability results (DiagnosticArray).",
               read_only=True),
     # --- map store ---
     ParamSpec("map_path", "maps/visual_map.db", "SQLite map store written keyframe by keyframe.", read_only=True),
+    ParamSpec("save_path", "", "Where ~/save_map writes a consistent copy of the map (SQLite backup, while "
+              "mapping goes on); empty: fold the write-ahead log into map_path itself."),
+    ParamSpec("reset_discards", False, "~/reset deletes the map's keyframes for good; false keeps the old map "
+              "beside map_path as <name>.<time>.db."),
     ParamSpec("map_mode", "append", "append: open or create the map and add to it; create: refuse an existing "
               "non-empty map.", choices=("append", "create"), read_only=True),
     ParamSpec("image_format", "zstd", "How keyframe images are stored: zstd (lossless, fastest to write), "
               "png (lossless, viewable as a file), jpeg (lossy).",
               choices=IMAGE_FORMATS, read_only=True),
-    ParamSpec("keyframe_history", 100, "Keyframes a late subscriber of /visual_map/keyframes receives "
+    ParamSpec("keyframe_history", 100, "Keyframes a late subscriber of visual_map/keyframes receives "
               "(transient local depth); the map store keeps them all.", min=1, max=10000, read_only=True),
+    ParamSpec("map_queue_size", 100, "Frames that may wait for their decision while the map file is busy; "
+              "beyond this a frame is answered map_busy at once.", min=1, max=100000, read_only=True),
+    ParamSpec("map_busy_timeout_s", 2.0, "Seconds a keyframe write waits for another process's lock on the map "
+              "file before the frame is answered map_busy.", min=0.01, max=600.0, read_only=True),
     # --- Algorithm 1 ---
     ParamSpec("strategy", str(_DEFAULTS.strategy), "dmc: the paper's Algorithm 1; distance, memorability, "
               "context: its baselines.", choices=tuple(s.value for s in Strategy)),
@@ -123,8 +149,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.0, max=60.0),
     ParamSpec("join_max_frames", 60, "Frames that may wait for results at once; the oldest is skipped "
               "(evicted) beyond this.", min=1, max=10000),
-    ParamSpec("require_all_results", False, "Wait for both scene and memorability results whatever the "
-              "strategy, so every keyframe carries its class and scores."),
+    ParamSpec("require_all_results", False, "Strict: wait for both scene and memorability results whatever "
+              "the strategy and skip a frame that lacks one; false decides such a frame by the branches it has "
+              "inputs for (distance coverage never depends on the networks)."),
+    ParamSpec("max_future_s", 10.0, "Images and results stamped further ahead of the newest odometry (odometry: "
+              "of the node's clock) are refused as future_stamp; 0 disables.", min=0.0, max=1.0e9),
     ParamSpec("max_jump_m", 50.0, "Odometry steps longer than this (m) are skipped as glitches.",
               min=0.001, max=1.0e6),
     ParamSpec("time_jump_reset_s", 2.0, "An image or odometry stamp this many seconds older than the newest "
@@ -138,7 +167,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 @dataclass(frozen=True)
 class SceneResult:
     label: str
-    score: float | None
+    score: float
 
 
 @dataclass(frozen=True)
@@ -151,6 +180,42 @@ class CameraFrame:
     header: Header
     rgb: np.ndarray
     received_s: float  # monotonic arrival time: the decision latency on /diagnostics counts from here
+
+
+def scene_result(message: str, values: dict[str, str]) -> SceneResult:
+    """A scene result checked at the boundary: a printable label of sane length and a finite,
+    non-negative score (a distance); ValueError says what is wrong."""
+    label = values.get("class") or message
+    if not label:
+        raise ValueError("no class")
+    if len(label) > MAX_LABEL_LENGTH:
+        raise ValueError(f"a class label of {len(label)} characters (at most {MAX_LABEL_LENGTH})")
+    if any(unicodedata.category(character).startswith("C") for character in label):
+        raise ValueError(f"a class label with control characters: {label[:40]!r}")
+    score = _number(values, "score")
+    if score < 0.0:
+        raise ValueError(f"a negative score {score} (scores are distances)")
+    return SceneResult(label, score)
+
+
+def memorability_result(_message: str, values: dict[str, str]) -> MemorabilityResult:
+    """A memorability result checked at the boundary: a finite combined score in [0, 1]."""
+    score = _number(values, "score")
+    if not 0.0 <= score <= 1.0:
+        raise ValueError(f"a score {score} outside [0, 1]")
+    return MemorabilityResult(score)
+
+
+def _number(values: dict[str, str], key: str) -> float:
+    try:
+        number = float(values[key])
+    except KeyError:
+        raise ValueError(f"no {key}") from None
+    except ValueError:
+        raise ValueError(f"{key} {values[key][:40]!r} is not a number") from None
+    if not math.isfinite(number):
+        raise ValueError(f"{key} {number} is not finite")
+    return number
 
 
 def sampler_params(values: dict[str, object]) -> SamplerParams:
@@ -174,7 +239,7 @@ class DmcMapperNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self)
+        self._stats = NodeStatistics(self, rules=(transport_health, mapper_health))
         self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
         values = self._params.values
         self._sampler = KeyframeSampler(sampler_params(values))
@@ -185,6 +250,9 @@ class DmcMapperNode(Node):
             max_frames=int(values["join_max_frames"]),
             timeout_s=float(values["join_timeout_s"]),
             pose_wait_s=float(values["join_pose_wait_s"]),
+            degrade=not values["require_all_results"],
+            max_future_s=float(values["max_future_s"]),
+            now_ns=self._clock_ns,
         )
         self._paused = False
         self._odom_frame_id = "odom"
@@ -192,6 +260,10 @@ class DmcMapperNode(Node):
         self._latest_odom_ns: int | None = None
         self._map_path = Path(str(values["map_path"])).expanduser()
         self._map = self._open_map(values)
+        # The sampler and the store belong to the decision worker; services take this lock to use them.
+        self._decide_lock = threading.Lock()
+        self._decisions = OrderedWorker(self._stats, f"{node_name}_decisions", int(values["map_queue_size"]))
+        self._views_lock = threading.Lock()
         self._path_poses: list[PoseStamped] = []
         self._keyframe_classes: list[str] = []
         self._views_dirty = False
@@ -201,17 +273,21 @@ class DmcMapperNode(Node):
 
         history = int(values["keyframe_history"])
         self._keyframe_qos = latched_qos(history)
-        self._keyframe_pub = self.create_publisher(Image, "/visual_map/keyframes", self._keyframe_qos)
-        self._info_pub = self.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", self._keyframe_qos)
-        self._decision_pub = self.create_publisher(DiagnosticArray, "/visual_map/decisions", RESULT_QOS)
-        self._path_pub = self.create_publisher(PathMsg, "/visual_map/path", latched_qos(1))
-        self._marker_pub = self.create_publisher(MarkerArray, "/visual_map/markers", latched_qos(1))
+        self._keyframe_pub = self.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
+        self._keyframe_pose_pub = self.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
+        self._info_pub = self.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
+        self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", RESULT_QOS)
+        self._path_pub = self.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
+        self._marker_pub = self.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
 
-        transport = str(values["image_transport"])
-        image_type = CompressedImage if transport == "compressed" else Image
-        self._image_topic = image_topic_for(str(values["image_topic"]), transport)
-        self.create_subscription(image_type, self._image_topic, self._on_image, INPUT_QOS)
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._on_odometry, INPUT_QOS)
+        self._image_input = ImageInput(
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
+            on_bad_image=lambda header, _reason: self._publish_skip(header, BAD_IMAGE),
+            max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
+        )  # fmt: skip
+        self._odom_input = SensorSubscription(
+            self, Odometry, str(values["odom_topic"]), self._on_odometry, IMAGE_DEPTH, on_change=self.get_logger().info
+        )
         self.create_subscription(DiagnosticArray, str(values["scene_topic"]), self._on_scene, RESULT_QOS)
         self.create_subscription(DiagnosticArray, str(values["memorability_topic"]), self._on_memorability, RESULT_QOS)
         self.create_service(Trigger, "~/save_map", self._on_save_map)
@@ -223,11 +299,13 @@ class DmcMapperNode(Node):
         self._deadline_timer = self.create_timer(
             1.0, self._drain, clock=Clock(clock_type=ClockType.STEADY_TIME), autostart=False
         )
+        # The decision worker wakes the executor this way when it has new keyframes for the views.
+        self._views_changed = self.create_guard_condition(self._drain)
 
         self._publish_map_views()
         self._stats.set("keyframes", len(self._map))
         self.get_logger().info(
-            f"mapping {self._image_topic} + {values['odom_topic']} into {self._map_path} "
+            f"mapping {', '.join(self._image_input.topics)} + {self._odom_input.topic} into {self._map_path} "
             f"({len(self._map)} keyframes already there), strategy {self._sampler.params.strategy}"
         )
 
@@ -255,8 +333,10 @@ class DmcMapperNode(Node):
         self._join.timeout_s = float(values["join_timeout_s"])
         self._join.pose_wait_s = float(values["join_pose_wait_s"])
         self._join.max_frames = int(values["join_max_frames"])
+        self._join.degrade = not values["require_all_results"]
+        self._join.max_future_s = float(values["max_future_s"])
         self._trajectory.max_jump_m = float(values["max_jump_m"])
-        self._store_parameters()
+        self._decisions.submit(self._store_parameters, always=True)
         self._drain()  # a shorter timeout or fewer required results may release waiting frames now
 
     def _store_parameters(self) -> None:
@@ -270,56 +350,71 @@ class DmcMapperNode(Node):
             self._stats.count("metadata_errors")
             self._stats.warn_throttled("metadata", f"could not record {key} in {self._map_path}: {error}")
 
+    def _clock_ns(self) -> int | None:
+        """The node's clock (sim time under use_sim_time): 0 until a sim clock has ticked."""
+        return self.get_clock().now().nanoseconds
+
     # --- map store ------------------------------------------------------------------------
 
     def _open_map(self, values: dict[str, object]) -> VisualMap:
-        store = VisualMap.open(self._map_path, mode=str(values["map_mode"]), image_format=str(values["image_format"]))
+        store = VisualMap.open(
+            self._map_path,
+            mode=str(values["map_mode"]),
+            image_format=str(values["image_format"]),
+            busy_timeout_s=float(values["map_busy_timeout_s"]),  # type: ignore[arg-type]
+        )
         store.set_metadata("parameters", dict(values))
         return store
 
     def _load_existing_keyframes(self) -> None:
-        """An appended map shows its earlier keyframes on /visual_map/path and markers too."""
+        """An appended map shows its earlier keyframes on visual_map/path and markers too."""
         self._odom_frame_id = str(self._map.metadata().get(METADATA_POSE_FRAME, self._odom_frame_id))
         for keyframe in self._map.iter_keyframes(with_images=False):
             self._remember_keyframe(keyframe)
 
-    def _remember_keyframe(self, keyframe: Keyframe) -> None:
+    def _keyframe_pose(self, keyframe: Keyframe) -> PoseStamped:
         pose = PoseStamped()
         pose.header.frame_id = self._odom_frame_id
         pose.header.stamp = ns_to_stamp(keyframe.stamp_ns)
         pose.pose = pose_to_msg(PoseSample(keyframe.stamp_ns, keyframe.position, keyframe.orientation))
-        self._path_poses.append(pose)
-        self._keyframe_classes.append(keyframe.scene_class)
+        return pose
+
+    def _remember_keyframe(self, keyframe: Keyframe) -> None:
+        with self._views_lock:
+            self._path_poses.append(self._keyframe_pose(keyframe))
+            self._keyframe_classes.append(keyframe.scene_class)
 
     # --- inputs ---------------------------------------------------------------------------
 
-    def _on_image(self, msg: Image | CompressedImage) -> None:
-        self._stats.count("frames_in")
-        stamp_ns = stamp_to_ns(msg.header.stamp)
+    def _on_image(self, header: Header, rgb: np.ndarray) -> None:
+        stamp_ns = stamp_to_ns(header.stamp)
         if self._paused:
-            self._publish_skip(msg.header, PAUSED)
+            self._publish_skip(header, PAUSED)
             return
-        try:
-            rgb = DECODED_FRAMES.to_rgb(msg)
-        except ImageConversionError as error:
-            self._stats.warn_throttled(BAD_IMAGE, f"skipping a bad image on {self._image_topic}: {error}")
-            self._publish_skip(msg.header, BAD_IMAGE)
-            return
-        self._check_time_jump(stamp_ns, self._latest_image_ns, "image")
-        self._latest_image_ns = stamp_ns if self._latest_image_ns is None else max(stamp_ns, self._latest_image_ns)
-        self._join.add_image(stamp_ns, CameraFrame(msg.header, rgb, time.monotonic()))
-        self._stats.set("pending", len(self._join))
+        if not self._join.too_far_ahead(stamp_ns):  # a bogus future stamp must not look like a time jump
+            self._check_time_jump(stamp_ns, self._latest_image_ns, "image")
+            self._latest_image_ns = stamp_ns if self._latest_image_ns is None else max(stamp_ns, self._latest_image_ns)
+        self._join.add_image(stamp_ns, CameraFrame(header, rgb, time.monotonic()))
         self._drain()
 
     def _on_odometry(self, msg: Odometry) -> None:
         self._stats.count("odom_in")
         sample = odometry_to_pose(msg)
+        clock_ns = self._clock_ns()
+        max_future_s = float(self._params["max_future_s"])  # type: ignore[arg-type]
+        if max_future_s > 0 and clock_ns and sample.stamp_ns - clock_ns > max_future_s * 1e9:
+            self._stats.count("odom_skipped_future_stamp")
+            self._stats.warn_throttled(
+                "odom_future", f"odometry stamped {(sample.stamp_ns - clock_ns) / 1e9:.1f} s ahead of this node's clock "
+                "skipped (max_future_s; with a bag's clock, set use_sim_time)"
+            )  # fmt: skip
+            return
         self._check_time_jump(sample.stamp_ns, self._latest_odom_ns, "odometry")
         if self._join.add_pose(sample):
             self._latest_odom_ns = sample.stamp_ns
             if msg.header.frame_id and msg.header.frame_id != self._odom_frame_id:
                 self._odom_frame_id = msg.header.frame_id
-                self._record_metadata(METADATA_POSE_FRAME, self._odom_frame_id)
+                self._decisions.submit(lambda: self._record_metadata(METADATA_POSE_FRAME, msg.header.frame_id), always=True)
         else:
             skipped = dict(self._trajectory.skipped)
             for reason, count in skipped.items():
@@ -328,34 +423,25 @@ class DmcMapperNode(Node):
         self._drain()
 
     def _on_scene(self, msg: DiagnosticArray) -> None:
-        try:
-            message, values = result_values(msg)
-        except ValueError as error:
-            self._bad_result("scene", str(error))
-            return
-        label = values.get("class") or message
-        if not label:
-            self._bad_result("scene", "a scene result without a class")
-            return
-        self._join.add_result(Channel.SCENE, stamp_to_ns(msg.header.stamp), SceneResult(label, parse_float(values, "score")))
-        self._drain()
+        result = self._parse_result("scene", msg, scene_result)
+        if result is not None:
+            self._join.add_result(Channel.SCENE, stamp_to_ns(msg.header.stamp), result)
+            self._drain()
 
     def _on_memorability(self, msg: DiagnosticArray) -> None:
-        try:
-            _, values = result_values(msg)
-        except ValueError as error:
-            self._bad_result("memorability", str(error))
-            return
-        score = parse_float(values, "score")
-        if score is None:
-            self._bad_result("memorability", f"a memorability result without a finite score: {values}")
-            return
-        self._join.add_result(Channel.MEMORABILITY, stamp_to_ns(msg.header.stamp), MemorabilityResult(score))
-        self._drain()
+        result = self._parse_result("memorability", msg, memorability_result)
+        if result is not None:
+            self._join.add_result(Channel.MEMORABILITY, stamp_to_ns(msg.header.stamp), result)
+            self._drain()
 
-    def _bad_result(self, kind: str, reason: str) -> None:
-        self._stats.count(f"bad_{kind}_result")
-        self._stats.warn_throttled(f"bad_{kind}", f"ignoring a malformed {kind} result: {reason}")
+    def _parse_result(self, kind: str, msg: DiagnosticArray, parse):
+        """A checked result, or None (counted ``bad_<kind>_result``, logged at most every few seconds)."""
+        try:
+            return parse(*result_values(msg))
+        except ValueError as error:
+            self._stats.count(f"bad_{kind}_result")
+            self._stats.warn_throttled(f"bad_{kind}", f"ignoring a {kind} result: {error}")
+            return None
 
     def _check_time_jump(self, stamp_ns: int, latest_ns: int | None, stream: str) -> None:
         """A stamp far older than the newest one means time restarted: start the join afresh."""
@@ -368,29 +454,39 @@ class DmcMapperNode(Node):
             "(the map keeps its keyframes)"
         )
         for frame in self._join.flush():
-            self._process(frame)
+            self._submit(frame)
         self._join.reset()
-        self._sampler.reset()
+        self._decisions.submit(self._sampler.reset, always=True)
         self._latest_image_ns = None
         self._latest_odom_ns = None
 
     # --- decisions ------------------------------------------------------------------------
 
     def _drain(self) -> None:
-        """Decide what the join releases, publish the views if due, and wake again at the next deadline."""
+        """Hand what the join releases to the decision worker, publish the views if due, and wake
+        again at the next deadline."""
         for frame in self._join.drain():
-            self._process(frame)
+            self._submit(frame)
         self._stats.set("pending", len(self._join))
         for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
             self._stats.set(f"join_{key}", count)
         self._publish_views_if_due()
         self._arm_deadline_timer()
 
+    def _submit(self, frame: JoinedFrame[CameraFrame]) -> None:
+        """Queue a frame for its decision; a full queue (the map file is busy) answers it at once."""
+        if not frame.ready:
+            self._publish_skip(frame.image.header, str(frame.skip_reason), frame.missing)
+        elif not self._decisions.submit(lambda: self._process(frame)):
+            self._stats.warn_throttled(MAP_BUSY, f"{self._map_path} is busy: frames answered {MAP_BUSY}")
+            self._publish_skip(frame.image.header, MAP_BUSY)
+
     def _arm_deadline_timer(self) -> None:
         """Wake when something falls due without new input, or cancel the timer if nothing will."""
         deadlines = [self._join.next_deadline_s()]
-        if self._views_dirty:
-            deadlines.append(self._views_published_at + VIEW_PERIOD_S)
+        with self._views_lock:
+            if self._views_dirty:
+                deadlines.append(self._views_published_at + VIEW_PERIOD_S)
         due = [deadline for deadline in deadlines if deadline is not None]
         if not due:
             self._deadline_timer.cancel()
@@ -400,10 +496,8 @@ class DmcMapperNode(Node):
         self._deadline_timer.reset()
 
     def _process(self, frame: JoinedFrame[CameraFrame]) -> None:
+        """Decide one ready frame and write it if accepted (decision worker thread)."""
         header = frame.image.header
-        if not frame.ready:
-            self._publish_skip(header, str(frame.skip_reason), frame.missing)
-            return
         scene: SceneResult | None = frame.result(Channel.SCENE)
         memorability: MemorabilityResult | None = frame.result(Channel.MEMORABILITY)
         observation = Observation(
@@ -412,22 +506,27 @@ class DmcMapperNode(Node):
             scene_class=scene.label if scene else None,
             scene_score=scene.score if scene else None,
         )
-        before = copy.copy(self._sampler)
-        decision = self._sampler.decide(observation)
+        with self._decide_lock:
+            before = copy.copy(self._sampler)
+            decision = self._sampler.decide(observation)
+            keyframe_id: int | None = None
+            if decision.accepted:
+                keyframe = self._keyframe(frame, observation, decision)
+                try:
+                    keyframe_id = self._map.append(keyframe)
+                except (MapStoreError, ValueError) as error:
+                    self._sampler = before  # the frame never became a keyframe: distances count from the last one
+                    reason = MAP_BUSY if isinstance(error, MapBusyError) else MAP_WRITE_FAILED
+                    self._stats.warn_throttled(reason, f"could not write a keyframe to {self._map_path}: {error}")
+                    self._publish_skip(header, reason)
+                    return
         self._stats.count("processed")
-        keyframe_id: int | None = None
-        if decision.accepted:
-            keyframe = self._keyframe(frame, observation, decision)
-            try:
-                keyframe_id = self._map.append(keyframe)
-            except (MapStoreError, ValueError) as error:
-                self._sampler = before  # the frame never became a keyframe: distances count from the last one
-                self._stats.warn_throttled(MAP_WRITE_FAILED, f"could not write a keyframe to {self._map_path}: {error}")
-                self._publish_skip(header, MAP_WRITE_FAILED)
-                return
+        for name in frame.missing:  # decided by the branches that had their inputs
+            self._stats.count(f"decided_without_{name}")
+        if keyframe_id is not None:
             self._announce_keyframe(frame, keyframe, keyframe_id)
         self._stats.count("accepted" if decision.accepted else "rejected")
-        self._publish_decision(header, observation, decision, keyframe_id)
+        self._publish_decision(header, observation, decision, keyframe_id, frame.missing)
         self._stats.record_latency(time.monotonic() - frame.image.received_s)
 
     def _keyframe(self, frame: JoinedFrame[CameraFrame], observation: Observation, decision: Decision) -> Keyframe:
@@ -447,17 +546,25 @@ class DmcMapperNode(Node):
         )
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
+        """Image, pose and info of one keyframe, all with the image's header (an exact-time sync pairs them)."""
         header = frame.image.header
         self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
+        self._keyframe_pose_pub.publish(self._keyframe_pose(keyframe))
         # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
         self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, keyframe_info(keyframe)))
         self._remember_keyframe(keyframe)
-        self._views_dirty = True
-        self._publish_views_if_due()
-        self._stats.set("keyframes", len(self._path_poses))
+        with self._views_lock:
+            self._views_dirty = True
+            self._stats.set("keyframes", len(self._path_poses))
+        self._views_changed.trigger()  # the executor publishes the views when they are due
 
     def _publish_decision(
-        self, header: Header, observation: Observation, decision: Decision, keyframe_id: int | None
+        self,
+        header: Header,
+        observation: Observation,
+        decision: Decision,
+        keyframe_id: int | None,
+        missing: tuple[str, ...] = (),
     ) -> None:
         values = {
             "accepted": decision.accepted,
@@ -470,6 +577,7 @@ class DmcMapperNode(Node):
             "biased_score": "" if decision.biased_score is None else decision.biased_score,
             "memorability": "" if observation.memorability is None else observation.memorability,
             "strategy": str(self._sampler.params.strategy),
+            "missing": ",".join(missing),  # results the decision was made without
         }
         message = "accepted" if decision.accepted else "rejected"
         self._decision_pub.publish(result_array(header, NODE_NAME, message, values))
@@ -483,22 +591,26 @@ class DmcMapperNode(Node):
     # --- map views ------------------------------------------------------------------------
 
     def _publish_views_if_due(self) -> None:
-        if self._views_dirty and time.monotonic() - self._views_published_at >= VIEW_PERIOD_S:
+        with self._views_lock:
+            due = self._views_dirty and time.monotonic() - self._views_published_at >= VIEW_PERIOD_S
+        if due:
             self._publish_map_views()
 
     def _publish_map_views(self) -> None:
         """Path and markers are latched whole-map messages: a late RViz sees the map so far."""
-        self._views_dirty = False
-        self._views_published_at = time.monotonic()
+        with self._views_lock:
+            self._views_dirty = False
+            self._views_published_at = time.monotonic()
+            poses, classes = list(self._path_poses), list(self._keyframe_classes)
         stamp = self.get_clock().now().to_msg()
         path = PathMsg()
         path.header.frame_id = self._odom_frame_id
         path.header.stamp = stamp
-        path.poses = self._path_poses
+        path.poses = poses
         self._path_pub.publish(path)
-        self._marker_pub.publish(self._markers(stamp))
+        self._marker_pub.publish(self._markers(stamp, poses, classes))
 
-    def _markers(self, stamp) -> MarkerArray:
+    def _markers(self, stamp, poses: list[PoseStamped], classes: list[str]) -> MarkerArray:
         """One sphere list (a sphere per keyframe, coloured by class) and a label where the class changes.
 
         A sphere list keeps the message small for maps of many thousands of keyframes.
@@ -510,11 +622,11 @@ class DmcMapperNode(Node):
         spheres.header.stamp = stamp
         spheres.pose.orientation.w = 1.0
         spheres.scale.x = spheres.scale.y = spheres.scale.z = scale
-        spheres.points = [pose.pose.position for pose in self._path_poses]
-        spheres.colors = [class_colour(label) for label in self._keyframe_classes]
+        spheres.points = [pose.pose.position for pose in poses]
+        spheres.colors = [class_colour(label) for label in classes]
         markers = [clear, spheres]
         previous = None
-        for index, (pose, label) in enumerate(zip(self._path_poses, self._keyframe_classes, strict=True)):
+        for index, (pose, label) in enumerate(zip(poses, classes, strict=True)):
             if label == previous:
                 continue
             previous = label
@@ -532,40 +644,54 @@ class DmcMapperNode(Node):
     # --- services -------------------------------------------------------------------------
 
     def _on_save_map(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """Every keyframe is already committed; saving records the parameters and folds the WAL into the
-        main file, so a plain copy of the file is a complete map."""
+        """Every keyframe is already committed. Saving records the parameters and then either folds the
+        WAL into the map file (``save_path`` empty: a plain copy of the file is then complete) or writes
+        a consistent copy to ``save_path`` with SQLite's backup API while mapping goes on."""
+        save_path = str(self._params["save_path"])
         try:
-            self._map.set_metadata("parameters", dict(self._params.values))
-            self._map.checkpoint()
-            count = len(self._map)
-        except MapStoreError as error:
+            with self._decide_lock:
+                self._map.set_metadata("parameters", dict(self._params.values))
+                if save_path:
+                    self._map.backup_to(Path(save_path).expanduser())
+                else:
+                    self._map.checkpoint()
+                count = len(self._map)
+        except (MapStoreError, OSError) as error:
             response.success = False
             response.message = str(error)
             return response
         response.success = True
-        response.message = f"{count} keyframes in {self._map_path}"
+        response.message = f"{count} keyframes in {save_path or self._map_path}"
         return response
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Start the map again; the old one is kept as a timestamped backup unless ``reset_discards``."""
+        backup = None if self._params["reset_discards"] else reset_backup_path(self._map_path)
         try:
-            self._map.clear()
-        except MapStoreError as error:
+            with self._decide_lock:
+                if backup is not None:
+                    self._map.backup_to(backup)
+                self._map.clear()
+                self._sampler.reset()
+        except (MapStoreError, OSError) as error:
             response.success = False
-            response.message = f"could not clear {self._map_path}: {error}"
+            response.message = f"could not reset {self._map_path}: {error}"
             return response
-        self._sampler.reset()
-        self._path_poses.clear()
-        self._keyframe_classes.clear()
+        with self._views_lock:
+            self._path_poses.clear()
+            self._keyframe_classes.clear()
         # New writers: a late subscriber must not receive keyframes of the map that was just cleared.
-        self.destroy_publisher(self._keyframe_pub)
-        self.destroy_publisher(self._info_pub)
-        self._keyframe_pub = self.create_publisher(Image, "/visual_map/keyframes", self._keyframe_qos)
-        self._info_pub = self.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", self._keyframe_qos)
+        for publisher in (self._keyframe_pub, self._keyframe_pose_pub, self._info_pub):
+            self.destroy_publisher(publisher)
+        self._keyframe_pub = self.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
+        self._keyframe_pose_pub = self.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
+        self._info_pub = self.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
         self._publish_map_views()
         self._stats.count("resets")
         self._stats.set("keyframes", 0)
         response.success = True
-        response.message = f"cleared {self._map_path}; the next frame starts the map again"
+        kept = f"the old map is kept in {backup}" if backup else "the old map is discarded (reset_discards)"
+        response.message = f"cleared {self._map_path} ({kept}); the next frame starts the map again"
         self.get_logger().info(response.message)
         return response
 
@@ -581,18 +707,45 @@ class DmcMapperNode(Node):
         after a shutdown (Ctrl-C) nothing can be published, so they are dropped, never stored unannounced."""
         if not self._closed:
             self._closed = True
-            pending = self._join.flush()
+            pending = [frame for frame in self._join.flush() if frame.ready]
             if self.context.ok():
+                self._decisions.stop()
                 try:
                     for frame in pending:
                         self._process(frame)
                     self._publish_map_views()
                 except Exception as error:  # Ctrl-C can close the context under us (rclpy's private RCLError)
                     self.get_logger().info(f"shutting down: could not announce the last frames: {error}")
-            elif pending:
-                self.get_logger().info(f"shutting down: {len(pending)} frames were still waiting for results")
-            self._map.close()
+            else:
+                dropped = self._decisions.discard() + len(pending)
+                self._decisions.stop()
+                if dropped:
+                    self.get_logger().info(f"shutting down: {dropped} frames were still waiting for their decision")
+            with self._decide_lock:
+                self._map.close()
         super().destroy_node()
+
+
+def reset_backup_path(map_path: Path) -> Path:
+    """Where ``~/reset`` keeps the map it clears: beside it, named by the time of the reset."""
+    return map_path.with_name(f"{map_path.stem}.{time.strftime('%Y%m%d-%H%M%S')}{map_path.suffix or '.db'}")
+
+
+def mapper_health(period: Period) -> Health | None:
+    """The mapper's own findings: write failures are errors; a busy map, degraded decisions and
+    join timeouts are warnings."""
+    deltas = period.deltas
+    if deltas.get(f"skipped_{MAP_WRITE_FAILED}", 0):
+        return Health(ERROR, f"{deltas[f'skipped_{MAP_WRITE_FAILED}']} keyframes could not be written")
+    findings = []
+    if deltas.get(f"skipped_{MAP_BUSY}", 0):
+        findings.append(f"map file busy: {deltas[f'skipped_{MAP_BUSY}']} frames answered {MAP_BUSY}")
+    for channel in Channel:
+        if count := deltas.get(f"decided_without_{channel}", 0):
+            findings.append(f"{count} frames decided without a {channel} result")
+    if count := deltas.get(f"skipped_{SkipReason.NO_POSE}", 0):
+        findings.append(f"{count} frames without odometry")
+    return Health(WARN, "; ".join(findings)) if findings else None
 
 
 def main(args: list[str] | None = None) -> int:

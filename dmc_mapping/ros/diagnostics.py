@@ -10,7 +10,8 @@ import math
 import threading
 import time
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -22,6 +23,54 @@ from dmc_mapping.ros.qos import DIAGNOSTICS_QOS
 OK = DiagnosticStatus.OK
 WARN = DiagnosticStatus.WARN
 ERROR = DiagnosticStatus.ERROR
+STALE = DiagnosticStatus.STALE
+#: severity order of the levels (STALE's byte value, 3, is not a severity)
+_SEVERITY = {OK: 0, STALE: 1, WARN: 2, ERROR: 3}
+#: share of a period's frames the latest-only queue may drop before the node says it cannot keep up
+DROP_SHARE_WARN = 0.5
+
+
+@dataclass(frozen=True)
+class Health:
+    """One finding about a node's state for /diagnostics: its level and a short human line."""
+
+    level: bytes
+    message: str
+
+
+@dataclass(frozen=True)
+class Period:
+    """What a health rule sees: the cumulative counters and gauges, and what each counter grew by
+    in the period just ended."""
+
+    values: Mapping[str, object]
+    deltas: Mapping[str, int]
+    seconds: float
+    since_input_s: float | None  # seconds since the last camera frame, None before the first
+
+
+#: a node's own rule: None when it has nothing to say
+HealthRule = Callable[[Period], Health | None]
+
+
+def transport_health(period: Period) -> Health | None:
+    """The rules every per-frame node shares: inputs stopped, frames lost, drops, errors."""
+    deltas = period.deltas
+    if deltas.get("errors", 0):
+        return Health(ERROR, f"{deltas['errors']} frames failed with an error")
+    if period.since_input_s is None:
+        return Health(STALE, "no camera frame received yet")
+    if period.since_input_s > max(2.0 * period.seconds, 3.0):
+        return Health(STALE, f"no camera frame for {period.since_input_s:.0f} s")
+    if deltas.get("lost_in_transport", 0):
+        return Health(WARN, f"{deltas['lost_in_transport']} camera frames lost before this node")
+    frames = deltas.get("frames_in", 0)
+    dropped = deltas.get("dropped_by_queue", 0)
+    if frames and dropped > DROP_SHARE_WARN * frames:
+        return Health(WARN, f"processing {frames - dropped} of {frames} frames (latest-only queue)")
+    if deltas.get("skipped_bad_image", 0):
+        return Health(WARN, f"{deltas['skipped_bad_image']} bad images skipped")
+    return None
 
 
 def format_value(value: object) -> str:
@@ -69,10 +118,15 @@ class NodeStatistics:
     Thread-safe: worker threads count while the executor publishes.
     """
 
-    def __init__(self, node: Node, period_s: float = 1.0) -> None:
+    def __init__(self, node: Node, period_s: float = 1.0, rules: tuple[HealthRule, ...] = (transport_health,)) -> None:
+        """``rules`` judge each period; the most severe finding is the status's level and message
+        (OK "working" when none has anything to say)."""
         self._node = node
+        self._rules = list(rules)
         self._lock = threading.Lock()
         self._counters: Counter[str] = Counter()
+        self._counters_at_period_start: Counter[str] = Counter()
+        self._last_input_s: float | None = None
         self._gauges: dict[str, object] = {}
         self._latencies: list[float] = []
         self._last_warned: dict[str, float] = {}
@@ -84,6 +138,11 @@ class NodeStatistics:
     def count(self, key: str, n: int = 1) -> None:
         with self._lock:
             self._counters[key] += n
+            if key == "frames_in":
+                self._last_input_s = time.monotonic()
+
+    def add_rule(self, rule: HealthRule) -> None:
+        self._rules.append(rule)
 
     def set(self, key: str, value: object) -> None:
         with self._lock:
@@ -109,16 +168,35 @@ class NodeStatistics:
                 values["latency_ms_max"] = 1000.0 * max(self._latencies)
             return values
 
+    def health(self) -> Health:
+        """The state of the period so far, by the node's rules (the most severe finding wins)."""
+        now = time.monotonic()
+        values = self.snapshot()
+        with self._lock:
+            deltas = {key: count - self._counters_at_period_start[key] for key, count in self._counters.items()}
+            seconds = max(now - self._period_start, 1e-9)
+            since_input = None if self._last_input_s is None else now - self._last_input_s
+        period = Period(values, deltas, seconds, since_input)
+        findings = [finding for rule in self._rules if (finding := rule(period)) is not None]
+        if not findings:
+            return Health(OK, "working")
+        worst = max(_SEVERITY[f.level] for f in findings)
+        return Health(
+            next(f.level for f in findings if _SEVERITY[f.level] == worst),
+            "; ".join(f.message for f in sorted(findings, key=lambda f: -_SEVERITY[f.level])),
+        )
+
     def publish(self) -> None:
+        health = self.health()
         values = self.snapshot()
         with self._lock:
             self._latencies.clear()
             self._period_start = time.monotonic()
             self._processed_at_period_start = self._counters["processed"]
-        level = WARN if values.get("errors") else OK
+            self._counters_at_period_start = Counter(self._counters)
         header = Header(stamp=self._node.get_clock().now().to_msg())
         name = self._node.get_fully_qualified_name()
-        self._publisher.publish(result_array(header, name, "running", values, level))
+        self._publisher.publish(result_array(header, name, health.message, values, health.level))
 
     def warn_throttled(self, key: str, text: str, period_s: float = 5.0) -> None:
         """Log a warning at most once per period per key: bad input must not flood the log."""

@@ -1,8 +1,19 @@
-"""Camera input as ``image_transport`` users expect: raw ``Image`` on the topic, or
-``CompressedImage`` on ``<topic>/compressed``; bad frames are counted and skipped here.
+"""Camera input as ``image_transport`` users expect, and as a live stream needs it.
+
+* Transports: raw ``Image`` on the topic, ``CompressedImage`` on ``<topic>/compressed``, or
+  ``auto``: whichever of the two has publishers (raw when both do; both are listened to until one
+  appears, and again when the chosen one loses its publishers). The transport in use is a gauge on
+  /diagnostics.
+* Reliability follows the publishers (``ros.sensor_subscription``), so a reliable camera or bag
+  replay loses no large frame in DDS.
+* Decoding cannot be weaponised: the size is checked against ``max_image_pixels`` before any
+  decode and every decoder failure is a counted ``bad_image`` skip (``ros.image_conversion``).
+* Frames lost before the node (gaps in the stamp cadence, ``ros.stream_cadence``) are counted as
+  ``lost_in_transport``, apart from the latest-only queue's ``dropped_by_queue``.
 
 Nodes composed in one process (``dmc-mapping run``) each receive the same compressed image; it is
-decoded once for all of them (:data:`DECODED_FRAMES`)."""
+decoded once for all of them (:data:`DECODED_FRAMES`).
+"""
 
 from __future__ import annotations
 
@@ -13,16 +24,26 @@ from collections.abc import Callable, Hashable
 
 import numpy as np
 from rclpy.node import Node
-from rclpy.qos import QoSProfile
-from rclpy.subscription import Subscription
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
+from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics
-from dmc_mapping.ros.image_conversion import ImageConversionError, message_to_rgb
-from dmc_mapping.ros.qos import SENSOR_QOS
+from dmc_mapping.ros.image_conversion import (
+    DEFAULT_MAX_IMAGE_PIXELS,
+    ImageConversionError,
+    check_pixels,
+    message_to_rgb,
+)
+from dmc_mapping.ros.sensor_subscription import SensorSubscription
+from dmc_mapping.ros.stream_cadence import StreamCadence
 
-TRANSPORTS = ("raw", "compressed")
+TRANSPORTS = ("auto", "raw", "compressed")
+#: camera messages a subscription's history holds: a burst of this many survives a busy executor
+IMAGE_DEPTH = 50
+#: streams (frame ids) of one topic whose cadence is tracked; more are not followed
+MAX_CADENCE_STREAMS = 8
+_MESSAGE_TYPES = {"raw": Image, "compressed": CompressedImage}
 
 
 class DecodedFrames:
@@ -41,10 +62,10 @@ class DecodedFrames:
         self.decoded = 0
         self.shared = 0
 
-    def to_rgb(self, msg: Image | CompressedImage) -> np.ndarray:
+    def to_rgb(self, msg: Image | CompressedImage, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
         """HxWx3 uint8 RGB of ``msg``; ImageConversionError when it is not a usable image."""
         if not isinstance(msg, CompressedImage):
-            return message_to_rgb(msg)
+            return message_to_rgb(msg, max_pixels)
         stamp = msg.header.stamp
         key = (stamp.sec, stamp.nanosec, msg.header.frame_id, msg.format, len(msg.data), zlib.crc32(msg.data))
         with self._lock:
@@ -52,8 +73,10 @@ class DecodedFrames:
             if rgb is not None:
                 self._frames.move_to_end(key)
                 self.shared += 1
-                return rgb
-        rgb = message_to_rgb(msg)
+        if rgb is not None:
+            check_pixels(rgb.shape[1], rgb.shape[0], max_pixels)  # another node may allow larger frames
+            return rgb
+        rgb = message_to_rgb(msg, max_pixels)
         rgb.setflags(write=False)
         with self._lock:
             self.decoded += 1
@@ -68,9 +91,106 @@ DECODED_FRAMES = DecodedFrames()
 
 
 def image_topic_for(topic: str, transport: str) -> str:
-    if transport not in TRANSPORTS:
-        raise ValueError(f"image_transport must be one of {', '.join(TRANSPORTS)}, not {transport!r}")
+    """The topic a transport's messages travel on (``auto`` is not a topic: ask for raw or compressed)."""
+    if transport not in _MESSAGE_TYPES:
+        raise ValueError(f"image_transport {transport!r} names no topic (raw or compressed)")
     return f"{topic.rstrip('/')}/compressed" if transport == "compressed" else topic
+
+
+class ImageInput:
+    """The camera subscription of a node; ``on_frame(header, rgb)`` sees only valid frames."""
+
+    def __init__(
+        self,
+        node: Node,
+        topic: str,
+        transport: str,
+        on_frame: Callable[[Header, np.ndarray], None],
+        stats: NodeStatistics,
+        on_bad_image: Callable[[Header, str], None] | None = None,
+        max_image_pixels: Callable[[], int] = lambda: DEFAULT_MAX_IMAGE_PIXELS,
+    ) -> None:
+        """``on_bad_image(header, reason)`` hears every refused frame (the mapper answers it with a
+        decision); ``max_image_pixels`` is read per frame, so a parameter change applies at once."""
+        if transport not in TRANSPORTS:
+            raise ValueError(f"image_transport must be one of {', '.join(TRANSPORTS)}, not {transport!r}")
+        self._node = node
+        self._topic = topic
+        self.transport = transport
+        self._on_frame = on_frame
+        self._on_bad_image = on_bad_image
+        self._stats = stats
+        self._max_image_pixels = max_image_pixels
+        self._cadences: dict[str, StreamCadence] = {}
+        self._subscriptions: dict[str, SensorSubscription] = {}
+        self._constructed = False
+        candidates = ("raw", "compressed") if transport == "auto" else (transport,)
+        for candidate in candidates:
+            self._subscribe(candidate)
+        self._constructed = True
+        self._choose_transport()
+
+    @property
+    def topics(self) -> list[str]:
+        """The resolved topics listened to now."""
+        return [subscription.topic for subscription in self._subscriptions.values()]
+
+    @property
+    def in_use(self) -> str:
+        """The transport frames come from ("raw", "compressed", or "raw+compressed" while searching)."""
+        return "+".join(self._subscriptions)
+
+    def _subscribe(self, transport: str) -> None:
+        self._subscriptions[transport] = SensorSubscription(
+            self._node,
+            _MESSAGE_TYPES[transport],
+            image_topic_for(self._topic, transport),
+            self._on_message,
+            IMAGE_DEPTH,
+            on_change=self._node.get_logger().info,
+            on_publishers=self._choose_transport if self.transport == "auto" else None,
+        )
+
+    def _choose_transport(self) -> None:
+        """auto: keep the transport that has publishers (raw first), listen to both while neither has."""
+        if self.transport == "auto" and self._constructed:
+            with_publishers = [t for t in _MESSAGE_TYPES if t in self._subscriptions
+                               and self._subscriptions[t].publisher_count > 0]  # fmt: skip
+            if with_publishers and len(self._subscriptions) > 1:
+                for transport in [t for t in self._subscriptions if t != with_publishers[0]]:
+                    self._subscriptions.pop(transport).destroy()
+                self._node.get_logger().info(f"image_transport auto: {self.in_use} on {self.topics[0]}")
+            elif not with_publishers and len(self._subscriptions) == 1:
+                for transport in [t for t in _MESSAGE_TYPES if t not in self._subscriptions]:
+                    self._subscribe(transport)
+        self._stats.set("image_transport", self.in_use)
+        self._stats.set("image_reliability", ",".join(s.reliability_name for s in self._subscriptions.values()))
+
+    def _on_message(self, msg: Image | CompressedImage) -> None:
+        self._stats.count("frames_in")
+        self._observe_cadence(msg.header)
+        try:
+            rgb = DECODED_FRAMES.to_rgb(msg, int(self._max_image_pixels()))
+        except ImageConversionError as error:
+            self._stats.count("skipped_bad_image")
+            self._stats.warn_throttled("bad_image", f"skipping a bad image on {self.in_use}: {error}")
+            if self._on_bad_image is not None:
+                self._on_bad_image(msg.header, str(error))
+            return
+        self._on_frame(msg.header, rgb)
+
+    def _observe_cadence(self, header: Header) -> None:
+        cadence = self._cadences.get(header.frame_id)
+        if cadence is None:
+            if len(self._cadences) >= MAX_CADENCE_STREAMS:
+                return
+            cadence = self._cadences[header.frame_id] = StreamCadence()
+        update = cadence.observe(stamp_to_ns(header.stamp))
+        if update.lost:
+            self._stats.count("lost_in_transport", update.lost)
+            self._stats.warn_throttled("lost_in_transport", f"{update.lost} camera frames lost before this node")
+        if update.paused:
+            self._stats.count("stream_pauses")
 
 
 def create_image_subscription(
@@ -79,20 +199,7 @@ def create_image_subscription(
     transport: str,
     callback: Callable[[Header, np.ndarray], None],
     stats: NodeStatistics,
-    qos: QoSProfile = SENSOR_QOS,
-) -> Subscription:
-    """Subscribe to ``topic`` with ``transport``; ``callback(header, rgb)`` sees only valid frames."""
-    message_type = CompressedImage if transport == "compressed" else Image
-    full_topic = image_topic_for(topic, transport)
-
-    def on_message(msg: Image | CompressedImage) -> None:
-        stats.count("frames_in")
-        try:
-            rgb = DECODED_FRAMES.to_rgb(msg)
-        except ImageConversionError as error:
-            stats.count("skipped_bad_image")
-            stats.warn_throttled("bad_image", f"skipping a bad image on {full_topic}: {error}")
-            return
-        callback(msg.header, rgb)
-
-    return node.create_subscription(message_type, full_topic, on_message, qos)
+    max_image_pixels: Callable[[], int] = lambda: DEFAULT_MAX_IMAGE_PIXELS,
+) -> ImageInput:
+    """The per-frame nodes' camera input: ``callback(header, rgb)`` for every valid frame."""
+    return ImageInput(node, topic, transport, callback, stats, max_image_pixels=max_image_pixels)

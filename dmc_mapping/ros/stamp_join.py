@@ -29,8 +29,17 @@ Rules (why each exists):
     often the overtaken rule fires first.
   - *evicted*: the buffer holds at most ``max_frames`` waiting frames; the oldest leaves when full.
 
-* Results that arrive before their image wait (bounded) and are matched when the image arrives.
-  Results for a frame already emitted are counted as ``late_result`` and dropped.
+* A frame whose results cannot come is still decided, by the branches whose inputs it has
+  (``degrade``, the default): distance coverage must never depend on the networks. It leaves
+  *ready* with the absent channels in ``missing`` (counted ``decided_without_<channel>``); only a
+  missing pose skips it. A channel that let a frame time out is *silent* until its next result, so
+  the frames after it do not each wait ``timeout_s`` for a node that is down. ``degrade=False``
+  (``require_all_results``) skips such frames instead, for experiments that need every result.
+* Results that arrive before their image wait (bounded per stream; when full, the farthest-future
+  one goes, so a flood of bogus future stamps cannot push real results out) and are matched when
+  the image arrives. Results for a frame already emitted are counted as ``late_result`` and dropped.
+* A stamp more than ``max_future_s`` ahead of the newest odometry (or of the owner's clock before
+  any odometry) is refused and counted: one bogus stamp must not hold back or reset every real frame.
 """
 
 from __future__ import annotations
@@ -65,6 +74,7 @@ class SkipReason(StrEnum):
     EVICTED = "evicted"
     OUT_OF_ORDER = "out_of_order"
     DUPLICATE_STAMP = "duplicate_stamp"
+    FUTURE_STAMP = "future_stamp"
 
 
 _MISSING_REASON = {Channel.SCENE: SkipReason.NO_SCENE, Channel.MEMORABILITY: SkipReason.NO_MEMORABILITY}
@@ -139,13 +149,20 @@ class StampJoin(Generic[ImageT]):
         pose_wait_s: float = 0.1,
         max_early_results: int | None = None,
         clock: Callable[[], float] = time.monotonic,
+        degrade: bool = True,
+        max_future_s: float = 0.0,
+        now_ns: Callable[[], int | None] = lambda: None,
     ) -> None:
+        """``clock`` is wall time (timeouts); ``now_ns`` is the owner's ROS clock, the reference of
+        ``max_future_s`` (0 disables it) until odometry arrives, None or 0 when it has none."""
         if max_frames < 1:
             raise ValueError(f"max_frames must be at least 1, got {max_frames}")
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if not pose_wait_s >= 0:
             raise ValueError(f"pose_wait_s must be >= 0, got {pose_wait_s}")
+        if not max_future_s >= 0:
+            raise ValueError(f"max_future_s must be >= 0, got {max_future_s}")
         self._trajectory = trajectory
         self.required = frozenset(required)
         self.max_frames = max_frames
@@ -153,6 +170,10 @@ class StampJoin(Generic[ImageT]):
         self.pose_wait_s = pose_wait_s
         self.max_early_results = max_early_results if max_early_results is not None else 4 * max_frames
         self._clock = clock
+        self.degrade = degrade
+        self.max_future_s = max_future_s
+        self._now_ns = now_ns
+        self._silent: set[Channel] = set()
         self.counters: Counter[str] = Counter()
         self._pending: list[_Pending[ImageT]] = []  # sorted by stamp
         self._early: dict[Channel, dict[int, Any]] = {channel: {} for channel in Channel}
@@ -166,6 +187,9 @@ class StampJoin(Generic[ImageT]):
     def add_image(self, stamp_ns: int, image: ImageT) -> None:
         """Queue a frame; an image older than one already emitted is skipped at once."""
         self.counters["images"] += 1
+        if self.too_far_ahead(stamp_ns):
+            self._skip_now(stamp_ns, image, SkipReason.FUTURE_STAMP)
+            return
         if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns:
             reason = SkipReason.DUPLICATE_STAMP if stamp_ns == self._last_emitted_ns else SkipReason.OUT_OF_ORDER
             self._skip_now(stamp_ns, image, reason)
@@ -181,8 +205,9 @@ class StampJoin(Generic[ImageT]):
         self._pending.insert(index, frame)
         while len(self._pending) > self.max_frames:
             oldest = self._pending.pop(0)
+            self.counters["evicted"] += 1
             located = self._locate(oldest.stamp_ns)
-            self._emit(oldest, located, self._missing(oldest, located), SkipReason.EVICTED)
+            self._emit(oldest, located, None if self.degrade and located is not None else SkipReason.EVICTED)
 
     def add_pose(self, sample: PoseSample) -> bool:
         """Add odometry to the trajectory; False when the trajectory refused it (its counters say why)."""
@@ -194,6 +219,10 @@ class StampJoin(Generic[ImageT]):
     def add_result(self, channel: Channel, stamp_ns: int, result: Any) -> None:
         """Attach a scene or memorability result to its frame, or keep it until the image arrives."""
         self.counters[f"{channel}_results"] += 1
+        if self.too_far_ahead(stamp_ns):
+            self.counters["future_result"] += 1
+            return
+        self._silent.discard(channel)
         latest = self._latest_result_ns.get(channel)
         if latest is None or stamp_ns > latest:
             self._latest_result_ns[channel] = stamp_ns
@@ -213,8 +242,15 @@ class StampJoin(Generic[ImageT]):
             return
         early[stamp_ns] = result
         if len(early) > self.max_early_results:
-            del early[min(early)]
+            del early[max(early)]  # the farthest future is the least likely to meet its image
             self.counters["orphan_result"] += 1
+
+    def too_far_ahead(self, stamp_ns: int) -> bool:
+        """True for a stamp more than ``max_future_s`` ahead of the newest odometry (or the clock)."""
+        if self.max_future_s <= 0:
+            return False
+        reference = self._latest_pose_ns if self._latest_pose_ns is not None else self._now_ns()
+        return bool(reference) and stamp_ns - reference > self.max_future_s * 1e9  # type: ignore[operator]
 
     # --- outputs --------------------------------------------------------------------------
 
@@ -228,19 +264,21 @@ class StampJoin(Generic[ImageT]):
         while self._pending:
             frame = self._pending[0]
             located = self._locate(frame.stamp_ns)
-            missing = self._missing(frame, located)
+            waiting_for = self._waiting_for(frame, located)
             waited_s = now - frame.arrived_s
-            if not missing and not self._pose_final(frame.stamp_ns) and waited_s >= self.pose_wait_s:
+            if not waiting_for and not self._pose_final(frame.stamp_ns) and waited_s >= self.pose_wait_s:
                 self.counters["held_pose"] += 1
-            elif missing or not self._pose_final(frame.stamp_ns):
+            elif waiting_for or not self._pose_final(frame.stamp_ns):
                 if waited_s >= self.timeout_s:
                     self.counters["timeout"] += 1
+                    if self.degrade:
+                        self._silent |= self.required - frame.results.keys()
                 elif self._overtaken(frame, located):
                     self.counters["overtaken"] += 1
                 else:
                     break
             self._pending.pop(0)
-            self._emit(frame, located, missing)
+            self._emit(frame, located)
         self._prune_early()
         out, self._out = self._out, []
         return out
@@ -252,7 +290,7 @@ class StampJoin(Generic[ImageT]):
         if not self._pending:
             return None
         frame = self._pending[0]
-        if self._missing(frame, self._locate(frame.stamp_ns)):
+        if self._waiting_for(frame, self._locate(frame.stamp_ns)):
             return frame.arrived_s + self.timeout_s
         # complete, waiting only for odometry past its stamp (else drain() released it already)
         return frame.arrived_s + min(self.pose_wait_s, self.timeout_s)
@@ -262,8 +300,7 @@ class StampJoin(Generic[ImageT]):
         out = self.drain()
         while self._pending:
             frame = self._pending.pop(0)
-            located = self._locate(frame.stamp_ns)
-            self._emit(frame, located, self._missing(frame, located))
+            self._emit(frame, self._locate(frame.stamp_ns))
         self._prune_early()
         out += self._out
         self._out = []
@@ -276,6 +313,7 @@ class StampJoin(Generic[ImageT]):
         for early in self._early.values():
             early.clear()
         self._latest_result_ns.clear()
+        self._silent.clear()
         self._latest_pose_ns = None
         self._last_emitted_ns = None
         self._out.clear()
@@ -302,9 +340,15 @@ class StampJoin(Generic[ImageT]):
         return self._latest_pose_ns is not None and self._latest_pose_ns >= stamp_ns
 
     def _missing(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> tuple[str, ...]:
+        """Every input the frame lacks now: the pose, then the required channels by name."""
         missing = [] if located is not None else ["pose"]
         missing += sorted(str(channel) for channel in self.required - frame.results.keys())
         return tuple(missing)
+
+    def _waiting_for(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> tuple[str, ...]:
+        """The missing inputs worth waiting for: a silent channel's result is not (degrade only)."""
+        silent = {str(channel) for channel in self._silent} if self.degrade else set()
+        return tuple(name for name in self._missing(frame, located) if name not in silent)
 
     def _overtaken(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> bool:
         """True when a missing input provably never arrives, so waiting for the rest is pointless."""
@@ -318,17 +362,18 @@ class StampJoin(Generic[ImageT]):
         self._out.append(JoinedFrame(stamp_ns, image, None, None, {}, reason, ()))
 
     def _emit(
-        self,
-        frame: _Pending[ImageT],
-        located: tuple[PoseSample, float] | None,
-        missing: tuple[str, ...],
-        reason: SkipReason | None = None,
+        self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None, reason: SkipReason | None = None
     ) -> None:
-        """Queue a frame for output: ready when nothing is missing, else skipped for its first missing input."""
+        """Queue a frame for output: ready when it has a pose and (unless ``degrade``) every required
+        result, else skipped for its first missing input."""
         pose, path_position = located if located is not None else (None, None)
-        if reason is None and missing:
+        missing = self._missing(frame, located)
+        if reason is None and missing and (missing[0] == "pose" or not self.degrade):
             reason = SkipReason.NO_POSE if missing[0] == "pose" else _MISSING_REASON[Channel(missing[0])]
         self.counters["ready" if reason is None else f"skipped_{reason}"] += 1
+        if reason is None:
+            for name in missing:
+                self.counters[f"decided_without_{name}"] += 1
         self._out.append(JoinedFrame(frame.stamp_ns, frame.image, pose, path_position, dict(frame.results), reason, missing))
         self._last_emitted_ns = frame.stamp_ns
 

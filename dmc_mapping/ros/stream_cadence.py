@@ -1,0 +1,61 @@
+"""Frames lost before a node saw them, told from the gaps in a stream's stamps (pure Python).
+
+A frame lost in DDS (a best-effort fragment that never came, a reader history that overflowed)
+never reaches a callback, so nothing downstream can count it. What a node can see is the cadence
+of the stamps it does get: a camera at 30 Hz stamps frames 33 ms apart, and a 100 ms gap means two
+frames went missing. The period is a low percentile of the recent forward steps, so losses (which
+only lengthen steps) do not stretch it; a gap longer than ``max_gap_s`` is a pause of the stream
+(a stopped camera, a paused bag), not loss, and is counted as such.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+#: steps the period is estimated from, and how many are needed before any loss is counted
+HISTORY = 50
+MIN_STEPS = 5
+#: a step this many periods long is a loss (1.5: jitter of half a period is not)
+GAP_FACTOR = 1.5
+#: percentile of the recent steps taken as the period
+PERIOD_PERCENTILE = 25.0
+
+
+@dataclass(frozen=True)
+class CadenceUpdate:
+    lost: int  # frames missing before this one (0 when none)
+    paused: bool  # the gap before this one was a pause, not loss
+
+
+class StreamCadence:
+    """The cadence of one stream of stamps; ``observe`` each frame's stamp in arrival order."""
+
+    def __init__(self, max_gap_s: float = 5.0) -> None:
+        self.max_gap_ns = int(max_gap_s * 1e9)
+        self._steps: deque[int] = deque(maxlen=HISTORY)
+        self._last_ns: int | None = None
+
+    @property
+    def period_ns(self) -> float | None:
+        """The nominal step between frames, None until enough frames were seen."""
+        if len(self._steps) < MIN_STEPS:
+            return None
+        return float(np.percentile(np.fromiter(self._steps, np.int64), PERIOD_PERCENTILE))
+
+    def observe(self, stamp_ns: int) -> CadenceUpdate:
+        last, self._last_ns = self._last_ns, stamp_ns
+        if last is None or stamp_ns <= last:  # first frame, duplicate or time going back: start over from here
+            if last is not None and stamp_ns < last:
+                self._steps.clear()
+            return CadenceUpdate(0, False)
+        step = stamp_ns - last
+        if step > self.max_gap_ns:
+            return CadenceUpdate(0, True)
+        period = self.period_ns
+        self._steps.append(step)
+        if period is None or period <= 0 or step <= GAP_FACTOR * period:
+            return CadenceUpdate(0, False)
+        return CadenceUpdate(max(round(step / period) - 1, 0), False)
