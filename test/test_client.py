@@ -399,3 +399,45 @@ def test_an_exported_map_played_back_reads_like_the_map_file(ros: tuple, tmp_pat
                 expected.reason)
         for name in ("score", "memorability", "distance_since_last", "path_position"):
             assert getattr(record, name) == pytest.approx(getattr(expected, name), nan_ok=True), name
+
+
+@pytest.mark.ros
+def test_queued_records_with_a_spinning_thread_keep_the_newest(ros: tuple) -> None:
+    """No callback: records queue up for take()/records(); a full queue drops the oldest unread, counted."""
+    import threading
+
+    from rclpy.node import Node
+
+    from dmc_mapping.client import KeyframeListener
+
+    context, executor = ros
+    publisher = ContractPublisher(context, history=10)
+    consumer = Node("consumer", context=context)
+    listener = KeyframeListener(consumer, history=10, queue_size=2)
+    for node in (publisher.node, consumer):
+        executor.add_node(node)
+    stop = threading.Event()
+
+    def spin() -> None:
+        while not stop.is_set():
+            executor.spin_once(timeout_sec=0.05)
+
+    spinner = threading.Thread(target=spin)
+    spinner.start()
+    try:
+        deadline = time.monotonic() + WAIT_S
+        while not subscribed(publisher):
+            assert time.monotonic() < deadline, "gave up waiting for the listener's subscriptions"
+            time.sleep(0.05)
+        originals = [stored_keyframe(i) for i in range(3)]
+        for kf in originals:
+            publisher.publish_keyframe(kf)
+        while listener.counts()["complete"] < 3:
+            assert time.monotonic() < deadline, "gave up waiting for three records"
+            time.sleep(0.05)
+        assert [r.id for r in listener.take()] == [kf.id for kf in originals[1:]]
+        assert listener.counts()["dropped_unread"] == 1
+        assert list(listener.records(idle_timeout_s=0.2)) == []  # nothing left: the iterator ends when idle
+    finally:
+        stop.set()
+        spinner.join()

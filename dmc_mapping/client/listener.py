@@ -112,25 +112,30 @@ class KeyframeListener:
         With ``executor`` (one the node was added to) the iterator spins it itself, for a program
         with no spinning thread; without it, another thread must spin the node.
         """
-        deadline = None if idle_timeout_s is None else time.monotonic() + idle_timeout_s
-        while True:
-            try:
-                yield self._queue.get_nowait()
-                deadline = None if idle_timeout_s is None else time.monotonic() + idle_timeout_s
-                continue
-            except queue.Empty:
-                pass
-            step = _SPIN_STEP_S if deadline is None else min(_SPIN_STEP_S, deadline - time.monotonic())
-            if step <= 0:
-                return
-            if executor is not None:
-                executor.spin_once(timeout_sec=step)
-                continue
-            try:
-                yield self._queue.get(timeout=step)
-                deadline = None if idle_timeout_s is None else time.monotonic() + idle_timeout_s
-            except queue.Empty:
-                continue
+        def renewed() -> float | None:
+            return None if idle_timeout_s is None else time.monotonic() + idle_timeout_s
+
+        deadline = renewed()
+        while deadline is None or time.monotonic() < deadline:
+            wait_s = _SPIN_STEP_S if deadline is None else min(_SPIN_STEP_S, deadline - time.monotonic())
+            record = self._next_record(max(0.0, wait_s), executor)
+            if record is not None:
+                yield record
+                deadline = renewed()
+
+    def _next_record(self, wait_s: float, executor: Executor | None) -> Keyframe | None:
+        """The next queued record, spinning ``executor`` (or waiting on another thread) up to ``wait_s``."""
+        try:
+            return self._queue.get_nowait()
+        except queue.Empty:
+            pass
+        try:
+            if executor is None:
+                return self._queue.get(timeout=wait_s)
+            executor.spin_once(timeout_sec=wait_s)
+            return self._queue.get_nowait()
+        except queue.Empty:
+            return None
 
     def close(self) -> None:
         """Destroy the subscriptions (the node stays); parts still waiting are counted incomplete."""
