@@ -18,7 +18,7 @@ import pytest
 from test_eval_mapping import synthetic_cache
 
 from dmc_mapping.cli import main
-from dmc_mapping.core.localization import SearchParams
+from dmc_mapping.core.localization import Prior, SearchParams
 from dmc_mapping.core.sampling import Strategy
 from dmc_mapping.evaluation.localization_sweep import LocalizationSweep, SweepSettings, localize_queries
 from dmc_mapping.evaluation.mapping import MappingSettings
@@ -31,7 +31,7 @@ def cache():
 
 def sweep(cache, **settings) -> LocalizationSweep:
     return LocalizationSweep(cache, "t0", ["t1", "t2"], MappingSettings(seeds=2),
-                             SweepSettings(tolerance_m=1.0, search=SearchParams(window=30), **settings))
+                             SweepSettings(tolerance_m=1.0, search=SearchParams(prior=Prior.KNOWN, window=30), **settings))
 
 
 def test_a_map_of_every_frame_localizes_every_query(cache):

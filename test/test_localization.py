@@ -17,6 +17,7 @@ from dmc_mapping.core.localization import (
     PatchNormDescriber,
     PatchNormParams,
     PcaProjection,
+    Prior,
     SearchParams,
     WindowUnit,
     build_index,
@@ -26,6 +27,7 @@ from dmc_mapping.core.localization import (
     patch_normalise,
     patchnorm_descriptor,
 )
+from dmc_mapping.core.route_filter import FilterParams
 from dmc_mapping.core.visual_map import Keyframe, VisualMap
 
 RNG = np.random.default_rng(7)
@@ -120,67 +122,105 @@ def test_pca_reduces_and_normalises():
 # ----------------------------------------------------------------------------- search
 
 
-def test_global_search_at_start_then_windowed_after_a_confident_match():
+def test_known_prior_centres_the_window_on_the_true_place():
     index = random_index(500)
-    localizer = Localizer(index, SearchParams(window=50, min_margin=0.5))
-    first = localizer.localize(index.matrix[200], path_position=0.0)
-    assert first.global_search and first.row == 200 and first.confident
-    assert first.window_label == "global"
-    second = localizer.localize(index.matrix[210], path_position=10.0)
-    assert not second.global_search and second.row == 210
-    assert second.n_candidates == 50
-    # the window is centred on the predicted row 200 + 10
-    assert second.window_start_id == 100 + 185 and second.window_end_id == 100 + 234
+    localizer = Localizer(index, SearchParams(prior=Prior.KNOWN, window=50))
+    result = localizer.localize(index.matrix[300], path_position=None, known_path=310.0)
+    assert not result.global_search and result.row == 300 and result.n_candidates == 50
+    assert result.window_start_id == 100 + 285 and result.window_end_id == 100 + 334
+    # the true place is outside the window of another known place: the best candidate there is reported
+    elsewhere = localizer.localize(index.matrix[300], known_path=100.0)
+    assert 75 <= elsewhere.row < 125
 
 
-def test_window_prediction_follows_path_positions_on_uneven_keyframe_spacing():
+def test_known_prior_needs_the_true_place():
+    localizer = Localizer(random_index(50), SearchParams(prior=Prior.KNOWN, window=10))
+    with pytest.raises(ValueError, match="known_path"):
+        localizer.localize(localizer.index.matrix[3], path_position=3.0)
+
+
+def test_window_rows_follow_path_positions_on_uneven_keyframe_spacing():
     path = np.cumsum(RNG.uniform(0.5, 20.0, size=300))
-    index = random_index(300, path=path)
-    localizer = Localizer(index, SearchParams(window=20))
-    localizer.localize(index.matrix[100], path_position=1000.0)
-    travelled = path[160] - path[100] + 0.1
-    assert localizer.predicted_row(1000.0 + travelled) == 160
-    rows = localizer.candidate_rows(1000.0 + travelled)
+    localizer = Localizer(random_index(300, path=path), SearchParams(window=20))
+    rows = localizer.window_rows(float(path[160]) + 0.1)
     assert rows[0] == 150 and rows[-1] == 169
-    # no odometry: the window stays on the last confident match
-    assert localizer.predicted_row(None) == 100
 
 
 def test_window_in_metres_selects_keyframes_by_path_distance():
     path = np.arange(0, 1000, 5.0)  # one keyframe every 5 m
-    index = random_index(len(path), path=path)
-    localizer = Localizer(index, SearchParams(window=100.0, window_unit=WindowUnit.METRES))
-    localizer.localize(index.matrix[40], path_position=0.0)
-    rows = localizer.candidate_rows(50.0)  # predicted at 200 m + 50 m = row 50
+    localizer = Localizer(random_index(len(path), path=path), SearchParams(window=100.0, window_unit=WindowUnit.METRES))
+    rows = localizer.window_rows(250.0)
     assert rows[0] == 40 and rows[-1] == 60  # +-50 m
 
 
 def test_window_in_metres_over_a_gap_in_the_map_searches_globally():
     path = np.concatenate([np.arange(0, 100, 5.0), np.arange(500, 600, 5.0)])  # no keyframe in 100..500 m
-    index = random_index(len(path), path=path)
-    localizer = Localizer(index, SearchParams(window=40.0, window_unit=WindowUnit.METRES))
-    localizer.localize(index.matrix[19], path_position=0.0)  # matched at 95 m
-    assert localizer.candidate_rows(200.0) is None  # predicted at 295 m: nothing within 20 m
-    assert localizer.candidate_rows(10.0).tolist() == [17, 18, 19]  # 85..125 m: the map stops at 95 m
+    localizer = Localizer(random_index(len(path), path=path), SearchParams(window=40.0, window_unit=WindowUnit.METRES))
+    assert localizer.window_rows(295.0) is None  # nothing within 20 m
+    assert localizer.window_rows(105.0).tolist() == [17, 18, 19]  # 85..125 m: the map stops at 95 m
 
 
-def test_lost_after_k_unconfident_queries_goes_global_again():
+def walk(localizer: Localizer, index: DescriptorIndex, rows, noise: float, start_path: float = 0.0, seed: int = 0):
+    """Query the given map rows in order, 1 m of odometry per row, with noisy descriptors."""
+    rng = np.random.default_rng(seed)
+    results = []
+    for step, row in enumerate(rows):
+        query = index.matrix[row] + rng.normal(scale=noise, size=index.dim).astype(np.float32)
+        results.append(localizer.localize(query, start_path + step))
+    return results
+
+
+def test_tracking_acquires_globally_then_follows_the_route_in_a_window():
+    index = random_index(1000)
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=50))
+    results = walk(localizer, index, range(300, 340), noise=0.15)
+    assert results[0].global_search and results[0].spread_m > 10.0  # one frame: the belief is still wide
+    assert all(r.row == 300 + i for i, r in enumerate(results[5:], start=5))
+    assert not any(r.global_search for r in results[5:] if localizer.params.route_filter.global_interval == 0)
+    windowed = [r for r in results[5:] if not r.global_search]
+    assert windowed and all(r.n_candidates == 50 for r in windowed)
+    assert results[-1].confident and results[-1].spread_m < 2.0 and localizer.tracking
+
+
+def test_tracking_keeps_its_place_through_frames_that_match_elsewhere():
+    index = random_index(1000)
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=50))
+    walk(localizer, index, range(300, 330), noise=0.15)
+    wrong = [localizer.localize(index.matrix[700], 30.0 + i) for i in range(3)]  # look like another place
+    assert all(abs(r.row - (330 + i)) <= 1 for i, r in enumerate(wrong))
+    back = walk(localizer, index, range(333, 340), noise=0.15, start_path=33.0)
+    assert back[-1].row == 339
+
+
+def test_tracking_relocalizes_after_a_kidnapping():
+    index = random_index(1000)
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=50))
+    walk(localizer, index, range(100, 130), noise=0.15)
+    after = walk(localizer, index, range(700, 760), noise=0.15, start_path=30.0)  # carried 570 m away
+    assert after[-1].row == 759 and after[-1].confident
+    assert any(r.global_search for r in after)
+
+
+def test_tracking_without_odometry_stays_put_and_still_matches():
+    index = random_index(300)
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=40))
+    results = [localizer.localize(index.matrix[120], None) for _ in range(5)]
+    assert results[-1].row == 120
+
+
+def test_narrowing_the_belief_with_a_pose_prior():
     index = random_index(400)
-    localizer = Localizer(index, SearchParams(window=40, lost_after=3, min_margin=0.5))
-    assert localizer.localize(index.matrix[100], 0.0).confident
-    noise = np.zeros(index.dim, dtype=np.float32)  # equidistant from everything: never confident
-    results = [localizer.localize(noise, float(i)) for i in range(1, 5)]
-    assert [r.global_search for r in results] == [False, False, False, True]
-    assert not any(r.confident for r in results)
-    recovered = localizer.localize(index.matrix[300], 5.0)
-    assert recovered.global_search and recovered.row == 300 and recovered.confident
-    assert not localizer.localize(index.matrix[302], 7.0).global_search
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=40))
+    localizer.narrow(index.positions[0] + 0.0, 5.0)  # positions are all zero here: the first row wins the tie
+    result = localizer.localize(index.matrix[3], 0.0)
+    assert not result.global_search and result.row == 3
 
 
-def test_window_zero_means_always_global():
+def test_prior_none_and_window_zero_are_always_global():
     index = random_index(100)
-    localizer = Localizer(index, SearchParams(window=0))
-    assert all(localizer.localize(index.matrix[i], float(i)).global_search for i in range(5))
+    for params in (SearchParams(prior=Prior.NONE, window=10), SearchParams(prior=Prior.KNOWN, window=0)):
+        localizer = Localizer(index, params)
+        assert all(localizer.localize(index.matrix[i], float(i), float(i)).global_search for i in range(5))
 
 
 def test_sequence_matching_resolves_an_aliased_place_single_frames_get_wrong():
@@ -189,8 +229,8 @@ def test_sequence_matching_resolves_an_aliased_place_single_frames_get_wrong():
     queries = {t: map_matrix[t] + rng.normal(scale=0.3, size=64).astype(np.float32) for t in range(290, 305)}
     map_matrix[104] = queries[304]  # a look-alike elsewhere on the route, closer than the true place
     index = DescriptorIndex.build(Metric.COSINE, range(400), map_matrix, np.arange(400.0))
-    single = Localizer(index, SearchParams(window=0, sequence_length=1))
-    sequence = Localizer(index, SearchParams(window=0, sequence_length=8))
+    single = Localizer(index, SearchParams(prior=Prior.NONE, sequence_length=1))
+    sequence = Localizer(index, SearchParams(prior=Prior.NONE, sequence_length=8))
     for t in range(290, 305):
         single_result = single.localize(queries[t], float(t))
         sequence_result = sequence.localize(queries[t], float(t))
@@ -203,7 +243,7 @@ def test_sequence_matching_without_odometry_uses_frames_as_steps():
     rng = np.random.default_rng(4)
     map_matrix = rng.normal(size=(200, 32)).astype(np.float32)
     index = DescriptorIndex.build(Metric.COSINE, range(200), map_matrix, np.arange(200.0))
-    params = SearchParams(window=0, sequence_length=5, velocity_min=1.5, velocity_max=2.5)
+    params = SearchParams(prior=Prior.NONE, sequence_length=5, velocity_min=1.5, velocity_max=2.5)
     localizer = Localizer(index, params)
     for t in range(50, 60):  # the map advances 2 rows per query frame
         query = map_matrix[2 * t] + rng.normal(scale=0.5, size=32).astype(np.float32)
@@ -218,8 +258,8 @@ def test_faiss_and_numpy_agree_on_the_top_match(metric):
     assert index_faiss.uses_faiss() and not index_np.uses_faiss()
     for i in range(0, 3000, 250):
         query = index_np.matrix[i] + RNG.normal(scale=0.3, size=64).astype(np.float32)
-        a = Localizer(index_np, SearchParams(window=0)).localize(query)
-        b = Localizer(index_faiss, SearchParams(window=0)).localize(query)
+        a = Localizer(index_np, SearchParams(prior=Prior.NONE)).localize(query)
+        b = Localizer(index_faiss, SearchParams(prior=Prior.NONE)).localize(query)
         assert a.keyframe_id == b.keyframe_id
         assert a.distance == pytest.approx(b.distance, rel=1e-3, abs=1e-4)
 
@@ -231,8 +271,8 @@ def test_faiss_sq8_candidates_are_reranked_exactly():
     )
     for i in range(0, 3000, 300):
         query = index_np.matrix[i] + RNG.normal(scale=0.3, size=64).astype(np.float32)
-        a = Localizer(index_np, SearchParams(window=0)).localize(query)
-        b = Localizer(index_sq8, SearchParams(window=0)).localize(query)
+        a = Localizer(index_np, SearchParams(prior=Prior.NONE)).localize(query)
+        b = Localizer(index_sq8, SearchParams(prior=Prior.NONE)).localize(query)
         assert a.keyframe_id == b.keyframe_id
         assert a.distance == pytest.approx(b.distance, abs=1e-6)  # exact distances, not quantised ones
     assert index_sq8.memory_bytes() < 2 * index_np.memory_bytes()
@@ -245,7 +285,7 @@ def test_live_index_grows_and_faiss_sees_new_rows():
     vectors = RNG.normal(size=(70, 16)).astype(np.float32)
     for i in range(60):
         index.append(i, vectors[i], float(i))
-    localizer = Localizer(index, SearchParams(window=0))
+    localizer = Localizer(index, SearchParams(prior=Prior.NONE))
     assert localizer.localize(vectors[59]).keyframe_id == 59
     for i in range(60, 70):
         index.append(i, vectors[i], float(i))
@@ -267,36 +307,43 @@ def test_bad_queries_and_empty_map():
 
 def test_margin_is_nan_without_a_runner_up_and_then_not_confident():
     index = random_index(3, dim=8)
-    result = Localizer(index, SearchParams(exclusion=2)).localize(index.matrix[1])
+    result = Localizer(index, SearchParams(prior=Prior.NONE, exclusion=2)).localize(index.matrix[1])
     assert np.isnan(result.margin) and not result.confident
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(
     size=st.integers(1, 60),
     window=st.integers(0, 80),
     sequence=st.integers(1, 4),
     steps=st.lists(st.floats(-3.0, 10.0), min_size=1, max_size=8),
     seed=st.integers(0, 1000),
+    prior=st.sampled_from(list(Prior)),
 )
-def test_every_result_lies_in_the_window_it_reports(size, window, sequence, steps, seed):
+def test_every_result_is_consistent_with_the_window_it_reports(size, window, sequence, steps, seed, prior):
     rng = np.random.default_rng(seed)
     matrix = rng.normal(size=(size, 8)).astype(np.float32)
-    index = DescriptorIndex.build(Metric.COSINE, range(10, 10 + size), matrix, np.cumsum(rng.uniform(0, 3, size)))
-    localizer = Localizer(index, SearchParams(window=float(window), sequence_length=sequence, min_margin=0.0))
+    path_positions = np.cumsum(rng.uniform(0, 3, size))
+    index = DescriptorIndex.build(Metric.COSINE, range(10, 10 + size), matrix, path_positions)
+    localizer = Localizer(index, SearchParams(prior=prior, window=float(window), sequence_length=sequence, min_margin=0.0))
     path = 0.0
     for step in steps:  # odometry may even run backwards: results must stay consistent
         path += step
-        result = localizer.localize(rng.normal(size=8).astype(np.float32), path)
+        result = localizer.localize(rng.normal(size=8).astype(np.float32), path, known_path=path)
         assert result.keyframe_id == int(index.ids[result.row])
-        assert result.window_start_id <= result.keyframe_id <= result.window_end_id
-        assert np.isnan(result.margin) or result.margin >= 0.0
         if not result.global_search:
             assert result.n_candidates <= max(window, 1)
+        if prior is Prior.TRACKING:  # the belief's peak, which the measurement may not favour
+            assert np.isfinite(result.spread_m) and result.spread_m > 0.0
+        else:
+            assert result.window_start_id <= result.keyframe_id <= result.window_end_id
+            assert np.isnan(result.margin) or result.margin >= 0.0
+            assert np.isnan(result.spread_m)
 
 
 @pytest.mark.parametrize(
-    "change", [{"window": -1}, {"sequence_length": 0}, {"velocity_min": 2.0, "velocity_max": 1.0}, {"lost_after": 0}]
+    "change", [{"window": -1}, {"sequence_length": 0}, {"velocity_min": 2.0, "velocity_max": 1.0}, {"prior": "gps"},
+               {"route_filter": FilterParams(kidnap_probability=1.0)}],
 )
 def test_invalid_search_params_are_refused(change):
     with pytest.raises(ValueError):

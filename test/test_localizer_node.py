@@ -169,6 +169,47 @@ def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness
     assert pose.pose.covariance[0] > 0
 
 
+def test_tracking_pose_covariance_is_the_route_filter_spread(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0, pose_stddev_m=1.0)
+    harness.start()
+    spreads = []
+    for step, place in enumerate(range(10, 18)):
+        stamp = 60_000_000_000 + step * 100_000_000
+        values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
+        assert values is not None and values["prior"] == "tracking"
+        spreads.append(float(values["spread_m"]))
+    assert int(values["keyframe_id"]) == 18
+    assert spreads[-1] < spreads[0]  # one frame leaves the belief wide; a track narrows it
+    assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in harness.poses))
+    pose = next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp)
+    assert pose.pose.covariance[0] == pytest.approx(1.0 + spreads[-1] ** 2, rel=1e-6)
+
+
+def test_a_map_of_another_descriptor_length_is_refused_at_load_in_one_line(tmp_path, harness_factory):
+    path = tmp_path / "other.db"
+    make_map(path, 6)
+    with VisualMap.open(path, "append") as store:  # stored under the name this node asks for, but 16 values long
+        for keyframe_id in range(1, 7):
+            store.put_descriptor(keyframe_id, "patchnorm-64x32-8", np.ones(16, dtype=np.float32))
+    harness = harness_factory(map_path=str(path), map_retry_s=3600.0)
+    node = harness.start()
+    ok, message = node._load_map()
+    assert not ok and "\n" not in message
+    assert "refused" in message and "16 values" in message and "2048" in message
+    harness.camera.publish(rgb_to_image(place_image(1), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
+    assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)  # counted, not a traceback per frame
+    assert harness.matches == []
+
+
+def test_the_known_prior_of_evaluations_is_refused_live(tmp_path, harness_factory):
+    harness = harness_factory(map_path=str(tmp_path / "none.db"), map_retry_s=3600.0)
+    node = harness.start()
+    assert not node.set_parameters([Parameter("prior", value="known")])[0].successful
+    assert node.set_parameters([Parameter("prior", value="none")])[0].successful
+
+
 def test_missing_map_is_survived_and_picked_up_on_reload(tmp_path, harness_factory):
     path = tmp_path / "later.db"
     harness = harness_factory(map_path=str(path), map_retry_s=3600.0)
@@ -308,7 +349,7 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
 def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
 
-    harness = harness_factory(follow_live_map=True, window=0.0)
+    harness = harness_factory(follow_live_map=True, prior="none")  # one query: the search, not the track
     mapper_overrides = [Parameter("map_path", value=str(tmp_path / "live.db")),
                         Parameter("strategy", value="distance"), Parameter("distance_interval", value=1.0)]
     mapper = DmcMapperNode(context=harness.context, parameter_overrides=mapper_overrides)

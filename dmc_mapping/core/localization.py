@@ -3,10 +3,11 @@
 Pure numpy (+ cv2 for the thumbnail resize): no rclpy, no torch. The CNN descriptor lives in
 ``dmc_mapping.models.descriptors`` and plugs in through the :class:`Describer` protocol.
 
-The search follows the paper's protocol (candidates: about 100 keyframes around the position
-predicted from odometry) and SeqSLAM (optional sequence matching at constant velocity), with a
-global search while no confident match exists. Every result states the window it searched, so an
-evaluation or a user can tell a windowed hit from a global one.
+The search follows the paper's protocol (candidates: about 100 keyframes around the query's
+place) and SeqSLAM (optional sequence matching at constant velocity). Where the window sits is the
+prior's choice (:class:`Prior`): the query's known place, the peak of a route filter driven by
+odometry (``core.route_filter``), or nowhere (global). Every result states the window it searched,
+so an evaluation or a user can tell a windowed hit from a global one.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ from enum import StrEnum
 from typing import Protocol
 
 import numpy as np
+
+from dmc_mapping.core.route_filter import FilterParams, RouteFilter
 
 #: Keyframe rows inside +-this many rows of the best match are "the same place" when the margin
 #: (distance to the runner-up) is measured.
@@ -52,11 +55,17 @@ class Describer(Protocol):
 # --------------------------------------------------------------------------- patchnorm
 
 
+#: CLAHE settings of ``PatchNormParams.clahe`` (clip limit; tiles per side of the image)
+CLAHE_CLIP_LIMIT = 2.0
+CLAHE_TILES = 4
+
+
 @dataclass(frozen=True)
 class PatchNormParams:
     width: int = 64
     height: int = 32
     patch: int = 8
+    clahe: bool = False  # contrast-limited histogram equalisation of the grey image before the thumbnail
 
     def validate(self) -> None:
         if self.width < 1 or self.height < 1:
@@ -70,7 +79,7 @@ class PatchNormParams:
 
     @property
     def name(self) -> str:
-        return f"patchnorm-{self.width}x{self.height}-{self.patch}"
+        return f"patchnorm-{self.width}x{self.height}-{self.patch}" + ("-clahe" if self.clahe else "")
 
 
 def to_grey(image: np.ndarray) -> np.ndarray:
@@ -98,6 +107,15 @@ def patch_normalise(grey: np.ndarray, patch: int) -> np.ndarray:
     return normalised.reshape(height, width).astype(np.float32)
 
 
+def equalise(grey: np.ndarray) -> np.ndarray:
+    """CLAHE on an 8-bit copy of a grey image: winter and night frames get the local contrast that
+    summer frames have, before patch normalisation compares them."""
+    import cv2
+
+    eight_bit = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
+    return cv2.createCLAHE(CLAHE_CLIP_LIMIT, (CLAHE_TILES, CLAHE_TILES)).apply(eight_bit).astype(np.float32)
+
+
 def patchnorm_descriptor(image: np.ndarray, params: PatchNormParams = PatchNormParams()) -> np.ndarray:
     """SeqSLAM's descriptor: grey thumbnail, patch-normalised, flattened ([height*width] float32)."""
     import cv2
@@ -108,6 +126,8 @@ def patchnorm_descriptor(image: np.ndarray, params: PatchNormParams = PatchNormP
     grey = to_grey(array)
     if not np.all(np.isfinite(grey)):
         raise ValueError("image contains non-finite pixel values")
+    if params.clahe:
+        grey = equalise(grey)
     interpolation = cv2.INTER_AREA if grey.shape[1] >= params.width else cv2.INTER_LINEAR
     thumb = cv2.resize(grey, (params.width, params.height), interpolation=interpolation)
     return patch_normalise(thumb, params.patch).reshape(-1)
@@ -396,22 +416,36 @@ class DescriptorIndex:
 # --------------------------------------------------------------------------- search
 
 
+class Prior(StrEnum):
+    """Where the search window comes from."""
+
+    KNOWN = "known"  # centred on the query's true place (the paper's protocol; evaluations only)
+    TRACKING = "tracking"  # centred on the route filter's estimate (a robot without a prior)
+    NONE = "none"  # always global
+
+
+#: tracking is "confident" when this share of the belief lies within the exclusion zone of its peak
+CONFIDENT_BELIEF = 0.5
+
+
 @dataclass(frozen=True)
 class SearchParams:
-    window: float = 100.0  # candidates around the prediction (total width); 0 = always global
+    prior: Prior = Prior.TRACKING
+    window: float = 100.0  # candidates around the prior's place (total width); 0 = always global
     window_unit: WindowUnit = WindowUnit.KEYFRAMES
     sequence_length: int = 1  # 1 = single-frame matching
     velocity_min: float = 0.8  # map advance per query advance (path ratio with odometry, rows per frame without)
     velocity_max: float = 1.25
     velocity_steps: int = 5
     min_margin: float = 0.5  # confident when margin >= this (gap to the runner-up in score std devs)
-    lost_after: int = 5  # consecutive unconfident queries before going global
     exclusion: int = DEFAULT_EXCLUSION  # rows around the match ignored when measuring the margin
     faiss_candidates: int = 64  # top-k taken from faiss (single-frame global search) for the margin
     contrast_radius: int = 5  # sequence matching: rows each side for SeqSLAM's local contrast enhancement
+    route_filter: FilterParams = field(default_factory=FilterParams)  # tracking: motion and measurement model
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "window_unit", WindowUnit(self.window_unit))
+        object.__setattr__(self, "prior", Prior(self.prior))
 
     def validate(self) -> None:
         if not math.isfinite(self.window) or self.window < 0:
@@ -425,14 +459,13 @@ class SearchParams:
             raise ValueError(f"velocity_steps must be >= 1, got {self.velocity_steps}")
         if not (math.isfinite(self.min_margin) and self.min_margin >= 0):
             raise ValueError(f"min_margin must be a finite value >= 0, got {self.min_margin}")
-        if self.lost_after < 1:
-            raise ValueError(f"lost_after must be >= 1, got {self.lost_after}")
         if self.exclusion < 0:
             raise ValueError(f"exclusion must be >= 0, got {self.exclusion}")
         if self.contrast_radius < 0:
             raise ValueError(f"contrast_radius must be >= 0, got {self.contrast_radius}")
         if self.faiss_candidates < 2:
             raise ValueError(f"faiss_candidates must be >= 2, got {self.faiss_candidates}")
+        self.route_filter.validate()
 
     def replace(self, **changes) -> SearchParams:
         params = replace(self, **changes)
@@ -455,6 +488,7 @@ class MatchResult:
     velocity: float  # sequence velocity of the best alignment (1.0 for single-frame matching)
     scene_class: str
     position: tuple[float, float, float]
+    spread_m: float = math.nan  # tracking: the belief's spread around its peak (metres of path); nan otherwise
 
     @property
     def window_label(self) -> str:
@@ -469,20 +503,23 @@ class _PastQuery:
 
 
 class Localizer:
-    """Per-query place search with the tracking state of one query stream.
+    """Per-query place search with the state of one query stream.
 
-    ``localize(descriptor, path_position)`` uses ``path_position`` (metres of odometry along the
-    query's own path, None when unknown) to predict where in the map the query is, from the last
-    confident match. Without a confident match (start-up, or ``lost_after`` unconfident queries in
-    a row) the search is global."""
+    The window of candidates is centred by the prior: ``known`` on the query's true place (given
+    to :meth:`localize` as ``known_path``), ``tracking`` on the peak of a :class:`RouteFilter`
+    driven by the query's odometry (``path_position``: metres along its own path, None when
+    unknown), ``none`` nowhere (global). Tracking measures globally while the belief inside the
+    window is below ``min_window_mass`` (start-up, lost, kidnapped) and reports the belief's peak,
+    not the best-scoring candidate."""
 
     def __init__(self, index: DescriptorIndex, params: SearchParams = SearchParams()) -> None:
         params.validate()
         self.index = index
         self._params = params
         self._history: deque[_PastQuery] = deque(maxlen=params.sequence_length)
-        self._anchor: tuple[int, float | None] | None = None  # (row, query path position) of last confident match
-        self._unconfident = 0
+        self._filter: RouteFilter | None = None
+        self._last_path: float | None = None  # the previous query's odometry path position
+        self._queries = 0
 
     @property
     def params(self) -> SearchParams:
@@ -493,53 +530,52 @@ class Localizer:
         params.validate()
         if params != self._params:  # cached sequence scores depend on the parameters
             self._history = deque(maxlen=params.sequence_length)
+        if params.route_filter != self._params.route_filter:
+            self._filter = None
         self._params = params
 
     @property
     def tracking(self) -> bool:
-        return self._anchor is not None
+        """Whether the route filter holds a confident estimate (always False for other priors)."""
+        return self._filter is not None and len(self._filter) == len(self.index) and self._belief_confident()
 
     def reset(self) -> None:
-        """Forget the tracking state (map replaced, or a new traversal)."""
+        """Forget the stream's state (map replaced, or a new traversal)."""
         self._history.clear()
-        self._anchor = None
-        self._unconfident = 0
+        self._filter = None
+        self._last_path = None
+        self._queries = 0
 
-    def predicted_path(self, path_position: float | None) -> float | None:
-        """Map path position of the odometry-predicted place: the last confident match moved on by
-        the distance the query travelled since; None while not tracking."""
-        if self._anchor is None:
-            return None
-        row, anchor_path = self._anchor
-        matched = float(self.index.path_positions[row])
-        if path_position is None or anchor_path is None or not math.isfinite(path_position):
-            return matched
-        return matched + (path_position - anchor_path)
+    def narrow(self, position: Sequence[float], stddev_m: float) -> None:
+        """A pose prior (``initialpose``, GPS) in the map frame: the route filter's belief is
+        multiplied by a Gaussian around the keyframe nearest ``position``."""
+        if len(self.index) == 0:
+            return
+        row = int(np.argmin(np.linalg.norm(self.index.positions - np.asarray(position, dtype=np.float64), axis=1)))
+        self._route_filter().narrow(float(self.index.path_positions[row]), stddev_m)
 
-    def predicted_row(self, path_position: float | None) -> int | None:
-        """Row of the keyframe nearest the predicted place; None while not tracking."""
-        predicted = self.predicted_path(path_position)
-        return None if predicted is None else self.index.nearest_row_by_path(predicted)
-
-    def candidate_rows(self, path_position: float | None) -> np.ndarray | None:
-        """Rows searched for this query; None = global (also when a window in metres holds no keyframe)."""
+    def window_rows(self, centre_path: float) -> np.ndarray | None:
+        """Rows of the window centred on a map path position; None = global (window 0, a window as
+        large as the map, or a window in metres that holds no keyframe)."""
         params = self._params
-        predicted = self.predicted_path(path_position)
-        if predicted is None or params.window <= 0:
+        if params.window <= 0:
             return None
         size = len(self.index)
         if params.window_unit is WindowUnit.KEYFRAMES:
             width = max(round(params.window), 1)
             if width >= size:
                 return None
-            centre = self.index.nearest_row_by_path(predicted)
+            centre = self.index.nearest_row_by_path(centre_path)
             start = min(max(centre - width // 2, 0), size - width)
             return np.arange(start, start + width)
-        rows = np.flatnonzero(np.abs(self.index.path_positions - predicted) <= params.window / 2.0)
+        rows = np.flatnonzero(np.abs(self.index.path_positions - centre_path) <= params.window / 2.0)
         return None if rows.size == 0 or rows.size >= size else rows
 
-    def localize(self, descriptor: np.ndarray, path_position: float | None = None) -> MatchResult | None:
-        """Best keyframe for this query (None on an empty map)."""
+    def localize(
+        self, descriptor: np.ndarray, path_position: float | None = None, known_path: float | None = None
+    ) -> MatchResult | None:
+        """Best keyframe for this query (None on an empty map). ``known_path``: the map path
+        position of the query's true place, required by ``prior: known``."""
         index = self.index
         if len(index) == 0:
             return None
@@ -550,11 +586,21 @@ class Localizer:
             raise ValueError("query descriptor contains non-finite values")
         if path_position is not None and not math.isfinite(path_position):
             path_position = None
-        self._history.appendleft(_PastQuery(query, path_position))
-
-        candidates = self.candidate_rows(path_position)
-        global_search = candidates is None
         params = self._params
+        if params.prior is Prior.KNOWN and (known_path is None or not math.isfinite(known_path)):
+            raise ValueError("prior 'known' needs the query's true place (known_path)")
+        self._history.appendleft(_PastQuery(query, path_position))
+        self._queries += 1
+
+        route = self._route_filter() if params.prior is Prior.TRACKING else None
+        if route is not None:
+            self._predict(route, path_position)
+            candidates = self._tracking_window(route)
+        elif params.prior is Prior.KNOWN:
+            candidates = self.window_rows(float(known_path))  # type: ignore[arg-type]
+        else:
+            candidates = None
+        global_search = candidates is None
         if params.sequence_length == 1 and global_search and index.uses_faiss():
             rows, raw = index.faiss_search(query, max(params.faiss_candidates, 2 * params.exclusion + 2))
             scores, velocities = raw.astype(np.float64), np.ones(len(rows))
@@ -566,9 +612,47 @@ class Localizer:
             else:
                 scores, velocities = self._sequence_scores(rows)
                 raw = None
-        result = self._pick(rows, scores, velocities, raw, global_search)
-        self._update_tracking(result, path_position)
-        return result
+        if route is None:
+            return self._pick(rows, scores, velocities, raw, global_search, int(np.argmin(scores)))
+        route.update(None if global_search and rows.size == len(index) else rows, scores, 1.0 / params.sequence_length)
+        peak_row, _, spread = route.estimate()
+        hits = np.flatnonzero(rows == peak_row)
+        chosen = int(hits[0]) if hits.size else None
+        result = self._pick(rows, scores, velocities, raw, global_search, chosen, peak_row)
+        return replace(result, confident=self._belief_confident(), spread_m=spread)
+
+    def _route_filter(self) -> RouteFilter:
+        """The filter over the current map, rebuilt (belief carried over) when the map has grown."""
+        if self._filter is None:
+            self._filter = RouteFilter(self.index.path_positions, self._params.route_filter)
+        elif len(self._filter) != len(self.index):
+            self._filter.resize(self.index.path_positions, keep_belief=True)
+        return self._filter
+
+    def _predict(self, route: RouteFilter, path_position: float | None) -> None:
+        """Motion update by the odometry distance since the previous query (none without odometry)."""
+        if path_position is not None and self._last_path is not None:
+            route.predict(path_position - self._last_path)
+        if path_position is not None:
+            self._last_path = path_position
+
+    def _tracking_window(self, route: RouteFilter) -> np.ndarray | None:
+        """The window around the belief's peak, or None (global): every ``global_interval`` queries,
+        while the belief in the window is too low, and while the filter suspects it is lost."""
+        filter_params = self._params.route_filter
+        due = filter_params.global_interval > 0 and self._queries % filter_params.global_interval == 0
+        _, peak_path, _ = route.estimate()
+        rows = self.window_rows(peak_path)
+        if rows is None or due or route.lost_share > 0.0 or route.mass_of_rows(rows) < filter_params.min_window_mass:
+            return None
+        return rows
+
+    def _belief_confident(self) -> bool:
+        assert self._filter is not None
+        peak_row, _, _ = self._filter.estimate()
+        exclusion = self._params.exclusion
+        zone = np.arange(max(peak_row - exclusion, 0), min(peak_row + exclusion, len(self._filter) - 1) + 1)
+        return self._filter.mass_of_rows(zone) >= CONFIDENT_BELIEF
 
     def _sequence_scores(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SeqSLAM: each candidate row scored by the mean (contrast-enhanced) distance along the
@@ -626,47 +710,41 @@ class Localizer:
         velocities: np.ndarray,
         raw: np.ndarray | None,
         global_search: bool,
+        chosen: int | None,
+        chosen_row: int | None = None,
     ) -> MatchResult:
+        """The result for candidate ``chosen`` (its position in ``rows``), or for ``chosen_row``
+        when the route filter's peak is not among the candidates (a faiss global search)."""
         params = self._params
-        best = int(np.argmin(scores))
-        best_row = int(rows[best])
+        best_row = int(rows[chosen]) if chosen is not None else int(chosen_row)  # type: ignore[arg-type]
         outside = np.abs(rows - best_row) > params.exclusion
         spread = float(np.std(scores))
-        if np.any(outside) and spread > 0:
-            margin = (float(np.min(scores[outside])) - float(scores[best])) / spread
+        if chosen is not None and np.any(outside) and spread > 0:
+            margin = (float(np.min(scores[outside])) - float(scores[chosen])) / spread
         else:
             margin = float("nan")
         confident = math.isfinite(margin) and margin >= params.min_margin
-        if raw is None:
+        if raw is None or chosen is None:
             distance = float(self.index.distances(self._history[0].descriptor, slice(best_row, best_row + 1))[0])
         else:
-            distance = float(raw[best])
+            distance = float(raw[chosen])
         ids = self.index.ids
         window_rows = (0, len(self.index) - 1) if global_search else (int(rows.min()), int(rows.max()))
         return MatchResult(
             keyframe_id=int(ids[best_row]),
             row=best_row,
             distance=distance,
-            score=float(scores[best]),
+            score=float(scores[chosen]) if chosen is not None else math.nan,
             margin=margin,
             confident=confident,
             global_search=global_search,
             window_start_id=int(ids[window_rows[0]]),
             window_end_id=int(ids[window_rows[1]]),
             n_candidates=len(rows),
-            velocity=float(velocities[best]),
+            velocity=float(velocities[chosen]) if chosen is not None else 1.0,
             scene_class=self.index.scene_classes[best_row],
             position=tuple(float(v) for v in self.index.positions[best_row]),
         )
-
-    def _update_tracking(self, result: MatchResult, path_position: float | None) -> None:
-        if result.confident:
-            self._anchor = (result.row, path_position)
-            self._unconfident = 0
-            return
-        self._unconfident += 1
-        if self._unconfident >= self._params.lost_after:
-            self._anchor = None
 
 
 # --------------------------------------------------------------------------- map loading

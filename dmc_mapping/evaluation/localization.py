@@ -37,6 +37,7 @@ from dmc_mapping.core.localization import (
     Metric,
     PatchNormParams,
     PcaProjection,
+    Prior,
     SearchParams,
     WindowUnit,
     build_index,
@@ -44,6 +45,8 @@ from dmc_mapping.core.localization import (
 )
 
 UNDEFINED = "undefined"
+#: the paper's window: "a windowed search of approximately 100 nearby frames"
+PAPER_WINDOW_FRAMES = 100
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff")
 
 
@@ -100,6 +103,7 @@ class Query:
     correct_rows: Callable[[], np.ndarray]  # bool [N] over index rows: within tolerance of the truth
     label: str | None
     key: int  # frame index (folders) or image stamp ns (bags), for the per-query table
+    true_path: float  # map path position of the query's true place: the window centre of prior "known"
 
 
 PER_QUERY_COLUMNS = ("query", "label", "keyframe_id", "correct", "reachable", "distance", "margin", "confident",
@@ -119,7 +123,7 @@ def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iter
     elapsed = 0.0
     for query in tqdm(queries, total=total, desc="localizing", unit="frame", disable=not progress):
         started = time.perf_counter()
-        result = localizer.localize(query.descriptor, query.path_position)
+        result = localizer.localize(query.descriptor, query.path_position, query.true_path)
         elapsed += time.perf_counter() - started
         if result is None:
             raise EvaluationError("the map has no keyframes to localize against")
@@ -157,16 +161,30 @@ def describer_from_args(args: argparse.Namespace) -> Describer:
         backbone=args.backbone, checkpoint_path=args.checkpoint, layers=tuple(args.layers), gem_p=args.gem_p,
         preprocessing=args.preprocessing, metric=Metric(args.metric),
     )
-    patchnorm = PatchNormParams(*args.patchnorm)
+    patchnorm = PatchNormParams(*args.patchnorm, clahe=args.patchnorm_clahe)
     return create_describer(args.descriptor, patchnorm=patchnorm, cnn=cnn, device=args.device, threads=args.threads)
 
 
 def search_from_args(args: argparse.Namespace) -> SearchParams:
     return SearchParams(
-        window=float(args.window), window_unit=WindowUnit(args.window_unit), sequence_length=args.sequence,
-        min_margin=args.min_margin, lost_after=args.lost_after, contrast_radius=args.contrast_radius,
+        prior=Prior(args.prior), window=float(PAPER_WINDOW_FRAMES if args.window is None else args.window),
+        window_unit=WindowUnit(args.window_unit or WindowUnit.KEYFRAMES.value),
+        sequence_length=args.sequence, min_margin=args.min_margin, contrast_radius=args.contrast_radius,
         exclusion=args.exclusion,
     ).replace()
+
+
+def resolve_window(args: argparse.Namespace, frame_spacing_m: float | None) -> None:
+    """Fill in an unset ``--window``: the paper's ~100 frames, counted in keyframes for folders
+    and in metres for bags (100 x the query traversal's mean spacing between frames), so a sparse
+    map's window is still ~100 frames of route and not the whole map."""
+    if args.window is not None:
+        args.window_unit = args.window_unit or WindowUnit.KEYFRAMES.value
+        return
+    if frame_spacing_m is None or not frame_spacing_m > 0:
+        args.window, args.window_unit = float(PAPER_WINDOW_FRAMES), args.window_unit or WindowUnit.KEYFRAMES.value
+        return
+    args.window, args.window_unit = PAPER_WINDOW_FRAMES * frame_spacing_m, WindowUnit.METRES.value
 
 
 def _describe_batches(describer: Describer, images: Iterator[np.ndarray], batch_size: int) -> Iterator[np.ndarray]:
@@ -251,6 +269,10 @@ def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_di
     kept = [(i, image) for i, image in query_images if image is not None]
     unreadable += len(readable) - len(kept)
 
+    def true_path(i: int) -> float:
+        accepted = sorted(ground_truth.get(i, ())) if ground_truth is not None else []
+        return float(accepted[len(accepted) // 2]) if accepted else float(i)
+
     def correct_for(i: int) -> Callable[[], np.ndarray]:
         if ground_truth is not None:
             accepted = ground_truth.get(i, set())
@@ -260,9 +282,10 @@ def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_di
     vectors = _describe_batches(describer, (image for _, image in kept), args.batch_size)
     stream = (
         Query(_project(v, pca), float(i) if args.frame_odometry else None, correct_for(i),
-              labels.label_for(i, -1) if labels is not None else None, i)
+              labels.label_for(i, -1) if labels is not None else None, i, true_path(i))
         for (i, _), v in zip(kept, vectors, strict=True)
     )  # fmt: skip
+    resolve_window(args, None)
     outcomes, search_ms = localize_queries(
         index, search_from_args(args), stream, len(kept), not args.quiet, records
     )
@@ -318,6 +341,9 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
         bag_labels = read_labels_from_bag(bag) if summary_bag.label_topic else {}
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
+    image_count = summary_bag.topics[summary_bag.image_topic][1]
+    route_length = trajectory.path_length
+    resolve_window(args, route_length / image_count if image_count else None)
     csv_labels = _read_labels(args.labels) if args.labels else None
     positions = index.positions
     keyframe_path = index.path_positions
@@ -351,8 +377,10 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
                     skipped["no_pose"] += 1
                     continue
                 label = csv_labels.label_for(frame_index, stamp) if csv_labels is not None else bag_labels.get(stamp)
+                true_row = int(np.argmin(np.linalg.norm(positions - np.asarray(pose.position), axis=1)))
                 yield Query(_project(vector, pca), trajectory.path_position_at(stamp),
-                            correct_for(np.asarray(pose.position)), label, stamp)  # fmt: skip
+                            correct_for(np.asarray(pose.position)), label, stamp,
+                            float(keyframe_path[true_row]))  # fmt: skip
             pending.clear()
 
         for item in frames():
@@ -408,6 +436,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     method = parser.add_argument_group("method")
     method.add_argument("--descriptor", choices=("patchnorm", "cnn"), default="patchnorm")
     method.add_argument("--patchnorm", type=int, nargs=3, default=(64, 32, 8), metavar=("W", "H", "PATCH"))
+    method.add_argument("--patchnorm-clahe", action="store_true", help="patchnorm: CLAHE before the thumbnail")
     method.add_argument("--backbone", default="resnet152_imagenet")
     method.add_argument("--checkpoint", default="", help="checkpoint for torchvision:<arch> backbones")
     method.add_argument("--layers", nargs="+", default=["layer4"])
@@ -416,11 +445,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     method.add_argument("--metric", choices=("cosine", "euclidean"), default="cosine", help="cnn distance")
     method.add_argument("--pca-dim", type=int, default=0, help="cnn: PCA fitted on the map (0 = off)")
     method.add_argument("--whiten", action="store_true")
-    method.add_argument("--window", type=float, default=100.0, help="candidates around the prediction (0 = global)")
-    method.add_argument("--window-unit", choices=[u.value for u in WindowUnit], default="keyframes")
+    method.add_argument("--prior", choices=[p.value for p in Prior], default=Prior.KNOWN.value,
+                        help="window centre: the query's true place (known, the paper's protocol), the route "
+                             "filter's estimate (tracking: a robot without a prior) or none (global)")
+    method.add_argument("--window", type=float, default=None,
+                        help="candidates around the prior's place (0 = global; default: the paper's 100 frames, "
+                             "in keyframes for folders, in metres at the query's frame spacing for bags)")
+    method.add_argument("--window-unit", choices=[u.value for u in WindowUnit], default=None,
+                        help="unit of --window (default keyframes)")
     method.add_argument("--sequence", type=int, default=1, help="sequence length (1 = single frame)")
     method.add_argument("--min-margin", type=float, default=SearchParams().min_margin)
-    method.add_argument("--lost-after", type=int, default=SearchParams().lost_after)
     method.add_argument("--exclusion", type=int, default=SearchParams().exclusion,
                         help="keyframes either side of a match ignored for its margin")
     method.add_argument("--contrast-radius", type=int, default=SearchParams().contrast_radius,
@@ -477,7 +511,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"evaluate localization: {exc}", file=sys.stderr)
         return 2
     output = dict(results["map"])
-    output.update(descriptor=describer.name, window=args.window, window_unit=args.window_unit, sequence=args.sequence)
+    output.update(descriptor=describer.name, prior=args.prior, window=args.window, window_unit=args.window_unit,
+                  sequence=args.sequence)
     if "baseline" in results:
         base = results["baseline"]
         output["baseline"] = base
@@ -485,8 +520,8 @@ def run(args: argparse.Namespace) -> int:
             key: percent_change(output[key], base[key])  # type: ignore[arg-type]
             for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined")
         }
-    print(f"descriptor {describer.name}, window {args.window:g} {args.window_unit}, sequence {args.sequence}, "
-          f"tolerance {output['tolerance']}")  # fmt: skip
+    print(f"descriptor {describer.name}, prior {args.prior}, window {args.window:g} {args.window_unit}, "
+          f"sequence {args.sequence}, tolerance {output['tolerance']}")  # fmt: skip
     print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes")
     for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "chance_rate"):
         line = f"  {key:<22} {_format(output[key])}"

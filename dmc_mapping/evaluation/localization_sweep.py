@@ -1,8 +1,9 @@
 """``dmc-mapping evaluate localization-sweep``: localization change against distance maps (paper Tables IV/V).
 
 For the maps of the mapping experiment (``evaluate mapping``) at 20 %, 60 % and 100 % share, every
-query traversal is localized against the map with H6's windowed search
-(:class:`~dmc_mapping.core.localization.Localizer`) on each cached descriptor, and the recall@1
+query traversal is localized against the map with the windowed search
+(:class:`~dmc_mapping.core.localization.Localizer`; ``--prior known`` by default: the window centred
+on the query's true place, as in the paper) on each cached descriptor, and the recall@1
 is compared with that of the distance-interval map of the same size: the percentage change,
 separately for scene-class and ``undefined`` query frames (ground truth labels).
 
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, SearchParams, WindowUnit
+from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.sampling import Strategy
 from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, MapSelection, scene_frames
 from dmc_mapping.evaluation.metrics import format_number, mean_std, recall_at_1, relative_change
@@ -39,7 +40,7 @@ DEFAULT_TOLERANCE_M = 10.0
 class SweepSettings:
     shares: tuple[float, ...] = SWEEP_SHARES
     tolerance_m: float = DEFAULT_TOLERANCE_M
-    search: SearchParams = field(default_factory=SearchParams)
+    search: SearchParams = field(default_factory=lambda: SearchParams(prior=Prior.KNOWN))
 
     def validate(self) -> None:
         if not self.shares or any(not 0.0 <= s <= 1.0 for s in self.shares):
@@ -68,16 +69,20 @@ def localize_queries(map_frames: Any, selection: MapSelection, queries: Sequence
         map_frames.position[rows], map_frames.labels[rows].tolist(),
     )
     map_positions = map_frames.position[rows]
+    map_path = map_frames.path_position[rows]
     parts: list[tuple[np.ndarray, ...]] = []
     for query in queries:
         localizer = Localizer(index, settings.search)
         matched = np.empty((len(query), 3))
+        gaps = np.linalg.norm(query.position[:, None, :] - map_positions[None, :, :], axis=2)  # [Q, K] metres
+        true_rows = np.argmin(gaps, axis=1)  # prior "known": the window centres on the nearest keyframe
         for i in range(len(query)):
-            result = localizer.localize(query.descriptors[descriptor][i], float(query.path_position[i]))
+            result = localizer.localize(query.descriptors[descriptor][i], float(query.path_position[i]),
+                                        float(map_path[true_rows[i]]))  # fmt: skip
             assert result is not None  # the map is never empty here
             matched[i] = result.position
         error = np.linalg.norm(matched - query.position, axis=1)
-        nearest = np.min(np.linalg.norm(query.position[:, None, :] - map_positions[None, :, :], axis=2), axis=1)
+        nearest = gaps[np.arange(len(query)), true_rows]
         labels = np.asarray(query.labels, dtype=str)
         parts.append((error <= settings.tolerance_m, nearest <= settings.tolerance_m, scene_frames(labels),
                       labels == "undefined"))
@@ -163,6 +168,7 @@ class LocalizationSweep:
             "descriptors": {d: self.cache.descriptor_metrics[d] for d in descriptors},
             "shares": list(self.settings.shares),
             "tolerance_m": self.settings.tolerance_m,
+            "prior": str(search.prior),
             "window": search.window,
             "window_unit": str(search.window_unit),
             "sequence_length": search.sequence_length,
@@ -201,6 +207,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--shares", type=parse_steps, default=SWEEP_SHARES, help="map shares (default 0.2,0.6,1)")
     parser.add_argument("--descriptors", type=_names, help="comma list (default: every descriptor in the cache)")
     parser.add_argument("--tolerance-m", type=float, default=DEFAULT_TOLERANCE_M, help="correct-match radius (metres)")
+    parser.add_argument("--prior", choices=[p.value for p in Prior], default=Prior.KNOWN.value,
+                        help="window centre: the query's true place (known, the paper's), the route filter's "
+                             "estimate (tracking) or none (global)")
     parser.add_argument("--window", type=float, default=d.window, help="search window (default %(default)s; 0 = global)")
     parser.add_argument("--window-unit", choices=[u.value for u in WindowUnit], default=d.window_unit.value)
     parser.add_argument("--sequence", type=int, default=d.sequence_length, help="sequence length (1 = single frame)")
@@ -216,7 +225,8 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         cache = ScoreCache.load(args.cache)
-        search = SearchParams(window=args.window, window_unit=WindowUnit(args.window_unit), sequence_length=args.sequence)
+        search = SearchParams(prior=Prior(args.prior), window=args.window, window_unit=WindowUnit(args.window_unit),
+                              sequence_length=args.sequence)
         sweep = LocalizationSweep(
             cache, args.map_traversal, args.query_traversals,
             MappingSettings(map_fraction=args.map_fraction, seeds=args.seeds, references=args.references),

@@ -4,6 +4,8 @@ The map comes from a map store file (``map_path``, reloaded with ``~/reload_map`
 ``follow_live_map``, from the mapper's latched ``/visual_map/keyframes`` + ``/visual_map/keyframe_info``
 as they arrive. Each processed frame gives ``/localizer/pose`` (the matched keyframe's pose, stamped
 with the query image's stamp) and ``/localizer/match`` (id, distance, margin, class, window).
+With ``prior: tracking`` (default) a route filter over the map's path follows the robot from its
+odometry and the belief's spread is the pose's covariance; ``prior: none`` searches globally.
 
 Frames go through a latest-only queue: the node always works on the newest frame, drops counted.
 A missing, empty or unreadable map never stops the node: it says so once, retries, and recovers.
@@ -36,6 +38,7 @@ from dmc_mapping.core.localization import (
     Metric,
     PatchNormParams,
     PcaProjection,
+    Prior,
     SearchParams,
     WindowUnit,
     build_index,
@@ -59,17 +62,21 @@ DEFAULT_POSE_FRAME = "odom"
 MAX_PENDING_KEYFRAMES = 200
 #: pose standard deviation is multiplied by this for an unconfident match
 UNCONFIDENT_INFLATION = 10.0
+#: the priors a live robot has: the paper's known place exists only in evaluations
+LIVE_PRIORS = (Prior.TRACKING.value, Prior.NONE.value)
+#: a dummy frame described at load to learn the descriptor's length (a map of another length is refused)
+PROBE_IMAGE_SHAPE = (64, 64, 3)
 #: orientation variance (rad^2) of a pose: the keyframe's heading, not the query's (none for a live map)
 ORIENTATION_VARIANCE = 0.25
 UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
 
 _SEARCH = SearchParams()
-SEARCH_FIELDS = ("window", "window_unit", "sequence_length", "velocity_min", "velocity_max", "min_margin",
-                 "lost_after", "exclusion", "contrast_radius")  # fmt: skip
+SEARCH_FIELDS = ("prior", "window", "window_unit", "sequence_length", "velocity_min", "velocity_max", "min_margin",
+                 "exclusion", "contrast_radius")  # fmt: skip
 #: parameters that change the stored descriptor or its index: a change re-describes the map
-DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "cnn_backbone",
-                     "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim", "pca_whiten",
-                     "device", "faiss_threshold", "faiss_index")  # fmt: skip
+DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "patchnorm_clahe",
+                     "cnn_backbone", "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim",
+                     "pca_whiten", "device", "faiss_threshold", "faiss_index")  # fmt: skip
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- the map ---
@@ -89,6 +96,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("patchnorm_width", 64, "patchnorm thumbnail width (px).", min=8, max=1024),
     ParamSpec("patchnorm_height", 32, "patchnorm thumbnail height (px).", min=8, max=1024),
     ParamSpec("patchnorm_patch", 8, "patchnorm normalisation patch (px); divides width and height.", min=2, max=128),
+    ParamSpec("patchnorm_clahe", False, "patchnorm: contrast-limited histogram equalisation before the thumbnail."),
     ParamSpec("cnn_backbone", "resnet152_imagenet", "cnn: backbone (resnet152_imagenet, torchvision:<arch>, tiny)."),
     ParamSpec("cnn_checkpoint", "", "cnn: checkpoint file for torchvision:<arch> backbones."),
     ParamSpec("cnn_layers", ["layer4"], "cnn: backbone stages pooled and concatenated (layer3, layer4)."),
@@ -103,7 +111,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("device", "auto", "cnn: inference device.", choices=("auto", "cpu", "cuda")),
     ParamSpec("threads", 0, "cnn: torch threads (0 = torch default).", min=0, max=256, read_only=True),
     # --- search ---
-    ParamSpec("window", _SEARCH.window, "Candidates around the odometry-predicted place (0 = always global).",
+    ParamSpec("prior", str(_SEARCH.prior), "tracking: a route filter driven by odometry centres the window and "
+              "its spread is the pose covariance; none: always global.", choices=LIVE_PRIORS),
+    ParamSpec("window", _SEARCH.window, "Candidates around the tracked place (0 = always global).",
               min=0.0, max=1.0e9),
     ParamSpec("window_unit", str(_SEARCH.window_unit), "Unit of window.", choices=tuple(u.value for u in WindowUnit)),
     ParamSpec("sequence_length", _SEARCH.sequence_length, "Query frames matched as a sequence (1 = single "
@@ -114,8 +124,6 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.01, max=100.0),
     ParamSpec("min_margin", _SEARCH.min_margin, "A match is confident when its margin (runner-up gap in score "
               "standard deviations) reaches this.", min=0.0, max=100.0),
-    ParamSpec("lost_after", _SEARCH.lost_after, "Unconfident matches in a row before searching globally.",
-              min=1, max=10000),
     ParamSpec("exclusion", _SEARCH.exclusion, "Keyframes either side of a match ignored for its margin.",
               min=0, max=1000),
     ParamSpec("contrast_radius", _SEARCH.contrast_radius, "Sequence: keyframes either side for SeqSLAM "
@@ -131,8 +139,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               choices=TRANSPORTS, read_only=True),
     ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
               read_only=True),
-    ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) published with a confident match.",
-              min=0.0, max=1.0e6),
+    ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) of a matched keyframe against the robot; "
+              "tracking adds the route filter's spread in quadrature.", min=0.0, max=1.0e6),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
               "(a looped bag): trajectory and tracking restart.", min=0.1, max=1.0e6),
 )  # fmt: skip
@@ -150,7 +158,8 @@ def create_describer_for(values: dict[str, object]) -> Describer:
     from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
 
     patchnorm = PatchNormParams(
-        int(values["patchnorm_width"]), int(values["patchnorm_height"]), int(values["patchnorm_patch"])
+        int(values["patchnorm_width"]), int(values["patchnorm_height"]), int(values["patchnorm_patch"]),
+        bool(values["patchnorm_clahe"]),
     )
     cnn = CnnDescriptorParams(
         backbone=str(values["cnn_backbone"]),
@@ -232,7 +241,8 @@ class LocalizerNode(Node):
         )
         self.get_logger().info(
             f"localizing {values['image_topic']} ({values['image_transport']}) against {source} "
-            f"with {values['descriptor']} descriptors, window {values['window']:g} {values['window_unit']}, "
+            f"with {values['descriptor']} descriptors, prior {values['prior']}, "
+            f"window {values['window']:g} {values['window_unit']}, "
             f"sequence {values['sequence_length']}"
         )
 
@@ -320,6 +330,10 @@ class LocalizerNode(Node):
             self.get_logger().warning(f"map {path}: left out {reason}")
         if len(rows) == 0:
             return False, f"map {path} has no keyframes yet"
+        expected = describer.describe([np.zeros(PROBE_IMAGE_SHAPE, dtype=np.uint8)]).shape[1]
+        if rows.matrix.shape[1] != expected:
+            return False, (f"map {path} refused: its {describer.name} descriptors have {rows.matrix.shape[1]} values, "
+                           f"this descriptor gives {expected} (the map was described with other settings)")  # fmt: skip
         pca = None
         if int(values["pca_dim"]) > 0 and describer.metric is not Metric.MAD:
             try:
@@ -448,8 +462,14 @@ class LocalizerNode(Node):
             if self._state is not state:
                 self._stats.count("skipped_map_changed")
                 return
-            result = state.localizer.localize(descriptor, path_position)
+            try:
+                result = state.localizer.localize(descriptor, path_position)
+            except ValueError as error:  # e.g. a live map whose keyframes have another descriptor length
+                result = None
+                self._stats.count("skipped_localize_error")
+                self._stats.warn_throttled("localize", f"cannot localize a frame: {error}", 30.0)
             orientation = state.orientations[result.row] if result is not None else None
+            tracking = state.localizer.tracking  # read under the lock: a live map may grow meanwhile
         if result is None:
             return
         self._publish(query.header, state, result, orientation, path_position)
@@ -457,7 +477,7 @@ class LocalizerNode(Node):
         self._stats.count("confident" if result.confident else "unconfident")
         if result.global_search:
             self._stats.count("global_searches")
-        self._stats.set("tracking", state.localizer.tracking)
+        self._stats.set("tracking", tracking)
         self._stats.record_latency(time.perf_counter() - started)
 
     def _publish(
@@ -474,7 +494,7 @@ class LocalizerNode(Node):
         pose.pose.pose.position.x, pose.pose.pose.position.y, pose.pose.pose.position.z = result.position
         o = pose.pose.pose.orientation
         o.x, o.y, o.z, o.w = orientation if orientation is not None else (0.0, 0.0, 0.0, 1.0)
-        stddev = float(self._params["pose_stddev_m"]) * (1.0 if result.confident else UNCONFIDENT_INFLATION)
+        stddev = pose_stddev(float(self._params["pose_stddev_m"]), result)  # type: ignore[arg-type]
         rotation = ORIENTATION_VARIANCE if orientation is not None else UNKNOWN_ORIENTATION_VARIANCE
         pose.pose.covariance = [0.0] * 36
         for axis in range(3):
@@ -493,6 +513,8 @@ class LocalizerNode(Node):
             "window_end_id": result.window_end_id,
             "candidates": result.n_candidates,
             "velocity": result.velocity,
+            "prior": str(state.localizer.params.prior),
+            "spread_m": result.spread_m if math.isfinite(result.spread_m) else "nan",
             "descriptor": state.describer.name,
             "path_position": "" if path_position is None else path_position,
         }
@@ -508,6 +530,14 @@ class LocalizerNode(Node):
                 self._keyframes.put(None)
                 self._indexer.join(5.0)
         super().destroy_node()
+
+
+def pose_stddev(keyframe_stddev_m: float, result: MatchResult) -> float:
+    """Position standard deviation of a match: with tracking, the keyframe's own offset and the
+    route filter's spread in quadrature; without, the keyframe's, inflated when not confident."""
+    if math.isfinite(result.spread_m):
+        return math.hypot(keyframe_stddev_m, result.spread_m)
+    return keyframe_stddev_m * (1.0 if result.confident else UNCONFIDENT_INFLATION)
 
 
 def _writable(path: Path) -> bool:

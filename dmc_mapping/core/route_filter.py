@@ -1,0 +1,247 @@
+"""Route tracking: a histogram Bayes filter over the position along the map's route.
+
+A robot without a prior does not know where on the map's route it is. The filter keeps a belief
+over path position (metres along the keyframes' path, on a regular grid), moves it with the
+odometry distance travelled since the last query (the motion model, with noise growing with the
+distance), and multiplies it by the likelihood that descriptor similarity gives each keyframe
+(the measurement). A few ambiguous frames only flatten the belief instead of losing the track;
+a uniform share mixed in at each step (``kidnap_probability``) lets a global measurement pull the
+belief to a new place after a kidnapping. The spread of the belief around its peak is the
+position uncertainty a pose reports.
+
+Pure numpy; the cost per query is a few vector passes over the grid (``bench localizer``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+#: kernel half-width of the motion noise, in standard deviations
+KERNEL_SIGMAS = 3.0
+#: the fit averages of re-localization start once the belief's spread is at most this many cells
+TRACK_SPREAD_CELLS = 5
+#: rate of each row's running average score (hubs: keyframes that look like every query)
+ROW_TYPICAL_RATE = 0.2
+#: share of a Gaussian within one standard deviation of its mean: what the reported spread holds
+ONE_SIGMA_MASS = 0.6827
+
+
+@dataclass(frozen=True)
+class FilterParams:
+    """Motion and measurement model of :class:`RouteFilter` (defaults chosen on Nordland frames)."""
+
+    resolution_m: float = 0.0  # grid step along the route; 0 = half the median keyframe spacing
+    motion_noise: float = 0.1  # odometry error per metre travelled (fraction of the distance)
+    motion_noise_min_m: float = 0.0  # odometry error floor per query (metres); 0 = one grid step
+    kidnap_probability: float = 1e-3  # share of belief spread uniformly each query (re-localization)
+    measurement_gain: float = 0.2  # likelihood = exp(-gain * z), z = the candidate's score in std devs
+    min_window_mass: float = 0.5  # below this belief inside the window the measurement is global
+    global_interval: int = 20  # also measure globally every this many queries (0 = only when lost)
+    recovery_fast: float = 0.5  # augmented MCL: short-term average rate of the global measurements' fit (0 = off)
+    recovery_slow: float = 0.05  # long-term rate; the belief is reset in part when short falls below long
+
+    def validate(self) -> None:
+        for name in ("resolution_m", "motion_noise", "motion_noise_min_m", "measurement_gain"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite value >= 0, got {value}")
+        if not 0.0 <= self.kidnap_probability < 1.0:
+            raise ValueError(f"kidnap_probability must lie in [0, 1), got {self.kidnap_probability}")
+        if not 0.0 <= self.min_window_mass <= 1.0:
+            raise ValueError(f"min_window_mass must lie in [0, 1], got {self.min_window_mass}")
+        if self.global_interval < 0:
+            raise ValueError(f"global_interval must be >= 0, got {self.global_interval}")
+        if not (0.0 <= self.recovery_fast <= 1.0 and 0.0 <= self.recovery_slow <= max(self.recovery_fast, 0.0)) and (
+            self.recovery_fast > 0.0 or self.recovery_slow < 0.0
+        ):
+            raise ValueError(f"recovery rates need 0 <= slow <= fast <= 1, got {self.recovery_slow}, {self.recovery_fast}")
+
+
+def standardised(scores: np.ndarray) -> np.ndarray:
+    """Scores as z-values against their own median and standard deviation (scale-free, so one
+    gain works for patchnorm, cnn and sequence scores); all zeros when they do not vary."""
+    scores = np.asarray(scores, dtype=np.float64)
+    spread = float(np.std(scores)) if scores.size else 0.0
+    if spread <= 1e-12:
+        return np.zeros_like(scores)
+    return (scores - float(np.median(scores))) / spread
+
+
+class RouteFilter:
+    """Belief over path position along a map whose keyframes lie at ``path_positions`` (metres).
+
+    Rows are the map's keyframe rows; the grid maps each cell to its nearest keyframe row, so
+    unevenly spaced keyframes (DMC maps) are handled. Call :meth:`resize` when the map grows."""
+
+    def __init__(self, path_positions: np.ndarray, params: FilterParams = FilterParams()) -> None:
+        params.validate()
+        self.params = params
+        self.resize(path_positions)
+
+    def resize(self, path_positions: np.ndarray, keep_belief: bool = False) -> None:
+        """(Re)build the grid for the map's current rows (a live map grows); the belief restarts
+        uniform, or with ``keep_belief`` is carried over by path position (new route: the floor)."""
+        previous = (self.centres, self._belief) if keep_belief and hasattr(self, "_belief") else None
+        path = np.asarray(path_positions, dtype=np.float64)
+        if path.ndim != 1 or path.size == 0 or not np.all(np.isfinite(path)):
+            raise ValueError("the route filter needs at least one keyframe with a finite path position")
+        self._rows = path.size
+        order = np.argsort(path, kind="stable")
+        sorted_path = path[order]
+        spacing = np.diff(sorted_path)
+        positive = spacing[spacing > 0]
+        step = self.params.resolution_m or (0.5 * float(np.median(positive)) if positive.size else 1.0)
+        self.resolution = step
+        self.origin = float(sorted_path[0])
+        cells = math.floor((sorted_path[-1] - self.origin) / step) + 1
+        self.centres = self.origin + step * np.arange(cells)
+        right = np.clip(np.searchsorted(sorted_path, self.centres), 1, max(path.size - 1, 1))
+        left = right - 1
+        if path.size == 1:
+            nearest = np.zeros(cells, dtype=np.int64)
+        else:
+            nearest = np.where(np.abs(sorted_path[right] - self.centres) < np.abs(self.centres - sorted_path[left]),
+                               right, left)  # fmt: skip
+        self.cell_row = order[nearest]  # [cells] keyframe row of each grid cell
+        self.reset()
+        if previous is not None:
+            old_centres, old_belief = previous
+            floor = self.params.kidnap_probability / max(old_belief.size, 1)
+            self._set(np.interp(self.centres, old_centres, old_belief, left=floor, right=floor) + 1e-300)
+
+    def __len__(self) -> int:
+        return self._rows
+
+    @property
+    def belief(self) -> np.ndarray:
+        """Probability of each grid cell (sums to 1)."""
+        return self._belief
+
+    def reset(self) -> None:
+        """No idea where we are: uniform over the route."""
+        self._belief = np.full(self.centres.size, 1.0 / self.centres.size)
+        self._fit_fast = self._fit_slow = 0.0
+        self._lost_share = 0.0
+        self._background: tuple[float, float] | None = None  # map-wide (median, std) of scores
+        self._row_typical: np.ndarray | None = None  # each row's average score in global measurements
+
+    @property
+    def lost_share(self) -> float:
+        """Share of the belief the last update spread uniformly because the measurements stopped
+        fitting it (augmented MCL): 0 while they fit, towards 1 after a kidnapping."""
+        return self._lost_share
+
+    def narrow(self, path_position: float, stddev_m: float) -> None:
+        """A pose prior (``initialpose``, GPS): multiply the belief by a Gaussian around it."""
+        if not (math.isfinite(path_position) and math.isfinite(stddev_m) and stddev_m > 0):
+            raise ValueError(f"a prior needs a finite path position and a positive std dev, got {path_position}, {stddev_m}")
+        prior = np.exp(-0.5 * ((self.centres - path_position) / stddev_m) ** 2)
+        if float(prior.sum()) <= 0.0:  # the prior lies far off the route: keep what we had
+            return
+        self._set(self._belief * prior + 1e-300)
+
+    def predict(self, travelled_m: float) -> None:
+        """Motion update: shift the belief by the odometry distance, blurred by its uncertainty."""
+        params = self.params
+        floor = params.motion_noise_min_m or self.resolution
+        sigma = math.hypot(floor, params.motion_noise * abs(travelled_m)) / self.resolution
+        shift = travelled_m / self.resolution
+        low = math.floor(shift - KERNEL_SIGMAS * sigma)
+        high = math.ceil(shift + KERNEL_SIGMAS * sigma)
+        offsets = np.arange(low, high + 1, dtype=np.float64)
+        kernel = np.exp(-0.5 * ((offsets - shift) / max(sigma, 1e-6)) ** 2)
+        kernel /= kernel.sum()
+        full = np.convolve(self._belief, kernel)  # full[n] = sum_m belief[m] kernel[n - m]
+        source = np.arange(self._belief.size) - low  # cell j receives full[j - low]
+        moved = np.zeros_like(self._belief)
+        inside = (source >= 0) & (source < full.size)
+        moved[inside] = full[source[inside]]
+        total = float(moved.sum())
+        if total <= 1e-300:  # everything moved off the route's end: start over
+            self.reset()
+            return
+        moved /= total
+        self._set((1.0 - params.kidnap_probability) * moved + params.kidnap_probability / moved.size)
+
+    def update(self, rows: np.ndarray | None, scores: np.ndarray, weight: float = 1.0) -> None:
+        """Measurement update from the candidates' scores (lower = more similar); ``rows`` None
+        means every row. Scores become z-values against the map-wide median and spread of the
+        last global measurement (against their own before the first), so rows not measured keep
+        the likelihood of a typical keyframe and a window that holds no match gives no support.
+        ``weight`` scales the gain: a sequence score repeats the evidence of the frames before it,
+        so a sequence of N enters with weight 1/N (measured on Nordland: full weight loses the track)."""
+        scores = np.asarray(scores, dtype=np.float64)
+        if rows is None and scores.size > 1:
+            self._background = (float(np.median(scores)), float(np.std(scores)))
+            if self._row_typical is None:
+                self._row_typical = scores.copy()
+            else:
+                self._row_typical += ROW_TYPICAL_RATE * (scores - self._row_typical)
+        if self._background is None or self._background[1] <= 1e-12:
+            z = standardised(scores)
+        else:
+            typical = self._row_typical if rows is None else self._row_typical[rows]
+            z = (scores - 0.5 * (typical + self._background[0])) / self._background[1]
+        likelihood_rows = np.ones(self._rows)
+        target = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
+        likelihood_rows[target] = np.exp(-weight * self.params.measurement_gain * np.clip(z, -30.0, 30.0))
+        posterior = self._belief * likelihood_rows[self.cell_row]
+        self._set(posterior)
+        if rows is None:  # only fits over the same candidates (every row) are comparable
+            self._recover(float(posterior.sum()))
+
+    def _recover(self, fit: float) -> None:
+        """Augmented MCL (Thrun et al., Probabilistic Robotics 8.3.5): a global measurement's fit to
+        the belief (its expected likelihood) averaged fast and slow; when the fast average falls below
+        the slow one the belief no longer explains what the camera sees, and that share of it is
+        spread over the route, so the next global measurement can pull it to the new place."""
+        params = self.params
+        if params.recovery_fast <= 0.0:
+            return
+        if self._fit_slow == 0.0:  # start the averages once there is a track to lose
+            if self.estimate()[2] > TRACK_SPREAD_CELLS * self.resolution:
+                return
+            self._fit_fast = self._fit_slow = fit
+        self._fit_fast += params.recovery_fast * (fit - self._fit_fast)
+        self._fit_slow += params.recovery_slow * (fit - self._fit_slow)
+        self._lost_share = max(0.0, 1.0 - self._fit_fast / self._fit_slow) if self._fit_slow > 0 else 0.0
+        if self._lost_share > 0.0:
+            self._set((1.0 - self._lost_share) * self._belief + self._lost_share / self._belief.size)
+
+    def _set(self, belief: np.ndarray) -> None:
+        total = float(belief.sum())
+        self._belief = belief / total if total > 0 and math.isfinite(total) else np.full(belief.size, 1.0 / belief.size)
+
+    # --- reading the belief ---------------------------------------------------------------
+
+    def peak_cell(self) -> int:
+        return int(np.argmax(self._belief))
+
+    def estimate(self) -> tuple[int, float, float]:
+        """(keyframe row, path position, spread in metres) of the belief's peak. The spread is the
+        half-width around the peak that holds 68 % of the belief (one standard deviation of a
+        Gaussian): a second mode with a third of the belief widens it to that mode, while the
+        uniform kidnap share spread thinly over the whole route does not."""
+        cell = self.peak_cell()
+        cumulative = np.concatenate([[0.0], np.cumsum(self._belief)])
+        half_widths = np.arange(self._belief.size)
+        lo = np.maximum(cell - half_widths, 0)
+        hi = np.minimum(cell + half_widths + 1, self._belief.size)
+        held = cumulative[hi] - cumulative[lo]
+        cells = int(np.argmax(held >= ONE_SIGMA_MASS * cumulative[-1]))
+        return int(self.cell_row[cell]), float(self.centres[cell]), max(cells, 0.5) * self.resolution
+
+    def mass_of_rows(self, rows: np.ndarray) -> float:
+        """Belief on the grid cells whose nearest keyframe is one of ``rows``."""
+        wanted = np.zeros(self._rows, dtype=bool)
+        wanted[np.asarray(rows, dtype=np.int64)] = True
+        return float(self._belief[wanted[self.cell_row]].sum())
+
+    def mass_within(self, path_position: float, half_width_m: float) -> float:
+        """Belief within +-half_width_m of a path position."""
+        lo = int(np.searchsorted(self.centres, path_position - half_width_m, side="left"))
+        hi = int(np.searchsorted(self.centres, path_position + half_width_m, side="right"))
+        return float(self._belief[lo:hi].sum())
