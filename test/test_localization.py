@@ -559,7 +559,9 @@ def test_bench_localizer_runs_and_writes_figures(tmp_path):
     assert main(argv) == 0
     figures = json.loads(out.read_text())
     cases = {(c["search"], c["backend"]) for c in figures["cases"]}
-    assert cases == {("windowed", "numpy"), ("windowed_seq3", "numpy"), ("global", "numpy"), ("global", "faiss"),
-                     ("global", "faiss-sq8")}
-    assert all(c["top1_correct"] == 1.0 and c["bytes_per_keyframe"] > 32 * 4 for c in figures["cases"])
+    assert cases == {("windowed", "numpy"), ("windowed_seq3", "numpy"), ("tracking", "numpy"), ("global", "numpy"),
+                     ("global", "faiss"), ("global", "faiss-sq8"), ("route_filter", "numpy")}
+    searches = [c for c in figures["cases"] if c["search"] != "route_filter"]
+    assert all(c["top1_correct"] == 1.0 and c["bytes_per_keyframe"] > 32 * 4 for c in searches)
+    assert all(c["median_ms"] > 0 for c in figures["cases"])
     assert "patchnorm-64x32-8" in figures["descriptor_ms"]

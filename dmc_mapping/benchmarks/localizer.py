@@ -1,10 +1,13 @@
 """``dmc-mapping bench localizer``: query latency and memory against map size.
 
 Maps of random unit descriptors (256-d by default, what a PCA-reduced CNN descriptor is) at 1k,
-10k and 100k keyframes; queries walk along the map as a robot would, so the windowed search tracks.
-Search latency excludes the descriptor; the descriptor's own cost per 640x480 frame is measured
-once (patchnorm, and ResNet-152 GeM with ``--cnn``) and added for the "included" figures.
-Goals: windowed < 2 ms and global < 20 ms at 100k keyframes.
+10k and 100k keyframes; queries walk along the map as a robot would. Cases: the window on the known
+place (the paper's protocol), tracking (the route filter's window; every ``global_interval``-th
+query measures globally, which the p95 shows), global search, and the route filter alone (motion
+update, windowed measurement update and estimate, no descriptor distances). Search latency excludes
+the descriptor; the descriptor's own cost per 640x480 frame is measured once (patchnorm, and
+ResNet-152 GeM with ``--cnn``) and added for the "included" figures.
+Goals: windowed < 2 ms, the route filter < 2 ms and global < 20 ms at 100k keyframes.
 """
 
 from __future__ import annotations
@@ -17,10 +20,12 @@ from pathlib import Path
 
 import numpy as np
 
-from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, PatchNormDescriber, SearchParams
+from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, PatchNormDescriber, Prior, SearchParams
+from dmc_mapping.core.route_filter import RouteFilter
 
 GOAL_WINDOWED_MS = 2.0
 GOAL_GLOBAL_MS = 20.0
+GOAL_FILTER_MS = 2.0
 
 
 def _random_map(size: int, dim: int, rng: np.random.Generator) -> np.ndarray:
@@ -39,7 +44,7 @@ def time_search(index: DescriptorIndex, params: SearchParams, matrix: np.ndarray
         row = min(start + step, len(index) - 1)
         query = matrix[row] + rng.normal(scale=noise, size=matrix.shape[1]).astype(np.float32)
         began = time.perf_counter()
-        result = localizer.localize(query, float(row))
+        result = localizer.localize(query, float(row), known_path=float(row))
         elapsed = time.perf_counter() - began
         if step >= 5:
             times.append(1000.0 * elapsed)
@@ -51,12 +56,35 @@ def time_search(index: DescriptorIndex, params: SearchParams, matrix: np.ndarray
     }
 
 
+def time_filter(size: int, window: int, queries: int, rng: np.random.Generator) -> dict[str, float]:
+    """Median and p95 ms of the route filter's own work per query on a map of ``size`` keyframes:
+    motion update, measurement update from a window of scores, estimate."""
+    route = RouteFilter(np.arange(size, dtype=np.float64))
+    times = []
+    for step in range(queries + 5):
+        centre = min(size // 2 + step, size - window)
+        rows = np.arange(centre, centre + window)
+        scores = rng.random(window)
+        began = time.perf_counter()
+        route.predict(1.0)
+        route.update(rows, scores)
+        route.estimate()
+        if step >= 5:
+            times.append(1000.0 * (time.perf_counter() - began))
+    return {"median_ms": statistics.median(times), "p95_ms": float(np.percentile(times, 95)), "top1_correct": None}
+
+
 def time_descriptor(describer, frames: list[np.ndarray]) -> float:
     describer.describe_frame(("warm-up", 0), frames[0])
     began = time.perf_counter()
     for i, frame in enumerate(frames):
         describer.describe_frame(("bench", i), frame)
     return 1000.0 * (time.perf_counter() - began) / len(frames)
+
+
+def _cell(value: float | None, width: int, spec: str) -> str:
+    """A table cell; ``-`` for a figure the case does not have (the route filter has no top-1)."""
+    return f"{'-':>{width}}" if value is None else f"{value:>{width}{spec}}"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -93,15 +121,17 @@ def run(args: argparse.Namespace) -> int:
 
     if args.faiss_threads > 0:
         faiss.omp_set_num_threads(args.faiss_threads)
-    windowed, global_ = SearchParams(window=args.window), SearchParams(window=0)
+    windowed = SearchParams(prior=Prior.KNOWN, window=args.window)
+    global_ = SearchParams(prior=Prior.NONE)
     cases = [("windowed", "numpy", windowed, 0, "flat")]
     if args.sequence > 1:
         sequence = windowed.replace(sequence_length=args.sequence)
         cases.append((f"windowed_seq{args.sequence}", "numpy", sequence, 0, "flat"))
-    cases += [("global", "numpy", global_, 0, "flat"), ("global", "faiss", global_, 1, "flat"),
+    cases += [("tracking", "numpy", windowed.replace(prior=Prior.TRACKING), 0, "flat"),
+              ("global", "numpy", global_, 0, "flat"), ("global", "faiss", global_, 1, "flat"),
               ("global", "faiss-sq8", global_, 1, "sq8")]  # fmt: skip
     rows = []
-    with tqdm(total=len(args.sizes) * len(cases), desc="bench localizer", unit="case") as bar:
+    with tqdm(total=len(args.sizes) * (len(cases) + 1), desc="bench localizer", unit="case") as bar:
         for size in args.sizes:
             matrix = _random_map(size, args.dim, rng)
             path = np.arange(size, dtype=np.float64)
@@ -115,20 +145,27 @@ def run(args: argparse.Namespace) -> int:
                     "bytes_per_keyframe": index.memory_bytes() / size,
                 })  # fmt: skip
                 bar.update()
+            rows.append({"keyframes": size, "search": "route_filter", "backend": "numpy",
+                         **time_filter(size, args.window, args.queries, rng), "bytes_per_keyframe": None})
+            bar.update()
     print("descriptor cost per 640x480 frame: " + ", ".join(f"{k} {v:.2f} ms" for k, v in descriptor_ms.items()))
     print(f"{'keyframes':>9} {'search':<14} {'backend':<9} {'median ms':>9} {'p95 ms':>8} {'B/kf':>7} {'top-1':>6}"
           + "".join(f" {'+' + name[:18]:>20}" for name in descriptor_ms))  # fmt: skip
     for row in rows:
         included = "".join(f" {row['median_ms'] + ms:>20.2f}" for ms in descriptor_ms.values())
         print(f"{row['keyframes']:>9} {row['search']:<14} {row['backend']:<9} {row['median_ms']:>9.3f} "
-              f"{row['p95_ms']:>8.3f} {row['bytes_per_keyframe']:>7.0f} {row['top1_correct']:>6.2f}{included}")  # fmt: skip
+              f"{row['p95_ms']:>8.3f} {_cell(row['bytes_per_keyframe'], 7, '.0f')} "
+              f"{_cell(row['top1_correct'], 6, '.2f')}{included}")  # fmt: skip
     largest = max(args.sizes)
     windowed = next(r for r in rows if r["keyframes"] == largest and r["search"] == "windowed")
+    route_filter = next(r for r in rows if r["keyframes"] == largest and r["search"] == "route_filter")
     best_global = min((r for r in rows if r["keyframes"] == largest and r["search"] == "global"),
                       key=lambda r: r["median_ms"])  # fmt: skip
     print(f"at {largest} keyframes: windowed {windowed['median_ms']:.3f} ms (goal < {GOAL_WINDOWED_MS} ms), "
           f"global {best_global['median_ms']:.3f} ms with {best_global['backend']} (goal < {GOAL_GLOBAL_MS} ms); "
-          f"global/windowed ratio {best_global['median_ms'] / windowed['median_ms']:.1f}")  # fmt: skip
+          f"global/windowed ratio {best_global['median_ms'] / windowed['median_ms']:.1f}; route filter alone "
+          f"{route_filter['median_ms']:.3f} ms (goal < {GOAL_FILTER_MS} ms), "
+          f"filter/windowed ratio {route_filter['median_ms'] / windowed['median_ms']:.1f}")  # fmt: skip
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"dim": args.dim, "descriptor_ms": descriptor_ms, "cases": rows}, indent=2) + "\n")
