@@ -66,3 +66,40 @@ def test_bench_pipeline_runs_every_frame_through_the_nodes_and_writes_its_figure
     assert separate["answered"] == 4 and separate["timeouts"] == 0
     assert set(separate["peak_rss_mb_per_node"]) == {"scene_classifier_node", "memorability_node", "dmc_mapper_node",
                                                      "localizer_node"}
+
+
+def test_networks_alone_run_on_the_chosen_backend(repo_root: Path, tmp_path: Path, monkeypatch) -> None:
+    from dmc_mapping.benchmarks.pipeline import BenchSettings, NetworksAlone
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg_cache"))
+    _topic, (copy,) = copy_rounds(repo_root / "bags" / "traversal_0", tmp_path, frames=3, rounds=1)
+    settings = BenchSettings(copy.path, repo_root / "bags" / "scene_classes", backbone="tiny", device="cpu", threads=1)
+    networks = NetworksAlone(settings, "openvino")
+    assert networks.engine.backend == "openvino"
+    before = networks.engine.pass_count
+    assert networks.measure(copy.path, warmup=1)["frames"] == 2
+    assert networks.engine.pass_count - before == 3  # the warm-up frame and the two timed ones, on openvino
+
+
+def _nodes_read_inference_backend() -> bool:
+    from dmc_mapping.benchmarks.pipeline import nodes_missing_backend_parameter
+
+    return not nodes_missing_backend_parameter()
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.skipif(not _nodes_read_inference_backend(), reason="the network nodes declare no inference_backend yet")
+def test_bench_pipeline_compares_torch_and_the_chosen_backend(repo_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "pipeline.json"
+    command = [sys.executable, "-m", "dmc_mapping.cli", "bench", "pipeline", "--backbone", "tiny", "--device", "cpu",
+               "--frames", "3", "--warmup", "1", "--rounds", "2", "--threads", "1", "--timeout-s", "60",
+               "--inference-backend", "openvino", "--no-separate", "--json", str(out)]  # fmt: skip
+    env = {**os.environ, "XDG_CACHE_HOME": str(tmp_path / "xdg_cache")}
+    done = subprocess.run(command, cwd=repo_root, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    figures = json.loads(out.read_text())
+    assert figures["inference_backend"] == "openvino"
+    assert figures["one_process"]["trunk_passes_per_frame"] == 1.0  # the nodes ran the openvino engine
+    assert figures["torch"]["one_process"]["trunk_passes_per_frame"] == 1.0
+    assert figures["pipeline_speedup_vs_torch"] > 0

@@ -19,6 +19,7 @@ BENCHMARKS = {
     "memorability": ("dmc_mapping.benchmarks.memorability", "ResMem, staticity, entropy; shared trunk ratio"),
     "localizer": ("dmc_mapping.benchmarks.localizer", "query latency and memory against map size"),
     "datasets": ("dmc_mapping.benchmarks.datasets", "conversion and replay throughput"),
+    "inference": ("dmc_mapping.benchmarks.inference", "torch, OpenVINO, ONNX Runtime (FP32, INT8): speed and accuracy"),
     "pipeline": ("dmc_mapping.benchmarks.pipeline", "all stages and the four nodes as a whole"),
 }
 

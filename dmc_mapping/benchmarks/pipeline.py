@@ -19,6 +19,11 @@ keyframe's arrival on ``/visual_map/keyframes``), ``peak_rss_mb`` (this process;
 processes the sum of the nodes' peaks) and ``trunk_passes_per_frame`` (1.0 when the scene
 classifier and the memorability node share the pass). All measured in one run.
 
+With ``--inference-backend X`` (not torch) the one-process rounds run twice in the same run, first
+with the nodes on torch, then on X (the nodes' ``inference_backend`` parameter), and
+``pipeline_speedup_vs_torch`` compares the two; the top-level figures are X's. The separate-process
+run uses X.
+
 Each round's copy of the frames continues the previous copy's stamps, so the running nodes see one
 recording. The first ``warmup`` frames of every replay and every networks-alone loop are run but
 not timed, so model loading and reference embedding are not timed either.
@@ -69,6 +74,7 @@ class BenchSettings:
     separate_threads: int = 0
     separate: bool = True
     timeout_s: float = 120.0
+    inference_backend: str = "torch"
 
     def validate(self) -> None:
         if self.frames < 2:
@@ -154,10 +160,12 @@ def copy_rounds(bag: Path, out: Path, frames: int, rounds: int) -> tuple[str, li
 # ------------------------------------------------------------------------------------ nodes
 
 
-def node_parameters(settings: BenchSettings, transport: str, map_path: Path, threads: int) -> dict[str, dict[str, Any]]:
+def node_parameters(
+    settings: BenchSettings, transport: str, map_path: Path, threads: int, backend: str = "torch"
+) -> dict[str, dict[str, Any]]:
     """Per node: parameters for a lock-step benchmark (every frame processed, nothing timed out)."""
     common = {"image_transport": transport}
-    network = {"device": settings.device, "threads": threads}
+    network = {"device": settings.device, "threads": threads, "inference_backend": backend}
     resmem = settings.backbone == "resnet152_imagenet"
     return {
         "scene_classifier_node": {**common, **network, "scene_classes_dir": str(settings.scene_classes),
@@ -279,8 +287,16 @@ def summarise_replays(replays: Sequence[dict[str, Any]], probe: Probe) -> dict[s
     }
 
 
+def nodes_missing_backend_parameter() -> list[str]:
+    """The network nodes that do not declare ``inference_backend`` (they would silently run torch)."""
+    from dmc_mapping.nodes import memorability_node, scene_classifier_node
+
+    return [module.__name__.rsplit(".", 1)[-1] for module in (scene_classifier_node, memorability_node)
+            if "inference_backend" not in {spec.name for spec in module.PARAMETERS}]  # fmt: skip
+
+
 def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[BagCopy], workdir: Path,
-                    networks: NetworksAlone) -> tuple[dict[str, Any], dict[str, Any]]:
+                    networks: NetworksAlone, backend: str = "torch") -> tuple[dict[str, Any], dict[str, Any]]:
     """The four nodes and a probe on one executor, as ``dmc-mapping run`` does; in each round the
     networks alone, then the pipeline, on the round's copy of the frames. Returns the pipeline's
     figures and the networks-alone figures."""
@@ -289,8 +305,6 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.parameter import Parameter
 
-    from dmc_mapping.models.backbones import BackboneSpec
-    from dmc_mapping.models.engine import get_engine
     from dmc_mapping.nodes.pipeline import node_class
 
     transport = "compressed" if image_topic.endswith("/compressed") else "raw"
@@ -299,7 +313,8 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
     nodes = []
     executor = SingleThreadedExecutor(context=context)  # as dmc-mapping run (see nodes/pipeline.py)
     try:
-        for name, values in node_parameters(settings, transport, workdir / "one_process.db", settings.threads).items():
+        database = workdir / f"one_process_{backend}.db"
+        for name, values in node_parameters(settings, transport, database, settings.threads, backend).items():
             overrides = [Parameter(key, value=value) for key, value in values.items()]
             nodes.append(node_class(name)(context=context, parameter_overrides=overrides))
         probe_node = probe_node_for(context)
@@ -309,7 +324,7 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
             executor.add_node(node)
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
-        engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device)  # the nodes' shared engine
+        engine = networks.engine  # the nodes' shared engine (the registry hands every node the same one)
         alone, replays, passes = [], [], 0
         for copy in tqdm(copies, desc="bench pipeline rounds", unit="round"):
             alone.append(networks.measure(copy.path, settings.warmup))
@@ -355,7 +370,7 @@ def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagC
     probe_node = probe_node_for(context)
     try:
         for name, values in node_parameters(settings, transport, workdir / "separate.db",
-                                             settings.threads_per_separate_node).items():
+                                             settings.threads_per_separate_node, settings.inference_backend).items():
             command = [sys.executable, "-m", NODE_MODULES[name], "--ros-args"]
             for key, value in values.items():  # ROS parses -p values as YAML: true/false, numbers, strings
                 command += ["-p", f"{key}:={json.dumps(value) if isinstance(value, bool) else value}"]
@@ -394,7 +409,7 @@ class NetworksAlone:
     loop on the nodes' own engine: one trunk pass, the ResMem head, the scene embedding and
     classification, entropy, HOG staticity, the patchnorm descriptor."""
 
-    def __init__(self, settings: BenchSettings) -> None:
+    def __init__(self, settings: BenchSettings, backend: str = "torch") -> None:
         from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
         from dmc_mapping.core.localization import PatchNormDescriber
         from dmc_mapping.core.memorability import MemorabilityParams
@@ -404,12 +419,12 @@ class NetworksAlone:
         from dmc_mapping.models.heads import SceneEmbedder
         from dmc_mapping.models.resmem import get_resmem_scorer
 
-        self.engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device, settings.threads)
+        self.engine = get_engine(BackboneSpec(settings.backbone), "resmem", settings.device, settings.threads, backend)
         self.embedder = SceneEmbedder(None, self.engine.device)
         self.classifier = SceneClassifier(ReferenceClasses.from_folder(
             settings.scene_classes, lambda images: self.embedder(self.engine.trunk(images).pooled)))
         resmem = settings.backbone == "resnet152_imagenet"  # the memorability node's scorer, not a second head
-        self.resmem = get_resmem_scorer(settings.device, settings.threads) if resmem else None
+        self.resmem = get_resmem_scorer(settings.device, settings.threads, backend=backend) if resmem else None
         self.detector = HogPeopleDetector() if hog_available() else None  # the memorability node's default
         defaults = MemorabilityParams()
         self.params = MemorabilityParams(w_memorability=defaults.w_memorability if self.resmem else 0.0,
@@ -454,6 +469,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="torch threads of each network node in separate processes (default: --threads / 2)")
     parser.add_argument("--no-separate", action="store_true", help="skip the separate-process run")
     parser.add_argument("--timeout-s", type=float, default=120.0, help="lock-step and result-join timeout per frame")
+    parser.add_argument("--inference-backend", default="torch", choices=("torch", "auto", "openvino", "onnxruntime"),
+                        help="not torch: the one-process rounds run on torch, then on this backend (default %(default)s)")
     parser.add_argument("--json", type=Path, help="write the figures here")
 
 
@@ -461,23 +478,33 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from dmc_mapping.datasets.bag_io import BagError
+    from dmc_mapping.models.engine import resolve_device
+    from dmc_mapping.models.inference_backends import resolve_backend
     from dmc_mapping.models.torch_thread import set_torch_threads
 
-    settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, args.backbone, args.device,
-                             args.threads, args.rounds, args.separate_threads, not args.no_separate, args.timeout_s)
     try:
+        backend = resolve_backend(args.inference_backend, resolve_device(args.device).type)
+        settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, args.backbone, args.device,
+                                 args.threads, args.rounds, args.separate_threads, not args.no_separate, args.timeout_s,
+                                 backend)  # fmt: skip
         settings.validate()
+        if backend != "torch" and (missing := nodes_missing_backend_parameter()):
+            raise ValueError(f"{', '.join(missing)} declare no inference_backend parameter: they would run torch, "
+                             f"so a {backend} figure would be torch's")  # fmt: skip
         set_torch_threads(max(1, settings.threads))
+        by_backend: dict[str, tuple[dict[str, Any], dict[str, Any]]] = {}
         with tempfile.TemporaryDirectory(prefix="dmc_bench_pipeline_") as tmp:
             workdir = Path(tmp)
             image_topic, copies = copy_rounds(settings.bag, workdir, settings.warmup + settings.frames, settings.rounds)
-            # built before the nodes, so its reference embedding is not in the pipeline's peak memory
-            reference = NetworksAlone(settings)
-            one, networks = run_one_process(settings, image_topic, copies, workdir, reference)
+            for run_backend in dict.fromkeys(("torch", backend)):
+                # built before the nodes, so its reference embedding is not in the pipeline's peak memory
+                reference = NetworksAlone(settings, run_backend)
+                by_backend[run_backend] = run_one_process(settings, image_topic, copies, workdir, reference, run_backend)
             separate = run_separate_processes(settings, image_topic, copies[0], workdir) if settings.separate else None
     except (BagError, ValueError, RuntimeError) as exc:
         print(f"bench pipeline: {exc}", file=sys.stderr)
         return 2
+    one, networks = by_backend[backend]
     rounds = [{"network_fps": alone, "pipeline_fps": piped, "overhead_ratio": piped / alone}
               for alone, piped in zip(networks["fps_per_round"], one["fps_per_replay"], strict=True)]
     figures: dict[str, Any] = {
@@ -493,11 +520,17 @@ def run(args: argparse.Namespace) -> int:
         "one_process": one,
         "networks": networks,
         "device": str(torch.device("cuda" if torch.cuda.is_available() and settings.device != "cpu" else "cpu")),
+        "inference_backend": backend,
         "settings": {"bag": str(settings.bag), "frames": settings.frames, "warmup": settings.warmup,
                      "rounds": settings.rounds,
                      "backbone": settings.backbone, "threads": settings.threads,
                      "separate_threads": settings.threads_per_separate_node, "cpus": os.cpu_count()},
     }
+    if backend != "torch":
+        torch_one, torch_networks = by_backend["torch"]
+        figures["torch"] = {"pipeline_fps": torch_one["fps"], "network_fps": torch_networks["fps"],
+                            "one_process": torch_one, "networks": torch_networks}  # fmt: skip
+        figures["pipeline_speedup_vs_torch"] = one["fps"] / torch_one["fps"]
     if separate is not None:
         figures["separate_processes"] = separate
         figures["separate_fps"] = separate["fps"]
@@ -505,7 +538,10 @@ def run(args: argparse.Namespace) -> int:
         figures["separate_latency_ms_p50"] = separate["latency_ms_p50"]
         figures["separate_peak_rss_mb"] = separate["peak_rss_mb"]
     print(f"{settings.rounds} rounds of {settings.frames} frames timed after {settings.warmup} warm-up "
-          f"({settings.backbone}, {figures['device']}); medians over the rounds:")
+          f"({settings.backbone}, {figures['device']}, inference backend {backend}); medians over the rounds:")
+    if backend != "torch":
+        print(f"torch, one process  {figures['torch']['pipeline_fps']:7.2f} fps (networks alone "
+              f"{figures['torch']['network_fps']:.2f}); {backend}: {figures['pipeline_speedup_vs_torch']:.2f}x torch")
     print("  rounds, networks alone / one process: "
           + "; ".join(f"{r['network_fps']:.2f} / {r['pipeline_fps']:.2f} fps ({r['overhead_ratio']:.2f})" for r in rounds))
     print(f"networks alone      {networks['fps']:7.2f} fps ({networks['ms_per_frame']:.0f} ms/frame)")
