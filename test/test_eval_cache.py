@@ -180,3 +180,25 @@ def test_real_weights_cache_scores_resmem_on_the_shared_trunk(tmp_path):
     assert frames.scene_embedding.shape == (10, 2048)
     assert cache.fingerprint["checkpoint"] != "none"
     assert cache.fingerprint["memorability"].startswith("resmem ")
+
+
+def test_a_setting_added_later_enters_the_fingerprint_unless_declared_neutral():
+    """A setting the fingerprint does not name yet (a later inference backend, say) enters it as its
+    value, so every engine that builds from the settings stamps it and caches of two values never mix."""
+    import dataclasses
+
+    from dmc_mapping.evaluation.cache import (
+        FINGERPRINTED_SETTINGS,
+        SETTINGS_OUTSIDE_FINGERPRINT,
+        CacheSettings,
+        NetworkProducers,
+    )
+
+    assert {f.name for f in dataclasses.fields(CacheSettings)} >= FINGERPRINTED_SETTINGS | SETTINGS_OUTSIDE_FINGERPRINT
+    later = dataclasses.make_dataclass("Later", [("inference_backend", str, "openvino")], bases=(CacheSettings,),
+                                       frozen=True)
+    settings = later(backbone="tiny", resmem=False, device="cpu", threads=1, staticity="none", descriptors=("patchnorm",))
+    fingerprint = NetworkProducers(settings).fingerprint(None)
+    assert fingerprint["inference_backend"] == "openvino"
+    assert not SETTINGS_OUTSIDE_FINGERPRINT & set(fingerprint)
+    assert fingerprint["backbone"] == "tiny"
