@@ -497,6 +497,12 @@ def test_evaluate_localization_on_a_synthetic_route(synth_route, tmp_path):
     # the sparse baseline (18 m apart) cannot reach most queries
     assert figures["baseline"]["recall_ceiling"] < 0.5
     assert set(figures["percent_change"]) == {"recall_at_1", "recall_at_1_scene", "recall_at_1_undefined"}
+    assert figures["prior"] == "known"
+    low, high = figures["recall_at_1_ci"]
+    assert low <= figures["recall_at_1"] <= high
+    change_low, change_high = figures["percent_change_ci"]["recall_at_1"]
+    assert change_low <= figures["percent_change"]["recall_at_1"] <= change_high
+    assert figures["percent_change_significant"]["recall_at_1"] == (change_low > 0 or change_high < 0)
     with VisualMap.open(map_path) as store:  # computed on load and written back
         assert "patchnorm-64x32-8" in store.descriptor_names()
 

@@ -106,6 +106,9 @@ class RouteFilter:
             nearest = np.where(np.abs(sorted_path[right] - self.centres) < np.abs(self.centres - sorted_path[left]),
                                right, left)  # fmt: skip
         self.cell_row = order[nearest]  # [cells] keyframe row of each grid cell
+        # on a map in path order each row owns one run of cells, so a window is one slice of the grid
+        self._runs = bool(np.all(np.diff(self.cell_row) >= 0))
+        self._first_cell = np.searchsorted(self.cell_row, np.arange(path.size + 1)) if self._runs else None
         self.reset()
         if previous is not None:
             old_centres, old_belief = previous
@@ -122,7 +125,7 @@ class RouteFilter:
 
     def reset(self) -> None:
         """No idea where we are: uniform over the route."""
-        self._belief = np.full(self.centres.size, 1.0 / self.centres.size)
+        self._set(np.ones(self.centres.size))
         self._fit_fast = self._fit_slow = 0.0
         self._lost_share = 0.0
         self._background: tuple[float, float] | None = None  # map-wide (median, std) of scores
@@ -155,10 +158,11 @@ class RouteFilter:
         kernel = np.exp(-0.5 * ((offsets - shift) / max(sigma, 1e-6)) ** 2)
         kernel /= kernel.sum()
         full = np.convolve(self._belief, kernel)  # full[n] = sum_m belief[m] kernel[n - m]
-        source = np.arange(self._belief.size) - low  # cell j receives full[j - low]
+        size = self._belief.size
         moved = np.zeros_like(self._belief)
-        inside = (source >= 0) & (source < full.size)
-        moved[inside] = full[source[inside]]
+        start, stop = max(low, 0), min(size, full.size + low)  # cell j receives full[j - low]
+        if start < stop:
+            moved[start:stop] = full[start - low : stop - low]
         total = float(moved.sum())
         if total <= 1e-300:  # everything moved off the route's end: start over
             self.reset()
@@ -185,13 +189,19 @@ class RouteFilter:
         else:
             typical = self._row_typical if rows is None else self._row_typical[rows]
             z = (scores - 0.5 * (typical + self._background[0])) / self._background[1]
-        likelihood_rows = np.ones(self._rows)
-        target = slice(None) if rows is None else np.asarray(rows, dtype=np.int64)
-        likelihood_rows[target] = np.exp(-weight * self.params.measurement_gain * np.clip(z, -30.0, 30.0))
-        posterior = self._belief * likelihood_rows[self.cell_row]
+        likelihood = np.exp(-weight * self.params.measurement_gain * np.clip(z, -30.0, 30.0))
+        cells = self._cells_of(rows)
+        if isinstance(cells, slice):  # a window on a map in path order: touch its cells only
+            posterior = self._belief
+            posterior[cells] *= likelihood[self.cell_row[cells] - int(rows[0])]  # type: ignore[index]
+        else:
+            likelihood_rows = np.ones(self._rows)
+            likelihood_rows[slice(None) if rows is None else np.asarray(rows, dtype=np.int64)] = likelihood
+            posterior = self._belief * likelihood_rows[self.cell_row]
+        fit = float(posterior.sum())  # the measurement's expected likelihood under the belief
         self._set(posterior)
         if rows is None:  # only fits over the same candidates (every row) are comparable
-            self._recover(float(posterior.sum()))
+            self._recover(fit)
 
     def _recover(self, fit: float) -> None:
         """Augmented MCL (Thrun et al., Probabilistic Robotics 8.3.5): a global measurement's fit to
@@ -211,9 +221,23 @@ class RouteFilter:
         if self._lost_share > 0.0:
             self._set((1.0 - self._lost_share) * self._belief + self._lost_share / self._belief.size)
 
+    def _cells_of(self, rows: np.ndarray | None) -> slice | None:
+        """The grid slice of a contiguous run of rows on a map in path order; None otherwise."""
+        if rows is None or not self._runs or len(rows) == 0:
+            return None
+        first, last = int(rows[0]), int(rows[-1])
+        if last - first + 1 != len(rows) or last < first:
+            return None
+        return slice(int(self._first_cell[first]), int(self._first_cell[last + 1]))  # type: ignore[index]
+
     def _set(self, belief: np.ndarray) -> None:
         total = float(belief.sum())
-        self._belief = belief / total if total > 0 and math.isfinite(total) else np.full(belief.size, 1.0 / belief.size)
+        if total > 0 and math.isfinite(total):
+            belief /= total
+            self._belief = belief
+        else:
+            self._belief = np.full(belief.size, 1.0 / belief.size)
+        self._estimate: tuple[int, float, float] | None = None
 
     # --- reading the belief ---------------------------------------------------------------
 
@@ -225,17 +249,31 @@ class RouteFilter:
         half-width around the peak that holds 68 % of the belief (one standard deviation of a
         Gaussian): a second mode with a third of the belief widens it to that mode, while the
         uniform kidnap share spread thinly over the whole route does not."""
-        cell = self.peak_cell()
-        cumulative = np.concatenate([[0.0], np.cumsum(self._belief)])
-        half_widths = np.arange(self._belief.size)
-        lo = np.maximum(cell - half_widths, 0)
-        hi = np.minimum(cell + half_widths + 1, self._belief.size)
-        held = cumulative[hi] - cumulative[lo]
-        cells = int(np.argmax(held >= ONE_SIGMA_MASS * cumulative[-1]))
-        return int(self.cell_row[cell]), float(self.centres[cell]), max(cells, 0.5) * self.resolution
+        if self._estimate is None:
+            cell = self.peak_cell()
+            cumulative = np.cumsum(self._belief)
+            size = self._belief.size
+
+            def held(half_width: int) -> float:
+                hi = cumulative[min(cell + half_width, size - 1)]
+                return float(hi - (cumulative[cell - half_width - 1] if cell - half_width > 0 else 0.0))
+
+            low, high = 0, size  # binary search: the belief held grows with the half-width
+            target = ONE_SIGMA_MASS * float(cumulative[-1])
+            while low < high:
+                middle = (low + high) // 2
+                if held(middle) >= target:
+                    high = middle
+                else:
+                    low = middle + 1
+            self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
+        return self._estimate
 
     def mass_of_rows(self, rows: np.ndarray) -> float:
         """Belief on the grid cells whose nearest keyframe is one of ``rows``."""
+        cells = self._cells_of(np.asarray(rows, dtype=np.int64))
+        if cells is not None:
+            return float(self._belief[cells].sum())
         wanted = np.zeros(self._rows, dtype=bool)
         wanted[np.asarray(rows, dtype=np.int64)] = True
         return float(self._belief[wanted[self.cell_row]].sum())

@@ -43,6 +43,7 @@ from dmc_mapping.core.localization import (
     build_index,
     load_map_descriptors,
 )
+from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, significant
 
 UNDEFINED = "undefined"
 #: the paper's window: "a windowed search of approximately 100 nearby frames"
@@ -71,11 +72,43 @@ def _rate(hits: Sequence[bool]) -> float | None:
     return float(np.mean(hits)) if len(hits) else None
 
 
+def _interval(hits: Sequence[bool]) -> list[float] | None:
+    return list(bootstrap_recall(hits)) if len(hits) else None
+
+
+#: the recall of each query subset, and which queries belong to it (labels of the per-query records)
+SUBSETS: dict[str, Callable[[str], bool]] = {
+    "recall_at_1": lambda label: True,
+    "recall_at_1_scene": lambda label: label not in ("", UNDEFINED),
+    "recall_at_1_undefined": lambda label: label == UNDEFINED,
+}
+
+
+def change_intervals(records: Sequence[dict[str, object]], baseline: Sequence[dict[str, object]]
+                     ) -> dict[str, dict[str, object]]:  # fmt: skip
+    """Paired bootstrap 95 % interval of each recall's % change against the baseline map (the same
+    query frames, in the same order), and whether it excludes 0."""
+    if [r["query"] for r in records] != [r["query"] for r in baseline]:
+        raise EvaluationError("the map and the baseline were not evaluated on the same queries")
+    intervals: dict[str, dict[str, object]] = {}
+    for key, member in SUBSETS.items():
+        chosen = [i for i, r in enumerate(records) if member(str(r["label"]))]
+        if not chosen:
+            continue
+        low, high = bootstrap_change([records[i]["correct"] for i in chosen], [baseline[i]["correct"] for i in chosen])
+        intervals[key] = {"ci": [low, high], "significant": significant((low, high))}
+    return intervals
+
+
 def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, object]:
+    """The figures of one map: recalls with their bootstrap 95 % intervals, ceiling, chance, shares."""
     scene = [o for o in outcomes if o.label is not None and o.label != UNDEFINED]
     undefined = [o for o in outcomes if o.label == UNDEFINED]
     return {
         "recall_at_1": _rate([o.correct for o in outcomes]),
+        "recall_at_1_ci": _interval([o.correct for o in outcomes]),
+        "recall_at_1_scene_ci": _interval([o.correct for o in scene]),
+        "recall_at_1_undefined_ci": _interval([o.correct for o in undefined]),
         "recall_at_1_scene": _rate([o.correct for o in scene]),
         "recall_at_1_undefined": _rate([o.correct for o in undefined]),
         "recall_ceiling": _rate([o.reachable for o in outcomes]),
@@ -473,6 +506,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     run.add_argument("--quiet", action="store_true", help="no progress bars")
 
 
+def _format_interval(interval: object) -> str:
+    """`` [lo, hi]`` of a recall's 95 % interval in percent; empty when there is none."""
+    if not isinstance(interval, list) or not all(math.isfinite(v) for v in interval):
+        return ""
+    return f" [{100 * interval[0]:.1f}, {100 * interval[1]:.1f}]"
+
+
 def _format(value: object) -> str:
     if value is None:
         return "n/a"
@@ -506,7 +546,9 @@ def run(args: argparse.Namespace) -> int:
         else:
             results["map"] = evaluate_bag(args, describer, args.map, args.queries, records)
             if args.baseline is not None:
-                results["baseline"] = evaluate_bag(args, describer, args.baseline, args.queries)
+                baseline_records: list[dict[str, object]] = []
+                results["baseline"] = evaluate_bag(args, describer, args.baseline, args.queries, baseline_records)
+                changes = change_intervals(records, baseline_records)
     except (EvaluationError, ValueError, RuntimeError) as exc:
         print(f"evaluate localization: {exc}", file=sys.stderr)
         return 2
@@ -520,15 +562,21 @@ def run(args: argparse.Namespace) -> int:
             key: percent_change(output[key], base[key])  # type: ignore[arg-type]
             for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined")
         }
+        output["percent_change_ci"] = {key: value["ci"] for key, value in changes.items()}
+        output["percent_change_significant"] = {key: value["significant"] for key, value in changes.items()}
     print(f"descriptor {describer.name}, prior {args.prior}, window {args.window:g} {args.window_unit}, "
           f"sequence {args.sequence}, tolerance {output['tolerance']}")  # fmt: skip
     print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes")
     for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "chance_rate"):
-        line = f"  {key:<22} {_format(output[key])}"
+        line = f"  {key:<22} {_format(output[key])}{_format_interval(output.get(f'{key}_ci'))}"
         if "percent_change" in output:
             base = output["baseline"][key]  # type: ignore[index]
             change = output["percent_change"].get(key)  # type: ignore[union-attr]
             line += f"   baseline {_format(base)}" + (f"   change {change:+.1f}%" if change is not None else "")
+            interval = output["percent_change_ci"].get(key)  # type: ignore[union-attr]
+            if change is not None and interval is not None and all(math.isfinite(v) for v in interval):
+                verdict = "significant" if output["percent_change_significant"][key] else "not significant"  # type: ignore[index]
+                line += f" [{interval[0]:+.1f}, {interval[1]:+.1f}] {verdict}"
         print(line)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -72,3 +72,60 @@ def format_number(value: float, digits: int = 1, signed: bool = False) -> str:
     if abs(value) < 0.5 * 10.0**-digits:
         value = 0.0  # no "-0.0" for a change that rounds to nothing
     return f"{value:+.{digits}f}" if signed else f"{value:.{digits}f}"
+
+
+#: bootstrap resamples behind every 95 % interval (enough for two stable digits of a percentage)
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_LEVEL = 0.95
+
+
+def _resampled_means(hits: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    return hits[indices].mean(axis=1)
+
+
+def _resample_indices(count: int, resamples: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).integers(0, count, size=(resamples, count))
+
+
+def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
+    finite = samples[np.isfinite(samples)]
+    if finite.size == 0:
+        return math.nan, math.nan
+    tail = 50.0 * (1.0 - level)
+    low, high = np.percentile(finite, [tail, 100.0 - tail])
+    return float(low), float(high)
+
+
+def bootstrap_recall(correct: Sequence[bool] | np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
+                     level: float = BOOTSTRAP_LEVEL) -> tuple[float, float]:  # fmt: skip
+    """Percentile-bootstrap interval of a recall (share of correct queries, 0..1) over the queries;
+    (NaN, NaN) without queries. Queries are resampled with replacement, so the interval says how
+    much the figure would move on another drive of the same length."""
+    hits = np.asarray(correct, dtype=np.float64)
+    if hits.size == 0:
+        return math.nan, math.nan
+    return _interval(_resampled_means(hits, _resample_indices(hits.size, resamples, seed)), level)
+
+
+def bootstrap_change(correct: Sequence[bool] | np.ndarray, baseline_correct: Sequence[bool] | np.ndarray,
+                     resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
+                     level: float = BOOTSTRAP_LEVEL) -> tuple[float, float]:  # fmt: skip
+    """Paired percentile-bootstrap interval of the % change of a recall against a baseline's on the
+    same queries (one resample draws the same queries for both maps)."""
+    hits = np.asarray(correct, dtype=np.float64)
+    base = np.asarray(baseline_correct, dtype=np.float64)
+    if hits.shape != base.shape:
+        raise ValueError(f"paired bootstrap needs the same queries, got {hits.size} and {base.size}")
+    if hits.size == 0:
+        return math.nan, math.nan
+    indices = _resample_indices(hits.size, resamples, seed)
+    value, baseline = _resampled_means(hits, indices), _resampled_means(base, indices)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        change = np.where(baseline > 0, 100.0 * (value - baseline) / baseline, np.nan)
+    return _interval(change, level)
+
+
+def significant(interval: tuple[float, float]) -> bool:
+    """Whether a change's interval excludes 0 (a difference the queries support)."""
+    low, high = interval
+    return math.isfinite(low) and math.isfinite(high) and (low > 0.0 or high < 0.0)
