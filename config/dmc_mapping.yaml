@@ -1,13 +1,14 @@
 # Parameters of every dmc_mapping node, in the form `ros2 run ... --ros-args --params-file` and
 # `dmc-mapping run --params-file` read. Each value is the node's default unless noted.
 
-# scene_classifier_node: BEGIN (owned by the scene-retrieval work)
+# scene_classifier_node: BEGIN
 scene_classifier_node:
   ros__parameters:
     # --- inputs (read only: subscribed once at start-up) ---
-    image_topic: /camera/image_raw        # camera input
-    image_transport: raw                  # raw | compressed (subscribes <image_topic>/compressed)
-    odom_topic: /odom                     # odometry, used only by min_process_distance
+    image_topic: camera/image_raw         # camera input (relative: follows the namespace)
+    image_transport: auto                 # auto (whichever has publishers) | raw | compressed
+    max_image_pixels: 8847360             # frames larger than this (4096x2160) are refused before decoding
+    odom_topic: odom                      # odometry, used only by min_process_distance
     min_process_distance: 0.0             # m; skip frames closer than this to the last processed one (0: all)
     time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
     # --- reference classes (re-read by ~/reload_classes) ---
@@ -27,12 +28,13 @@ scene_classifier_node:
     rejection_percentile: 95.0            # percentile of leave-one-out reference distances (rejection: per_class)
 # scene_classifier_node: END
 
-# memorability_node: BEGIN (owned by the memorability work)
+# memorability_node: BEGIN
 memorability_node:
   ros__parameters:
-    image_topic: /camera/image_raw        # camera input (read only)
-    image_transport: raw                  # raw | compressed (subscribes <image_topic>/compressed)
-    odom_topic: /odom                     # odometry, used only by min_process_distance
+    image_topic: camera/image_raw         # camera input (relative: follows the namespace) (read only)
+    image_transport: auto                 # auto (whichever has publishers) | raw | compressed
+    max_image_pixels: 8847360             # frames larger than this (4096x2160) are refused before decoding
+    odom_topic: odom                      # odometry, used only by min_process_distance
     min_process_distance: 0.0             # m; skip frames closer than this to the last processed one (0: all)
     w_memorability: 1.0                   # weight of ResMem in the combined score; 0 switches ResMem off
     w_entropy: 1.0                        # weight of the mean local entropy; 0 switches it off

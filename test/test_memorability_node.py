@@ -191,6 +191,20 @@ def test_parameter_changes_apply_from_the_next_frame_and_invalid_ones_are_refuse
     assert not h.node.set_parameters_atomically([Parameter("w_entropy", value=-1.0)]).successful  # out of range
 
 
+def test_a_change_whose_model_cannot_be_built_is_refused_and_the_working_one_kept(harness_factory, tmp_path) -> None:
+    h = harness_factory(memorability_model=FakeResMem(0.25), parameters={"detector": "hog" if hog_available() else "none"})
+    _, before = h.score(FRAME, 1 * S)
+    missing = str(tmp_path / "missing_detector.pt")
+    outcome = h.node.set_parameters_atomically(
+        [Parameter("detector", value="torchvision"), Parameter("detector_weights", value=missing)]
+    )
+    assert not outcome.successful and "cannot be built" in outcome.reason
+    assert h.node.get_parameter("detector").value != "torchvision"
+    _, after = h.score(FRAME, 2 * S)
+    assert after["staticity"] == before["staticity"]  # the working detector still runs
+    assert h.count("processed") == 2
+
+
 def test_switching_staticity_off_does_not_run_the_detector(harness_factory) -> None:
     calls = []
 

@@ -212,6 +212,26 @@ def test_runtime_parameters_apply_and_invalid_ones_are_refused(start, tmp_path: 
     assert harness.classify(_frame(DARK, 3), 3)[0] == "dark"
 
 
+def test_changes_that_would_leave_the_node_without_a_model_are_refused(start, tmp_path: pathlib.Path) -> None:
+    classes_dir = _classes(tmp_path / "classes")
+    harness = start(classes_dir)
+    assert harness.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
+    refusals = {
+        "does not exist": [Parameter("scene_classes_dir", value=str(tmp_path / "absent"))],
+        "cannot build the embedding": [Parameter("backbone", value="torchvision:resnet18"),
+                                       Parameter("checkpoint_path", value=str(tmp_path / "missing.pt"))],
+    }  # fmt: skip
+    for reason, change in refusals.items():
+        outcome = harness.node.set_parameters_atomically(change)
+        assert not outcome.successful and reason in outcome.reason, outcome.reason
+    assert harness.node.get_parameter("scene_classes_dir").value == str(classes_dir)
+    assert harness.classify(_frame(DARK, 2), 2)[0] == "dark"  # the working model and classes are kept
+    (classes_dir / "empty_class").mkdir()  # one empty folder beside good ones is skipped, not fatal
+    reloaded = harness.call_reload()
+    assert reloaded.success and "2 classes" in reloaded.message, reloaded.message
+    assert harness.classify(_frame(BRIGHT, 3), 3)[0] == "bright"
+
+
 def test_a_bad_head_leaves_the_node_idle_with_a_reason(start, tmp_path: pathlib.Path) -> None:
     head = tmp_path / "head.pt"
     head.write_bytes(b"not a head")

@@ -62,12 +62,23 @@ def test_class_folders_skip_bad_files_and_keep_order(tmp_path: pathlib.Path) -> 
     assert reasons == {"notes.txt": "not an image file", "broken.png": "unreadable image", "empty.jpg": "unreadable image"}
 
 
-def test_a_class_without_usable_images_is_an_error_naming_it(tmp_path: pathlib.Path) -> None:
+def test_a_class_without_usable_images_is_skipped_naming_it_and_the_others_kept(tmp_path: pathlib.Path) -> None:
     (tmp_path / "station").mkdir()
     _write_png(tmp_path / "station" / "a.png", (1, 2, 3))
     (tmp_path / "bridge").mkdir()
     (tmp_path / "bridge" / "readme.md").write_text("x")
-    with pytest.raises(SceneClassesError, match="'bridge'"):
+    (tmp_path / "tunnel").mkdir()
+    folders = read_class_folders(tmp_path)
+    assert list(folders.images) == ["station"]
+    reasons = {skipped.path.name: skipped.reason for skipped in folders.skipped}
+    assert reasons["bridge"] == "class 'bridge' skipped: no usable image"
+    assert reasons["tunnel"] == "class 'tunnel' skipped: no usable image"
+
+
+def test_a_folder_where_no_class_has_a_usable_image_is_an_error(tmp_path: pathlib.Path) -> None:
+    (tmp_path / "bridge").mkdir()
+    (tmp_path / "bridge" / "readme.md").write_text("x")
+    with pytest.raises(SceneClassesError, match="no scene class"):
         read_class_folders(tmp_path)
 
 

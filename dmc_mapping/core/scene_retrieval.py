@@ -118,10 +118,11 @@ ImageReader = Callable[[pathlib.Path], np.ndarray | None]
 
 
 def read_class_folders(root: str | pathlib.Path, read: ImageReader = read_rgb) -> ClassImages:
-    """Read ``root/<class>/*``; an empty class is an error.
+    """Read ``root/<class>/*``; a folder without any class that has a usable image is an error.
 
-    Non-image and unreadable files are skipped and listed in ``skipped`` (with the reason) for the
-    caller to warn about in its own log (the node's logger, the command's stderr).
+    Non-image and unreadable files, and class folders left without a usable image, are skipped and
+    listed in ``skipped`` (with the reason) for the caller to warn about in its own log (the node's
+    logger, the command's stderr): one empty folder must not switch every other class off.
     """
     root = pathlib.Path(root)
     if not root.is_dir():
@@ -143,9 +144,12 @@ def read_class_folders(root: str | pathlib.Path, read: ImageReader = read_rgb) -
             images.append(image)
             sources.append(path)
         if not images:
-            raise SceneClassesError(f"scene class {folder.name!r} ({folder}) has no usable image")
+            result.skipped.append(SkippedFile(folder, f"class {folder.name!r} skipped: no usable image"))
+            continue
         result.images[folder.name] = images
         result.sources[folder.name] = sources
+    if not result.images:
+        raise SceneClassesError(f"no scene class in {root} has a usable image")
     return result
 
 

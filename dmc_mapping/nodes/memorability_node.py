@@ -28,14 +28,16 @@ from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParam
 from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
-from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
+from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
+from dmc_mapping.ros.qos import RESULT_QOS
+from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "memorability_node"
-SCORE_TOPIC = "/memorability/score"
+SCORE_TOPIC = "memorability/score"
 DETECTORS = ("hog", "torchvision", "none")
 DEVICES = ("auto", "cpu", "cuda")
 #: ResMem for one frame: (engine frame key, HxWx3 uint8 RGB) -> memorability in [0, 1]
@@ -46,11 +48,13 @@ _HOG = HogParams()
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (subscribed once) ---
-    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+    ParamSpec("image_topic", "camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
-    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
-              choices=TRANSPORTS, read_only=True),
-    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
+    ParamSpec("image_transport", "auto", "auto: whichever of raw and compressed has publishers; raw: "
+              "sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.", choices=TRANSPORTS, read_only=True),
+    ParamSpec("max_image_pixels", DEFAULT_MAX_IMAGE_PIXELS, "Frames larger than this (width x height, read from "
+              "the header before decoding) are refused as bad_image.", min=1, max=2**31 - 1),
+    ParamSpec("odom_topic", "odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
     ParamSpec("min_process_distance", 0.0, "Skip frames taken less than this path length (m) after the last "
               "processed frame; 0 processes every frame. Frames without odometry are processed.",
               min=0.0, max=10000.0),
@@ -138,6 +142,16 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
     return None
 
 
+def _staging_key(component: str, values: Mapping[str, object]) -> tuple:
+    """A staged model is used only for the very values it was built from."""
+    keys = _RESMEM_KEYS if component == "resmem" else _DETECTOR_KEYS
+    return (component, *(str(values[key]) for key in keys))
+
+
+class ComponentError(RuntimeError):
+    """A switched-on component's model cannot be built (the message says why)."""
+
+
 @dataclass(frozen=True)
 class Components:
     """What one frame is scored with; a None model is off (its reason logged and on /diagnostics)."""
@@ -175,7 +189,8 @@ class MemorabilityNode(Node):
         self._injected_detector = detector
         self._lock = threading.Lock()
         self._changed: set[str] = {"*"}  # parameters changed since the worker last built its components
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=parameter_refusal)
+        self._staged: dict[tuple, object] = {}  # models built while a parameter change was checked, by their values
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters)
         values = self._params.values
         self._odometry = OdometryTracker(self._stats, lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._components = Components(None, None, None)
@@ -187,9 +202,10 @@ class MemorabilityNode(Node):
         self._publisher = self.create_publisher(DiagnosticArray, SCORE_TOPIC, RESULT_QOS)
         self._worker: LatestFrameWorker[CameraFrame] = LatestFrameWorker(self._process, self._stats, f"{node_name}_worker")
         create_image_subscription(
-            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
-        )
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._odometry.on_odometry, SENSOR_QOS)
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
+            max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
+        )  # fmt: skip
+        SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         self.get_logger().info(
             f"scoring {values['image_topic']} ({values['image_transport']}) onto {SCORE_TOPIC}: "
             f"memorability {'on' if self._components.resmem else 'off'}, entropy "
@@ -222,10 +238,35 @@ class MemorabilityNode(Node):
         self._stats.set("staticity_component", "on" if detector else f"off: {self._detector_off_reason}")
         return self._components
 
+    def _check_parameters(self, candidate: Mapping[str, object]) -> str | None:
+        """Refuse a change that would leave a switched-on component without a working model: the new
+        ResMem or detector is built here, before anything is applied, and kept for the worker to use."""
+        reason = parameter_refusal(candidate)
+        if reason is not None or not hasattr(self, "_params"):  # at start-up a failing model is switched off
+            return reason
+        changed = {name for name, value in candidate.items() if self._params.values.get(name) != value}
+        params = core_params(candidate)
+        try:
+            if changed & {*_RESMEM_KEYS, "w_memorability"} and params.uses_memorability:
+                self._staged[_staging_key("resmem", candidate)] = self._make_resmem(candidate)
+            if changed & {*_DETECTOR_KEYS, "w_staticity"} and params.uses_staticity:
+                self._staged[_staging_key("detector", candidate)] = self._make_detector(candidate)
+        except ComponentError as error:
+            return str(error)
+        return None
+
     def _build_resmem(self, values: Mapping[str, object], params: MemorabilityParams) -> MemorabilityModel | None:
         if not params.uses_memorability:
             self._resmem_off_reason = "w_memorability is 0"
             return None
+        try:
+            return self._staged.pop(_staging_key("resmem", values), None) or self._make_resmem(values)  # type: ignore[return-value]
+        except ComponentError as error:
+            self._resmem_off_reason = str(error)
+            self.get_logger().error(f"ResMem switched off: {error}")
+            return None
+
+    def _make_resmem(self, values: Mapping[str, object]) -> MemorabilityModel:
         if self._injected_resmem is not None:
             return self._injected_resmem
         from dmc_mapping.models.backbones import CheckpointError
@@ -235,21 +276,30 @@ class MemorabilityNode(Node):
             scorer = get_resmem_scorer(
                 str(values["device"]), int(values["threads"]), str(values["resmem_checkpoint"])  # type: ignore[call-overload]
             )
-        except (CheckpointError, RuntimeError, ValueError) as error:
-            self._resmem_off_reason = str(error)
-            self.get_logger().error(f"ResMem switched off: {error}")
-            return None
+        except (CheckpointError, RuntimeError, ValueError, OSError) as error:
+            raise ComponentError(f"ResMem cannot be built: {error}") from error
         return scorer.score_frame
 
     def _build_detector(self, values: Mapping[str, object], params: MemorabilityParams) -> Detector | None:
         if not params.uses_staticity:
             self._detector_off_reason = "w_staticity is 0"
             return None
+        if str(values["detector"]) == "none" and self._injected_detector is None:
+            self._detector_off_reason = "detector is none"
+            return None
+        try:
+            return self._staged.pop(_staging_key("detector", values), None) or self._make_detector(values)  # type: ignore[return-value]
+        except ComponentError as error:
+            self._detector_off_reason = str(error)
+            self.get_logger().error(f"staticity switched off: {error}")
+            return None
+
+    def _make_detector(self, values: Mapping[str, object]) -> Detector | None:
+        """The detector the values name (None for ``none``); ComponentError when it cannot be built."""
         if self._injected_detector is not None:
             return self._injected_detector
         choice = str(values["detector"])
         if choice == "none":
-            self._detector_off_reason = "detector is none"
             return None
         try:
             if choice == "hog":
@@ -262,9 +312,7 @@ class MemorabilityNode(Node):
                 float(values["detector_score_threshold"]), resolve_device(str(values["device"])),  # type: ignore[arg-type]
             )  # fmt: skip
         except (DetectorUnavailable, RuntimeError, ValueError, OSError) as error:
-            self._detector_off_reason = str(error)
-            self.get_logger().error(f"staticity switched off: {error}")
-            return None
+            raise ComponentError(f"detector {choice} cannot be built: {error}") from error
 
     # --- input ----------------------------------------------------------------------------------
 

@@ -37,14 +37,16 @@ from dmc_mapping.core.scene_retrieval import (
 from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
-from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
+from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
+from dmc_mapping.ros.qos import RESULT_QOS
+from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "scene_classifier_node"
-SCENE_TOPIC = "/scene_classifier/scene"
+SCENE_TOPIC = "scene_classifier/scene"
 DEVICES = ("auto", "cpu", "cuda")
 PREPROCESSING_CHOICES = ("resmem", "imagenet")
 #: reference images embedded per trunk call
@@ -54,11 +56,13 @@ _RETRIEVAL = RetrievalParams()
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (subscribed once) ---
-    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+    ParamSpec("image_topic", "camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
-    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
-              choices=TRANSPORTS, read_only=True),
-    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
+    ParamSpec("image_transport", "auto", "auto: whichever of raw and compressed has publishers; raw: "
+              "sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.", choices=TRANSPORTS, read_only=True),
+    ParamSpec("max_image_pixels", DEFAULT_MAX_IMAGE_PIXELS, "Frames larger than this (width x height, read from "
+              "the header before decoding) are refused as bad_image.", min=1, max=2**31 - 1),
+    ParamSpec("odom_topic", "odom", "nav_msgs/Odometry, used only for min_process_distance.", read_only=True),
     ParamSpec("min_process_distance", 0.0, "Skip frames taken less than this path length (m) after the last "
               "processed frame; 0 processes every frame. Frames without odometry are processed.",
               min=0.0, max=10000.0),
@@ -132,6 +136,10 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
     return None
 
 
+#: what a parameter change or a reload builds before it is swapped in: model, references, classifier
+_Staged = tuple["Model", "ReferenceClasses | None", "SceneClassifier | None"]
+
+
 @dataclass(frozen=True)
 class Model:
     """The embedding pipeline: shared engine (trunk) and this node's head."""
@@ -154,25 +162,23 @@ class SceneClassifierNode(Node):
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self)
         self._lock = threading.Lock()  # guards the state below, shared by executor and worker threads
-        self._build_lock = threading.Lock()  # one (slow) model/reference build at a time
-        self._changed: set[str] = set()
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=parameter_refusal)
+        self._staged: tuple[dict[str, object], _Staged] | None = None  # built by a checked parameter change
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters)
         values = self._params.values
         self._odometry = OdometryTracker(self._stats, lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._model: Model | None = None
         self._references: ReferenceClasses | None = None
         self._classifier: SceneClassifier | None = None
-        self._model_error = ""
-        self._classes_error = ""
 
         # Build before any frame can arrive, so start-up errors show at once.
-        self._rebuild(_MODEL_KEYS | _CLASS_KEYS)
+        self._start()
         self._publisher = self.create_publisher(DiagnosticArray, SCENE_TOPIC, RESULT_QOS)
         self._worker: LatestFrameWorker[CameraFrame] = LatestFrameWorker(self._process, self._stats, f"{node_name}_worker")
         create_image_subscription(
-            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
-        )
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._odometry.on_odometry, SENSOR_QOS)
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
+            max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
+        )  # fmt: skip
+        SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         # Its own group: with a multi-threaded executor a reload does not hold up image callbacks.
         self.create_service(Trigger, "~/reload_classes", self._on_reload, callback_group=MutuallyExclusiveCallbackGroup())
         classes = self._classifier.classes if self._classifier is not None else ()
@@ -183,41 +189,69 @@ class SceneClassifierNode(Node):
 
     # --- parameters, model, references ------------------------------------------------------
 
+    def _check_parameters(self, candidate: Mapping[str, object]) -> str | None:
+        """Refuse a change that would leave the node without a working model: a new model or class
+        folder is built here, before anything is applied, and swapped in only once it works. An
+        empty ``scene_classes_dir`` is accepted: it switches classification off on purpose."""
+        reason = parameter_refusal(candidate)
+        if reason is not None or not hasattr(self, "_params"):  # at start-up a failing model leaves the node idle
+            return reason
+        changed = {name for name, value in candidate.items() if self._params.values.get(name) != value}
+        if not changed & (_MODEL_KEYS | _CLASS_KEYS | _RULE_KEYS):
+            return None
+        try:
+            staged = self._prepare(candidate, changed)
+        except ValueError as error:
+            return str(error)
+        with self._lock:
+            self._staged = (dict(candidate), staged)
+        return None
+
     def _on_parameters(self, changed: dict[str, object]) -> None:
+        """Swap in what ``_check_parameters`` built for exactly these values."""
         with self._lock:
-            self._changed.update(changed)
+            staged, self._staged = self._staged, None
+        if staged is not None and staged[0] == self._params.values:
+            self._install(*staged[1])
 
-    def _pending_changes(self) -> set[str]:
+    def _prepare(self, values: Mapping[str, object], changed: set[str]) -> _Staged:
+        """Model, references and classifier for ``values``; ValueError with the reason when they
+        cannot be built. Nothing the node uses is touched."""
         with self._lock:
-            changed, self._changed = self._changed, set()
-        return changed
-
-    def _rebuild(self, changed: set[str]) -> str | None:
-        """Rebuild what ``changed`` invalidates; the error that leaves the node without classes, or None."""
-        with self._build_lock:
-            values = dict(self._params.values)
             model, references = self._model, self._references
-            if changed & _MODEL_KEYS or model is None:
-                model = self._build_model(values)
-                references = None
-            if model is not None and (changed & (_MODEL_KEYS | _CLASS_KEYS) or references is None):
-                references = self._read_references(values, model)
-            classifier = None
-            if references is not None:
-                classifier = SceneClassifier(references, retrieval_params(values))
-                if classifier.uncalibrated:
-                    self.get_logger().warning(
-                        f"per-class rejection: classes {list(classifier.uncalibrated)} have a single reference "
-                        "and cannot be calibrated; they are never rejected"
-                    )
-            with self._lock:
-                self._model, self._references, self._classifier = model, references, classifier
-            error = self._model_error if model is None else self._classes_error if references is None else None
-            self._stats.set("classes", len(classifier.classes) if classifier else 0)
-            self._stats.set("state", "classifying" if classifier else f"idle: {error}")
-            return error
+        if changed & _MODEL_KEYS or model is None:
+            model = self._build_model(values)
+            references = None
+        if not str(values["scene_classes_dir"]):
+            return model, None, None
+        if changed & (_MODEL_KEYS | _CLASS_KEYS) or references is None:
+            references = self._read_references(values, model)
+        classifier = SceneClassifier(references, retrieval_params(values))
+        if classifier.uncalibrated:
+            self.get_logger().warning(
+                f"per-class rejection: classes {list(classifier.uncalibrated)} have a single reference "
+                "and cannot be calibrated; they are never rejected"
+            )
+        return model, references, classifier
 
-    def _build_model(self, values: Mapping[str, object]) -> Model | None:
+    def _install(self, model: Model | None, references: ReferenceClasses | None, classifier: SceneClassifier | None,
+                 error: str = "") -> None:  # fmt: skip
+        with self._lock:
+            self._model, self._references, self._classifier = model, references, classifier
+        self._stats.set("classes", len(classifier.classes) if classifier else 0)
+        if classifier is None and not error:
+            error = "scene_classes_dir is not set: set it and call ~/reload_classes"
+        self._stats.set("state", "classifying" if classifier else f"idle: {error}")
+
+    def _start(self) -> None:
+        """Build what the start-up parameters name; a failure leaves the node idle, with the reason."""
+        try:
+            self._install(*self._prepare(self._params.values, _MODEL_KEYS | _CLASS_KEYS))
+        except ValueError as error:
+            self.get_logger().error(str(error))
+            self._install(None, None, None, str(error))
+
+    def _build_model(self, values: Mapping[str, object]) -> Model:
         from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
         from dmc_mapping.models.engine import get_engine
         from dmc_mapping.models.heads import SceneEmbedder, load_head
@@ -235,24 +269,16 @@ class SceneClassifierNode(Node):
                         f"the node uses {values['preprocessing']}"
                     )
         except (CheckpointError, RuntimeError, ValueError, OSError) as error:
-            self._model_error = f"cannot build the embedding ({spec.describe()}): {error}"
-            self.get_logger().error(self._model_error)
-            return None
+            raise ValueError(f"cannot build the embedding ({spec.describe()}): {error}") from error
         return Model(engine, SceneEmbedder(head, engine.device))
 
-    def _read_references(self, values: Mapping[str, object], model: Model) -> ReferenceClasses | None:
+    def _read_references(self, values: Mapping[str, object], model: Model) -> ReferenceClasses:
         folder = str(values["scene_classes_dir"])
-        if not folder:
-            self._classes_error = "scene_classes_dir is not set: set it and call ~/reload_classes"
-            self.get_logger().error(self._classes_error)
-            return None
         started = time.monotonic()
         try:
             references = ReferenceClasses.from_folder(folder, model.embed)
         except (SceneClassesError, ValueError, RuntimeError) as error:
-            self._classes_error = f"no usable scene classes: {error}"
-            self.get_logger().error(self._classes_error)
-            return None
+            raise ValueError(f"no usable scene classes: {error}") from error
         for skipped in references.skipped:
             self.get_logger().warning(f"scene classes: skipped {skipped.path} ({skipped.reason})")
         self._stats.set("reference_files_skipped", len(references.skipped))
@@ -261,15 +287,20 @@ class SceneClassifierNode(Node):
         return references
 
     def _on_reload(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        error = self._rebuild(self._pending_changes() | _CLASS_KEYS)
-        with self._lock:
-            references = self._references
-        response.success = error is None
-        if references is not None and error is None:
-            counts = ", ".join(f"{name} ({n})" for name, n in references.counts().items())
-            response.message = f"{len(references.classes)} classes: {counts}; {len(references.skipped)} files skipped"
-        else:
-            response.message = str(error)
+        """Re-read the class folders; a failed reload keeps the classes in use."""
+        if not str(self._params["scene_classes_dir"]):
+            response.success, response.message = False, "scene_classes_dir is not set"
+            return response
+        try:
+            model, references, classifier = self._prepare(self._params.values, set(_CLASS_KEYS))
+        except ValueError as error:
+            self.get_logger().error(f"~/reload_classes: {error}")
+            response.success, response.message = False, str(error)
+            return response
+        self._install(model, references, classifier)
+        counts = ", ".join(f"{name} ({n})" for name, n in references.counts().items())  # type: ignore[union-attr]
+        response.success = True
+        response.message = f"{len(references.classes)} classes: {counts}; {len(references.skipped)} files skipped"  # type: ignore[union-attr]
         return response
 
     # --- input ----------------------------------------------------------------------------------
@@ -284,9 +315,6 @@ class SceneClassifierNode(Node):
 
     def _process(self, frame: CameraFrame) -> None:
         started = time.monotonic()
-        changed = self._pending_changes()
-        if changed:
-            self._rebuild(changed)
         with self._lock:
             model, classifier = self._model, self._classifier
         if model is None or classifier is None:

@@ -4,8 +4,8 @@ A frame lost in DDS (a best-effort fragment that never came, a reader history th
 never reaches a callback, so nothing downstream can count it. What a node can see is the cadence
 of the stamps it does get: a camera at 30 Hz stamps frames 33 ms apart, and a 100 ms gap means two
 frames went missing. The period is a low percentile of the recent forward steps, so losses (which
-only lengthen steps) do not stretch it; a gap longer than ``max_gap_s`` is a pause of the stream
-(a stopped camera, a paused bag), not loss, and is counted as such.
+only lengthen steps) do not stretch it; a gap longer than ``max_gap_s`` or ``MAX_GAP_PERIODS``
+periods is a pause of the stream (a stopped camera, a paused bag), not loss, and is counted as such.
 """
 
 from __future__ import annotations
@@ -22,6 +22,10 @@ MIN_STEPS = 5
 GAP_FACTOR = 1.5
 #: percentile of the recent steps taken as the period
 PERIOD_PERCENTILE = 25.0
+#: a gap longer than this many periods is a pause, whatever ``max_gap_s`` allows
+MAX_GAP_PERIODS = 100
+#: stamps closer than this are not a camera's cadence (synthetic or counter stamps): no loss is counted
+MIN_PERIOD_NS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -52,10 +56,10 @@ class StreamCadence:
                 self._steps.clear()
             return CadenceUpdate(0, False)
         step = stamp_ns - last
-        if step > self.max_gap_ns:
-            return CadenceUpdate(0, True)
         period = self.period_ns
+        if step > self.max_gap_ns or (period is not None and step > MAX_GAP_PERIODS * period):
+            return CadenceUpdate(0, True)
         self._steps.append(step)
-        if period is None or period <= 0 or step <= GAP_FACTOR * period:
+        if period is None or period < MIN_PERIOD_NS or step <= GAP_FACTOR * period:
             return CadenceUpdate(0, False)
         return CadenceUpdate(max(round(step / period) - 1, 0), False)
