@@ -258,3 +258,19 @@ def test_the_real_backbone_cache_on_ray_equals_the_local_one(ray_cluster, tmp_pa
     local = ScoreCache.load(tmp_path / "local.npz")
     assert local.fingerprint["memorability"].startswith("resmem ") and len(local) == 16
     assert_same_cache(local, ScoreCache.load(tmp_path / "ray.npz"))
+
+
+@pytest.mark.slow
+def test_bench_datasets_times_the_cache_on_ray_against_local_and_keeps_the_callers_cluster(ray_cluster, tmp_path):
+    import ray
+
+    out = tmp_path / "bench.json"
+    assert main(["bench", "datasets", "--frames", "16", "--no-replay", "--engine", "ray", "--backbone", "tiny",
+                 "--device", "cpu", "--chunk-frames", "8", "--json", str(out)]) == 0
+    figures = json.loads(out.read_text())
+    assert figures["cache_frames"] == 16 and figures["cache_local_fps"] > 0
+    for workers in (1, 2):
+        assert figures[f"cache_ray{workers}_identical"] is True
+        assert figures[f"cache_ray{workers}_chunks"] == 2
+        assert figures[f"cache_ray{workers}_vs_local"] > 0
+    assert ray.is_initialized()  # the bench joined this module's cluster and left it running

@@ -4,18 +4,25 @@ Conversion: a 640x480 St. Lucia-format video (MJPG .avi, rendered synthetic road
 fGPS file are converted to a raw rgb8 bag and to a JPEG bag; the figure is frames per second of
 the whole converter (video decode, ENU, serialisation, write). Replay: the raw bag is published
 as fast as a reliable subscriber in another context takes it, then in lock-step with a stand-in
-decision responder (the per-image round trip the mapper adds). All figures come from one run.
+decision responder (the per-image round trip the mapper adds). With ``--engine``, ``evaluate
+cache`` runs over the JPEG bag: frames per second of the local engine, and with ``--engine ray``
+of Ray with 1 and 2 workers (the machine's cores split between them) as ratios to the local run,
+the workers' start-up and the overhead per chunk (worker time not spent scoring: reading,
+sending, scheduling). All figures come from one run.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import os
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -26,6 +33,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=150, help="video frames to convert and replay (default 150)")
     parser.add_argument("--json", type=Path, help="also write the figures to this JSON file")
     parser.add_argument("--no-replay", action="store_true", help="conversion only (no DDS)")
+    parser.add_argument("--engine", choices=("local", "ray"), help="also time evaluate cache on the JPEG bag: "
+                        "local, or local against Ray with 1 and 2 workers")
+    parser.add_argument("--backbone", default="resnet152_imagenet", help="evaluate cache's backbone (tiny: a quick run)")
+    parser.add_argument("--device", default="auto", help="evaluate cache's device: auto | cpu | cuda")
+    parser.add_argument("--chunk-frames", type=int, default=16, help="images per Ray chunk (default %(default)s)")
+    parser.add_argument("--address", default="", help="Ray cluster for the Ray runs (default: a Ray instance here)")
 
 
 def _make_stlucia(folder: Path, frames: int) -> tuple[Path, Path]:
@@ -118,9 +131,64 @@ def _replay(bag: Path, lockstep: bool) -> dict[str, float]:
     return result
 
 
+def _cache_figures(bag: Path, args: argparse.Namespace, folder: Path) -> dict[str, object]:
+    """evaluate cache over ``bag``: local, then (``--engine ray``) Ray with 1 and 2 workers."""
+    from dmc_mapping.evaluation.cache import CacheSettings, NetworkProducers, build_cache
+
+    cores = os.cpu_count() or 1
+    settings = CacheSettings(backbone=args.backbone, device=args.device, threads=cores)
+    started = time.perf_counter()
+    producers = NetworkProducers(settings)
+    built = time.perf_counter()
+    local = build_cache([bag], producers, progress=False)
+    local_fps = len(local) / (time.perf_counter() - built)
+    figures: dict[str, object] = {"cache_backbone": args.backbone, "cache_frames": len(local),
+                                  "cache_local_fps": round(local_fps, 2), "cache_local_start_s": round(built - started, 2)}
+    print(f"evaluate cache, local ({cores} threads)  : {local_fps:7.2f} frames/s  "
+          f"(networks built in {built - started:.1f} s)")
+    if args.engine == "ray":
+        figures.update(_ray_figures(bag, args, settings, local, local_fps, folder))
+    return figures
+
+
+def _ray_figures(bag: Path, args: argparse.Namespace, settings: Any, local: Any, local_fps: float,
+                 folder: Path) -> dict[str, object]:
+    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray, connect, require_ray
+
+    ray = require_ray()
+    started_here = connect(ray, args.address)  # one Ray instance for both runs: its start-up is no run's
+    figures: dict[str, object] = {"cache_chunk_frames": args.chunk_frames}
+    try:
+        for workers in (1, 2):
+            threads = max(1, (os.cpu_count() or 1) // workers)
+            options = RayOptions(workers=workers, chunk_frames=args.chunk_frames, chunks_dir=folder / f"chunks_{workers}")
+            cache, stats = build_cache_on_ray([bag], dataclasses.replace(settings, threads=threads),
+                                              folder / f"ray_{workers}.npz", options=options, progress=False)
+            fps = len(cache) / stats.scoring_s
+            ratio = fps / local_fps
+            identical = cache.fingerprint == local.fingerprint and all(
+                np.array_equal(array, local.arrays[name], equal_nan=True) for name, array in cache.arrays.items())
+            prefix = f"cache_ray{workers}"
+            figures.update({f"{prefix}_fps": round(fps, 2), f"{prefix}_vs_local": round(ratio, 3),
+                            f"{prefix}_start_s": round(stats.startup_s, 2),
+                            f"{prefix}_overhead_per_chunk_ms": round(1000 * stats.overhead_per_chunk_s, 1),
+                            f"{prefix}_chunks": stats.computed, f"{prefix}_identical": identical})
+            print(f"evaluate cache, ray {workers} worker{'s' if workers > 1 else ' '} ({threads} threads): {fps:7.2f} "
+                  f"frames/s  (x{ratio:.2f} local; workers started in {stats.startup_s:.1f} s, "
+                  f"{1000 * stats.overhead_per_chunk_s:.0f} ms overhead a chunk of {args.chunk_frames}, "
+                  f"{'identical' if identical else 'DIFFERENT'} arrays)")
+    finally:
+        if started_here:
+            ray.shutdown()
+    return figures
+
+
 def run(args: argparse.Namespace) -> int:
     if args.frames < 2:
         print("dmc-mapping bench datasets: --frames must be at least 2", file=sys.stderr)
+        return 2
+    if args.chunk_frames < 1:
+        print("dmc-mapping bench datasets: --chunk-frames must be at least 1", file=sys.stderr)
         return 2
     figures: dict[str, object] = {"frames": args.frames, "size": f"{WIDTH}x{HEIGHT}"}
     with tempfile.TemporaryDirectory(prefix="dmc_bench_datasets_") as tmp:
@@ -144,6 +212,14 @@ def run(args: argparse.Namespace) -> int:
             print(f"replay raw, lock-step (stand-in): {step['images_per_s']:7.1f} images/s  "
                   f"({int(step['answered'])}/{int(step['images'])} answered)")
             figures["lockstep_vs_free_ratio"] = round(step["images_per_s"] / free["images_per_s"], 3)
+        if args.engine:
+            from dmc_mapping.evaluation.cache_format import CacheError
+
+            try:
+                figures.update(_cache_figures(folder / "compressed", args, folder))
+            except CacheError as exc:
+                print(f"dmc-mapping bench datasets: {exc}", file=sys.stderr)
+                return 2
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(figures, indent=2) + "\n")

@@ -202,7 +202,7 @@ def build_cache_on_ray(
     stats = RayRunStats(chunks=len(specs), resumed=len(results))
     todo = {spec for spec in specs if spec not in results}
     if todo:
-        started_here = _connect(ray, options.address)
+        started_here = connect(ray, options.address)
         actors: list[Any] = []
         try:
             _start_workers(ray, actors, settings, scene_classes, options, existing, stats)
@@ -283,7 +283,7 @@ def _raw_chunks(bag: Path, plan: TraversalPlan, trajectory: Any,
         reader.close()
 
 
-def _connect(ray: Any, address: str) -> bool:
+def connect(ray: Any, address: str) -> bool:
     """Join the cluster at ``address`` (or start a private instance here); True when this call did,
     so the run also ends it. A process already connected (a notebook, a test) keeps its connection."""
     if ray.is_initialized():
@@ -314,7 +314,7 @@ def _start_workers(ray: Any, actors: list[Any], settings: CacheSettings, scene_c
     if wanted > fit:
         print(f"evaluate cache: {wanted} workers asked, the cluster's free resources ({_resources(free)}) fit {fit}: "
               "the others start when resources free up (or an autoscaler adds nodes)", file=sys.stderr)
-    print(f"starting {wanted} Ray workers ({cpus} CPUs{f', {gpus} GPUs' if gpus else ''} each) ...",
+    print(f"starting {wanted} Ray worker(s) ({cpus} CPU(s){f', {gpus:g} GPU(s)' if gpus else ''} each) ...",
           file=sys.stderr, flush=True)
     started = time.perf_counter()
     actor_class = ray.remote(ChunkScorer).options(num_cpus=cpus, num_gpus=gpus)
