@@ -262,3 +262,73 @@ def test_lockstep_through_the_real_mapper_gives_one_decision_per_image(bag: Path
     stamps = [s for s, _ in iter_images(bag)]
     assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
     assert decisions == stamps
+
+
+def _corrupt_one_image(bag: Path, tmp_path: Path) -> Path:
+    """A copy of ``bag`` whose 5th image's CDR claims a frame id of 4 GB: it no longer deserialises."""
+    copy = tmp_path / "one_corrupt_message"
+    shutil.copytree(bag, copy)
+    mcap = next(copy.glob("*.mcap"))
+    reader = open_reader(copy)
+    try:
+        raws = [bytes(raw) for c, _, raw in reader.messages() if c.topic == "/camera/image_raw"]
+    finally:
+        reader.close()
+    data = mcap.read_bytes()
+    at = data.index(raws[4])
+    frame_id_length = at + 4 + 8  # encapsulation header, then the stamp's sec and nanosec
+    mcap.write_bytes(data[:frame_id_length] + b"\xf0\xff\xff\xff" + data[frame_id_length + 4:])
+    return copy
+
+
+def _undercounted(bag: Path, tmp_path: Path) -> Path:
+    """A copy whose index promises 5 images more than the storage holds (a chunk lost on the way)."""
+    copy = tmp_path / "short"
+    shutil.copytree(bag, copy)
+    metadata = copy / "metadata.yaml"
+    text = metadata.read_text()
+    marker = "    topic_metadata:\n      name: /camera/image_raw\n"
+    before, after = text.split(marker)
+    head, _, count = before.rpartition("message_count: ")
+    metadata.write_text(f"{head}message_count: {int(count) + 5}\n{marker}{after}")
+    return copy
+
+
+def test_unreadable_messages_fail_the_replay_with_the_count_unless_skip_corrupt(bag: Path, tmp_path: Path) -> None:
+    corrupt = _corrupt_one_image(bag, tmp_path)
+    short = _undercounted(bag, tmp_path)
+    for path, words in [(corrupt, "does not deserialise"), (short, "5 of 65 messages could not be read")]:
+        result = _cli(str(path), "--quiet", "--rate", "0", "--wait-subscribers", "0")
+        assert result.returncode == 2, result.stdout + result.stderr
+        assert words in result.stderr and "--skip-corrupt" in result.stderr and "Traceback" not in result.stderr
+    result = _cli(str(corrupt), "--quiet", "--rate", "0", "--wait-subscribers", "0", "--skip-corrupt")
+    assert result.returncode == 0, result.stderr
+    assert "published 59 messages (19 images)" in result.stdout
+    assert "skipped as corrupt: 1 of 60 messages could not be read (1 do not deserialise)" in result.stdout
+    result = _cli(str(short), "--quiet", "--rate", "0", "--wait-subscribers", "0", "--skip-corrupt")
+    assert result.returncode == 0 and "skipped as corrupt: 5 of 65" in result.stdout, result.stdout
+
+
+def test_lockstep_into_a_namespace_reaches_a_mapper_there(bag: Path, tmp_path: Path) -> None:
+    from rclpy.parameter import Parameter
+
+    from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
+    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
+
+    side = _Spinner("namespaced_mapper_host")
+    mapper = DmcMapperNode(context=side.context, namespace="/robot1", parameter_overrides=[
+        Parameter("map_path", value=str(tmp_path / "map.db")), Parameter("strategy", value="distance")])
+    side.executor.add_node(mapper)
+    try:
+        options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=30.0, wait_for_subscribers_s=30.0,
+                                namespace="robot1")
+        with BagReplayer(bag, options) as replayer:
+            assert replayer.options.topic("/camera/image_raw") == "/robot1/camera/image_raw"
+            counts = replayer.run()
+    finally:
+        side.executor.remove_node(mapper)
+        mapper.destroy_node()
+        side.close()
+    assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
+    with pytest.raises(ValueError, match="namespace"):
+        ReplayOptions(namespace="robot 1").validate()

@@ -317,20 +317,76 @@ def decode_image(msg: Any) -> np.ndarray:
     return pixels[:, :, ::-1].copy() if msg.encoding == "bgr8" else pixels.copy()
 
 
-def iter_messages(path: Path | str, topics: tuple[str, ...]) -> Iterator[tuple[str, int, Any]]:
-    """(topic, bag timestamp ns, deserialised message) in bag order for the given topics."""
+@dataclass
+class ReadReport:
+    """What a pass over a bag could read: messages its index lists, messages read, and the unreadable."""
+
+    expected: int = 0  # messages the bag's index lists for the topics read
+    read: int = 0  # messages read and deserialised
+    corrupt: int = 0  # messages read whose bytes do not deserialise
+    stopped: str = ""  # why the storage reader gave up before the end ("" when it did not)
+
+    @property
+    def unreadable(self) -> int:
+        """Messages the index promises that could not be delivered whole."""
+        return max(self.expected - self.read, 0)
+
+    def describe(self) -> str:
+        text = f"{self.unreadable} of {self.expected} messages could not be read"
+        details = [f"{self.corrupt} do not deserialise"] if self.corrupt else []
+        if self.stopped:
+            details.append(f"the reader stopped: {self.stopped}")
+        return text + (f" ({'; '.join(details)})" if details else "")
+
+
+def iter_checked(
+    path: Path | str, topics: tuple[str, ...], skip_corrupt: bool = False, report: ReadReport | None = None
+) -> Iterator[tuple[Any, int, bytes, Any]]:
+    """(connection, bag timestamp ns, raw CDR, deserialised message) in bag order, every message checked.
+
+    A message whose bytes do not deserialise, a storage that fails part-way and a bag that yields
+    fewer messages than its index lists (a damaged chunk read as nothing) are all unreadable. By
+    default the first is a BagError naming the bag and the count; with ``skip_corrupt`` they are
+    counted in ``report`` and the pass goes on with what can be read.
+    """
+    report = report if report is not None else ReadReport()
     reader = open_reader(path)
     try:
         connections = [c for c in reader.connections if c.topic in topics]
-        if not connections:   # rosbags reads every topic when given none
+        if not connections:  # rosbags reads every topic when given none
             return
-        try:
-            for connection, timestamp, raw in reader.messages(connections=connections):
-                yield connection.topic, int(timestamp), typestore().deserialize_cdr(raw, connection.msgtype)
-        except Exception as exc:
-            raise BagError(f"bag {path} is corrupt or truncated: {exc}") from None
+        report.expected += sum(int(c.msgcount) for c in connections)
+        messages = reader.messages(connections=connections)
+        while True:
+            try:
+                connection, timestamp, raw = next(messages)
+            except StopIteration:
+                break
+            except Exception as exc:  # rosbags raises several types for damaged storage
+                report.stopped = f"{type(exc).__name__}: {exc}"
+                break
+            try:
+                msg = typestore().deserialize_cdr(raw, connection.msgtype)
+            except Exception as exc:
+                report.corrupt += 1
+                if not skip_corrupt:
+                    raise BagError(f"bag {path}: a {connection.topic} message at {timestamp} ns does not "
+                                   f"deserialise ({exc}); --skip-corrupt goes on without it") from None  # fmt: skip
+                continue
+            report.read += 1
+            yield connection, int(timestamp), raw, msg
     finally:
         reader.close()
+    if report.unreadable and not skip_corrupt:
+        raise BagError(f"bag {path} is corrupt or truncated: {report.describe()}; --skip-corrupt goes on without them")
+
+
+def iter_messages(
+    path: Path | str, topics: tuple[str, ...], skip_corrupt: bool = False, report: ReadReport | None = None
+) -> Iterator[tuple[str, int, Any]]:
+    """(topic, bag timestamp ns, deserialised message) in bag order for the given topics (see ``iter_checked``)."""
+    for connection, timestamp, _raw, msg in iter_checked(path, topics, skip_corrupt, report):
+        yield connection.topic, timestamp, msg
 
 
 def read_labels_from_bag(path: Path | str) -> dict[int, str]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import importlib
+import re
 import sys
 import threading
 import time
@@ -21,10 +22,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dmc_mapping.datasets.bag_io import IMAGE_TYPES, ODOM_TYPE, BagError, open_reader, raw_header_stamp, summarize
+from dmc_mapping.datasets.bag_io import (
+    IMAGE_TYPES,
+    ODOM_TYPE,
+    BagError,
+    ReadReport,
+    iter_checked,
+    raw_header_stamp,
+    summarize,
+)
 
 DECISIONS_TOPIC = "/visual_map/decisions"
 CLOCK_TOPIC = "/clock"
+#: a ROS namespace: tokens of letters, digits and underscores, not starting with a digit, separated by /
+_NAMESPACE = re.compile(r"/?([A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*)?/?")
 
 
 @dataclass(frozen=True)
@@ -37,7 +48,11 @@ class ReplayOptions:
     decisions_topic: str = DECISIONS_TOPIC
     remaps: Mapping[str, str] = field(default_factory=dict)
     publish_clock: bool = True
-    reliable: bool = False              # publish sensor topics reliably even without lock-step
+    #: publish camera and odometry reliably (as a recorder or driver usually offers them); the
+    #: subscribers follow their publishers, and a best-effort 640x480 raw frame is lost half the time
+    reliable: bool = True
+    namespace: str = ""  # replay into this namespace: /camera/image_raw becomes /<namespace>/camera/image_raw
+    skip_corrupt: bool = False  # go on past unreadable messages (counted) instead of failing
     wait_for_subscribers_s: float = 5.0  # before the first message, wait this long for an image subscriber
     #: once they are seen, wait this long more: a subscriber's side of a match can lag the
     #: publisher's, and a message sent in that gap is lost on a best-effort subscription
@@ -52,6 +67,15 @@ class ReplayOptions:
             raise ValueError(f"subscriber wait {self.wait_for_subscribers_s!r} must be >= 0 s")
         if not self.settle_s >= 0.0:
             raise ValueError(f"settle time {self.settle_s!r} must be >= 0 s")
+        if not _NAMESPACE.fullmatch(self.namespace):
+            raise ValueError(f"namespace {self.namespace!r} is not a valid ROS namespace")
+
+    def topic(self, bag_topic: str) -> str:
+        """Where a bag topic is published: its remap, else the bag's name moved into ``namespace``."""
+        if bag_topic in self.remaps:
+            return self.remaps[bag_topic]
+        namespace = self.namespace.strip("/")
+        return f"/{namespace}/{bag_topic.lstrip('/')}" if namespace and bag_topic != CLOCK_TOPIC else bag_topic
 
 
 @dataclass
@@ -65,6 +89,7 @@ class ReplayCounts:
     timeouts: int = 0            # images whose answer did not come within the timeout
     skipped_topics: dict[str, str] = field(default_factory=dict)   # topic -> why it was not published
     elapsed_s: float = 0.0
+    read: ReadReport = field(default_factory=ReadReport)  # what could not be read (with skip_corrupt)
 
 
 def parse_remap(text: str) -> tuple[str, str]:
@@ -118,7 +143,7 @@ class BagReplayer:
             from dmc_mapping.ros.qos import RESULT_QOS
 
             self._decisions = self.node.create_subscription(
-                DiagnosticArray, self.options.decisions_topic, self._on_decision, RESULT_QOS)
+                DiagnosticArray, self.options.topic(self.options.decisions_topic), self._on_decision, RESULT_QOS)
 
     # ------------------------------------------------------------------------------ set-up
     def _create_node(self) -> Any:
@@ -163,8 +188,7 @@ class BagReplayer:
             except (ImportError, AttributeError, ValueError):
                 self.counts.skipped_topics[topic] = f"message type {msgtype} is not installed"
                 continue
-            name = self.options.remaps.get(topic, topic)
-            self._publishers[topic] = self.node.create_publisher(cls, name, self._qos_for(msgtype))
+            self._publishers[topic] = self.node.create_publisher(cls, self.options.topic(topic), self._qos_for(msgtype))
         self._clock = None
         if self.options.publish_clock and CLOCK_TOPIC not in self.summary.topics:   # a recorded /clock is replayed as is
             from rosgraph_msgs.msg import Clock
@@ -216,11 +240,10 @@ class BagReplayer:
         # Lock-step waits for an image's answer just before the NEXT image, so the odometry recorded
         # after an image is already out and the mapper can interpolate its pose instead of holding it.
         unanswered: int | None = None
-        reader = open_reader(self.bag)
         try:
-            connections = [c for c in reader.connections if c.topic in self._publishers]
+            messages = iter_checked(self.bag, tuple(self._publishers), options.skip_corrupt, counts.read)
             try:
-                for connection, timestamp, raw in reader.messages(connections=connections):
+                for connection, timestamp, raw, _msg in messages:
                     if wall_anchor is None:
                         wall_anchor, bag_anchor = time.monotonic(), timestamp
                     if connection.topic == image_topic and unanswered is not None:
@@ -247,10 +270,9 @@ class BagReplayer:
                         self.on_progress(counts.images, images_total)
                 if unanswered is not None:
                     self._wait_for_answer(unanswered)
-            except Exception as exc:
-                raise BagError(f"bag {self.bag} is corrupt or truncated after {counts.messages} messages: {exc}") from None
+            except BagError as exc:
+                raise BagError(f"{exc} (after {counts.messages} messages were published)") from None
         finally:
-            reader.close()
             counts.elapsed_s = time.monotonic() - started
         return counts
 
@@ -312,7 +334,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--remap", action="append", default=[], metavar="FROM:=TO", help="publish topic FROM as TO")
     parser.add_argument("--clock", action=argparse.BooleanOptionalAction, default=d.publish_clock,
                         help="publish /clock from the bag time (default on)")
-    parser.add_argument("--reliable", action="store_true", help="publish images and odometry reliably without lock-step")
+    parser.add_argument("--reliable", action=argparse.BooleanOptionalAction, default=d.reliable,
+                        help="publish images and odometry reliably (default; --no-reliable: best effort)")
+    parser.add_argument("--namespace", default=d.namespace,
+                        help="replay into this namespace (/camera/image_raw -> /NS/camera/image_raw; lock-step "
+                             "waits for /NS/visual_map/decisions)")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="go on past messages that cannot be read, and report them (default: fail)")
     parser.add_argument("--wait-subscribers", type=float, default=d.wait_for_subscribers_s,
                         help="seconds to wait for an image subscriber before starting (default %(default)s)")
     parser.add_argument("--settle", type=float, default=d.settle_s,
@@ -326,8 +354,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         options = ReplayOptions(rate=args.rate, lockstep=args.lockstep, lockstep_timeout_s=args.lockstep_timeout,
                                 decisions_topic=args.decisions_topic, remaps=dict(parse_remap(r) for r in args.remap),
-                                publish_clock=args.clock, reliable=args.reliable,
-                                wait_for_subscribers_s=args.wait_subscribers, settle_s=args.settle)
+                                publish_clock=args.clock, reliable=args.reliable, namespace=args.namespace,
+                                skip_corrupt=args.skip_corrupt, wait_for_subscribers_s=args.wait_subscribers,
+                                settle_s=args.settle)
         options.validate()
         summarize(args.bag)
     except (ValueError, BagError) as exc:
@@ -354,5 +383,7 @@ def run(args: argparse.Namespace) -> int:
         line += f"; {counts.answered} answered, {counts.timeouts} timed out"
     for topic, why in counts.skipped_topics.items():
         line += f"; skipped {topic}: {why}"
+    if counts.read.unreadable:
+        line += f"; skipped as corrupt: {counts.read.describe()}"
     print(line)
     return 0
