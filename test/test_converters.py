@@ -265,3 +265,15 @@ def test_nordland_video_frames_take_the_video_rate(tmp_path: Path) -> None:
     assert [round((o[0] - odom[0][0]) / 1e6) for o in odom[:3]] == [0, 500, 1000]
     assert odom[1][1] == pytest.approx(odom[2][1] / 2, rel=1e-3)     # east, interpolated half-way
     assert abs(odom[0][3]) < 1e-3                                     # heading east
+
+
+def test_unreadable_source_frames_exit_non_zero_with_the_count_unless_skip_corrupt(tmp_path: Path) -> None:
+    _frames_folder(tmp_path / "imgs", [1, 2, 3, 4])
+    (tmp_path / "imgs" / "images-00003.png").write_bytes(b"\x89PNG\r\n\x1a\n half a file")
+    args = ["frames", "--images", str(tmp_path / "imgs"), "--fps", "1", "--quiet"]
+    failed = _cli(*args, "--out", str(tmp_path / "a"))
+    assert failed.returncode == 1, failed.stderr
+    assert "1 of 4 source frames could not be read" in failed.stderr and "--skip-corrupt" in failed.stderr
+    assert "wrote 3 of 4 frames" in failed.stdout
+    accepted = _cli(*args, "--out", str(tmp_path / "b"), "--skip-corrupt")
+    assert accepted.returncode == 0 and "unreadable_frame 1" in accepted.stdout, accepted.stderr

@@ -310,6 +310,8 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--datum", help="ENU origin lat,lon[,alt] (default: the first fix)")
     parser.add_argument("--start-ns", type=int, default=DEFAULT_START_NS, help="stamp of the first frame, ns")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    parser.add_argument("--skip-corrupt", action="store_true",
+                        help="exit 0 when source frames could not be read (they are left out either way)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -363,4 +365,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"dmc-mapping convert {args.dataset}: {exc}", file=sys.stderr)
         return 2
     print("\n".join(report.lines()))
+    unreadable = report.skipped["unreadable_frame"]
+    if unreadable and not args.skip_corrupt:
+        print(f"dmc-mapping convert {args.dataset}: {unreadable} of {report.frames_read} source frames could not be "
+              f"read; the bag at {args.out} was written without them (--skip-corrupt accepts that)", file=sys.stderr)
+        return 1
     return 0
