@@ -257,3 +257,20 @@ def test_bench_scenes_runs_and_writes_its_figures(tmp_path) -> None:
     cpu = report["embedding"]["cpu (cpu)"]
     assert cpu["embed_ms_per_frame_batch1"] > 0 and cpu["embed_ms_per_frame_batch8"] > 0
     assert report["classification"]["classify_ms_mean_distance_d64"] > 0
+
+
+def test_bench_scenes_runs_on_an_exported_backend(tmp_path, monkeypatch) -> None:
+    import argparse
+    import json
+
+    from dmc_mapping.benchmarks import scenes as bench
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg_cache"))
+    parser = argparse.ArgumentParser()
+    bench.add_arguments(parser)
+    out = tmp_path / "bench.json"
+    argv = ["--backbone", "tiny", "--devices", "cpu", "--repeats", "1", "--references", "10", "--json", str(out)]
+    assert bench.run(parser.parse_args([*argv, "--inference-backend", "openvino"])) == 0
+    report = json.loads(out.read_text())
+    assert report["inference_backend"] == {"cpu": "openvino fp32"}
+    assert report["embedding"]["cpu (cpu)"]["embed_ms_per_frame_batch8"] > 0

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dmc_mapping.models.inference_backends import add_inference_arguments
+
 GOAL_SHARED_OVER_RESMEM = 1.15
 
 
@@ -26,6 +28,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--height", type=int, default=480, help="height of the generated frames")
     parser.add_argument("--device", default="cpu", help="auto | cpu | cuda")
     parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (0: torch's default)")
+    add_inference_arguments(parser, default_backend="torch")  # torch: figures comparable with earlier runs
     parser.add_argument("--references", type=int, default=100, help="scene reference embeddings to score against")
     parser.add_argument("--detector-weights", default="", help="also time the torchvision detector with this file")
     parser.add_argument("--json", dest="json_out", help="write the figures to this JSON file")
@@ -72,14 +75,16 @@ def run(args: argparse.Namespace) -> int:
     if args.threads > 0:
         set_torch_threads(args.threads)
     try:
-        scorer = get_resmem_scorer(args.device, args.threads)
-    except CheckpointError as error:
+        scorer = get_resmem_scorer(args.device, args.threads, backend=args.inference_backend, precision=args.precision)
+    except (CheckpointError, ValueError, RuntimeError) as error:
         print(f"dmc-mapping bench memorability: {error}", file=sys.stderr)
         return 1
     shared = scorer.engine
     # "Apart" = each node in its own process: its own engine, its own trunk pass (same weights here).
-    apart_scene = InferenceEngine(shared.spec, shared.device, shared.preprocessing, backbone=shared.backbone)
-    apart_resmem = InferenceEngine(shared.spec, shared.device, shared.preprocessing, backbone=shared.backbone)
+    apart_scene, apart_resmem = (
+        InferenceEngine(shared.spec, shared.device, shared.preprocessing, backbone=shared.backbone, exported=shared.exported)
+        for _ in range(2)
+    )
     embedder = SceneEmbedder(device=shared.device)
     references = np.random.default_rng(1).normal(size=(args.references, shared.feature_dim)).astype(np.float32)
     references /= np.linalg.norm(references, axis=1, keepdims=True)
@@ -142,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         "frames": args.frames,
         "frame_size": [args.width, args.height],
         "device": str(shared.device),
+        "inference_backend": f"{shared.backend} {shared.precision}",
         "torch_threads": torch_threads(),
         "hog": "opencv" if hog is not None else "unavailable in this OpenCV",
     }

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dmc_mapping.core.scene_retrieval import Aggregation, ReferenceClasses, Rejection, RetrievalParams, SceneClassifier
+from dmc_mapping.models.inference_backends import add_inference_arguments
 
 WIDTH, HEIGHT = 640, 480
 
@@ -29,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preprocessing", default="resmem", choices=("resmem", "imagenet"))
     parser.add_argument("--devices", default="auto", help="comma-separated: cpu,cuda; auto = cpu plus cuda when present")
     parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_inference_arguments(parser, default_backend="torch")  # torch: figures comparable with earlier runs
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions per batch size (median reported)")
     parser.add_argument("--classes", type=int, default=5)
     parser.add_argument("--references", type=int, default=100, help="references per class")
@@ -135,13 +137,15 @@ def run(args: argparse.Namespace) -> int:
     feature_dim = args.feature_dim
     try:
         for device in [] if args.no_embedding else _devices(args.devices):
-            engine = get_engine(spec, args.preprocessing, device, args.threads)
+            engine = get_engine(spec, args.preprocessing, device, args.threads, args.inference_backend, args.precision)
             report["torch_threads"] = torch_threads()
+            report.setdefault("inference_backend", {})[str(engine.device)] = f"{engine.backend} {engine.precision}"  # type: ignore[index]
             name = torch.cuda.get_device_name(engine.device) if engine.device.type == "cuda" else "cpu"
             feature_dim = engine.feature_dim
             figures = bench_embedding(engine, args.repeats, args.head_dim)
             report["embedding"][f"{engine.device} ({name})"] = figures  # type: ignore[index]
-            print(f"embedding on {engine.device} ({name}), {spec.describe()}, {WIDTH}x{HEIGHT} frames:")
+            print(f"embedding on {engine.device} ({name}), {spec.describe()}, {engine.backend} {engine.precision}, "
+                  f"{WIDTH}x{HEIGHT} frames:")
             for key, value in figures.items():
                 print(f"  {key:<32} {value:9.2f}")
     except (CheckpointError, RuntimeError, ValueError) as exc:
