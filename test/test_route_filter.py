@@ -15,10 +15,12 @@ def peaked(path: np.ndarray, at: float, params: FilterParams | None = None) -> R
     return route
 
 
-def test_grid_is_half_the_median_keyframe_spacing_and_maps_cells_to_nearest_rows():
+def test_grid_is_the_median_keyframe_spacing_and_maps_cells_to_nearest_rows():
     route = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]))
-    assert route.resolution == 1.0 and len(route.centres) == 12
-    assert route.cell_row.tolist() == [0, 0, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3]
+    assert route.resolution == 2.0 and len(route.centres) == 6
+    assert route.cell_row.tolist() == [0, 1, 2, 2, 3, 3]
+    finer = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]), FilterParams(resolution_m=1.0))
+    assert finer.cell_row.tolist() == [0, 0, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3]
     assert route.belief.sum() == pytest.approx(1.0)
 
 

@@ -33,9 +33,9 @@ ONE_SIGMA_MASS = 0.6827
 class FilterParams:
     """Motion and measurement model of :class:`RouteFilter` (defaults chosen on Nordland frames)."""
 
-    resolution_m: float = 0.0  # grid step along the route; 0 = half the median keyframe spacing
+    resolution_m: float = 0.0  # grid step along the route; 0 = the median keyframe spacing
     motion_noise: float = 0.1  # odometry error per metre travelled (fraction of the distance)
-    motion_noise_min_m: float = 0.0  # odometry error floor per query (metres); 0 = one grid step
+    motion_noise_min_m: float = 0.0  # odometry error floor per query (metres); 0 = half a grid step
     kidnap_probability: float = 1e-3  # share of belief spread uniformly each query (re-localization)
     measurement_gain: float = 0.2  # likelihood = exp(-gain * z), z = the candidate's score in std devs
     min_window_mass: float = 0.5  # below this belief inside the window the measurement is global
@@ -93,7 +93,7 @@ class RouteFilter:
         sorted_path = path[order]
         spacing = np.diff(sorted_path)
         positive = spacing[spacing > 0]
-        step = self.params.resolution_m or (0.5 * float(np.median(positive)) if positive.size else 1.0)
+        step = self.params.resolution_m or (float(np.median(positive)) if positive.size else 1.0)
         self.resolution = step
         self.origin = float(sorted_path[0])
         cells = math.floor((sorted_path[-1] - self.origin) / step) + 1
@@ -149,7 +149,7 @@ class RouteFilter:
     def predict(self, travelled_m: float) -> None:
         """Motion update: shift the belief by the odometry distance, blurred by its uncertainty."""
         params = self.params
-        floor = params.motion_noise_min_m or self.resolution
+        floor = params.motion_noise_min_m or 0.5 * self.resolution
         sigma = math.hypot(floor, params.motion_noise * abs(travelled_m)) / self.resolution
         shift = travelled_m / self.resolution
         low = math.floor(shift - KERNEL_SIGMAS * sigma)
