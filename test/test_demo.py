@@ -25,6 +25,7 @@ from dmc_mapping.datasets.demo import (
     distance_map_path,
     find_sample,
     inclusion_fraction,
+    paper_window_m,
     query_outcomes,
     read_truth,
     write_distance_map,
@@ -99,6 +100,15 @@ def test_query_outcomes_judge_matches_by_position_and_count_unanswered_frames_as
     assert [o.global_search for o in outcomes] == [True, False, False, False]
     assert outcomes[1].chance == 0.25 and outcomes[0].chance == 0.25 and outcomes[3].chance == 0.0
     assert [o.label for o in outcomes] == truth.labels
+
+
+def test_the_localization_window_is_the_papers_100_frames_in_metres() -> None:
+    path = np.array([np.nan, 0.0, 1.5, 3.0, 4.5, np.nan])  # frames 1.5 m apart where odometry covers them
+    truth = TraversalTruth(np.arange(6), ["undefined"] * 6, np.zeros((6, 3)), path, np.zeros((6, 4)))
+    assert paper_window_m(truth) == pytest.approx(150.0)
+    still = TraversalTruth(np.arange(3), ["undefined"] * 3, np.zeros((3, 3)), np.zeros(3), np.zeros((3, 4)))
+    with pytest.raises(DemoError, match="odometry path"):
+        paper_window_m(still)
 
 
 def test_truth_of_a_synth_traversal_matches_its_labels_csv(small_bags: Path) -> None:
@@ -219,6 +229,16 @@ def test_demo_end_to_end_with_the_tiny_backbone(tmp_path: Path, small_bags: Path
     assert figures["distance_baseline_matches"] == 40
     assert Path(figures["distance_baseline_map"]) == tmp_path / "maps" / "demo_distance.db"
     assert "R@1 scene-class frames" in first.stdout
+    assert figures["localizer_window_m"] > 0 and "significant" in first.stdout
+    comparison = figures["dmc_versus_distance"]
+    assert {"5", "10", "20"} <= set(comparison)
+    for row in comparison.values():
+        low, high = row["recall_at_1_ci"]
+        assert low <= row["recall_at_1"] <= high
+        change_low, change_high = row["percent_change_ci"]
+        if row["percent_change"] is not None:
+            assert change_low <= row["percent_change"] <= change_high
+            assert row["percent_change_significant"] == (change_low > 0 or change_high < 0)
 
     # the map is rebuilt, not appended to, on every run
     second = run_demo(tmp_path, "--bags", str(small_bags), "--map", str(map_path), "--backbone", "tiny",

@@ -51,6 +51,10 @@ DIAGNOSTICS_WAIT_S = 5.0
 #: nearly every frame. threshold_S is ``--threshold-s``.
 DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.75, "dist_min": 2.0, "dist_max": 20.0}
 DEMO_THRESHOLD_S = 0.38
+#: the paper's localization window, "approximately 100 nearby frames", turned into metres of route
+PAPER_WINDOW_FRAMES = 100
+#: tolerances of the localization figures besides --tolerance-m (metres)
+TOLERANCE_SWEEP_M = (5.0, 10.0, 20.0)
 
 
 class DemoError(RuntimeError):
@@ -194,6 +198,15 @@ def distance_interval_selection(path: np.ndarray, count: int) -> np.ndarray:
         order = valid[np.argsort(np.abs(path[valid] - target), kind="stable")]
         chosen.append(int(next((i for i in order if i not in chosen), order[0])))
     return np.array(sorted(set(chosen)), dtype=np.int64)
+
+
+def paper_window_m(truth: TraversalTruth) -> float:
+    """The paper's ~100-frame window in metres at the traversal's mean frame spacing: a window of
+    100 keyframes would cover the whole of a map of 42 keyframes, i.e. a global search."""
+    path = truth.path[np.isfinite(truth.path)]
+    if path.size < 2 or not path[-1] > path[0]:
+        raise DemoError("the query traversal has no odometry path to size the localization window")
+    return PAPER_WINDOW_FRAMES * float(path[-1] - path[0]) / (path.size - 1)
 
 
 def inclusion_fraction(selected: np.ndarray, is_scene: np.ndarray) -> float:
@@ -640,6 +653,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
     sample = find_sample(config.bags, config.map_traversal, config.query_traversal)
     truth_map, truth_query = read_truth(sample.map_bag), read_truth(sample.query_bag)
     overrides = node_overrides(config, sample)
+    overrides["localizer_node"].update(window=paper_window_m(truth_query), window_unit="metres")
     remove_map(config.map_path)
     config.map_path.parent.mkdir(parents=True, exist_ok=True)
     ros_args = ["--params-file", str(config.params_file)] if config.params_file else []
@@ -681,6 +695,11 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         timings["baseline_localization_s"] = baseline.seconds
     figures = summarize_demo(config, sample, truth_map, truth_query, mapping, localizing, timings)
     figures.update(baseline_figures(baseline_path, truth_query, baseline, config.tolerance_m))
+    figures["localizer_window_m"] = overrides["localizer_node"]["window"]
+    figures["dmc_versus_distance"] = dmc_versus_distance(
+        truth_query, localizing, _keyframes(config.map_path), baseline, _keyframes(baseline_path),
+        sorted({*TOLERANCE_SWEEP_M, config.tolerance_m}),
+    )
     # scene retrieval and ResMem share one engine: one trunk pass per mapped frame, not two
     figures["trunk_passes_per_frame"] = (round(trunk_passes / mapping.images, 3)
                                          if trunk_passes is not None and mapping.images else None)
@@ -751,6 +770,39 @@ def baseline_figures(path: Path, truth_query: TraversalTruth, localizing: PhaseR
         "distance_baseline_recall_ceiling": figures["recall_ceiling"],
         "distance_baseline_matches": sum(int(s) in localizing.answers for s in truth_query.stamps),
     }
+
+
+def dmc_versus_distance(truth: TraversalTruth, localizing: PhaseResult, keyframes: Sequence[Any],
+                        baseline: PhaseResult, baseline_keyframes: Sequence[Any],
+                        tolerances_m: Sequence[float]) -> dict[str, dict[str, Any]]:  # fmt: skip
+    """Per tolerance (metres, as text): R@1 of the DMC map and of the distance map over all,
+    scene-class and undefined queries with bootstrap 95 % intervals, and the % change with its
+    paired interval and whether that interval excludes 0 (the same queries, resampled together)."""
+    from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, relative_change, significant
+
+    subsets = {"": lambda label: True, "_scene": lambda label: label != UNDEFINED_CLASS,
+               "_undefined": lambda label: label == UNDEFINED_CLASS}  # fmt: skip
+    result: dict[str, dict[str, Any]] = {}
+    for tolerance in tolerances_m:
+        ours = query_outcomes(truth, localizing.answers, keyframes, tolerance)
+        theirs = query_outcomes(truth, baseline.answers, baseline_keyframes, tolerance)
+        row: dict[str, Any] = {}
+        for suffix, member in subsets.items():
+            chosen = [i for i, o in enumerate(ours) if member(o.label)]
+            hits = np.array([ours[i].correct for i in chosen], dtype=bool)
+            base = np.array([theirs[i].correct for i in chosen], dtype=bool)
+            if not chosen:
+                continue
+            interval = bootstrap_change(hits, base)
+            row[f"recall_at_1{suffix}"] = float(hits.mean())
+            row[f"recall_at_1{suffix}_ci"] = list(bootstrap_recall(hits))
+            row[f"distance_recall_at_1{suffix}"] = float(base.mean())
+            row[f"distance_recall_at_1{suffix}_ci"] = list(bootstrap_recall(base))
+            row[f"percent_change{suffix}"] = _finite_or_none(relative_change(float(hits.mean()), float(base.mean())))
+            row[f"percent_change{suffix}_ci"] = [_finite_or_none(v) for v in interval]
+            row[f"percent_change{suffix}_significant"] = significant(interval)
+        result[f"{tolerance:g}"] = row
+    return result
 
 
 def _share(hits: Sequence[bool]) -> float | None:
@@ -835,6 +887,32 @@ def summarize_demo(config: DemoConfig, sample: SampleSet, truth_map: TraversalTr
     return {key: _finite_or_none(value) if isinstance(value, float) else value for key, value in figures.items()}
 
 
+def _interval_text(interval: Sequence[float | None] | None, scale: float = 100.0, signed: bool = False) -> str:
+    if not interval or any(v is None or not math.isfinite(v) for v in interval):
+        return "[n/a]"
+    spec = "+.1f" if signed else ".1f"
+    return f"[{scale * interval[0]:{spec}}, {scale * interval[1]:{spec}}]"  # type: ignore[operator]
+
+
+def _comparison_lines(comparison: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """One line per tolerance and query subset of :func:`dmc_versus_distance`."""
+    lines = []
+    for tolerance, row in comparison.items():
+        for suffix, name in (("", "all"), ("_scene", "scene-class"), ("_undefined", "undefined")):
+            if f"recall_at_1{suffix}" not in row:
+                continue
+            change = row[f"percent_change{suffix}"]
+            verdict = "significant" if row[f"percent_change{suffix}_significant"] else "not significant"
+            lines.append(
+                f"    {tolerance:>3} m {name:<11} DMC {_percent(row[f'recall_at_1{suffix}'])} "
+                f"{_interval_text(row[f'recall_at_1{suffix}_ci'])}, distance "
+                f"{_percent(row[f'distance_recall_at_1{suffix}'])} {_interval_text(row[f'distance_recall_at_1{suffix}_ci'])}"
+                f", change {'n/a' if change is None else f'{change:+.1f}%'} "
+                f"{_interval_text(row[f'percent_change{suffix}_ci'], 1.0, signed=True)} {verdict}"
+            )
+    return lines
+
+
 def _percent(value: float | None) -> str:
     return "n/a" if value is None else f"{100.0 * value:.1f}%"
 
@@ -864,6 +942,9 @@ def format_summary(figures: Mapping[str, Any]) -> str:
         f"{_percent(figures['distance_baseline_recall_at_1_scene'])}, undefined "
         f"{_percent(figures['distance_baseline_recall_at_1_undefined'])}, all "
         f"{_percent(figures['distance_baseline_recall_at_1'])}",
+        f"  window {figures['localizer_window_m']:.0f} m (the paper's 100 frames at this route's frame spacing); "
+        "DMC vs distance map, R@1 [95 % interval], % change [interval]:",
+        *_comparison_lines(figures["dmc_versus_distance"]),
         f"time: start-up {t['startup_s']:.1f} s, mapping {t['mapping_s']:.1f} s, localizer start-up "
         f"{t['localizer_startup_s']:.1f} s, localization {t['localization_s']:.1f} s "
         f"(+ {t['baseline_localization_s']:.1f} s against the distance map)",
