@@ -1,6 +1,7 @@
 """Localization on real recordings of ../shared/data (skipped when absent): Nordland summer as the
 map and winter as queries (+-1 frame), and the VPR-Bench corridor set with its ground truth.
-Each asserts recall@1 of at least three times the chance rate of the windows searched."""
+Each asserts recall@1 of at least three times the chance rate of the windows searched; on Nordland
+the route filter (no prior) must reach at least 80 % of the known-prior figure (issue 13's goal)."""
 
 from __future__ import annotations
 
@@ -41,12 +42,23 @@ def test_nordland_summer_map_winter_queries(tmp_path, nordland, sequence):
         tmp_path, "--frames", str(nordland / "summer"), "--query-frames", str(nordland / "winter"),
         "--tolerance-frames", "1", "--window", "100", "--sequence", str(sequence),
     )  # fmt: skip
-    assert figures["n_queries"] == 1500
+    assert figures["n_queries"] == 1500 and figures["prior"] == "known" and figures["global_share"] == 0.0
     assert figures["recall_at_1"] >= 3 * figures["chance_rate"]
     if sequence > 1:  # SeqSLAM's point: sequences beat single frames across seasons
         single = evaluate(tmp_path, "--frames", str(nordland / "summer"), "--query-frames", str(nordland / "winter"),
                           "--tolerance-frames", "1", "--window", "100", "--sequence", "1")  # fmt: skip
         assert figures["recall_at_1"] > single["recall_at_1"]
+
+
+@pytest.mark.slow
+def test_nordland_tracking_without_a_prior_keeps_most_of_the_known_prior_recall(tmp_path, nordland):
+    common = ("--frames", str(nordland / "summer"), "--query-frames", str(nordland / "winter"),
+              "--tolerance-frames", "1", "--window", "100", "--patchnorm", "64", "32", "16", "--patchnorm-clahe")
+    known = evaluate(tmp_path, *common, "--prior", "known")
+    tracking = evaluate(tmp_path, *common, "--prior", "tracking")
+    assert tracking["prior"] == "tracking" and 0.0 < tracking["global_share"] < 1.0
+    assert tracking["recall_at_1"] >= 0.8 * known["recall_at_1"]
+    assert known["descriptor"] == "patchnorm-64x32-16-clahe"
 
 
 def test_corridor_with_its_ground_truth(tmp_path, corridor):
