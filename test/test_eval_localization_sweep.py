@@ -59,7 +59,12 @@ def test_context_maps_trade_undefined_recall_for_scene_recall(cache):
             for key in ("recall_scene", "recall_undefined", "distance_recall_scene", "distance_recall_undefined"):
                 assert 0.0 <= row[key] <= 100.0
             assert math.isfinite(row["change_scene"]) and math.isfinite(row["change_undefined"])
-    assert result["settings"]["query_traversals"] == ["t1", "t2"]
+            for kind in ("scene", "undefined"):  # pooled-seed intervals bracket the seed means
+                low, high = row[f"change_{kind}_ci"]
+                assert low <= high and row[f"change_{kind}_significant"] == (low > 0 or high < 0)
+                assert 0.0 <= row[f"recall_{kind}_ci"][0] <= row[f"recall_{kind}_ci"][1] <= 100.0
+    assert full["change_scene_significant"]  # a change above +30 % on the pooled scene queries
+    assert result["settings"]["query_traversals"] == ["t1", "t2"] and result["settings"]["prior"] == "known"
 
 
 def test_the_distance_baseline_matches_the_map_size(cache):
@@ -87,7 +92,8 @@ def test_cli_writes_json(tmp_path, cache, capsys):
     assert code == 0
     result = json.loads(out.read_text())
     assert set(result["results"]["place"]) == {"memorability", "context", "dmc"}
-    assert "% change in R@1" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "% change in R@1" in printed and "* = significant" in printed
     assert main(["evaluate", "localization-sweep", str(path), "--map-traversal", "t9", "--query-traversals", "t1",
                  "--no-progress"]) == 2
     assert "no traversal 't9'" in capsys.readouterr().err

@@ -29,7 +29,15 @@ import numpy as np
 from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.sampling import Strategy
 from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, MapSelection, scene_frames
-from dmc_mapping.evaluation.metrics import format_number, mean_std, recall_at_1, relative_change
+from dmc_mapping.evaluation.metrics import (
+    bootstrap_change,
+    bootstrap_recall,
+    format_number,
+    mean_std,
+    recall_at_1,
+    relative_change,
+    significant,
+)
 
 SWEEP_SHARES = (0.2, 0.6, 1.0)
 SWEEP_STRATEGIES = (Strategy.MEMORABILITY, Strategy.CONTEXT, Strategy.DMC)
@@ -89,6 +97,20 @@ def localize_queries(map_frames: Any, selection: MapSelection, queries: Sequence
     return QueryOutcome(*(np.concatenate([p[k] for p in parts]) for k in range(4)))
 
 
+def _intervals(kind: str, runs: Sequence[tuple[int, QueryOutcome, QueryOutcome]]) -> dict[str, Any]:
+    """Bootstrap 95 % intervals (percent) of a row's R@1 and, paired with the distance map on the same
+    queries, of its % change; the queries of every seed's map are pooled (each seed is one drive)."""
+    masks = [getattr(ours, f"is_{kind}") for _, ours, _ in runs]
+    hits = np.concatenate([ours.correct[mask] for (_, ours, _), mask in zip(runs, masks, strict=True)])
+    base = np.concatenate([theirs.correct[mask] for (_, _, theirs), mask in zip(runs, masks, strict=True)])
+    change = bootstrap_change(hits, base)
+    return {
+        f"recall_{kind}_ci": [100.0 * v for v in bootstrap_recall(hits)],
+        f"change_{kind}_ci": list(change),
+        f"change_{kind}_significant": significant(change),
+    }
+
+
 def _recalls(outcome: QueryOutcome) -> dict[str, float]:
     return {
         "recall_scene": recall_at_1(outcome.correct, outcome.is_scene),
@@ -117,14 +139,14 @@ class LocalizationSweep:
         self.map_frames = cache.traversal(map_traversal)
         self.queries = [cache.traversal(name) for name in query_traversals]
         self.experiment = MappingExperiment(self.map_frames, cache.classes, mapping)
-        self._baselines: dict[tuple[str, int], dict[str, float]] = {}
+        self._baselines: dict[tuple[str, int], QueryOutcome] = {}
 
-    def _evaluate(self, selection: MapSelection, descriptor: str) -> dict[str, float]:
+    def _evaluate(self, selection: MapSelection, descriptor: str) -> QueryOutcome:
         metric = self.cache.descriptor_metrics[descriptor]
-        return _recalls(localize_queries(self.map_frames, selection, self.queries, descriptor, metric, self.settings))
+        return localize_queries(self.map_frames, selection, self.queries, descriptor, metric, self.settings)
 
-    def baseline(self, descriptor: str, size: int) -> dict[str, float]:
-        """Recalls of the distance-interval map with ``size`` keyframes (computed once per size)."""
+    def baseline(self, descriptor: str, size: int) -> QueryOutcome:
+        """Outcomes of the distance-interval map with ``size`` keyframes (computed once per size)."""
         key = (descriptor, size)
         if key not in self._baselines:
             selection = self.experiment.select(Strategy.DISTANCE, 0.0, None, target=size)
@@ -150,12 +172,14 @@ class LocalizationSweep:
                                  self.baseline(descriptor, selection.size)))
                 row: dict[str, Any] = {"share": float(share), "map_size": float(np.mean([r[0] for r in runs]))}
                 for kind in ("scene", "undefined"):
-                    value = mean_std(r[1][f"recall_{kind}"] for r in runs)[0]
-                    base = mean_std(r[2][f"recall_{kind}"] for r in runs)[0]
+                    recalls = [(_recalls(r[1]), _recalls(r[2])) for r in runs]
+                    value = mean_std(ours[f"recall_{kind}"] for ours, _ in recalls)[0]
+                    base = mean_std(theirs[f"recall_{kind}"] for _, theirs in recalls)[0]
                     row[f"recall_{kind}"] = value
                     row[f"distance_recall_{kind}"] = base
                     row[f"change_{kind}"] = relative_change(value, base)
-                    row[f"ceiling_{kind}"] = mean_std(r[1][f"ceiling_{kind}"] for r in runs)[0]
+                    row[f"ceiling_{kind}"] = mean_std(ours[f"ceiling_{kind}"] for ours, _ in recalls)[0]
+                    row.update(_intervals(kind, runs))
                 results.setdefault(descriptor, {}).setdefault(strategy.value, []).append(row)
                 bar.update(1)
         return {"results": results, "settings": self.describe(descriptors)}
@@ -177,20 +201,26 @@ class LocalizationSweep:
 
 
 def format_table(result: dict[str, Any]) -> str:
-    """% change in recall@1 against the distance map, one row per strategy and share (as Tables IV/V)."""
+    """% change in recall@1 against the distance map, one row per strategy and share (as Tables IV/V);
+    ``*`` marks a change whose bootstrap 95 % interval excludes 0."""
     lines = []
     for descriptor, by_strategy in result["results"].items():
-        lines.append(f"{descriptor}: % change in R@1 vs distance map (scene / undefined)")
+        lines.append(f"{descriptor}: % change in R@1 vs distance map (scene / undefined; * = significant, 95 %)")
         for strategy, rows in by_strategy.items():
             for row in rows:
                 lines.append(
-                    f"  {strategy:<13}{row['share']:>5.0%}  {format_number(row['change_scene'], signed=True):>8}"
-                    f"  {format_number(row['change_undefined'], signed=True):>8}"
+                    f"  {strategy:<13}{row['share']:>5.0%}  {_change_cell(row, 'scene'):>9}"
+                    f"  {_change_cell(row, 'undefined'):>9}"
                     f"   (R@1 {format_number(row['recall_scene'])} / {format_number(row['recall_undefined'])},"
                     f" distance {format_number(row['distance_recall_scene'])} /"
                     f" {format_number(row['distance_recall_undefined'])})"
                 )
     return "\n".join(lines)
+
+
+def _change_cell(row: dict[str, Any], kind: str) -> str:
+    marker = "*" if row.get(f"change_{kind}_significant") else ""
+    return format_number(row[f"change_{kind}"], signed=True) + marker
 
 
 def _names(text: str) -> list[str]:
