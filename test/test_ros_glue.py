@@ -255,9 +255,13 @@ def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node
     assert tracker.admit(50 * second, 1.5) == (True, None)  # no pose: processed, counted
     assert stats.get("skipped_distance") == 1 and stats.get("no_pose") == 1
 
-    tracker.on_odometry(_odometry(10 * second, 0.0))  # a bag started again
+    tracker.on_odometry(_odometry(10 * second, 0.0))  # one stale sample: held, not a restart yet
+    assert restarts == [] and tracker.path_position_at(103 * second) == pytest.approx(3.0)
+    tracker.on_odometry(_odometry(11 * second, 1.0))
+    tracker.on_odometry(_odometry(12 * second, 2.0))  # three in a row: a bag started again
     assert restarts == [1] and stats.get("time_resets") == 1
     assert tracker.path_position_at(100 * second) is None
+    assert tracker.path_position_at(11 * second) == pytest.approx(1.0)  # the held samples are kept
     assert tracker.admit(10 * second, 1.5) == (True, 0.0)  # the gate forgot the last processed frame
 
 

@@ -21,6 +21,7 @@ import threading
 import time
 import unicodedata
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -74,6 +75,7 @@ from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
+from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
 
 NODE_NAME = "dmc_mapper_node"
 #: scene class stored for a keyframe whose frame had no scene result (e.g. ``strategy: distance``)
@@ -156,8 +158,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "of the node's clock) are refused as future_stamp; 0 disables.", min=0.0, max=1.0e9),
     ParamSpec("max_jump_m", 50.0, "Odometry steps longer than this (m) are skipped as glitches.",
               min=0.001, max=1.0e6),
-    ParamSpec("time_jump_reset_s", 2.0, "An image or odometry stamp this many seconds older than the newest "
-              "means time restarted (a looped bag): trajectory, join and sampler restart.", min=0.1, max=1.0e6),
+    ParamSpec("time_jump_reset_s", 2.0, "Stamps (images, odometry, results) this many seconds older than the "
+              "newest, three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; "
+              "a lone one is stale and skipped.", min=0.1, max=1.0e6),
     # --- visualisation ---
     ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on /visual_map/markers.",
               min=0.001, max=1000.0),
@@ -173,6 +176,14 @@ class SceneResult:
 @dataclass(frozen=True)
 class MemorabilityResult:
     score: float  # the combined 0..1 score Algorithm 1 uses
+
+
+@dataclass(frozen=True)
+class _Held:
+    """An input held while its stamp is stale: applied if time restarted, dropped if it was stale."""
+
+    apply: Callable[[], None]
+    drop: Callable[[], None]
 
 
 @dataclass(frozen=True)
@@ -192,6 +203,11 @@ def scene_result(message: str, values: dict[str, str]) -> SceneResult:
         raise ValueError(f"a class label of {len(label)} characters (at most {MAX_LABEL_LENGTH})")
     if any(unicodedata.category(character).startswith("C") for character in label):
         raise ValueError(f"a class label with control characters: {label[:40]!r}")
+    # The strings of a message end at a NUL byte in transport: "tun\0nel" arrives as "tun". The
+    # distances the contract sends for every class tell such a label from a real one.
+    scored = {key.removeprefix("distance/") for key in values if key.startswith("distance/")}
+    if scored and label not in scored | {UNDEFINED_CLASS}:
+        raise ValueError(f"class {label!r} is none of the classes the result scores ({', '.join(sorted(scored))})")
     score = _number(values, "score")
     if score < 0.0:
         raise ValueError(f"a negative score {score} (scores are distances)")
@@ -256,8 +272,8 @@ class DmcMapperNode(Node):
         )
         self._paused = False
         self._odom_frame_id = "odom"
-        self._latest_image_ns: int | None = None
-        self._latest_odom_ns: int | None = None
+        # One clock for every input: a bag played again sends its odometry, images and results back together.
+        self._time: TimeJumpDetector[_Held] = TimeJumpDetector(lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._map_path = Path(str(values["map_path"])).expanduser()
         self._map = self._open_map(values)
         # The sampler and the store belong to the decision worker; services take this lock to use them.
@@ -282,7 +298,7 @@ class DmcMapperNode(Node):
 
         self._image_input = ImageInput(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
-            on_bad_image=lambda header, _reason: self._publish_skip(header, BAD_IMAGE),
+            on_bad_image=lambda header, _reason: self._publish_skip(header, BAD_IMAGE, counted=True),
             max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
         )  # fmt: skip
         self._odom_input = SensorSubscription(
@@ -391,11 +407,9 @@ class DmcMapperNode(Node):
         if self._paused:
             self._publish_skip(header, PAUSED)
             return
-        if not self._join.too_far_ahead(stamp_ns):  # a bogus future stamp must not look like a time jump
-            self._check_time_jump(stamp_ns, self._latest_image_ns, "image")
-            self._latest_image_ns = stamp_ns if self._latest_image_ns is None else max(stamp_ns, self._latest_image_ns)
-        self._join.add_image(stamp_ns, CameraFrame(header, rgb, time.monotonic()))
-        self._drain()
+        frame = CameraFrame(header, rgb, time.monotonic())
+        self._in_time(stamp_ns, lambda: self._join.add_image(stamp_ns, frame),
+                      lambda: self._publish_skip(header, str(SkipReason.OUT_OF_ORDER)))  # fmt: skip
 
     def _on_odometry(self, msg: Odometry) -> None:
         self._stats.count("odom_in")
@@ -409,56 +423,65 @@ class DmcMapperNode(Node):
                 "skipped (max_future_s; with a bag's clock, set use_sim_time)"
             )  # fmt: skip
             return
-        self._check_time_jump(sample.stamp_ns, self._latest_odom_ns, "odometry")
+        self._in_time(sample.stamp_ns, lambda: self._add_odometry(msg.header.frame_id, sample),
+                      lambda: self._stats.count("odom_skipped_stale"))  # fmt: skip
+
+    def _add_odometry(self, frame_id: str, sample: PoseSample) -> None:
         if self._join.add_pose(sample):
-            self._latest_odom_ns = sample.stamp_ns
-            if msg.header.frame_id and msg.header.frame_id != self._odom_frame_id:
-                self._odom_frame_id = msg.header.frame_id
-                self._decisions.submit(lambda: self._record_metadata(METADATA_POSE_FRAME, msg.header.frame_id), always=True)
+            if frame_id and frame_id != self._odom_frame_id:
+                self._odom_frame_id = frame_id
+                self._decisions.submit(lambda: self._record_metadata(METADATA_POSE_FRAME, frame_id), always=True)
         else:
             skipped = dict(self._trajectory.skipped)
             for reason, count in skipped.items():
                 self._stats.set(f"odom_skipped_{reason}", count)
-            self._stats.warn_throttled("odometry", f"skipping odometry samples on {msg.header.frame_id!r}: {skipped}")
-        self._drain()
+            self._stats.warn_throttled("odometry", f"skipping odometry samples on {frame_id!r}: {skipped}")
 
     def _on_scene(self, msg: DiagnosticArray) -> None:
-        result = self._parse_result("scene", msg, scene_result)
-        if result is not None:
-            self._join.add_result(Channel.SCENE, stamp_to_ns(msg.header.stamp), result)
-            self._drain()
+        self._on_result(Channel.SCENE, msg, scene_result)
 
     def _on_memorability(self, msg: DiagnosticArray) -> None:
-        result = self._parse_result("memorability", msg, memorability_result)
-        if result is not None:
-            self._join.add_result(Channel.MEMORABILITY, stamp_to_ns(msg.header.stamp), result)
-            self._drain()
+        self._on_result(Channel.MEMORABILITY, msg, memorability_result)
 
-    def _parse_result(self, kind: str, msg: DiagnosticArray, parse):
-        """A checked result, or None (counted ``bad_<kind>_result``, logged at most every few seconds)."""
+    def _on_result(self, channel: Channel, msg: DiagnosticArray, parse) -> None:
+        """A result checked at the boundary (``bad_<channel>_result``, logged at most every few seconds)."""
         try:
-            return parse(*result_values(msg))
+            result = parse(*result_values(msg))
         except ValueError as error:
-            self._stats.count(f"bad_{kind}_result")
-            self._stats.warn_throttled(f"bad_{kind}", f"ignoring a {kind} result: {error}")
-            return None
-
-    def _check_time_jump(self, stamp_ns: int, latest_ns: int | None, stream: str) -> None:
-        """A stamp far older than the newest one means time restarted: start the join afresh."""
-        threshold_ns = float(self._params["time_jump_reset_s"]) * 1e9
-        if latest_ns is None or latest_ns - stamp_ns <= threshold_ns:
+            self._stats.count(f"bad_{channel}_result")
+            self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {error}")
             return
+        stamp_ns = stamp_to_ns(msg.header.stamp)
+        self._in_time(stamp_ns, lambda: self._join.add_result(channel, stamp_ns, result),
+                      lambda: self._stats.count("stale_result"))  # fmt: skip
+
+    def _in_time(self, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None]) -> None:
+        """Apply an input now, or hold it while its stamp is stale (``ros.time_jump``): a restart of
+        time applies what was held in the new time, the next current stamp drops it. A stamp too far
+        ahead goes to the join, which refuses it, and never becomes the newest."""
+        if self._join.too_far_ahead(stamp_ns):
+            apply()
+        else:
+            outcome = self._time.observe(stamp_ns, _Held(apply, drop))
+            for held in outcome.dropped:
+                held.drop()
+            if outcome.verdict is Verdict.RESTART:
+                self._restart_time()
+                for held in outcome.released:
+                    held.apply()
+            elif outcome.verdict is Verdict.CURRENT:
+                apply()
+        self._drain()
+
+    def _restart_time(self) -> None:
+        """Time restarted: start the join and the sampler afresh; the map keeps its keyframes."""
         self._stats.count("time_jumps")
-        self.get_logger().warning(
-            f"{stream} time jumped back {(latest_ns - stamp_ns) / 1e9:.1f} s: restarting the trajectory and the join "
-            "(the map keeps its keyframes)"
-        )
+        self.get_logger().warning("time jumped back (a bag played again?): restarting the trajectory and the join "
+                                  "(the map keeps its keyframes)")  # fmt: skip
         for frame in self._join.flush():
             self._submit(frame)
         self._join.reset()
         self._decisions.submit(self._sampler.reset, always=True)
-        self._latest_image_ns = None
-        self._latest_odom_ns = None
 
     # --- decisions ------------------------------------------------------------------------
 
@@ -582,9 +605,11 @@ class DmcMapperNode(Node):
         message = "accepted" if decision.accepted else "rejected"
         self._decision_pub.publish(result_array(header, NODE_NAME, message, values))
 
-    def _publish_skip(self, header: Header, reason: str, missing: tuple[str, ...] = ()) -> None:
-        """A frame that was not decided still gets its decision message (a replay waits for it)."""
-        self._stats.count(f"skipped_{reason}")
+    def _publish_skip(self, header: Header, reason: str, missing: tuple[str, ...] = (), counted: bool = False) -> None:
+        """A frame that was not decided still gets its decision message (a replay waits for it);
+        ``counted``: its ``skipped_<reason>`` was counted where it was refused."""
+        if not counted:
+            self._stats.count(f"skipped_{reason}")
         values = {"accepted": False, "reason": reason, "keyframe_id": "", "missing": ",".join(missing)}
         self._decision_pub.publish(result_array(header, NODE_NAME, "skipped", values))
 

@@ -3,9 +3,9 @@
 Each of them asks "how far along the path was this image taken?" from its own worker thread
 while odometry arrives on the executor's, so the buffer is locked here once. Bad samples are
 skipped by ``core.trajectory.Trajectory`` and counted on /diagnostics as
-``odom_skipped_<reason>``; a stamp much older than the newest (a bag started again) restarts the
-buffer instead of being refused forever. ``min_process_distance`` lives here too: a stationary or
-slow robot then costs no network time.
+``odom_skipped_<reason>``; stamps much older than the newest (a bag started again, three in a
+row: one stale sample is only skipped) restart the buffer instead of being refused forever.
+``min_process_distance`` lives here too: a stationary or slow robot then costs no network time.
 """
 
 from __future__ import annotations
@@ -18,9 +18,10 @@ import numpy as np
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Header
 
-from dmc_mapping.core.trajectory import Trajectory
+from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics
+from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
 
 
 def frame_key(header: Header) -> tuple[int, str]:
@@ -46,35 +47,39 @@ class OdometryTracker:
     ) -> None:
         """``time_jump_reset_s`` is read at every sample, so a parameter change applies at once."""
         self._stats = stats
-        self._time_jump_reset_s = time_jump_reset_s
         self._on_restart = on_restart
         self._lock = threading.Lock()
         self._trajectory = Trajectory()
-        self._latest_ns: int | None = None
+        self._time: TimeJumpDetector[PoseSample] = TimeJumpDetector(time_jump_reset_s)
         self._last_processed: float | None = None
 
     def on_odometry(self, msg: Odometry) -> None:
         self._stats.count("odom_in")
         sample = odometry_to_pose(msg)
-        reset_ns = self._time_jump_reset_s() * 1e9
-        restarted = False
         with self._lock:
-            if self._latest_ns is not None and sample.stamp_ns < self._latest_ns - reset_ns:
+            outcome = self._time.observe(sample.stamp_ns, sample)
+            if outcome.dropped:
+                self._stats.count("odom_skipped_stale", len(outcome.dropped))
+            if outcome.verdict is Verdict.STALE:
+                return  # held: a restart of time would use it
+            restarted = outcome.verdict is Verdict.RESTART
+            if restarted:
                 self._trajectory.reset()
-                self._latest_ns, self._last_processed = None, None
-                restarted = True
-            before = self._trajectory.skipped.copy()
-            if self._trajectory.add(sample):
-                self._latest_ns = sample.stamp_ns
-            else:
-                reason = next(iter(self._trajectory.skipped - before), "invalid")
-                self._stats.count(f"odom_skipped_{reason}")
-                self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
+                self._last_processed = None
+            for held in outcome.released if restarted else (sample,):
+                self._add(held)
         if restarted:
             self._stats.count("time_resets")
             self._stats.logger.info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
             if self._on_restart is not None:
                 self._on_restart()
+
+    def _add(self, sample: PoseSample) -> None:
+        before = self._trajectory.skipped.copy()
+        if not self._trajectory.add(sample):
+            reason = next(iter(self._trajectory.skipped - before), "invalid")
+            self._stats.count(f"odom_skipped_{reason}")
+            self._stats.warn_throttled("odom", f"odometry sample at {sample.stamp_ns} ns skipped: {reason}")
 
     def path_position_at(self, stamp_ns: int) -> float | None:
         with self._lock:
