@@ -4,8 +4,8 @@ Naive INT8 (NNCF defaults, 45 frames) ran ResNet-152 3x faster here but moved Re
 (its scores on the sample spread over ~0.1) and the scene embedding down to cosine 0.944. So an
 INT8 trunk is measured against the FP32 one on held-back frames (never the calibration frames) and
 cached only if it meets :data:`BUDGET`; attempts go from plain quantization towards more layers in
-FP32 (ignored scopes: the classifier, which ResMem reads, then the last stage, whose pooled output
-is the scene embedding). The ResMem head is never quantized: it stays an FP32 graph of its own.
+FP32 (ignored scopes: the stem and the first stages, where the sample showed the error starts).
+The ResMem head is never quantized: it stays an FP32 graph of its own.
 When no attempt meets the budget, :func:`quantize_trunk` returns the figures of each attempt and
 nothing is cached, so ``precision: int8`` refuses with them instead of running a degraded model.
 """
@@ -150,11 +150,14 @@ class Attempt:
     preset: str = "performance"  # or "mixed": asymmetric activations, better for post-ReLU maps
 
 
-#: from the fastest to the most conservative (patterns match the exported trunk's ONNX node names)
+#: from the fastest to the most conservative (patterns match the exported trunk's ONNX node names).
+#: Measured on the sample (docs/inference.md): keeping the classifier and layer4 in FP32 left the
+#: pooled cosine where plain INT8 put it (0.974), so the later attempts keep the early layers in
+#: FP32 instead (0.988 with the stem and layer1, 0.989 with layer2 too; the budget is 0.995).
 ATTEMPTS = (
     Attempt("int8 everywhere", ()),
-    Attempt("mixed preset, classifier fp32", (r".*/fc/.*",), "mixed"),
-    Attempt("mixed preset, classifier and layer4 fp32", (r".*/fc/.*", r".*/layer4/.*"), "mixed"),
+    Attempt("stem and layer1 fp32", (r"/backbone/network/conv1/.*", r".*/layer1/.*"), "mixed"),
+    Attempt("stem, layer1 and layer2 fp32", (r"/backbone/network/conv1/.*", r".*/layer1/.*", r".*/layer2/.*"), "mixed"),
 )
 
 
