@@ -26,6 +26,7 @@ from helpers_mapper import (
     malformed_image,
     observation,
     odometry_for,
+    odometry_msg,
     odometry_samples,
     per_frame,
     sampler_params_from,
@@ -41,6 +42,7 @@ from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, St
 from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, DmcMapperNode
+from dmc_mapping.ros.diagnostics import WARN
 from dmc_mapping.ros.image_conversion import image_to_rgb
 
 pytestmark = pytest.mark.ros
@@ -275,9 +277,39 @@ def test_pause_save_and_reset_services(in_process, tmp_path) -> None:
     reset = run.call(Trigger, "reset", Trigger.Request())
     assert reset.success
     assert stored(tmp_path / "map.db") == []
+    (backup,) = tmp_path.glob("map.*.db")  # the cleared map is kept beside it, named by the time
+    assert backup.name in reset.message and len(stored(backup)) == n_before
     after = run.play(route[15:18])
     assert after[0]["accepted"] == "true" and after[0]["reason"] == "distance"  # a new map starts here
     assert stored(tmp_path / "map.db")[0].stamp_ns == route[15].stamp_ns
+
+    copy = tmp_path / "saved" / "copy.db"
+    assert all(r.successful for r in run.set_parameters(save_path=str(copy), reset_discards=True))
+    saved = run.call(Trigger, "save_map", Trigger.Request())
+    assert saved.success and str(copy) in saved.message
+    assert [kf.stamp_ns for kf in stored(copy)] == [kf.stamp_ns for kf in stored(tmp_path / "map.db")]
+    assert run.call(Trigger, "reset", Trigger.Request()).success
+    assert len(list(tmp_path.glob("map.*.db"))) == 1  # reset_discards: no second backup
+
+
+def test_without_any_network_result_the_route_is_still_covered_by_distance(in_process) -> None:
+    """No scene classifier and no memorability node: after one timeout every frame is decided at once."""
+    run = in_process(join_timeout_s=0.5)
+    route = make_route(30)
+    odometry = odometry_samples(route)
+    decisions = []
+    for frame, samples in zip(route, per_frame(route, odometry), strict=True):
+        for sample in samples:
+            run.player.odom_pub.publish(odometry_msg(sample))
+        run.player.image_pub.publish(run.player.camera_msg(frame))
+        decisions.append(run.harness.wait_decision(frame.stamp_ns))
+    assert all(d["message"] != "skipped" for d in decisions)
+    assert {d["missing"] for d in decisions} == {"memorability,scene"}
+    reasons = {d["reason"] for d in decisions if d["accepted"] == "true"}
+    assert reasons == {"distance"} and sum(d["accepted"] == "true" for d in decisions) >= 3
+    stats = run.mapper._stats
+    assert stats.get("decided_without_scene") == stats.get("decided_without_memorability") == 30
+    assert stats.health().level == WARN and "without a scene result" in stats.health().message
 
 
 def test_malformed_image_is_skipped_counted_and_mapping_goes_on(in_process) -> None:
