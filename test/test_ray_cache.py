@@ -266,11 +266,12 @@ def test_bench_datasets_times_the_cache_on_ray_against_local_and_keeps_the_calle
 
     out = tmp_path / "bench.json"
     assert main(["bench", "datasets", "--frames", "16", "--no-replay", "--engine", "ray", "--backbone", "tiny",
-                 "--device", "cpu", "--chunk-frames", "8", "--json", str(out)]) == 0
+                 "--device", "cpu", "--chunk-frames", "8", "--rounds", "1", "--json", str(out)]) == 0
     figures = json.loads(out.read_text())
     assert figures["cache_frames"] == 16 and figures["cache_local_fps"] > 0
     for workers in (1, 2):
-        assert figures[f"cache_ray{workers}_identical"] is True
         assert figures[f"cache_ray{workers}_chunks"] == 2
-        assert figures[f"cache_ray{workers}_vs_local"] > 0
+        assert figures[f"cache_ray{workers}_vs_local"] > 0 and len(figures[f"cache_ray{workers}_vs_local_rounds"]) == 1
+    assert figures["cache_ray1_max_abs_diff"] == 0.0  # one worker: the local run's thread count, the same bits
+    assert figures["cache_ray2_max_abs_diff"] < 1e-3  # half the threads each: other summation orders at most
     assert ray.is_initialized()  # the bench joined this module's cluster and left it running

@@ -6,17 +6,21 @@ the whole converter (video decode, ENU, serialisation, write). Replay: the raw b
 as fast as a reliable subscriber in another context takes it, then in lock-step with a stand-in
 decision responder (the per-image round trip the mapper adds). With ``--engine``, ``evaluate
 cache`` runs over the JPEG bag: frames per second of the local engine, and with ``--engine ray``
-of Ray with 1 and 2 workers (the machine's cores split between them) as ratios to the local run,
-the workers' start-up and the overhead per chunk (worker time not spent scoring: reading,
-sending, scheduling). All figures come from one run.
+of Ray with 1 and 2 workers (the machine's cores split between them) as ratios to the local run
+(medians of rounds whose order rotates), the workers' start-up, the overhead per chunk (worker
+time not spent scoring: reading, sending, scheduling) and the largest difference of any cached
+value to the local run's. All figures come from one run.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
+import math
 import os
+import shutil
 import sys
 import tempfile
 import threading
@@ -39,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--device", default="auto", help="evaluate cache's device: auto | cpu | cuda")
     parser.add_argument("--chunk-frames", type=int, default=16, help="images per Ray chunk (default %(default)s)")
     parser.add_argument("--address", default="", help="Ray cluster for the Ray runs (default: a Ray instance here)")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of evaluate cache runs, order rotated "
+                        "(default %(default)s; the ratios are medians of the rounds' paired ratios)")
 
 
 def _make_stlucia(folder: Path, frames: int) -> tuple[Path, Path]:
@@ -131,64 +137,115 @@ def _replay(bag: Path, lockstep: bool) -> dict[str, float]:
     return result
 
 
+@dataclasses.dataclass
+class _CacheRun:
+    fps: float  # frames per second of scoring, the networks already built
+    cache: Any
+    stats: Any = None  # RayRunStats of a Ray run
+
+
 def _cache_figures(bag: Path, args: argparse.Namespace, folder: Path) -> dict[str, object]:
-    """evaluate cache over ``bag``: local, then (``--engine ray``) Ray with 1 and 2 workers."""
-    from dmc_mapping.evaluation.cache import CacheSettings, NetworkProducers, build_cache
+    """evaluate cache over ``bag``: local, and (``--engine ray``) Ray with 1 and 2 workers, in rounds
+    whose order rotates, so that a load that moves during the run favours no engine."""
+    from dmc_mapping.evaluation.cache import CacheSettings, NetworkProducers
 
     cores = os.cpu_count() or 1
     settings = CacheSettings(backbone=args.backbone, device=args.device, threads=cores)
     started = time.perf_counter()
     producers = NetworkProducers(settings)
-    built = time.perf_counter()
-    local = build_cache([bag], producers, progress=False)
-    local_fps = len(local) / (time.perf_counter() - built)
-    figures: dict[str, object] = {"cache_backbone": args.backbone, "cache_frames": len(local),
-                                  "cache_local_fps": round(local_fps, 2), "cache_local_start_s": round(built - started, 2)}
-    print(f"evaluate cache, local ({cores} threads)  : {local_fps:7.2f} frames/s  "
-          f"(networks built in {built - started:.1f} s)")
+    engines: dict[str, Any] = {"local": lambda: _local_run(bag, producers)}
+    figures: dict[str, object] = {"cache_backbone": args.backbone, "cache_rounds": args.rounds,
+                                  "cache_local_start_s": round(time.perf_counter() - started, 2)}
+    ray, started_here = None, False
     if args.engine == "ray":
-        figures.update(_ray_figures(bag, args, settings, local, local_fps, folder))
-    return figures
+        from dmc_mapping.evaluation.ray_engine import connect, require_ray
 
-
-def _ray_figures(bag: Path, args: argparse.Namespace, settings: Any, local: Any, local_fps: float,
-                 folder: Path) -> dict[str, object]:
-    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray, connect, require_ray
-
-    ray = require_ray()
-    started_here = connect(ray, args.address)  # one Ray instance for both runs: its start-up is no run's
-    figures: dict[str, object] = {"cache_chunk_frames": args.chunk_frames}
-    try:
+        ray = require_ray()
+        started_here = connect(ray, args.address)  # one Ray instance for every run: its start-up is no run's
+        figures["cache_chunk_frames"] = args.chunk_frames
         for workers in (1, 2):
-            threads = max(1, (os.cpu_count() or 1) // workers)
-            options = RayOptions(workers=workers, chunk_frames=args.chunk_frames, chunks_dir=folder / f"chunks_{workers}")
-            cache, stats = build_cache_on_ray([bag], dataclasses.replace(settings, threads=threads),
-                                              folder / f"ray_{workers}.npz", options=options, progress=False)
-            fps = len(cache) / stats.scoring_s
-            ratio = fps / local_fps
-            identical = cache.fingerprint == local.fingerprint and all(
-                np.array_equal(array, local.arrays[name], equal_nan=True) for name, array in cache.arrays.items())
-            prefix = f"cache_ray{workers}"
-            figures.update({f"{prefix}_fps": round(fps, 2), f"{prefix}_vs_local": round(ratio, 3),
-                            f"{prefix}_start_s": round(stats.startup_s, 2),
-                            f"{prefix}_overhead_per_chunk_ms": round(1000 * stats.overhead_per_chunk_s, 1),
-                            f"{prefix}_chunks": stats.computed, f"{prefix}_identical": identical})
-            print(f"evaluate cache, ray {workers} worker{'s' if workers > 1 else ' '} ({threads} threads): {fps:7.2f} "
-                  f"frames/s  (x{ratio:.2f} local; workers started in {stats.startup_s:.1f} s, "
-                  f"{1000 * stats.overhead_per_chunk_s:.0f} ms overhead a chunk of {args.chunk_frames}, "
-                  f"{'identical' if identical else 'DIFFERENT'} arrays)")
+            engines[f"ray{workers}"] = functools.partial(_ray_run, bag, settings, workers, args, folder)
+    runs: dict[str, list[_CacheRun]] = {name: [] for name in engines}
+    try:
+        for round_index in range(args.rounds):
+            order = list(engines)[round_index % len(engines):] + list(engines)[:round_index % len(engines)]
+            for name in order:
+                runs[name].append(engines[name]())
     finally:
         if started_here:
             ray.shutdown()
+    local = runs["local"]
+    figures["cache_frames"] = len(local[0].cache)
+    figures["cache_local_fps"] = round(float(np.median([r.fps for r in local])), 2)
+    print(f"evaluate cache, local ({cores} threads)     : {figures['cache_local_fps']:7.2f} frames/s "
+          f"(median of {args.rounds} rounds; networks built in {figures['cache_local_start_s']:.1f} s)")
+    for workers in (1, 2) if args.engine == "ray" else ():
+        figures.update(_ray_figures(workers, runs[f"ray{workers}"], local, args.chunk_frames))
     return figures
+
+
+def _local_run(bag: Path, producers: Any) -> _CacheRun:
+    from dmc_mapping.evaluation.cache import build_cache
+
+    started = time.perf_counter()
+    cache = build_cache([bag], producers, progress=False)
+    return _CacheRun(len(cache) / (time.perf_counter() - started), cache)
+
+
+def _ray_run(bag: Path, settings: Any, workers: int, args: argparse.Namespace, folder: Path) -> _CacheRun:
+    """One Ray run with ``workers`` workers sharing the machine's cores (its own chunk folder)."""
+    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray
+
+    chunks = folder / f"chunks_{workers}"
+    shutil.rmtree(chunks, ignore_errors=True)  # every round scores every chunk
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    options = RayOptions(workers=workers, chunk_frames=args.chunk_frames, chunks_dir=chunks)
+    cache, stats = build_cache_on_ray([bag], dataclasses.replace(settings, threads=threads),
+                                      folder / f"ray_{workers}.npz", options=options, progress=False)
+    return _CacheRun(len(cache) / stats.scoring_s, cache, stats)
+
+
+def _ray_figures(workers: int, runs: list[_CacheRun], local: list[_CacheRun], chunk_frames: int) -> dict[str, object]:
+    """Median figures of one Ray configuration; its ratio to local is the median of the paired rounds."""
+    ratios = [run.fps / base.fps for run, base in zip(runs, local, strict=True)]
+    difference = max(_max_abs_difference(run.cache, local[0].cache) for run in runs)
+    threads = runs[0].cache.settings["threads"]
+    figures = {"fps": float(np.median([r.fps for r in runs])), "vs_local": float(np.median(ratios)),
+               "start_s": float(np.median([r.stats.startup_s for r in runs])),
+               "overhead_per_chunk_ms": float(np.median([1000 * r.stats.overhead_per_chunk_s for r in runs]))}
+    print(f"evaluate cache, ray {workers} worker{'s' if workers > 1 else ' '} ({threads} threads): {figures['fps']:7.2f} "
+          f"frames/s (x{figures['vs_local']:.2f} local, rounds {', '.join(f'{r:.2f}' for r in ratios)}; workers "
+          f"started in {figures['start_s']:.1f} s; {figures['overhead_per_chunk_ms']:.0f} ms overhead a chunk of "
+          f"{chunk_frames}; max |diff| to local {difference:.2g})")
+    result: dict[str, object] = {f"cache_ray{workers}_{key}": round(value, 3) for key, value in figures.items()}
+    result[f"cache_ray{workers}_vs_local_rounds"] = [round(r, 3) for r in ratios]
+    result[f"cache_ray{workers}_threads"] = threads
+    result[f"cache_ray{workers}_chunks"] = runs[0].stats.computed
+    result[f"cache_ray{workers}_max_abs_diff"] = difference
+    return result
+
+
+def _max_abs_difference(cache: Any, reference: Any) -> float:
+    """Largest difference of any array to the reference cache's (0.0: identical; NaNs where both are NaN)."""
+    worst = 0.0
+    for name, array in reference.arrays.items():
+        other = cache.arrays[name]
+        if other.shape != array.shape:
+            return math.inf
+        delta = np.abs(other.astype(np.float64) - array.astype(np.float64))
+        delta[np.isnan(other) & np.isnan(array)] = 0.0
+        if np.isnan(delta).any():  # a NaN on one side only
+            return math.inf
+        worst = max(worst, float(delta.max(initial=0.0)))
+    return worst
 
 
 def run(args: argparse.Namespace) -> int:
     if args.frames < 2:
         print("dmc-mapping bench datasets: --frames must be at least 2", file=sys.stderr)
         return 2
-    if args.chunk_frames < 1:
-        print("dmc-mapping bench datasets: --chunk-frames must be at least 1", file=sys.stderr)
+    if args.chunk_frames < 1 or args.rounds < 1:
+        print("dmc-mapping bench datasets: --chunk-frames and --rounds must be at least 1", file=sys.stderr)
         return 2
     figures: dict[str, object] = {"frames": args.frames, "size": f"{WIDTH}x{HEIGHT}"}
     with tempfile.TemporaryDirectory(prefix="dmc_bench_datasets_") as tmp:

@@ -302,18 +302,19 @@ def _start_workers(ray: Any, actors: list[Any], settings: CacheSettings, scene_c
     one cannot build them, if they disagree, or if they would not make the cache ``existing`` is."""
     cpus = max(1, settings.threads)
     gpus = options.num_gpus_per_worker
-    free = ray.available_resources()
-    fit = int(free.get("CPU", 0) // cpus)
+    # the cluster's whole resources, not the free ones: busy ones free up, absent ones never do
+    total = ray.cluster_resources()
+    fit = int(total.get("CPU", 0) // cpus)
     if gpus > 0:
-        fit = min(fit, int(free.get("GPU", 0) // gpus))
+        fit = min(fit, int(total.get("GPU", 0) // gpus))
     wanted = options.workers or fit
     if wanted == 0:
         raise CacheError(f"the Ray cluster has no room for a worker of {cpus} CPUs"
-                         f"{f' and {gpus} GPUs' if gpus else ''} (free: {_resources(free)}); "
+                         f"{f' and {gpus:g} GPUs' if gpus else ''} (it has {_resources(total)}); "
                          "lower --threads or --num-gpus-per-worker, or add nodes")
     if wanted > fit:
-        print(f"evaluate cache: {wanted} workers asked, the cluster's free resources ({_resources(free)}) fit {fit}: "
-              "the others start when resources free up (or an autoscaler adds nodes)", file=sys.stderr)
+        print(f"evaluate cache: {wanted} workers asked, the cluster's resources ({_resources(total)}) fit {fit}: "
+              "the others wait (unless an autoscaler adds nodes)", file=sys.stderr)
     print(f"starting {wanted} Ray worker(s) ({cpus} CPU(s){f', {gpus:g} GPU(s)' if gpus else ''} each) ...",
           file=sys.stderr, flush=True)
     started = time.perf_counter()
