@@ -146,6 +146,22 @@ def test_a_changed_checkpoint_is_exported_again(tmp_path) -> None:
         load_trunk(BackboneSpec("torchvision:resnet18", str(tmp_path / "absent.pt")), PREPROCESSINGS["resmem"], "openvino")
 
 
+def test_exporting_a_shared_backbone_leaves_the_torch_engine_unchanged(tmp_path) -> None:
+    from torchvision.models import resnet18
+
+    checkpoint = tmp_path / "r18_bn.pt"
+    torch.manual_seed(2)
+    torch.save(resnet18(num_classes=10).state_dict(), checkpoint)
+    spec = BackboneSpec("torchvision:resnet18", str(checkpoint))
+    frames = _frames(2)
+    torch_engine = get_engine(spec, "resmem", "cpu")
+    before = torch_engine.trunk(frames).pooled.clone()
+    exported = get_engine(spec, "resmem", "cpu", backend="onnxruntime")  # exports the torch engine's backbone
+    assert torch_engine.backbone is not None and not torch_engine.backbone.training  # batch-norm stays in eval
+    torch.testing.assert_close(torch_engine.trunk(frames).pooled, before, atol=0, rtol=0)
+    torch.testing.assert_close(exported.trunk(frames).pooled, before, atol=FP32_TOLERANCE, rtol=0)
+
+
 def test_cnn_descriptor_from_an_exported_trunk_equals_torchs() -> None:
     from dmc_mapping.models.descriptors import CnnDescriber, CnnDescriptorParams
 

@@ -158,17 +158,24 @@ def export_onnx(
     """``module`` as ONNX with a dynamic batch axis on every input and output.
 
     The TorchScript exporter (``dynamo=False``) needs nothing beyond torch, and traces the
-    backbones' stage hooks as they run.
+    backbones' stage hooks as they run. It exports in eval mode and afterwards sets every submodule
+    to the *top* module's former mode, which would leave a shared engine's backbone in training mode
+    (batch-norm on batch statistics: wrong outputs); every submodule's own mode is restored here.
     """
     import torch
 
+    modes = [(submodule, submodule.training) for submodule in module.modules()]
     axes = {name: {0: "batch"} for name in (*input_names, *output_names)}
-    with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
-        warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
-        torch.onnx.export(
-            module, tuple(example_inputs), str(path), dynamo=False, opset_version=ONNX_OPSET,
-            input_names=list(input_names), output_names=list(output_names), dynamic_axes=axes,
-        )  # fmt: skip
+    try:
+        with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+            warnings.simplefilter("ignore")  # the exporter's deprecation and tracer notices
+            torch.onnx.export(
+                module.eval(), tuple(example_inputs), str(path), dynamo=False, opset_version=ONNX_OPSET,
+                input_names=list(input_names), output_names=list(output_names), dynamic_axes=axes,
+            )  # fmt: skip
+    finally:
+        for submodule, training in modes:
+            submodule.train(training)
 
 
 def onnx_to_openvino(onnx_path: pathlib.Path, xml_path: pathlib.Path) -> None:
