@@ -275,6 +275,7 @@ FramePose = tuple[tuple[float, float, float], float] | None
 
 
 def pose_at(trajectory: Any, stamp_ns: int) -> FramePose:
+    """The pose a frame gets, apart from its pixels, so a Ray driver can compute it for its workers."""
     pose = trajectory.pose_at(stamp_ns)
     path = trajectory.path_position_at(stamp_ns)
     return None if pose is None or path is None else (pose.position, float(path))
