@@ -152,7 +152,7 @@ def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness
     harness.start()
     with VisualMap.open(path) as store:  # the patchnorm descriptors were computed and stored on load
         assert store.descriptor_names() == ["patchnorm-64x32-8"]
-    for step, place in enumerate([12, 13, 14, 15]):
+    for step, place in enumerate(range(12, 20)):  # the route filter measures globally until it is sure
         stamp = 50_000_000_000 + step * 100_000_000
         values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
         assert values is not None, f"no match for frame {step}"
@@ -165,7 +165,7 @@ def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness
     assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in harness.poses))
     pose = next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp)
     assert pose.header.frame_id == "world"
-    assert pose.pose.pose.position.x == pytest.approx(30.0) and pose.pose.pose.position.y == pytest.approx(1.0)
+    assert pose.pose.pose.position.x == pytest.approx(38.0) and pose.pose.pose.position.y == pytest.approx(1.0)
     assert pose.pose.covariance[0] > 0
 
 

@@ -38,7 +38,7 @@ class FilterParams:
     motion_noise_min_m: float = 0.0  # odometry error floor per query (metres); 0 = half a grid step
     kidnap_probability: float = 1e-3  # share of belief spread uniformly each query (re-localization)
     measurement_gain: float = 0.2  # likelihood = exp(-gain * z), z = the candidate's score in std devs
-    min_window_mass: float = 0.5  # below this belief inside the window the measurement is global
+    min_window_mass: float = 0.9  # below this belief inside the window the measurement is global
     global_interval: int = 20  # also measure globally every this many queries (0 = only when lost)
     recovery_fast: float = 0.5  # augmented MCL: short-term average rate of the global measurements' fit (0 = off)
     recovery_slow: float = 0.05  # long-term rate; the belief is reset in part when short falls below long
@@ -172,9 +172,11 @@ class RouteFilter:
 
     def update(self, rows: np.ndarray | None, scores: np.ndarray, weight: float = 1.0) -> None:
         """Measurement update from the candidates' scores (lower = more similar); ``rows`` None
-        means every row. Scores become z-values against the map-wide median and spread of the
-        last global measurement (against their own before the first), so rows not measured keep
-        the likelihood of a typical keyframe and a window that holds no match gives no support.
+        means every row. Scores become z-values: against this query's median score (so rows not
+        measured keep the likelihood of a typical candidate, whatever the query's overall level),
+        less half of each row's hubness (how much better than the map's median it scored in past
+        global measurements), in units of the last global measurement's spread (before the first,
+        the scores' own spread).
         ``weight`` scales the gain: a sequence score repeats the evidence of the frames before it,
         so a sequence of N enters with weight 1/N (measured on Nordland: full weight loses the track)."""
         scores = np.asarray(scores, dtype=np.float64)
@@ -186,9 +188,10 @@ class RouteFilter:
                 self._row_typical += ROW_TYPICAL_RATE * (scores - self._row_typical)
         if self._background is None or self._background[1] <= 1e-12:
             z = standardised(scores)
-        else:
+        else:  # this query's own level (its median), each row's hubness, the map-wide spread
+            median, spread = self._background
             typical = self._row_typical if rows is None else self._row_typical[rows]
-            z = (scores - 0.5 * (typical + self._background[0])) / self._background[1]
+            z = (scores - float(np.median(scores)) - 0.5 * (typical - median)) / spread
         likelihood = np.exp(-weight * self.params.measurement_gain * np.clip(z, -30.0, 30.0))
         cells = self._cells_of(rows)
         if isinstance(cells, slice):  # a window on a map in path order: touch its cells only
