@@ -9,6 +9,7 @@ from collections.abc import Iterator
 import numpy as np
 import pytest
 import rclpy
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
@@ -274,3 +275,24 @@ def test_run_node_turns_a_refused_start_up_into_one_line_and_status_1(capsys: py
     assert run_node(refuse, "some_node", args=[]) == 1
     assert capsys.readouterr().err.strip() == "some_node: cannot start: threshold must be >= 0"
     assert not rclpy.ok()  # rclpy was shut down again
+
+
+def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(node: Node) -> None:
+    """One reliable publisher: every frame arrives and none is counted lost; a gap in its sequence
+    numbers (what a lost sample leaves) is counted exactly, whatever the stamps say."""
+    from dmc_mapping.ros.image_input import ImageInput
+
+    stats = NodeStatistics(node)
+    frames: list[Header] = []
+    image_input = ImageInput(node, "/seq_cam", "raw", lambda h, rgb: frames.append(h), stats)
+    publisher = node.create_publisher(Image, "/seq_cam", RESULT_QOS)
+    assert _spin_until(node, lambda: publisher.get_subscription_count() > 0)
+    assert _spin_until(node, lambda: image_input._subscriptions["raw"].publishers == 1)
+    rgb = np.zeros((4, 4, 3), np.uint8)
+    for i in range(20):
+        publisher.publish(rgb_to_image(rgb, Header(frame_id="cam", stamp=Time(sec=i * 7 % 5))))  # stamps of no use
+    assert _spin_until(node, lambda: len(frames) == 20)
+    assert stats.get("lost_in_transport") == 0
+    header = Header(frame_id="cam")
+    image_input._on_message("raw", rgb_to_image(rgb, header), {"publication_sequence_number": 24})
+    assert stats.get("lost_in_transport") == 3  # 21, 22 and 23 never came

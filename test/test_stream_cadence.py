@@ -49,3 +49,11 @@ def test_stamps_closer_than_a_camera_could_be_are_not_counted_as_loss() -> None:
     assert observe_all(cadence, [*range(1, 11), 11 + 4 * 10**9]) == (0, 1)
     cadence = StreamCadence()
     assert observe_all(cadence, [*range(1, 11), 14, 15])[0] == 0
+
+
+def test_sequence_gaps_count_the_messages_a_writer_sent_that_never_came() -> None:
+    from dmc_mapping.ros.stream_cadence import SequenceGaps
+
+    gaps = SequenceGaps()
+    assert [gaps.observe(n) for n in (1, 2, 3, 6, 7, 9)] == [0, 0, 0, 2, 0, 1]
+    assert gaps.observe(1) == 0 and gaps.observe(3) == 1  # a new writer starts over

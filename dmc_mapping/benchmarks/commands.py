@@ -21,13 +21,16 @@ BENCHMARKS = {
     "datasets": ("dmc_mapping.benchmarks.datasets", "conversion and replay throughput"),
     "inference": ("dmc_mapping.benchmarks.inference", "torch, OpenVINO, ONNX Runtime (FP32, INT8): speed and accuracy"),
     "pipeline": ("dmc_mapping.benchmarks.pipeline", "all stages and the four nodes as a whole"),
+    "soak": ("dmc_mapping.benchmarks.soak", "a live raw stream into the four nodes for minutes: loss, RSS, latency"),
 }
+#: run only when named: they take minutes
+ON_REQUEST = frozenset({"soak"})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "stage", nargs="?", choices=list(BENCHMARKS),
-        help="; ".join(f"{n}: {h}" for n, (_, h) in BENCHMARKS.items()) + " (default: all, pipeline last)",
+        help="; ".join(f"{n}: {h}" for n, (_, h) in BENCHMARKS.items()) + " (default: all but soak, pipeline last)",
     )
     parser.add_argument("--json", type=Path, help="with no stage: write every stage's figures to this JSON file")
     parser.add_argument("rest", nargs=argparse.REMAINDER, help="options of the chosen stage (see bench STAGE --help)")
@@ -40,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
     figures: dict[str, object] = {}
     worst = 0
     with tempfile.TemporaryDirectory(prefix="dmc_bench_") as folder:
-        for name in BENCHMARKS:
+        for name in (n for n in BENCHMARKS if n not in ON_REQUEST):
             print(f"\n=== bench {name} ===", flush=True)
             stage_json = Path(folder) / f"{name}.json"
             stage_args = argparse.Namespace(stage=name, rest=["--json", str(stage_json)])

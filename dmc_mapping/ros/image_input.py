@@ -8,8 +8,9 @@
   replay loses no large frame in DDS.
 * Decoding cannot be weaponised: the size is checked against ``max_image_pixels`` before any
   decode and every decoder failure is a counted ``bad_image`` skip (``ros.image_conversion``).
-* Frames lost before the node (gaps in the stamp cadence, ``ros.stream_cadence``) are counted as
-  ``lost_in_transport``, apart from the latest-only queue's ``dropped_by_queue``.
+* Frames lost before the node are counted as ``lost_in_transport`` (``ros.stream_cadence``: gaps
+  in the publisher's sequence numbers while the topic has one publisher, in the stamp cadence
+  otherwise), apart from the latest-only queue's ``dropped_by_queue``.
 
 Nodes composed in one process (``dmc-mapping run``) each receive the same compressed image; it is
 decoded once for all of them (:data:`DECODED_FRAMES`).
@@ -36,7 +37,7 @@ from dmc_mapping.ros.image_conversion import (
     message_to_rgb,
 )
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
-from dmc_mapping.ros.stream_cadence import StreamCadence
+from dmc_mapping.ros.stream_cadence import SequenceGaps, StreamCadence
 
 TRANSPORTS = ("auto", "raw", "compressed")
 #: camera messages a subscription's history holds: a burst of this many survives a busy executor
@@ -122,6 +123,7 @@ class ImageInput:
         self._stats = stats
         self._max_image_pixels = max_image_pixels
         self._cadences: dict[str, StreamCadence] = {}
+        self._sequences: dict[tuple[str, int], SequenceGaps] = {}  # (transport, subscription generation)
         self._subscriptions: dict[str, SensorSubscription] = {}
         self._constructed = False
         candidates = ("raw", "compressed") if transport == "auto" else (transport,)
@@ -145,7 +147,7 @@ class ImageInput:
             self._node,
             _MESSAGE_TYPES[transport],
             image_topic_for(self._topic, transport),
-            self._on_message,
+            lambda msg, info: self._on_message(transport, msg, info),
             IMAGE_DEPTH,
             on_change=self._node.get_logger().info,
             on_publishers=self._choose_transport if self.transport == "auto" else None,
@@ -166,9 +168,9 @@ class ImageInput:
         self._stats.set("image_transport", self.in_use)
         self._stats.set("image_reliability", ",".join(s.reliability_name for s in self._subscriptions.values()))
 
-    def _on_message(self, msg: Image | CompressedImage) -> None:
+    def _on_message(self, transport: str, msg: Image | CompressedImage, info: dict) -> None:
         self._stats.count("frames_in")
-        self._observe_cadence(msg.header)
+        self._count_losses(transport, msg.header, info)
         try:
             rgb = DECODED_FRAMES.to_rgb(msg, int(self._max_image_pixels()))
         except ImageConversionError as error:
@@ -179,18 +181,27 @@ class ImageInput:
             return
         self._on_frame(msg.header, rgb)
 
-    def _observe_cadence(self, header: Header) -> None:
-        cadence = self._cadences.get(header.frame_id)
-        if cadence is None:
-            if len(self._cadences) >= MAX_CADENCE_STREAMS:
-                return
-            cadence = self._cadences[header.frame_id] = StreamCadence()
-        update = cadence.observe(stamp_to_ns(header.stamp))
-        if update.lost:
-            self._stats.count("lost_in_transport", update.lost)
-            self._stats.warn_throttled("lost_in_transport", f"{update.lost} camera frames lost before this node")
-        if update.paused:
-            self._stats.count("stream_pauses")
+    def _count_losses(self, transport: str, header: Header, info: dict) -> None:
+        subscription = self._subscriptions.get(transport)
+        sequence = info.get("publication_sequence_number")
+        lost = 0
+        if subscription is not None and subscription.publishers == 1 and sequence:
+            gaps = self._sequences.setdefault((transport, subscription.generation), SequenceGaps())
+            lost = gaps.observe(int(sequence))
+        elif (cadence := self._cadence(header.frame_id)) is not None:
+            update = cadence.observe(stamp_to_ns(header.stamp))
+            lost = update.lost
+            if update.paused:
+                self._stats.count("stream_pauses")
+        if lost:
+            self._stats.count("lost_in_transport", lost)
+            self._stats.warn_throttled("lost_in_transport", f"{lost} camera frames lost before this node")
+
+    def _cadence(self, frame_id: str) -> StreamCadence | None:
+        cadence = self._cadences.get(frame_id)
+        if cadence is None and len(self._cadences) < MAX_CADENCE_STREAMS:
+            cadence = self._cadences[frame_id] = StreamCadence()
+        return cadence
 
 
 def create_image_subscription(

@@ -56,10 +56,12 @@ class SensorSubscription:
         self._on_change = on_change
         self._on_publishers = on_publishers
         self.reliability = ReliabilityPolicy.RELIABLE
+        self.publishers = 0  # publishers found at the last look (events update it)
+        self.generation = 0  # counts the rclpy subscriptions made: a new one hears a writer afresh
         self._subscription: Subscription | None = None
         self._recheck = node.create_timer(RECHECK_DELAY_S, self._recheck_publishers, autostart=False)
         self._subscribe()
-        self._recheck_publishers()
+        self._choose_reliability()  # the owner is told of publishers only once it holds this subscription
 
     @property
     def publisher_count(self) -> int:
@@ -84,6 +86,7 @@ class SensorSubscription:
         )
 
     def _subscribe(self) -> None:
+        self.generation += 1
         events = SubscriptionEventCallbacks(matched=self._on_graph_event, incompatible_qos=self._on_graph_event)
         self._subscription = self._node.create_subscription(
             self._msg_type, self.topic, self._callback, self._qos(), event_callbacks=events
@@ -96,15 +99,20 @@ class SensorSubscription:
         self._recheck.cancel()
         if self._subscription is None:
             return
-        chosen = choose_reliability(self.publisher_reliabilities(), self.reliability)
-        if chosen != self.reliability:
+        self._choose_reliability()
+        if self._on_publishers is not None:
+            self._on_publishers()
+
+    def _choose_reliability(self) -> None:
+        reliabilities = self.publisher_reliabilities()
+        self.publishers = len(reliabilities)
+        chosen = choose_reliability(reliabilities, self.reliability)
+        if chosen != self.reliability and self._subscription is not None:
             self._node.destroy_subscription(self._subscription)
             self.reliability = chosen
             self._subscribe()
             if self._on_change is not None:
                 self._on_change(f"{self.topic}: publishers changed, subscribing {self.reliability_name}")
-        if self._on_publishers is not None:
-            self._on_publishers()
 
     @property
     def reliability_name(self) -> str:

@@ -1,11 +1,16 @@
-"""Frames lost before a node saw them, told from the gaps in a stream's stamps (pure Python).
+"""Frames lost before a node saw them, told from gaps in what it does get (pure Python).
 
-A frame lost in DDS (a best-effort fragment that never came, a reader history that overflowed)
-never reaches a callback, so nothing downstream can count it. What a node can see is the cadence
-of the stamps it does get: a camera at 30 Hz stamps frames 33 ms apart, and a 100 ms gap means two
-frames went missing. The period is a low percentile of the recent forward steps, so losses (which
-only lengthen steps) do not stretch it; a gap longer than ``max_gap_s`` or ``MAX_GAP_PERIODS``
-periods is a pause of the stream (a stopped camera, a paused bag), not loss, and is counted as such.
+A frame lost in DDS (a best-effort fragment that never came, a writer or reader history that
+overflowed) never reaches a callback, so nothing downstream can count it. What a node can see:
+
+* the publisher's sequence numbers (``SequenceGaps``): exact, but only while the topic has one
+  publisher, since the numbers are per writer and a message does not say which writer sent it;
+* the cadence of the stamps (``StreamCadence``), for any number of publishers: a camera at 30 Hz
+  stamps frames 33 ms apart, and a 100 ms gap means two frames went missing. The period is a low
+  percentile of the recent forward steps, so losses (which only lengthen steps) do not stretch it;
+  a gap longer than ``max_gap_s`` or ``MAX_GAP_PERIODS`` periods is a pause of the stream (a
+  stopped camera, a paused bag), not loss, and is counted as such. A publisher that stamps at
+  publication rather than exposure makes jitter look like loss: prefer the sequence numbers.
 """
 
 from __future__ import annotations
@@ -63,3 +68,20 @@ class StreamCadence:
         if period is None or period < MIN_PERIOD_NS or step <= GAP_FACTOR * period:
             return CadenceUpdate(0, False)
         return CadenceUpdate(max(round(step / period) - 1, 0), False)
+
+
+class SequenceGaps:
+    """Messages missing between one writer's publication sequence numbers (1, 2, 3, ... per message)."""
+
+    def __init__(self) -> None:
+        self._last: int | None = None
+
+    def observe(self, sequence: int) -> int:
+        """Messages lost just before this one; a number that does not go forward (a new writer) starts over."""
+        last, self._last = self._last, sequence
+        if last is None or sequence <= last:
+            return 0
+        return sequence - last - 1
+
+    def reset(self) -> None:
+        self._last = None
