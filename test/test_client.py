@@ -441,3 +441,71 @@ def test_queued_records_with_a_spinning_thread_keep_the_newest(ros: tuple) -> No
     finally:
         stop.set()
         spinner.join()
+
+
+@pytest.mark.ros
+def test_the_real_mapper_in_a_namespace_gives_the_records_of_its_map_file(ros: tuple, tmp_path: Path) -> None:
+    """KeyframeListener against dmc_mapper_node itself: late joiners get the latched history, and
+    ~/republish_keyframes sends every stored keyframe again, each record equal to the map file's."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from nav_msgs.msg import Odometry
+    from rclpy.node import Node
+    from rclpy.parameter import Parameter
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+    from std_srvs.srv import Trigger
+
+    from dmc_mapping.client import KeyframeListener
+    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
+    from dmc_mapping.ros.conversions import ns_to_stamp
+    from dmc_mapping.ros.image_conversion import rgb_to_image
+    from dmc_mapping.ros.qos import RESULT_QOS
+
+    context, executor = ros
+    map_path = tmp_path / "map.db"
+    mapper = DmcMapperNode(context=context, namespace="robot1", parameter_overrides=[
+        Parameter("map_path", value=str(map_path)), Parameter("strategy", value="distance"),
+        Parameter("distance_interval", value=1.0), Parameter("keyframe_history", value=2)])  # fmt: skip
+    robot = Node("robot", namespace="robot1", context=context)
+    camera = robot.create_publisher(Image, "camera/image_raw", RESULT_QOS)
+    odometry = robot.create_publisher(Odometry, "odom", RESULT_QOS)
+    decided: set[int] = set()
+    robot.create_subscription(DiagnosticArray, "visual_map/decisions",
+                              lambda m: decided.add(m.header.stamp.sec), RESULT_QOS)  # fmt: skip
+    for node in (mapper, robot):
+        executor.add_node(node)
+    spin_until(executor, lambda: camera.get_subscription_count() > 0 and odometry.get_subscription_count() > 0, "mapper")
+    for second in range(1, 7):
+        for stamp in (second, second + 0.5):
+            msg = Odometry(header=Header(stamp=ns_to_stamp(int(stamp * 1e9)), frame_id="odom"))
+            msg.pose.pose.position.x = 1.5 * stamp
+            msg.pose.pose.orientation.w = 1.0
+            odometry.publish(msg)
+        image = np.full((12, 16, 3), 40 * second, np.uint8)
+        camera.publish(rgb_to_image(image, Header(stamp=ns_to_stamp(second * 10**9), frame_id="camera")))
+        spin_until(executor, lambda s=second: s in decided, f"the decision on frame {second}")
+    stored = list(read_map(map_path))
+    assert len(stored) == 6
+
+    consumer = Node("consumer", namespace="robot1", context=context)
+    executor.add_node(consumer)
+    received: list[Record] = []
+    listener = KeyframeListener(consumer, history=2, on_keyframe=received.append)
+    spin_until(executor, lambda: len(received) == 2, "the latched history")
+    assert [r.id for r in received] == [r.id for r in stored[-2:]]
+    listener.close()
+    received.clear()  # a consumer that wants the whole map subscribes deep enough to hold it
+    listener = KeyframeListener(consumer, history=len(stored), on_keyframe=received.append)
+    spin_until(executor, lambda: len(received) == 2, "the latched history again")
+    client = consumer.create_client(Trigger, "dmc_mapper_node/republish_keyframes")
+    spin_until(executor, client.service_is_ready, "the republish service")
+    future = client.call_async(Trigger.Request())
+    spin_until(executor, future.done, "the republish answer")
+    assert future.result().success and "republished 6 keyframes" in future.result().message
+    spin_until(executor, lambda: len(received) == 8, "every keyframe again")
+    for record, original in zip(received[2:], stored, strict=True):
+        assert (record.id, record.stamp_ns, record.position, record.orientation, record.scene_class) == (
+            original.id, original.stamp_ns, original.position, original.orientation, original.scene_class)
+        np.testing.assert_array_equal(record.image, original.image)
+    listener.close()
+    mapper.destroy_node()

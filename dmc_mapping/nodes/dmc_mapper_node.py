@@ -309,6 +309,7 @@ class DmcMapperNode(Node):
         self.create_service(Trigger, "~/save_map", self._on_save_map)
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_service(SetBool, "~/pause", self._on_pause)
+        self.create_service(Trigger, "~/republish_keyframes", self._on_republish_keyframes)
         # Armed only for the next deadline (a waiting frame's timeout or pose wait, a throttled view
         # update), so an idle mapper never wakes. Timeouts are wall time: the steady clock, even
         # under use_sim_time.
@@ -569,17 +570,19 @@ class DmcMapperNode(Node):
         )
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
-        """Image, pose and info of one keyframe, all with the image's header (an exact-time sync pairs them)."""
-        header = frame.image.header
-        self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
-        self._keyframe_pose_pub.publish(self._keyframe_pose(keyframe))
-        # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
-        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, keyframe_info(keyframe)))
+        self._publish_keyframe(frame.image.header, keyframe)
         self._remember_keyframe(keyframe)
         with self._views_lock:
             self._views_dirty = True
             self._stats.set("keyframes", len(self._path_poses))
         self._views_changed.trigger()  # the executor publishes the views when they are due
+
+    def _publish_keyframe(self, header: Header, keyframe: Keyframe) -> None:
+        """Image, pose and info of one keyframe, all with the image's header (an exact-time sync pairs them)."""
+        self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
+        self._keyframe_pose_pub.publish(self._keyframe_pose(keyframe))
+        # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
+        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, keyframe_info(keyframe)))
 
     def _publish_decision(
         self,
@@ -718,6 +721,21 @@ class DmcMapperNode(Node):
         kept = f"the old map is kept in {backup}" if backup else "the old map is discarded (reset_discards)"
         response.message = f"cleared {self._map_path} ({kept}); the next frame starts the map again"
         self.get_logger().info(response.message)
+        return response
+
+    def _on_republish_keyframes(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        """Every stored keyframe again on the three keyframe topics, oldest first, for a consumer that
+        needs the whole map (a late subscriber gets only the last ``keyframe_history``)."""
+        count = 0
+        try:
+            for keyframe in self._map.iter_keyframes():
+                header = Header(stamp=ns_to_stamp(keyframe.stamp_ns), frame_id=keyframe.frame_id)
+                self._publish_keyframe(header, keyframe)
+                count += 1
+        except MapStoreError as error:
+            response.success, response.message = False, f"after {count} keyframes: {error}"
+            return response
+        response.success, response.message = True, f"republished {count} keyframes"
         return response
 
     def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
