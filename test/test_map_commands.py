@@ -264,13 +264,9 @@ def test_export_compressed_writes_jpeg_and_lossless_16_bit(map_file: Path, tmp_p
     assert main(["map", "export", str(map_file), str(tmp_path / "q"), "--compressed", "--jpeg-quality", "0"]) == 1
 
 
-def test_marker_view_is_the_mappers_picture() -> None:
-    """One rule for the live markers and the export: the mapper's colours are map_views' colours."""
-    from dmc_mapping.nodes.dmc_mapper_node import class_colour as mapper_colour
-
-    for label in ("tunnel", "station", "corridor", "undefined", "unclassified"):
-        c = mapper_colour(label)
-        assert (c.r, c.g, c.b, c.a) == pytest.approx(class_colour(label))
+def test_marker_view_colours_classes_and_labels_where_the_class_changes() -> None:
+    """One rule for the live markers (the mapper builds them from marker_view) and the export."""
+    assert class_colour("undefined") == class_colour("unclassified") == GREY
     assert class_colour("tunnel") == class_colour("tunnel") != class_colour("station")
     view = marker_view([(0, 0, 0), (1, 0, 0), (2, 0, 0), (3, 0, 1)], ["a", "a", "b", "a"], scale=2.0)
     assert [(label.keyframe_index, label.text, label.position) for label in view.labels] == [

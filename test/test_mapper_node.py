@@ -38,6 +38,7 @@ from rclpy.context import Context
 from rclpy.parameter import Parameter
 from std_srvs.srv import SetBool, Trigger
 
+from dmc_mapping.core.map_views import class_colour
 from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, Strategy
 from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
@@ -200,6 +201,10 @@ def test_late_subscriber_receives_keyframes_path_and_markers(in_process) -> None
     assert len(spheres().colors) == n_keyframes
     labels = [m.text for m in late.markers[-1].markers if m.ns == "labels"]
     assert labels and set(labels) <= {f.scene_class for f in route}
+    # the picture map export draws too (core.map_views): one colour per class
+    classes = [kf.scene_class for kf in stored(run.map_path)]
+    live = np.array([(c.r, c.g, c.b, c.a) for c in spheres().colors])
+    np.testing.assert_allclose(live, [class_colour(c) for c in classes], atol=1e-6)
 
 
 def test_the_mapper_wakes_for_deadlines_only_and_the_views_catch_up(in_process) -> None:

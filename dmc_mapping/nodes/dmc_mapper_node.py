@@ -14,13 +14,11 @@ what lets a bag replay run in lock-step with the mapper. Every name is relative 
 
 from __future__ import annotations
 
-import colorsys
 import copy
 import math
 import threading
 import time
 import unicodedata
-import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,6 +35,7 @@ from std_msgs.msg import ColorRGBA, Header
 from std_srvs.srv import SetBool, Trigger
 from visualization_msgs.msg import Marker, MarkerArray
 
+from dmc_mapping.core.map_views import UNCLASSIFIED, marker_view
 from dmc_mapping.core.sampling import (
     UNDEFINED_CLASS,
     Decision,
@@ -78,8 +77,6 @@ from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJo
 from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
 
 NODE_NAME = "dmc_mapper_node"
-#: scene class stored for a keyframe whose frame had no scene result (e.g. ``strategy: distance``)
-UNCLASSIFIED = "unclassified"
 #: skip reasons decided by the node itself (the join adds no_pose, no_scene, evicted, ...)
 BAD_IMAGE = "bad_image"
 PAUSED = "paused"
@@ -239,15 +236,6 @@ def sampler_params(values: dict[str, object]) -> SamplerParams:
     params = SamplerParams(**{name: values[name] for name in SAMPLER_FIELDS})  # type: ignore[arg-type]
     params.validate()
     return params
-
-
-def class_colour(label: str) -> ColorRGBA:
-    """A stable colour per scene class (same label, same colour, in every run); undefined is grey."""
-    if label in (UNDEFINED_CLASS, UNCLASSIFIED):
-        return ColorRGBA(r=0.6, g=0.6, b=0.6, a=1.0)
-    hue = (zlib.crc32(label.encode()) % 360) / 360.0
-    r, g, b = colorsys.hsv_to_rgb(hue, 0.8, 0.95)
-    return ColorRGBA(r=r, g=g, b=b, a=1.0)
 
 
 class DmcMapperNode(Node):
@@ -639,33 +627,26 @@ class DmcMapperNode(Node):
         self._marker_pub.publish(self._markers(stamp, poses, classes))
 
     def _markers(self, stamp, poses: list[PoseStamped], classes: list[str]) -> MarkerArray:
-        """One sphere list (a sphere per keyframe, coloured by class) and a label where the class changes.
-
-        A sphere list keeps the message small for maps of many thousands of keyframes.
-        """
-        scale = float(self._params["marker_scale"])
-        clear = Marker(action=Marker.DELETEALL)
+        """The map's view (``core.map_views``, the same one ``map export`` draws) as RViz markers."""
+        positions = [(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in poses]
+        view = marker_view(positions, classes, float(self._params["marker_scale"]))  # type: ignore[arg-type]
         spheres = Marker(ns="keyframes", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
         spheres.header.frame_id = self._odom_frame_id
         spheres.header.stamp = stamp
         spheres.pose.orientation.w = 1.0
-        spheres.scale.x = spheres.scale.y = spheres.scale.z = scale
+        spheres.scale.x = spheres.scale.y = spheres.scale.z = view.sphere_diameter
         spheres.points = [pose.pose.position for pose in poses]
-        spheres.colors = [class_colour(label) for label in classes]
-        markers = [clear, spheres]
-        previous = None
-        for index, (pose, label) in enumerate(zip(poses, classes, strict=True)):
-            if label == previous:
-                continue
-            previous = label
-            text = Marker(ns="labels", id=index, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, text=label)
+        spheres.colors = [ColorRGBA(r=r, g=g, b=b, a=a) for r, g, b, a in view.colours]
+        markers = [Marker(action=Marker.DELETEALL), spheres]
+        for label in view.labels:
+            text = Marker(ns="labels", id=label.keyframe_index, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD,
+                          text=label.text)  # fmt: skip
             text.header = spheres.header
-            text.pose.position.x = pose.pose.position.x
-            text.pose.position.y = pose.pose.position.y
-            text.pose.position.z = pose.pose.position.z + 2.0 * scale
+            text.pose.position.x, text.pose.position.y, text.pose.position.z = label.position
             text.pose.orientation.w = 1.0
-            text.scale.z = 1.5 * scale
-            text.color = class_colour(label)
+            text.scale.z = view.text_height
+            r, g, b, a = label.colour
+            text.color = ColorRGBA(r=r, g=g, b=b, a=a)
             markers.append(text)
         return MarkerArray(markers=markers)
 
