@@ -33,6 +33,7 @@ setup(
             "scene_classifier_node = dmc_mapping.nodes.scene_classifier_node:main",
             "memorability_node = dmc_mapping.nodes.memorability_node:main",
             "dmc_mapper_node = dmc_mapping.nodes.dmc_mapper_node:main",
+            "dmc_mapper_lifecycle_node = dmc_mapping.nodes.dmc_mapper_node:main_managed",
             "localizer_node = dmc_mapping.nodes.localizer_node:main",
             "dmc-mapping = dmc_mapping.cli:main",
         ],

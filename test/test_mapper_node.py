@@ -570,3 +570,58 @@ def test_config_file_lists_every_parameter_with_its_default(repo_root) -> None:
     assert set(listed) == {spec.name for spec in PARAMETERS}
     for spec in PARAMETERS:
         assert listed[spec.name] == spec.default, spec.name
+
+
+def test_the_managed_mapper_follows_its_lifecycle(context, tmp_path) -> None:
+    """configure opens the map and subscribes, inactive frames are answered paused, activate maps,
+    cleanup closes the map, and map_path may change before the next configure."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperLifecycleNode
+
+    mapper = DmcMapperLifecycleNode(context=context, parameter_overrides=overrides(tmp_path / "first.db"))
+    player = RoutePlayer(context)
+    harness = Harness(context, player, mapper)
+
+    def call(service_type, name: str, request):
+        client = player.create_client(service_type, f"/dmc_mapper_node/{name}")
+        harness.spin_until(client.service_is_ready, f"service {name}")
+        future = client.call_async(request)
+        harness.spin_until(future.done, f"the {name} answer")
+        player.destroy_client(client)
+        return future.result()
+
+    def transition(transition_id: int) -> bool:
+        return call(ChangeState, "change_state", ChangeState.Request(transition=Transition(id=transition_id))).success
+
+    def state() -> str:
+        return call(GetState, "get_state", GetState.Request()).current_state.label
+
+    try:
+        assert state() == "unconfigured" and not (tmp_path / "first.db").exists()
+        assert transition(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
+        harness.wait_connected()
+        route = make_route(12)
+        paused = harness.play(route[:4], odometry_samples(route[:4]))
+        assert {(d["message"], d["reason"]) for d in paused} == {("skipped", "paused")}
+        assert transition(Transition.TRANSITION_ACTIVATE) and state() == "active"
+        mapped = harness.play(route[4:8], odometry_samples(route[4:8]))
+        assert mapped[0]["accepted"] == "true" and all(d["message"] != "skipped" for d in mapped)
+        refused = mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0]
+        assert not refused.successful and "unconfigured" in refused.reason
+        assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
+        first = stored(tmp_path / "first.db")
+        assert [kf.stamp_ns for kf in first] == [route[4 + i].stamp_ns for i, d in enumerate(mapped)
+                                                 if d["accepted"] == "true"]  # fmt: skip
+        assert mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0].successful
+        assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
+        harness.wait_connected()
+        again = harness.play(route[8:], odometry_samples(route[8:]))
+        assert again[0]["accepted"] == "true"  # a new map starts with its first frame
+        assert stored(tmp_path / "second.db")[0].stamp_ns == route[8].stamp_ns
+        assert len(stored(tmp_path / "first.db")) == len(first)
+    finally:
+        harness.close()
+        mapper.destroy_node()
+        player.destroy_node()

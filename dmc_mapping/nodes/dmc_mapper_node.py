@@ -20,8 +20,9 @@ import threading
 import time
 import unicodedata
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,6 +30,7 @@ from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
 from rclpy.clock import Clock, ClockType
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import ColorRGBA, Header
@@ -162,6 +164,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on /visual_map/markers.",
               min=0.001, max=1000.0),
 )  # fmt: skip
+#: what the map and the subscriptions are made from: fixed while the node maps
+FIXED_WHILE_MAPPING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
 
 
 @dataclass(frozen=True)
@@ -241,10 +245,20 @@ def sampler_params(values: dict[str, object]) -> SamplerParams:
 class DmcMapperNode(Node):
     """Keyframe selection over joined frames, written to the map store, announced after the write."""
 
+    #: a managed (lifecycle) node starts unconfigured and maps only between configure and cleanup
+    MANAGED: ClassVar[bool] = False
+
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self, rules=(transport_health, mapper_health))
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
+        self._running = False
+        self._params = ParameterSet(self, parameter_specs(self.MANAGED), on_change=self._apply_parameters,
+                                    validate=self._refusal)  # fmt: skip
+        if not self.MANAGED:
+            self._start()
+
+    def _start(self) -> None:
+        """Open the map and make the node's entities (at construction, or on configure)."""
         values = self._params.values
         self._sampler = KeyframeSampler(sampler_params(values))
         self._trajectory = Trajectory(max_jump_m=float(values["max_jump_m"]))
@@ -266,13 +280,12 @@ class DmcMapperNode(Node):
         self._map = self._open_map(values)
         # The sampler and the store belong to the decision worker; services take this lock to use them.
         self._decide_lock = threading.Lock()
-        self._decisions = OrderedWorker(self._stats, f"{node_name}_decisions", int(values["map_queue_size"]))
+        self._decisions = OrderedWorker(self._stats, f"{self.get_name()}_decisions", int(values["map_queue_size"]))
         self._views_lock = threading.Lock()
         self._path_poses: list[PoseStamped] = []
         self._keyframe_classes: list[str] = []
         self._views_dirty = False
         self._views_published_at = -math.inf
-        self._closed = False
         self._load_existing_keyframes()
 
         history = int(values["keyframe_history"])
@@ -283,6 +296,8 @@ class DmcMapperNode(Node):
         self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", RESULT_QOS)
         self._path_pub = self.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
         self._marker_pub = self.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
+        self._map_publishers = [self._keyframe_pub, self._keyframe_pose_pub, self._info_pub, self._decision_pub,
+                            self._path_pub, self._marker_pub]  # fmt: skip
 
         self._image_input = ImageInput(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
@@ -292,12 +307,17 @@ class DmcMapperNode(Node):
         self._odom_input = SensorSubscription(
             self, Odometry, str(values["odom_topic"]), self._on_odometry, IMAGE_DEPTH, on_change=self.get_logger().info
         )
-        self.create_subscription(DiagnosticArray, str(values["scene_topic"]), self._on_scene, RESULT_QOS)
-        self.create_subscription(DiagnosticArray, str(values["memorability_topic"]), self._on_memorability, RESULT_QOS)
-        self.create_service(Trigger, "~/save_map", self._on_save_map)
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self.create_service(SetBool, "~/pause", self._on_pause)
-        self.create_service(Trigger, "~/republish_keyframes", self._on_republish_keyframes)
+        self._result_subscriptions = [
+            self.create_subscription(DiagnosticArray, str(values["scene_topic"]), self._on_scene, RESULT_QOS),
+            self.create_subscription(DiagnosticArray, str(values["memorability_topic"]), self._on_memorability,
+                                     RESULT_QOS),
+        ]  # fmt: skip
+        self._map_services = [
+            self.create_service(Trigger, "~/save_map", self._on_save_map),
+            self.create_service(Trigger, "~/reset", self._on_reset),
+            self.create_service(SetBool, "~/pause", self._on_pause),
+            self.create_service(Trigger, "~/republish_keyframes", self._on_republish_keyframes),
+        ]
         # Armed only for the next deadline (a waiting frame's timeout or pose wait, a throttled view
         # update), so an idle mapper never wakes. Timeouts are wall time: the steady clock, even
         # under use_sim_time.
@@ -307,6 +327,7 @@ class DmcMapperNode(Node):
         # The decision worker wakes the executor this way when it has new keyframes for the views.
         self._views_changed = self.create_guard_condition(self._drain)
 
+        self._running = True
         self._publish_map_views()
         self._stats.set("keyframes", len(self._map))
         self.get_logger().info(
@@ -322,15 +343,20 @@ class DmcMapperNode(Node):
             return frozenset(Channel)
         return required_channels(str(values["strategy"]))
 
-    @staticmethod
-    def _refusal(candidate: dict[str, object]) -> str | None:
+    def _refusal(self, candidate: dict[str, object]) -> str | None:
         try:
             sampler_params(candidate)
         except ValueError as error:
             return str(error)
+        if getattr(self, "_running", False):  # a managed node between cleanup and configure may change these
+            fixed = [name for name in FIXED_WHILE_MAPPING if candidate[name] != self._params.values[name]]
+            if fixed:
+                return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"
         return None
 
     def _apply_parameters(self, changed: dict[str, object]) -> None:
+        if not self._running:
+            return  # read when the node is configured
         values = self._params.values
         if changed.keys() & set(SAMPLER_FIELDS):
             self._sampler.params = sampler_params(values)
@@ -726,28 +752,84 @@ class DmcMapperNode(Node):
         self.get_logger().info(response.message)
         return response
 
+    def _stop(self) -> None:
+        """Close the store and remove the node's entities (destroy, or cleanup). Frames still waiting are
+        decided first while they can still be announced; after a shutdown (Ctrl-C) nothing can be
+        published, so they are dropped, never stored unannounced."""
+        self._running = False
+        pending = [frame for frame in self._join.flush() if frame.ready]
+        if self.context.ok():
+            self._decisions.stop()
+            try:
+                for frame in pending:
+                    self._process(frame)
+                self._publish_map_views()
+            except Exception as error:  # Ctrl-C can close the context under us (rclpy's private RCLError)
+                self.get_logger().info(f"shutting down: could not announce the last frames: {error}")
+        else:
+            dropped = self._decisions.discard() + len(pending)
+            self._decisions.stop()
+            if dropped:
+                self.get_logger().info(f"shutting down: {dropped} frames were still waiting for their decision")
+        with self._decide_lock:
+            self._map.close()
+        if not self.context.ok():
+            return  # the node goes with its context
+        self._image_input.destroy()
+        self._odom_input.destroy()
+        for subscription in self._result_subscriptions:
+            self.destroy_subscription(subscription)
+        for service in self._map_services:
+            self.destroy_service(service)
+        for publisher in self._map_publishers:
+            self.destroy_publisher(publisher)
+        self.destroy_timer(self._deadline_timer)
+        self.destroy_guard_condition(self._views_changed)
+
     def destroy_node(self) -> None:
-        """Close the store. Frames still waiting are decided first while they can still be announced;
-        after a shutdown (Ctrl-C) nothing can be published, so they are dropped, never stored unannounced."""
-        if not self._closed:
-            self._closed = True
-            pending = [frame for frame in self._join.flush() if frame.ready]
-            if self.context.ok():
-                self._decisions.stop()
-                try:
-                    for frame in pending:
-                        self._process(frame)
-                    self._publish_map_views()
-                except Exception as error:  # Ctrl-C can close the context under us (rclpy's private RCLError)
-                    self.get_logger().info(f"shutting down: could not announce the last frames: {error}")
-            else:
-                dropped = self._decisions.discard() + len(pending)
-                self._decisions.stop()
-                if dropped:
-                    self.get_logger().info(f"shutting down: {dropped} frames were still waiting for their decision")
-            with self._decide_lock:
-                self._map.close()
+        if self._running:
+            self._stop()
         super().destroy_node()
+
+
+class DmcMapperLifecycleNode(DmcMapperNode, LifecycleNode):
+    """The mapper as a managed node (nav2-style bringup): configure opens the map and subscribes,
+    activate starts deciding (inactive, frames are answered ``paused``), deactivate pauses, cleanup
+    closes the map; the inputs, ``map_path`` and the other start-up parameters may change between
+    cleanup and configure."""
+
+    MANAGED = True
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        try:
+            self._start()
+        except (MapStoreError, ValueError, OSError) as error:
+            self.get_logger().error(f"cannot configure: {error}")
+            return TransitionCallbackReturn.FAILURE
+        self._paused = True
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        self._paused = False
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self._paused = True
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self._stop()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        if self._running:
+            self._stop()
+        return TransitionCallbackReturn.SUCCESS
+
+
+def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
+    """A managed node may change its start-up parameters between cleanup and configure."""
+    return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
 
 
 def reset_backup_path(map_path: Path) -> Path:
@@ -774,6 +856,10 @@ def mapper_health(period: Period) -> Health | None:
 
 def main(args: list[str] | None = None) -> int:
     return run_node(DmcMapperNode, NODE_NAME, args, refused=(MapStoreError,))
+
+
+def main_managed(args: list[str] | None = None) -> int:
+    return run_node(DmcMapperLifecycleNode, NODE_NAME, args, refused=(MapStoreError,))
 
 
 if __name__ == "__main__":

@@ -142,6 +142,11 @@ class ImageInput:
         """The transport frames come from ("raw", "compressed", or "raw+compressed" while searching)."""
         return "+".join(self._subscriptions)
 
+    def destroy(self) -> None:
+        for subscription in self._subscriptions.values():
+            subscription.destroy()
+        self._subscriptions.clear()
+
     def _subscribe(self, transport: str) -> None:
         self._subscriptions[transport] = SensorSubscription(
             self._node,
