@@ -86,7 +86,7 @@ MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
 #: a scene label longer than this, or with a control character, is refused at the boundary
 MAX_LABEL_LENGTH = 128
-#: /visual_map/path and /visual_map/markers carry the whole map: republished at most this often
+#: visual_map/path and visual_map/markers carry the whole map: republished at most this often
 VIEW_PERIOD_S = 1.0
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
@@ -96,7 +96,7 @@ SAMPLER_FIELDS = ("strategy", "undefined_policy", "b_mem", "threshold_s", "thres
                   "distance_interval")  # fmt: skip
 
 PARAMETERS: tuple[ParamSpec, ...] = (
-    # --- inputs (fixed for the node's lifetime: topics are subscribed once) ---
+    # --- inputs (fixed while mapping: topics are subscribed once) ---
     ParamSpec("image_topic", "camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
     ParamSpec("image_transport", "auto", "auto: whichever of raw and compressed has publishers; raw: "
@@ -143,13 +143,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("distance_interval", _DEFAULTS.distance_interval, "Keyframe spacing (m) of strategy distance.",
               min=0.001, max=100000.0),
     # --- joining and robustness ---
-    ParamSpec("join_timeout_s", 2.0, "Wall seconds a frame waits for its results and pose before it is skipped "
-              "(wall time, so any replay rate works).", min=0.05, max=600.0),
+    ParamSpec("join_timeout_s", 2.0, "Wall seconds a frame waits for its results and pose (wall time, so any "
+              "replay rate works); then it is decided by the branches it has inputs for, or skipped without a "
+              "pose.", min=0.05, max=600.0),
     ParamSpec("join_pose_wait_s", 0.1, "Wall seconds a frame with all its results waits for odometry past its "
               "stamp (an interpolated pose) before it takes the last pose held; lock-step replays rely on it.",
               min=0.0, max=60.0),
-    ParamSpec("join_max_frames", 60, "Frames that may wait for results at once; the oldest is skipped "
-              "(evicted) beyond this.", min=1, max=10000),
+    ParamSpec("join_max_frames", 60, "Frames that may wait for results at once; beyond this the oldest stops "
+              "waiting (decided, or skipped as evicted without a pose).", min=1, max=10000),
     ParamSpec("require_all_results", False, "Strict: wait for both scene and memorability results whatever "
               "the strategy and skip a frame that lacks one; false decides such a frame by the branches it has "
               "inputs for (distance coverage never depends on the networks)."),
@@ -161,7 +162,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "newest, three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; "
               "a lone one is stale and skipped.", min=0.1, max=1.0e6),
     # --- visualisation ---
-    ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on /visual_map/markers.",
+    ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on visual_map/markers.",
               min=0.001, max=1000.0),
 )  # fmt: skip
 #: what the map and the subscriptions are made from: fixed while the node maps
@@ -297,7 +298,7 @@ class DmcMapperNode(Node):
         self._path_pub = self.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
         self._marker_pub = self.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
         self._map_publishers = [self._keyframe_pub, self._keyframe_pose_pub, self._info_pub, self._decision_pub,
-                            self._path_pub, self._marker_pub]  # fmt: skip
+                                self._path_pub, self._marker_pub]  # fmt: skip
 
         self._image_input = ImageInput(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
@@ -381,7 +382,7 @@ class DmcMapperNode(Node):
             self._stats.count("metadata_errors")
             self._stats.warn_throttled("metadata", f"could not record {key} in {self._map_path}: {error}")
 
-    def _clock_ns(self) -> int | None:
+    def _clock_ns(self) -> int:
         """The node's clock (sim time under use_sim_time): 0 until a sim clock has ticked."""
         return self.get_clock().now().nanoseconds
 
