@@ -37,6 +37,8 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from dmc_mapping.datasets.convert import size_argument
+
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
 DEFAULT_CLASSES = Path("bags/scene_classes")
 DEFAULT_FRAMES_BAG = Path("bags/traversal_0")
@@ -331,18 +333,10 @@ def print_figures(result: dict[str, Any]) -> None:
           f"{result['decision_latency_ms_p50']:.0f} ms, p95 {result['decision_latency_ms_p95']:.0f} ms")
 
 
-def _size(text: str) -> tuple[int, int]:
-    try:
-        width, height = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size {text!r} is not WIDTHxHEIGHT") from None
-    return width, height
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = SoakSettings()
     parser.add_argument("--minutes", type=float, default=d.minutes, help="length of each run (default %(default)s)")
-    parser.add_argument("--size", type=_size, default=(d.width, d.height), help="frame size WxH (default 640x480)")
+    parser.add_argument("--size", type=size_argument, default=(d.width, d.height), help="frame size WxH (default 640x480)")
     parser.add_argument("--rate", type=float, default=d.rate_hz, help="camera rate, Hz (default %(default)s)")
     parser.add_argument("--modes", default=",".join(d.modes), help="one and/or separate (default %(default)s)")
     parser.add_argument("--backbone", default=d.backbone, help="scene backbone (default %(default)s; tiny for a check)")

@@ -291,7 +291,8 @@ def convert_frames(images: Path, options: ConvertOptions, poses: Path | None = N
 
 
 # ------------------------------------------------------------------------------------------ CLI
-def _size(text: str) -> tuple[int, int]:
+def size_argument(text: str) -> tuple[int, int]:
+    """``WIDTHxHEIGHT`` as an argparse type."""
     try:
         w, h = (int(v) for v in text.lower().split("x"))
     except ValueError:
@@ -305,7 +306,7 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--labels", type=Path, help="scene labels csv (frame,class or stamp_ns,class)")
     parser.add_argument("--compressed", action="store_true", help="JPEG CompressedImage instead of raw rgb8")
     parser.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality with --compressed (default 90)")
-    parser.add_argument("--resize", type=_size, help="resize frames to WIDTHxHEIGHT")
+    parser.add_argument("--resize", type=size_argument, help="resize frames to WIDTHxHEIGHT")
     parser.add_argument("--every", type=int, default=1, help="keep every N-th frame (default 1)")
     parser.add_argument("--datum", help="ENU origin lat,lon[,alt] (default: the first fix)")
     parser.add_argument("--start-ns", type=int, default=DEFAULT_START_NS, help="stamp of the first frame, ns")

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import threading
 import traceback
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Callable
 from typing import Generic, TypeVar
@@ -20,16 +21,56 @@ from dmc_mapping.ros.diagnostics import NodeStatistics
 T = TypeVar("T")
 
 
-class LatestFrameWorker(Generic[T]):
-    def __init__(self, process: Callable[[T], None], stats: NodeStatistics, name: str) -> None:
-        self._process = process
+class _WorkerThread(ABC):
+    """One daemon thread taking work under a condition; work that raises is counted as ``errors`` and
+    logged, never the end of the node's only worker."""
+
+    #: what a failure log line says failed
+    WHAT = "a piece of work"
+
+    def __init__(self, stats: NodeStatistics, name: str) -> None:
         self._stats = stats
         self._condition = threading.Condition()
-        self._waiting: T | None = None
-        self._has_waiting = False
         self._busy = False
         self._stopping = False
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """End the thread (waiting at most ``timeout_s``); what is left to do is each worker's rule."""
+        with self._condition:
+            self._stopping = True
+            self._condition.notify()
+        self._thread.join(timeout_s)
+
+    @abstractmethod
+    def _next(self) -> Callable[[], None] | None:
+        """With the condition held: wait for the next work, None to end the thread."""
+
+    def _run(self) -> None:
+        while True:
+            with self._condition:
+                work = self._next()
+                if work is None:
+                    return
+                self._busy = True
+            try:
+                work()
+            except Exception:
+                self._stats.count("errors")
+                self._stats.logger.error(f"{self.WHAT} failed:\n{traceback.format_exc()}")
+            finally:
+                with self._condition:
+                    self._busy = False
+
+
+class LatestFrameWorker(_WorkerThread, Generic[T]):
+    WHAT = "processing a frame"
+
+    def __init__(self, process: Callable[[T], None], stats: NodeStatistics, name: str) -> None:
+        super().__init__(stats, name)
+        self._process = process
+        self._waiting: T | None = None
+        self._has_waiting = False
         self._thread.start()
 
     def submit(self, item: T) -> None:
@@ -45,33 +86,18 @@ class LatestFrameWorker(Generic[T]):
         with self._condition:
             return not self._has_waiting and not self._busy
 
-    def stop(self, timeout_s: float = 5.0) -> None:
-        with self._condition:
-            self._stopping = True
-            self._condition.notify()
-        self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while True:
-            with self._condition:
-                while not self._has_waiting and not self._stopping:
-                    self._condition.wait()
-                if self._stopping:
-                    return
-                item, self._waiting, self._has_waiting = self._waiting, None, False
-                self._busy = True
-                self._stats.set("queue", 0)
-            try:
-                self._process(item)  # type: ignore[arg-type]
-            except Exception:  # a bad frame must not kill the node's only worker
-                self._stats.count("errors")
-                self._stats.logger.error(f"processing a frame failed:\n{traceback.format_exc()}")
-            finally:
-                with self._condition:
-                    self._busy = False
+    def _next(self) -> Callable[[], None] | None:
+        """Stopping drops the frame waiting."""
+        while not self._has_waiting and not self._stopping:
+            self._condition.wait()
+        if self._stopping:
+            return None
+        item, self._waiting, self._has_waiting = self._waiting, None, False
+        self._stats.set("queue", 0)
+        return lambda: self._process(item)  # type: ignore[arg-type]
 
 
-class OrderedWorker:
+class OrderedWorker(_WorkerThread):
     """A bounded first-in first-out queue of tasks, run in order by one worker thread.
 
     The mapper decides every frame in stamp order and writes keyframes to SQLite, which can block
@@ -81,14 +107,12 @@ class OrderedWorker:
     with ``always=True`` (a reset between frames) are never refused, so order is kept.
     """
 
+    WHAT = "deciding a frame"
+
     def __init__(self, stats: NodeStatistics, name: str, max_tasks: int) -> None:
+        super().__init__(stats, name)
         self.max_tasks = max_tasks
-        self._stats = stats
-        self._condition = threading.Condition()
         self._tasks: deque[Callable[[], None]] = deque()
-        self._busy = False
-        self._stopping = False
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
     def submit(self, task: Callable[[], None], always: bool = False) -> bool:
@@ -116,28 +140,12 @@ class OrderedWorker:
             self._tasks.clear()
             return count
 
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Run what is queued, then end the thread (waiting at most ``timeout_s``)."""
-        with self._condition:
-            self._stopping = True
-            self._condition.notify()
-        self._thread.join(timeout_s)
-
-    def _run(self) -> None:
-        while True:
-            with self._condition:
-                while not self._tasks and not self._stopping:
-                    self._condition.wait()
-                if not self._tasks:
-                    return
-                task = self._tasks.popleft()
-                self._busy = True
-                self._stats.set("queue", len(self._tasks))
-            try:
-                task()
-            except Exception:  # one failing frame must not end the decisions of every later one
-                self._stats.count("errors")
-                self._stats.logger.error(f"deciding a frame failed:\n{traceback.format_exc()}")
-            finally:
-                with self._condition:
-                    self._busy = False
+    def _next(self) -> Callable[[], None] | None:
+        """Stopping runs what is queued first."""
+        while not self._tasks and not self._stopping:
+            self._condition.wait()
+        if not self._tasks:
+            return None
+        task = self._tasks.popleft()
+        self._stats.set("queue", len(self._tasks))
+        return task
