@@ -19,6 +19,8 @@ scene_classifier_node:
     head_path: ""                         # head from dmc-mapping train-scene; empty: L2-normalised pooled features
     preprocessing: resmem                 # resmem (shares the trunk pass with memorability_node) | imagenet
     device: auto                          # auto | cpu | cuda
+    inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
+    precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
     # --- classification (runtime-changeable; applies from the next frame) ---
     aggregation: mean_distance            # mean_distance (the paper) | prototype | knn
@@ -52,6 +54,8 @@ memorability_node:
     hog_max_side: 640                     # px; frames are downscaled to this longest side for HOG
     device: auto                          # auto | cpu | cuda for ResMem and the torchvision detector
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
+    inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
+    precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
     resmem_checkpoint: ""                 # empty: the resmem package's model.pt (shares the scene trunk)
     time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
 # memorability_node: END

@@ -1,10 +1,12 @@
 """Test session set-up: DDS stays on this host and each pytest run gets its own ROS domain,
-so parallel runs (or a developer's live robot) never see each other's topics."""
+so parallel runs (or a developer's live robot) never see each other's topics; exported models
+go to a cache folder of the session."""
 
 from __future__ import annotations
 
 import os
 import random
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -14,6 +16,9 @@ os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
 if "ROS_DOMAIN_ID" not in os.environ:
     # Domains 1..100 are valid for every RMW; a random one keeps concurrent runs apart.
     os.environ["ROS_DOMAIN_ID"] = str(random.SystemRandom().randint(1, 100))
+
+# Exported inference graphs go to a cache of this session, never the user's ~/.cache.
+os.environ.setdefault("XDG_CACHE_HOME", tempfile.mkdtemp(prefix="dmc_test_cache_"))
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO_ROOT.parent / "shared" / "data"

@@ -298,7 +298,7 @@ def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(harne
             example = np.clip(RNG.normal(level, 20, (60, 80, 3)), 0, 255).astype(np.uint8)
             cv2.imwrite(str(tmp_path / name / f"{i}.png"), example)
     torch.manual_seed(0)
-    engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu")  # the engine the scene classifier gets too
+    engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu", backend="auto")  # the scene classifier's engine too
     scorer = ResMemScorer(engine, ResMemHead().eval())
     h = harness_factory(memorability_model=scorer.score_frame, detector=left_half_detector)
     passes_before_scene_node = engine.pass_count

@@ -299,7 +299,7 @@ def test_two_nodes_in_one_process_share_one_trunk_pass_per_frame(start, context,
     harness.executor.add_node(second)
     try:
         wait_for(lambda: harness.image_pub.get_subscription_count() >= 2, "both image subscriptions")
-        engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu")
+        engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu", backend="auto")  # the nodes' default
         passes_before = engine.pass_count
         stamp_ns = harness.publish(_frame(DARK, 7), 777)  # a stamp no other test uses: nothing cached
 

@@ -73,6 +73,8 @@ class CacheSettings:
     descriptors: tuple[str, ...] = ("patchnorm", "cnn")
     thumbnail_height: int = THUMBNAIL_HEIGHT
     max_jump_m: float = 50.0  # odometry steps longer than this are glitches (H1's Trajectory)
+    inference_backend: str = "torch"  # what runs the trunk (models.inference_backends): torch, openvino, ...
+    precision: str = "fp32"
 
     def validate(self) -> None:
         if self.batch_size < 1:
@@ -118,17 +120,19 @@ class NetworkProducers:
         self.settings = settings
         set_torch_threads(max(1, settings.threads))
         self.engine = get_engine(BackboneSpec(settings.backbone, settings.checkpoint_path), settings.preprocessing,
-                                 settings.device, settings.threads)
+                                 settings.device, settings.threads, settings.inference_backend, settings.precision)
         self.embedder = _embedder(settings, self.engine)
         self.resmem = None
         if settings.resmem:
             from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer, load_resmem_head
 
-            if settings.preprocessing == "resmem" and settings.backbone in ("resnet152_imagenet", "tiny"):
-                # the same trunk pass feeds scene embedding and ResMem (tiny: a test-size stand-in)
+            torch_resnet = settings.backbone == "resnet152_imagenet" and self.engine.backend == "torch"
+            shares_pass = settings.preprocessing == "resmem" and (settings.backbone == "tiny" or torch_resnet)
+            if shares_pass:  # the same trunk pass feeds scene embedding and ResMem (tiny: a test-size stand-in)
                 self.resmem = ResMemScorer(self.engine, load_resmem_head())
-            else:
-                self.resmem = get_resmem_scorer(settings.device, settings.threads)
+            else:  # an exported resnet152_imagenet engine is the one get_resmem_scorer returns, head exported too
+                self.resmem = get_resmem_scorer(settings.device, settings.threads, "", settings.inference_backend,
+                                                settings.precision)  # fmt: skip
         self.detector = None
         self.notes: list[str] = []
         if settings.staticity == "hog":
@@ -448,6 +452,7 @@ RAY_OPTIONS = ("address", "workers", "num_gpus_per_worker", "chunk_frames", "chu
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from dmc_mapping.evaluation.ray_engine import RayOptions
+    from dmc_mapping.models.inference_backends import add_inference_arguments
 
     d = CacheSettings()
     parser.add_argument("bags", nargs="+", type=Path, help="traversal bags (rosbag2 folders)")
@@ -465,6 +470,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-resmem", action="store_true", help="leave ResMem out of the memorability score")
     parser.add_argument("--staticity", default=d.staticity, choices=("hog", "none"))
     parser.add_argument("--descriptors", default=",".join(d.descriptors), help="comma list of patchnorm, cnn")
+    add_inference_arguments(parser)
     parser.add_argument("--max-jump-m", type=float, default=d.max_jump_m,
                         help="odometry steps longer than this are skipped as glitches (default %(default)s m)")
     mode = parser.add_mutually_exclusive_group()
@@ -499,7 +505,7 @@ def run(args: argparse.Namespace) -> int:
         backbone=args.backbone, checkpoint_path=args.checkpoint, head_path=args.head, preprocessing=args.preprocessing,
         device=args.device, threads=args.threads, batch_size=args.batch_size, resmem=not args.no_resmem,
         staticity=args.staticity, descriptors=tuple(d.strip() for d in args.descriptors.split(",") if d.strip()),
-        max_jump_m=args.max_jump_m,
+        max_jump_m=args.max_jump_m, inference_backend=args.inference_backend, precision=args.precision,
     )
     if args.engine == "local":
         given = [f"--{name.replace('_', '-')}" for name in RAY_OPTIONS if getattr(args, name) is not None]

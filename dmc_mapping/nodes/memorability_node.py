@@ -25,6 +25,7 @@ from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
 from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParams, score_frame
+from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
@@ -88,6 +89,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("device", "auto", "Where ResMem and the torchvision detector run (auto: a GPU when present).",
               choices=DEVICES),
     ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
+    ParamSpec("inference_backend", "auto", "What runs ResMem's trunk and head: auto (OpenVINO on a CPU, torch on "
+              "CUDA), torch, openvino, onnxruntime (docs/inference.md); process-wide, shared with the scene "
+              "classifier.", choices=BACKENDS),
+    ParamSpec("precision", "fp32", "fp32, or int8 (OpenVINO only; refused unless export-models found it "
+              "within its accuracy budget).", choices=PRECISIONS),
     ParamSpec("resmem_checkpoint", "", "ResMem model.pt (trunk and head); empty: the resmem package's own, "
               "which is what lets the scene classifier share the trunk."),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
@@ -95,7 +101,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )  # fmt: skip
 
 #: parameters whose change means the ResMem model or the detector must be rebuilt
-_RESMEM_KEYS = ("device", "threads", "resmem_checkpoint")
+_RESMEM_KEYS = ("device", "threads", "resmem_checkpoint", "inference_backend", "precision")
 _DETECTOR_KEYS = ("detector", "detector_weights", "detector_arch", "detector_score_threshold", "device",
                   "hog_stride", "hog_scale", "hog_hit_threshold", "hog_max_side")  # fmt: skip
 
@@ -274,7 +280,8 @@ class MemorabilityNode(Node):
 
         try:
             scorer = get_resmem_scorer(
-                str(values["device"]), int(values["threads"]), str(values["resmem_checkpoint"])  # type: ignore[call-overload]
+                str(values["device"]), int(values["threads"]), str(values["resmem_checkpoint"]),  # type: ignore[call-overload]
+                str(values["inference_backend"]), str(values["precision"]),
             )
         except (CheckpointError, RuntimeError, ValueError, OSError) as error:
             raise ComponentError(f"ResMem cannot be built: {error}") from error

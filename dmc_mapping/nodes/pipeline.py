@@ -15,6 +15,8 @@ import argparse
 from collections.abc import Callable, Sequence
 from importlib import import_module
 
+from dmc_mapping.models.inference_backends import BACKENDS
+
 #: node name -> "module:class"; imported only when chosen, so a subset does not pay for torch
 NODE_CLASSES: dict[str, str] = {
     "scene_classifier_node": "dmc_mapping.nodes.scene_classifier_node:SceneClassifierNode",
@@ -41,6 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--nodes", default=",".join(NODE_CLASSES),
         help=f"comma-separated subset of {', '.join(NODE_CLASSES)} (default: all four)",
     )
+    parser.add_argument("--inference-backend", choices=BACKENDS,
+                        help="sets every node's inference_backend (default: the parameters'; docs/inference.md)")
     parser.epilog = "ROS arguments go last: ... --ros-args -p dmc_mapper_node:map_path:=maps/run.db"
 
 
@@ -51,6 +55,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"dmc-mapping run: unknown nodes {unknown}; choose from {', '.join(NODE_CLASSES)}")
         return 2
     extra = [a for a in args.ros_args if a != "--ros-args"]
+    if args.inference_backend:  # a global override: the nodes that run a network declare it
+        extra = ["-p", f"inference_backend:={args.inference_backend}", *extra]
     return spin_nodes(names, ros_arguments(args.params_file, extra))
 
 

@@ -34,6 +34,7 @@ from dmc_mapping.core.scene_retrieval import (
     SceneClassesError,
     SceneClassifier,
 )
+from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
@@ -82,6 +83,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("preprocessing", "resmem", "resmem: ResMem's own transform (lets the trunk pass be shared); "
               "imagenet: 224 crop with ImageNet normalisation.", choices=PREPROCESSING_CHOICES),
     ParamSpec("device", "auto", "Where the backbone runs (auto: a GPU when present).", choices=DEVICES),
+    ParamSpec("inference_backend", "auto", "What runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), torch, "
+              "openvino, onnxruntime (docs/inference.md); process-wide, so one pass per frame stays one.",
+              choices=BACKENDS),
+    ParamSpec("precision", "fp32", "fp32, or int8 (OpenVINO only; refused unless export-models found it "
+              "within its accuracy budget).", choices=PRECISIONS),
     ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
     # --- classification ---
     ParamSpec("aggregation", str(_RETRIEVAL.aggregation), "mean_distance (the paper: mean distance to the "
@@ -98,7 +104,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )  # fmt: skip
 
 #: parameters whose change means the backbone/head must be rebuilt and the references re-embedded
-_MODEL_KEYS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocessing", "device", "threads"})
+_MODEL_KEYS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocessing", "device", "threads",
+                         "inference_backend", "precision"})
 #: ... the references re-read and re-embedded (the model is kept)
 _CLASS_KEYS = frozenset({"scene_classes_dir"})
 #: ... only the classifier rebuilt from the embedded references
@@ -258,7 +265,8 @@ class SceneClassifierNode(Node):
 
         spec = BackboneSpec(str(values["backbone"]), str(values["checkpoint_path"]))
         try:
-            engine = get_engine(spec, str(values["preprocessing"]), str(values["device"]), int(values["threads"]))  # type: ignore[call-overload]
+            engine = get_engine(spec, str(values["preprocessing"]), str(values["device"]), int(values["threads"]),  # type: ignore[call-overload]
+                                str(values["inference_backend"]), str(values["precision"]))
             head = None
             head_path = str(values["head_path"])
             if head_path:
