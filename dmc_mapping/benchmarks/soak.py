@@ -228,11 +228,11 @@ def listen(context: Any) -> tuple[Any, Listener]:
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.node import Node
 
-    from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, RESULT_QOS
+    from dmc_mapping.ros.qos import DECISIONS_QOS, DIAGNOSTICS_QOS
 
     node = Node("soak_listener", context=context)
     listener = Listener()
-    node.create_subscription(DiagnosticArray, "visual_map/decisions", listener.on_decision, RESULT_QOS)
+    node.create_subscription(DiagnosticArray, "visual_map/decisions", listener.on_decision, DECISIONS_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", listener.on_diagnostics, DIAGNOSTICS_QOS)
     return node, listener
 

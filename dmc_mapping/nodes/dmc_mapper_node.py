@@ -73,7 +73,7 @@ from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, rgb_to_im
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
 from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
@@ -294,7 +294,7 @@ class DmcMapperNode(Node):
         self._keyframe_pub = self.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
         self._keyframe_pose_pub = self.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
         self._info_pub = self.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
-        self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", RESULT_QOS)
+        self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", DECISIONS_QOS)
         self._path_pub = self.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
         self._marker_pub = self.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
         self._map_publishers = [self._keyframe_pub, self._keyframe_pose_pub, self._info_pub, self._decision_pub,

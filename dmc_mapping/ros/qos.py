@@ -22,6 +22,15 @@ RESULT_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+#: the mapper's decisions: one per frame, and a join timeout releases a burst of them at once (2 s
+#: of a 30 Hz camera), so the writer keeps far more than a burst for a reader to catch up on
+DECISIONS_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=500,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 #: /diagnostics, as diagnostic_aggregator expects
 DIAGNOSTICS_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
