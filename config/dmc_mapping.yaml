@@ -102,12 +102,12 @@ dmc_mapper_node:
     marker_scale: 1.0                         # keyframe sphere diameter (m) on visual_map/markers
 # dmc_mapper_node: END
 
-# localizer_node: BEGIN (owned by the localizer work)
+# localizer_node: BEGIN
 localizer_node:
   ros__parameters:
     # --- the map ---
     map_path: maps/visual_map.db              # map store to localize against; ~/reload_map re-reads it
-    follow_live_map: false                    # read-only; true: index /visual_map/keyframes + keyframe_info as they arrive
+    follow_live_map: false                    # read-only; true: index visual_map/keyframes + keyframe_info as they arrive
     keyframe_history: 1000                    # read-only; live map: transient-local depth asked of the keyframe topics
     store_descriptors: true                   # write descriptors computed on load back into the map file
     map_retry_s: 5.0                          # seconds between loads of a missing, empty or unreadable map
@@ -117,6 +117,7 @@ localizer_node:
     patchnorm_width: 64                       # patchnorm thumbnail width (px)
     patchnorm_height: 32                      # patchnorm thumbnail height (px)
     patchnorm_patch: 8                        # patchnorm normalisation patch (px); divides width and height
+    patchnorm_clahe: false                    # patchnorm: CLAHE before the thumbnail (-clahe variant; best on Nordland with patch 16)
     cnn_backbone: resnet152_imagenet          # cnn: resnet152_imagenet | torchvision:<arch> | tiny (tests)
     cnn_checkpoint: ""                        # cnn: checkpoint file for torchvision:<arch> (nothing is downloaded)
     cnn_layers: [layer4]                      # cnn: stages pooled and concatenated (layer3, layer4)
@@ -126,23 +127,26 @@ localizer_node:
     pca_dim: 0                                # cnn: PCA fitted on the map (0 = off; file maps only)
     pca_whiten: false                         # cnn: whiten the PCA components
     device: auto                              # cnn: auto | cpu | cuda
+    inference_backend: auto                   # cnn: auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
+    precision: fp32                           # cnn: fp32 | int8 (OpenVINO, only if export-models found it within budget)
     threads: 0                                # read-only; cnn: torch threads (0 = torch default)
     faiss_threshold: 50000                    # map size from which global single-frame search uses faiss (0 = never)
     faiss_index: sq8                          # faiss candidates: sq8 (8-bit codes) | flat; both re-ranked exactly
     # --- search (runtime-changeable; a change restarts the sequence history) ---
-    window: 100.0                             # candidates around the odometry-predicted place (0 = always global)
+    prior: tracking                           # tracking: route filter on odometry centres the window, its spread is the pose covariance | none: always global
+    window: 100.0                             # candidates around the tracked place (0 = always global)
     window_unit: keyframes                    # keyframes | metres (total window width)
     sequence_length: 1                        # query frames matched as a sequence (1 = single frame)
     velocity_min: 0.8                         # sequence: slowest map advance per query advance
     velocity_max: 1.25                        # sequence: fastest map advance per query advance
     min_margin: 0.5                           # confident when the runner-up is this many score std devs behind
-    lost_after: 5                             # unconfident matches in a row before searching globally again
     exclusion: 2                              # keyframes either side of a match ignored for its margin
     contrast_radius: 5                        # sequence: SeqSLAM contrast enhancement radius (keyframes; 0 = off)
     # --- inputs (read-only) ---
-    image_topic: /camera/image_raw            # camera topic; compressed transport reads <topic>/compressed
-    image_transport: raw                      # raw | compressed
-    odom_topic: /odom                         # nav_msgs/Odometry: distance travelled moves the window
-    pose_stddev_m: 5.0                        # position std dev (m) of a confident /localizer/pose (x10 unconfident)
+    image_topic: camera/image_raw             # camera topic; compressed transport reads <topic>/compressed
+    image_transport: auto                     # auto (whichever has publishers) | raw | compressed
+    max_image_pixels: 8847360                 # frames larger than this (4096x2160) are refused before decoding
+    odom_topic: odom                          # nav_msgs/Odometry: distance travelled moves the window
+    pose_stddev_m: 5.0                        # position std dev (m) of the matched keyframe; tracking adds the filter's spread in quadrature (x10 unconfident with prior none)
     time_jump_reset_s: 2.0                    # odometry this much older than the newest: a restart (looped bag)
 # localizer_node: END

@@ -74,10 +74,10 @@ class Harness:
         self.probe = rclpy.create_node("localizer_probe", context=context)
         self.matches: list[DiagnosticArray] = []
         self.poses: list[PoseWithCovarianceStamped] = []
-        self.probe.create_subscription(DiagnosticArray, "/localizer/match", self.matches.append, RESULT_QOS)
-        self.probe.create_subscription(PoseWithCovarianceStamped, "/localizer/pose", self.poses.append, RESULT_QOS)
-        self.camera = self.probe.create_publisher(Image, "/camera/image_raw", SENSOR_QOS)
-        self.odom = self.probe.create_publisher(Odometry, "/odom", SENSOR_QOS)
+        self.probe.create_subscription(DiagnosticArray, "localizer/match", self.matches.append, RESULT_QOS)
+        self.probe.create_subscription(PoseWithCovarianceStamped, "localizer/pose", self.poses.append, RESULT_QOS)
+        self.camera = self.probe.create_publisher(Image, "camera/image_raw", SENSOR_QOS)
+        self.odom = self.probe.create_publisher(Odometry, "odom", SENSOR_QOS)
         self.executor.add_node(self.probe)
         self.node: LocalizerNode | None = None
         self.parameters = parameters
@@ -91,7 +91,7 @@ class Harness:
         return self.node
 
     def matches_connected(self) -> bool:
-        return self.probe.count_publishers("/localizer/match") > 0
+        return self.probe.count_publishers("localizer/match") > 0
 
     def wait_for(self, condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -247,8 +247,8 @@ def test_follows_the_live_map_from_latched_topics(harness_factory):
     # The "mapper" published its keyframes before the localizer existed: transient local delivers them.
     mapper = rclpy.create_node("fake_mapper", context=harness.context)
     harness.executor.add_node(mapper)
-    images = mapper.create_publisher(Image, "/visual_map/keyframes", latched_qos(100))
-    infos = mapper.create_publisher(DiagnosticArray, "/visual_map/keyframe_info", latched_qos(100))
+    images = mapper.create_publisher(Image, "visual_map/keyframes", latched_qos(100))
+    infos = mapper.create_publisher(DiagnosticArray, "visual_map/keyframe_info", latched_qos(100))
     for i, kf in enumerate(keyframes(12)):
         kf.id = 100 + i
         header = Header(stamp=ns_to_stamp(kf.stamp_ns), frame_id=kf.frame_id)
@@ -391,7 +391,7 @@ def test_compressed_transport(tmp_path, harness_factory):
     path = tmp_path / "map.db"
     make_map(path, 6)
     harness = harness_factory(map_path=str(path), image_transport="compressed")
-    compressed = harness.probe.create_publisher(CompressedImage, "/camera/image_raw/compressed", SENSOR_QOS)
+    compressed = harness.probe.create_publisher(CompressedImage, "camera/image_raw/compressed", SENSOR_QOS)
     harness.start()
     assert harness.wait_for(lambda: compressed.get_subscription_count() > 0)
     header = Header(stamp=ns_to_stamp(42_000), frame_id="camera")

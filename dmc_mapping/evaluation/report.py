@@ -330,7 +330,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.core.localization import SearchParams
+    from dmc_mapping.core.localization import Prior, SearchParams
     from dmc_mapping.core.scene_retrieval import SceneClassesError
     from dmc_mapping.core.visual_map import MapStoreError
     from dmc_mapping.datasets.bag_io import BagError
@@ -345,7 +345,7 @@ def run(args: argparse.Namespace) -> int:
         settings = ReportSettings(
             map_traversal=args.map_traversal, query_traversals=queries, example_share=args.example_share,
             mapping=MappingSettings(map_fraction=args.map_fraction, seeds=args.seeds, references=args.references),
-            sweep=SweepSettings(tolerance_m=args.tolerance_m, search=SearchParams(window=args.window)),
+            sweep=SweepSettings(tolerance_m=args.tolerance_m, search=SearchParams(prior=Prior.KNOWN, window=args.window)),
         )
         page = build_report(args.out_dir, cache, settings, args.map, progress=not args.no_progress,
                             arguments=vars(args))

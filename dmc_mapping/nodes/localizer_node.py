@@ -1,9 +1,10 @@
 """localizer_node: matches live camera frames against the visual map.
 
 The map comes from a map store file (``map_path``, reloaded with ``~/reload_map``) or, with
-``follow_live_map``, from the mapper's latched ``/visual_map/keyframes`` + ``/visual_map/keyframe_info``
-as they arrive. Each processed frame gives ``/localizer/pose`` (the matched keyframe's pose, stamped
-with the query image's stamp) and ``/localizer/match`` (id, distance, margin, class, window).
+``follow_live_map``, from the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info``
+as they arrive. Each processed frame gives ``localizer/pose`` (the matched keyframe's pose, stamped
+with the query image's stamp) and ``localizer/match`` (id, distance, margin, class, window). Every
+name is relative (``__ns`` moves them).
 With ``prior: tracking`` (default) a route filter over the map's path follows the robot from its
 odometry and the belief's spread is the pose's covariance; ``prior: none`` searches globally.
 
@@ -45,15 +46,17 @@ from dmc_mapping.core.localization import (
     load_map_descriptors,
 )
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
+from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
-from dmc_mapping.ros.image_conversion import ImageConversionError, image_to_rgb
-from dmc_mapping.ros.image_input import TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConversionError, image_to_rgb
+from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
+from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
+from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "localizer_node"
 #: pose frame when neither the parameter nor the map names one (the mapper's odometry frame default)
@@ -76,13 +79,14 @@ SEARCH_FIELDS = ("prior", "window", "window_unit", "sequence_length", "velocity_
 #: parameters that change the stored descriptor or its index: a change re-describes the map
 DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "patchnorm_clahe",
                      "cnn_backbone", "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim",
-                     "pca_whiten", "device", "faiss_threshold", "faiss_index")  # fmt: skip
+                     "pca_whiten", "device", "inference_backend", "precision", "faiss_threshold",
+                     "faiss_index")  # fmt: skip
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- the map ---
     ParamSpec("map_path", "maps/visual_map.db", "Map store to localize against (reload with ~/reload_map)."),
     ParamSpec("follow_live_map", False, "Build the index from the mapper's /visual_map/keyframes and "
-              "/visual_map/keyframe_info as they arrive instead of reading map_path.", read_only=True),
+              "visual_map/keyframe_info as they arrive instead of reading map_path.", read_only=True),
     ParamSpec("keyframe_history", 1000, "Live map: transient-local depth asked of the keyframe topics (the "
               "mapper keeps keyframe_history of them for late joiners).", min=1, max=100000, read_only=True),
     ParamSpec("store_descriptors", True, "Write descriptors computed on load back into the map file, so the "
@@ -109,6 +113,10 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0, max=8192),
     ParamSpec("pca_whiten", False, "cnn: whiten the PCA components."),
     ParamSpec("device", "auto", "cnn: inference device.", choices=("auto", "cpu", "cuda")),
+    ParamSpec("inference_backend", "auto", "cnn: what runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), "
+              "torch, openvino, onnxruntime; the same as the other nodes' shares their pass.", choices=BACKENDS),
+    ParamSpec("precision", "fp32", "cnn: fp32, or int8 (OpenVINO, only if export-models found it within its "
+              "accuracy budget).", choices=PRECISIONS),
     ParamSpec("threads", 0, "cnn: torch threads (0 = torch default).", min=0, max=256, read_only=True),
     # --- search ---
     ParamSpec("prior", str(_SEARCH.prior), "tracking: a route filter driven by odometry centres the window and "
@@ -133,11 +141,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("faiss_index", "sq8", "faiss candidates from 8-bit codes (sq8, a quarter of the memory traffic) or "
               "exhaustive floats (flat); both re-ranked exactly.", choices=FAISS_INDEXES),
     # --- inputs ---
-    ParamSpec("image_topic", "/camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
+    ParamSpec("image_topic", "camera/image_raw", "Camera topic (the compressed transport adds /compressed).",
               read_only=True),
-    ParamSpec("image_transport", "raw", "raw: sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
+    ParamSpec("image_transport", "auto", "auto: whichever of raw and compressed has publishers; raw: "
+              "sensor_msgs/Image; compressed: sensor_msgs/CompressedImage.",
               choices=TRANSPORTS, read_only=True),
-    ParamSpec("odom_topic", "/odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
+    ParamSpec("max_image_pixels", DEFAULT_MAX_IMAGE_PIXELS, "Frames larger than this (width x height, read from "
+              "the header before decoding) are refused as bad_image.", min=1, max=2**31 - 1),
+    ParamSpec("odom_topic", "odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
               read_only=True),
     ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) of a matched keyframe against the robot; "
               "tracking adds the route filter's spread in quadrature.", min=0.0, max=1.0e6),
@@ -172,6 +183,7 @@ def create_describer_for(values: dict[str, object]) -> Describer:
     return create_describer(
         str(values["descriptor"]), patchnorm=patchnorm, cnn=cnn, device=str(values["device"]),
         threads=int(values["threads"]),  # type: ignore[arg-type]
+        backend=str(values["inference_backend"]), precision=str(values["precision"]),
     )
 
 
@@ -211,8 +223,8 @@ class LocalizerNode(Node):
         )
         self._closed = False
 
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "/localizer/pose", RESULT_QOS)
-        self._match_pub = self.create_publisher(DiagnosticArray, "/localizer/match", RESULT_QOS)
+        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "localizer/pose", RESULT_QOS)
+        self._match_pub = self.create_publisher(DiagnosticArray, "localizer/match", RESULT_QOS)
         self._worker: LatestFrameWorker[_Query] = LatestFrameWorker(self._process, self._stats, "localizer")
         self._build_describer()
 
@@ -224,8 +236,8 @@ class LocalizerNode(Node):
             self._indexer = threading.Thread(target=self._index_keyframes, name="localizer-indexer", daemon=True)
             self._indexer.start()
             keyframe_qos = latched_qos(int(values["keyframe_history"]))
-            self.create_subscription(Image, "/visual_map/keyframes", self._on_keyframe_image, keyframe_qos)
-            self.create_subscription(DiagnosticArray, "/visual_map/keyframe_info", self._on_keyframe_info, keyframe_qos)
+            self.create_subscription(Image, "visual_map/keyframes", self._on_keyframe_image, keyframe_qos)
+            self.create_subscription(DiagnosticArray, "visual_map/keyframe_info", self._on_keyframe_info, keyframe_qos)
             source = "the live map on /visual_map/keyframes"
             if int(values["pca_dim"]) > 0:
                 self.get_logger().warning("pca_dim is ignored for a live map (PCA is fitted on a whole map file)")
@@ -235,10 +247,11 @@ class LocalizerNode(Node):
             self._load_map()
             source = str(values["map_path"])
 
-        self.create_subscription(Odometry, str(values["odom_topic"]), self._odometry.on_odometry, SENSOR_QOS)
+        SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         create_image_subscription(
-            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats
-        )
+            self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
+            max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
+        )  # fmt: skip
         self.get_logger().info(
             f"localizing {values['image_topic']} ({values['image_transport']}) against {source} "
             f"with {values['descriptor']} descriptors, prior {values['prior']}, "
