@@ -296,3 +296,22 @@ def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(no
     header = Header(frame_id="cam")
     image_input._on_message("raw", rgb_to_image(rgb, header), {"publication_sequence_number": 24})
     assert stats.get("lost_in_transport") == 3  # 21, 22 and 23 never came
+
+
+def test_health_levels_say_what_the_node_lacks(node: Node) -> None:
+    """STALE before any frame, an idle gauge is WARN, errors are ERROR, OK only when all is well."""
+    from dmc_mapping.ros.diagnostics import ERROR, OK, STALE, WARN, gauge_health, transport_health
+
+    stats = NodeStatistics(node, rules=(transport_health, gauge_health("state", lambda v: v == "classifying")))
+    assert stats.health().level == STALE
+    stats.count("frames_in")
+    stats.set("state", "idle: scene_classes_dir is not set")
+    health = stats.health()
+    assert health.level == WARN and "scene_classes_dir is not set" in health.message
+    stats.set("state", "classifying")
+    assert stats.health().level == OK and stats.health().message == "working"
+    stats.count("errors")
+    assert stats.health().level == ERROR
+    stats.publish()  # a new period: the error is in the past
+    stats.count("frames_in")
+    assert stats.health().level == OK

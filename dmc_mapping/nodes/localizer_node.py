@@ -48,7 +48,16 @@ from dmc_mapping.core.localization import (
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
-from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
+from dmc_mapping.ros.diagnostics import (
+    WARN,
+    Health,
+    NodeStatistics,
+    Period,
+    parse_float,
+    result_array,
+    result_values,
+    transport_health,
+)
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConversionError, image_to_rgb
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
@@ -164,6 +173,11 @@ def search_params(values: dict[str, object]) -> SearchParams:
     return params
 
 
+def map_health(period: Period) -> Health | None:
+    """Idle without a map to localize against (missing, empty or unreadable: the node retries)."""
+    return None if period.values.get("map_keyframes") else Health(WARN, "idle: no map loaded yet")
+
+
 def create_describer_for(values: dict[str, object]) -> Describer:
     """The describer the parameters name; cnn imports torch and loads the backbone (shared engine)."""
     from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
@@ -210,7 +224,7 @@ class LocalizerNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self)
+        self._stats = NodeStatistics(self, rules=(transport_health, map_health))
         self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
         values = self._params.values
         self._live = bool(values["follow_live_map"])

@@ -27,7 +27,7 @@ from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, Hog
 from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParams, score_frame
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
-from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
+from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
@@ -190,7 +190,10 @@ class MemorabilityNode(Node):
         """``memorability_model`` / ``detector`` replace the ones the parameters would build (for
         tests and for applications that bring their own); the parameters then do not rebuild them."""
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self)
+        # a component off by its weight is a choice; off because its model failed is degraded
+        wanted = lambda v: v == "on" or v.endswith((" is 0", "detector is none"))  # noqa: E731
+        self._stats = NodeStatistics(self, rules=(transport_health, gauge_health("memorability_component", wanted),
+                                                  gauge_health("staticity_component", wanted)))  # fmt: skip
         self._injected_resmem = memorability_model
         self._injected_detector = detector
         self._lock = threading.Lock()

@@ -36,7 +36,7 @@ from dmc_mapping.core.scene_retrieval import (
 )
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.conversions import stamp_to_ns
-from dmc_mapping.ros.diagnostics import NodeStatistics, result_array
+from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
@@ -167,7 +167,7 @@ class SceneClassifierNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self)
+        self._stats = NodeStatistics(self, rules=(transport_health, gauge_health("state", lambda v: v == "classifying")))
         self._lock = threading.Lock()  # guards the state below, shared by executor and worker threads
         self._staged: tuple[dict[str, object], _Staged] | None = None  # built by a checked parameter change
         self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters)

@@ -53,6 +53,19 @@ class Period:
 HealthRule = Callable[[Period], Health | None]
 
 
+def gauge_health(key: str, ok: Callable[[str], bool], level: bytes = WARN) -> HealthRule:
+    """A rule on a text gauge the node sets (``state``, ``memorability_component``, ...): the gauge's
+    own text at ``level`` whenever ``ok`` refuses it, e.g. ``idle: scene_classes_dir is not set``."""
+
+    def rule(period: Period) -> Health | None:
+        value = period.values.get(key)
+        if value is None or ok(str(value)):
+            return None
+        return Health(level, f"{key} {value}")
+
+    return rule
+
+
 def transport_health(period: Period) -> Health | None:
     """The rules every per-frame node shares: inputs stopped, frames lost, drops, errors."""
     deltas = period.deltas
