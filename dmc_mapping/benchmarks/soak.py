@@ -110,6 +110,10 @@ def publish_stream(settings: SoakSettings, seconds: float) -> dict[str, Any]:
     odom.header.frame_id = "odom"
     odom.pose.pose.orientation.w = 1.0
     period = 1.0 / settings.rate_hz
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S  # a frame before discovery is not lost in transport:
+    while images.get_subscription_count() < len(NODES) and time.monotonic() < deadline:  # it had nowhere to go
+        rclpy.spin_once(node, timeout_sec=0.1)
+    time.sleep(1.0)  # the subscribers' side of the match
     published = late = 0
     start = time.monotonic()
     try:
@@ -194,6 +198,7 @@ class Listener:
     """What a client of the topic contract sees: decisions and /diagnostics."""
 
     decisions: dict[int, float] = field(default_factory=dict)  # image stamp ns -> latency s
+    reasons: dict[str, int] = field(default_factory=dict)  # decision reason -> frames
     diagnostics: dict[str, dict[str, str]] = field(default_factory=dict)  # node -> latest values
     levels: dict[str, int] = field(default_factory=dict)
 
@@ -202,8 +207,11 @@ class Listener:
 
     def on_decision(self, msg: Any) -> None:
         stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        reason = next((kv.value for kv in msg.status[0].values if kv.key == "reason"), "") if msg.status else ""
         with self.lock:
-            self.decisions.setdefault(stamp, time.time() - stamp / 1e9)
+            if stamp not in self.decisions:
+                self.decisions[stamp] = time.time() - stamp / 1e9
+                self.reasons[reason] = self.reasons.get(reason, 0) + 1
 
     def on_diagnostics(self, msg: Any) -> None:
         with self.lock:
@@ -308,6 +316,7 @@ def figures(settings: SoakSettings, mode: str, stream: dict[str, Any], listener:
         "lost_in_transport_total": sum(n["lost_in_transport"] for n in nodes.values()),
         "mapper_received": mapper_in,
         "decided": len(listener.decisions),
+        "decision_reasons": dict(sorted(listener.reasons.items())),
         "every_received_frame_decided": len(listener.decisions) >= mapper_in > 0,
         "decision_latency_ms_p50": float(np.percentile(latencies, 50)) if latencies.size else None,
         "decision_latency_ms_p95": float(np.percentile(latencies, 95)) if latencies.size else None,
@@ -328,6 +337,7 @@ def print_figures(result: dict[str, Any]) -> None:
         rss = result["rss"]["all four"]
         print(f"  one process RSS after warm-up {rss['warm_mb']:.0f} MB -> end {rss['end_mb']:.0f} MB "
               f"({rss['growth_after_warmup_mb']:+.0f} MB)")
+    print(f"  decisions by reason: {result['decision_reasons']}")
     print(f"  mapper: {result['decided']} decided of {result['mapper_received']} received "
           f"({'all' if result['every_received_frame_decided'] else 'NOT all'}); decision latency p50 "
           f"{result['decision_latency_ms_p50']:.0f} ms, p95 {result['decision_latency_ms_p95']:.0f} ms")
