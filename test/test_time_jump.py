@@ -33,3 +33,13 @@ def test_a_stamp_within_the_threshold_is_current_whatever_its_order() -> None:
     time = detector()
     time.observe(100 * S)
     assert time.observe(99 * S).verdict is Verdict.CURRENT  # 1 s back: the join judges its order
+
+
+def test_pending_says_a_stale_run_has_begun() -> None:
+    time = detector()
+    time.observe(100 * S)
+    assert not time.pending
+    time.observe(10 * S)
+    assert time.pending
+    time.observe(100 * S)
+    assert not time.pending

@@ -158,9 +158,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "of the node's clock) are refused as future_stamp; 0 disables.", min=0.0, max=1.0e9),
     ParamSpec("max_jump_m", 50.0, "Odometry steps longer than this (m) are skipped as glitches.",
               min=0.001, max=1.0e6),
-    ParamSpec("time_jump_reset_s", 2.0, "Stamps (images, odometry, results) this many seconds older than the "
-              "newest, three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; "
-              "a lone one is stale and skipped.", min=0.1, max=1.0e6),
+    ParamSpec("time_jump_reset_s", 2.0, "Image or odometry stamps this many seconds older than the newest, "
+              "three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; a "
+              "lone one is stale and skipped.", min=0.1, max=1.0e6),
     # --- visualisation ---
     ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on visual_map/markers.",
               min=0.001, max=1000.0),
@@ -468,8 +468,12 @@ class DmcMapperNode(Node):
             self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {error}")
             return
         stamp_ns = stamp_to_ns(msg.header.stamp)
-        self._in_time(stamp_ns, lambda: self._join.add_result(channel, stamp_ns, result),
-                      lambda: self._stats.count("stale_result"))  # fmt: skip
+        apply = lambda: self._join.add_result(channel, stamp_ns, result)  # noqa: E731
+        if self._time.pending:  # a bag played again: its results go back with its images and odometry
+            self._in_time(stamp_ns, apply, lambda: self._stats.count("stale_result"))
+        else:  # a result describes a frame already seen: seconds late under load is late, not time going back
+            apply()
+            self._drain()
 
     def _in_time(self, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None]) -> None:
         """Apply an input now, or hold it while its stamp is stale (``ros.time_jump``): a restart of

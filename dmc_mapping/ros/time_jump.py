@@ -43,6 +43,11 @@ class TimeJumpDetector(Generic[T]):
         self._stale_in_a_row = 0
         self._held: list[T] = []
 
+    @property
+    def pending(self) -> bool:
+        """Stale stamps came last: whether time restarted is not decided yet."""
+        return self._stale_in_a_row > 0
+
     def observe(self, stamp_ns: int, item: T | None = None) -> Outcome[T]:
         newest = self._newest_ns
         if newest is None or newest - stamp_ns <= self._threshold_s() * 1e9:
