@@ -97,7 +97,7 @@ dmc_mapper_node:
     require_all_results: false                # strict: wait for scene and memorability and skip frames lacking one
     max_future_s: 10.0                        # stamps further ahead of the newest odometry are refused; 0 = off
     max_jump_m: 50.0                          # odometry steps longer than this are skipped as glitches
-    time_jump_reset_s: 2.0                    # a stamp this much older than the newest = time restarted (looped bag)
+    time_jump_reset_s: 2.0                    # three stamps this much older than the newest = time restarted (looped bag)
     # --- visualisation ---
     marker_scale: 1.0                         # keyframe sphere diameter (m) on visual_map/markers
 # dmc_mapper_node: END
