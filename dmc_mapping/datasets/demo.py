@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
+from dmc_mapping.models.inference_backends import BACKENDS
 
 BACKBONES = ("resnet152_imagenet", "tiny")
 DESCRIPTORS = ("patchnorm", "cnn")
@@ -510,6 +511,7 @@ class DemoConfig:
     json_path: Path | None = None
     backbone: str = "resnet152_imagenet"
     device: str = "auto"
+    inference_backend: str = "auto"  # the nodes' inference_backend (models.inference_backends)
     descriptor: str = "patchnorm"
     tolerance_m: float = 10.0
     map_traversal: str = "traversal_0"
@@ -550,19 +552,20 @@ def node_overrides(config: DemoConfig, sample: SampleSet) -> dict[str, dict[str,
     from dmc_mapping.core.dynamic_objects import hog_available
 
     inputs = {"image_topic": sample.image_topic, "image_transport": sample.image_transport}
-    memorability: dict[str, object] = {**inputs, "device": config.device}
+    networks = {"device": config.device, "inference_backend": config.inference_backend}
+    memorability: dict[str, object] = {**inputs, **networks}
     if config.backbone == "tiny":
         memorability["w_memorability"] = 0.0
     if config.params_file is None and not hog_available():
         memorability["detector"] = "none"  # staticity off, said once in the summary rather than as an error
     return {
         "scene_classifier_node": {**inputs, "scene_classes_dir": str(sample.scene_classes),
-                                  "backbone": config.backbone, "device": config.device},
+                                  "backbone": config.backbone, **networks},
         "memorability_node": memorability,
         "dmc_mapper_node": {**inputs, "map_path": str(config.map_path), "map_mode": "create",
                             "join_timeout_s": JOIN_TIMEOUT_S, "join_max_frames": 1000, **sampler_settings(config)},
         "localizer_node": {**inputs, "map_path": str(config.map_path), "descriptor": config.descriptor,
-                           "cnn_backbone": config.backbone, "device": config.device, "map_retry_s": 3600.0},
+                           "cnn_backbone": config.backbone, **networks, "map_retry_s": 3600.0},
     }
 
 
@@ -616,14 +619,14 @@ def _startup_errors() -> tuple[type[Exception], ...]:
 
 def shared_engine(config: DemoConfig) -> Any:
     """The inference engine the scene classifier and the memorability node share, as they asked for it
-    (same backbone, resmem preprocessing, device), already built; None when a params file may have
+    (same backbone, resmem preprocessing, device, inference backend), already built; None when a params file may have
     chosen other settings (asking would build another engine)."""
     if config.params_file is not None:
         return None
     from dmc_mapping.models.backbones import BackboneSpec
     from dmc_mapping.models.engine import get_engine
 
-    return get_engine(BackboneSpec(config.backbone), "resmem", config.device)
+    return get_engine(BackboneSpec(config.backbone), "resmem", config.device, backend=config.inference_backend)
 
 
 def check_classifier(diagnostics: DiagnosticsWatcher) -> None:
@@ -963,6 +966,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backbone", choices=BACKBONES, default=d.backbone,
                         help="scene-retrieval network (tiny: random test network, ResMem off) (default %(default)s)")
     parser.add_argument("--device", choices=DEVICES, default=d.device, help="inference device (default %(default)s)")
+    parser.add_argument("--inference-backend", choices=BACKENDS, default=d.inference_backend,
+                        help="what runs the networks (default %(default)s: OpenVINO on a CPU; docs/inference.md)")
     parser.add_argument("--descriptor", choices=DESCRIPTORS, default=d.descriptor,
                         help="localization descriptor (default %(default)s)")
     parser.add_argument("--tolerance-m", type=float, default=d.tolerance_m,
@@ -981,7 +986,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     config = DemoConfig(bags=args.bags, map_path=args.map_path, json_path=args.json_path, backbone=args.backbone,
-                        device=args.device, descriptor=args.descriptor, tolerance_m=args.tolerance_m,
+                        device=args.device, inference_backend=args.inference_backend, descriptor=args.descriptor,
+                        tolerance_m=args.tolerance_m,
                         map_traversal=args.map_traversal, query_traversal=args.query_traversal,
                         params_file=args.params_file, threshold_s=args.threshold_s, details_dir=args.details_dir,
                         quiet=args.quiet)

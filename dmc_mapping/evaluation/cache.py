@@ -73,7 +73,7 @@ class CacheSettings:
     descriptors: tuple[str, ...] = ("patchnorm", "cnn")
     thumbnail_height: int = THUMBNAIL_HEIGHT
     max_jump_m: float = 50.0  # odometry steps longer than this are glitches (H1's Trajectory)
-    inference_backend: str = "torch"  # what runs the trunk (models.inference_backends): torch, openvino, ...
+    inference_backend: str = "auto"  # what runs the trunk (models.inference_backends): the CLI's default too
     precision: str = "fp32"
 
     def validate(self) -> None:
