@@ -257,6 +257,21 @@ def test_changing_the_strategy_releases_frames_that_no_longer_need_a_result() ->
     assert a.ready
 
 
+def test_a_frame_overtaken_by_results_still_waits_for_its_odometry() -> None:
+    """The mapper can take an image before the odometry sent with it while the networks have already
+    answered a newer frame: the results are settled, the pose is still coming."""
+    join, clock = make_join(timeout_s=2.0, pose_wait_s=0.1, max_extrapolation_ns=100 * MS)
+    odometry_until(join, 50 * MS)
+    join.add_image(200 * MS, "a")  # beyond the last odometry's extrapolation: no pose to hold yet
+    join.add_result(Channel.SCENE, 233 * MS, "newer")
+    join.add_result(Channel.MEMORABILITY, 233 * MS, 0.5)
+    clock.now += 0.5
+    assert join.drain() == []  # overtaken, but its odometry has not come
+    join.add_pose(pose(200 * MS, 0.2))
+    (a,) = join.drain()
+    assert a.ready and a.pose.position[0] == pytest.approx(0.2) and set(a.missing) == {"scene", "memorability"}
+
+
 def test_old_and_duplicate_images_are_skipped_at_once() -> None:
     join, _ = make_join(required=())
     odometry_until(join, 1000 * MS)

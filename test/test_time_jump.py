@@ -43,3 +43,15 @@ def test_pending_says_a_stale_run_has_begun() -> None:
     assert time.pending
     time.observe(100 * S)
     assert not time.pending
+
+
+def test_each_stream_is_judged_against_its_own_newest_stamp() -> None:
+    """Odometry that lags the camera by seconds is late, not time going back."""
+    time = detector()
+    time.observe(100 * S, stream="image")
+    assert time.observe(95 * S, "odometry lagging", stream="odometry").verdict is Verdict.CURRENT
+    assert time.observe(90 * S, "odometry gone back", stream="odometry").verdict is Verdict.STALE
+    assert time.observe(10 * S, "image gone back", stream="image").verdict is Verdict.STALE
+    restart = time.observe(11 * S, "image", stream="image")
+    assert restart.verdict is Verdict.RESTART and restart.released == ("odometry gone back", "image gone back", "image")
+    assert time.observe(10 * S, stream="odometry").verdict is Verdict.CURRENT  # the new time for every stream

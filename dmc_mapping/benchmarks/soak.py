@@ -317,6 +317,7 @@ def figures(settings: SoakSettings, mode: str, stream: dict[str, Any], listener:
         "mapper_received": mapper_in,
         "decided": len(listener.decisions),
         "decision_reasons": dict(sorted(listener.reasons.items())),
+        "mapper_diagnostics": dict(listener.diagnostics.get("dmc_mapper_node", {})),
         "every_received_frame_decided": len(listener.decisions) >= mapper_in > 0,
         "decision_latency_ms_p50": float(np.percentile(latencies, 50)) if latencies.size else None,
         "decision_latency_ms_p95": float(np.percentile(latencies, 95)) if latencies.size else None,

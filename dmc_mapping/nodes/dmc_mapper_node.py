@@ -424,7 +424,7 @@ class DmcMapperNode(Node):
             self._publish_skip(header, PAUSED)
             return
         frame = CameraFrame(header, rgb, time.monotonic())
-        self._in_time(stamp_ns, lambda: self._join.add_image(stamp_ns, frame),
+        self._in_time("image", stamp_ns, lambda: self._join.add_image(stamp_ns, frame),
                       lambda: self._publish_skip(header, str(SkipReason.OUT_OF_ORDER)))  # fmt: skip
 
     def _on_odometry(self, msg: Odometry) -> None:
@@ -439,7 +439,7 @@ class DmcMapperNode(Node):
                 "skipped (max_future_s; with a bag's clock, set use_sim_time)"
             )  # fmt: skip
             return
-        self._in_time(sample.stamp_ns, lambda: self._add_odometry(msg.header.frame_id, sample),
+        self._in_time("odometry", sample.stamp_ns, lambda: self._add_odometry(msg.header.frame_id, sample),
                       lambda: self._stats.count("odom_skipped_stale"))  # fmt: skip
 
     def _add_odometry(self, frame_id: str, sample: PoseSample) -> None:
@@ -470,19 +470,19 @@ class DmcMapperNode(Node):
         stamp_ns = stamp_to_ns(msg.header.stamp)
         apply = lambda: self._join.add_result(channel, stamp_ns, result)  # noqa: E731
         if self._time.pending:  # a bag played again: its results go back with its images and odometry
-            self._in_time(stamp_ns, apply, lambda: self._stats.count("stale_result"))
+            self._in_time("image", stamp_ns, apply, lambda: self._stats.count("stale_result"))  # image stamps
         else:  # a result describes a frame already seen: seconds late under load is late, not time going back
             apply()
             self._drain()
 
-    def _in_time(self, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None]) -> None:
+    def _in_time(self, stream: str, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None]) -> None:
         """Apply an input now, or hold it while its stamp is stale (``ros.time_jump``): a restart of
         time applies what was held in the new time, the next current stamp drops it. A stamp too far
         ahead goes to the join, which refuses it, and never becomes the newest."""
         if self._join.too_far_ahead(stamp_ns):
             apply()
         else:
-            outcome = self._time.observe(stamp_ns, _Held(apply, drop))
+            outcome = self._time.observe(stamp_ns, _Held(apply, drop), stream)
             for held in outcome.dropped:
                 held.drop()
             if outcome.verdict is Verdict.RESTART:

@@ -264,19 +264,26 @@ class StampJoin(Generic[ImageT]):
         while self._pending:
             frame = self._pending[0]
             located = self._locate(frame.stamp_ns)
-            waiting_for = self._waiting_for(frame, located)
+            final = self._pose_final(frame.stamp_ns)
             waited_s = now - frame.arrived_s
-            if not waiting_for and not self._pose_final(frame.stamp_ns) and waited_s >= self.pose_wait_s:
-                self.counters["held_pose"] += 1
-            elif waiting_for or not self._pose_final(frame.stamp_ns):
-                if waited_s >= self.timeout_s:
-                    self.counters["timeout"] += 1
-                    if self.degrade:
-                        self._silent |= self.required - frame.results.keys()
-                elif self._overtaken(frame, located):
-                    self.counters["overtaken"] += 1
-                else:
+            awaited = [name for name in self._waiting_for(frame, located) if name != "pose"]
+            results_overtaken = bool(awaited) and self._results_overtaken(frame)
+            if waited_s >= self.timeout_s and (awaited or not final):
+                self.counters["timeout"] += 1
+                if self.degrade:
+                    self._silent |= self.required - frame.results.keys()
+            elif located is None and final:
+                self.counters["overtaken"] += 1  # odometry went past the stamp: no pose will come
+            elif awaited and not results_overtaken:
+                break  # a result may still come
+            elif not final:
+                # Results are settled, the pose is not: odometry past the stamp may still come (an
+                # image can be taken before the odometry sent with it), else the held pose will do.
+                if located is None or waited_s < self.pose_wait_s:
                     break
+                self.counters["held_pose"] += 1
+            elif results_overtaken:
+                self.counters["overtaken"] += 1
             self._pending.pop(0)
             self._emit(frame, located)
         self._prune_early()
@@ -350,10 +357,8 @@ class StampJoin(Generic[ImageT]):
         silent = {str(channel) for channel in self._silent} if self.degrade else set()
         return tuple(name for name in self._missing(frame, located) if name not in silent)
 
-    def _overtaken(self, frame: _Pending[ImageT], located: tuple[PoseSample, float] | None) -> bool:
-        """True when a missing input provably never arrives, so waiting for the rest is pointless."""
-        if located is None and self._pose_final(frame.stamp_ns):
-            return True
+    def _results_overtaken(self, frame: _Pending[ImageT]) -> bool:
+        """True when a missing result provably never arrives: its producer already answered a newer frame."""
         missing_results = self.required - frame.results.keys()
         return any(self._latest_result_ns.get(channel, frame.stamp_ns) > frame.stamp_ns for channel in missing_results)
 
