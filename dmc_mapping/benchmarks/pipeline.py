@@ -50,6 +50,8 @@ from typing import Any
 
 from tqdm import tqdm
 
+from dmc_mapping.benchmarks import process_memory_mb
+
 OVERHEAD_GOAL = 0.9
 NODE_MODULES = {
     "scene_classifier_node": "dmc_mapping.nodes.scene_classifier_node",
@@ -345,16 +347,6 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
                     "ms_per_frame": 1e3 / statistics.median(fps)}
 
 
-def _peak_rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
 def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagCopy, workdir: Path) -> dict[str, Any]:
     """Each node in its own ``python -m`` process; replayer and probe here."""
     import rclpy
@@ -381,7 +373,7 @@ def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagC
         spinner = threading.Thread(target=executor.spin, daemon=True)
         spinner.start()
         result = summarise_replays([measure(copy, image_topic, settings.warmup, probe, settings.timeout_s)], probe)
-        peaks = {name: _peak_rss_mb(p.pid) for name, p in processes.items()}
+        peaks = {name: process_memory_mb(p.pid, "VmHWM") for name, p in processes.items()}
     finally:
         for process in processes.values():
             if process.poll() is None:

@@ -37,6 +37,7 @@ import numpy as np
 import yaml
 from tqdm import tqdm
 
+from dmc_mapping.benchmarks import process_memory_mb
 from dmc_mapping.datasets.convert import size_argument
 
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
@@ -180,16 +181,6 @@ def stop(processes: dict[str, subprocess.Popen]) -> None:
             process.wait()
 
 
-def rss_mb(pid: int) -> float:
-    try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return float("nan")
-
-
 # ---------------------------------------------------------------------------------- the listener
 
 
@@ -277,13 +268,13 @@ def soak(settings: SoakSettings, mode: str, workdir: Path) -> dict[str, Any]:
             while publisher.poll() is None:
                 elapsed = time.monotonic() - started
                 for name, process in processes.items():
-                    rss[name].append((elapsed, rss_mb(process.pid)))
+                    rss[name].append((elapsed, process_memory_mb(process.pid)))
                 bar.update(int(elapsed) - bar.n)
                 time.sleep(min(settings.rss_period_s, max(seconds - elapsed, 0.5)))
         stream = json.loads(publisher.stdout.read().strip().splitlines()[-1])  # type: ignore[union-attr]
         time.sleep(DRAIN_S)
         for name, process in processes.items():
-            rss[name].append((time.monotonic() - started, rss_mb(process.pid)))
+            rss[name].append((time.monotonic() - started, process_memory_mb(process.pid)))
     finally:
         stop(processes)
         executor.shutdown()
