@@ -297,10 +297,12 @@ class StampJoin(Generic[ImageT]):
         if not self._pending:
             return None
         frame = self._pending[0]
-        if self._waiting_for(frame, self._locate(frame.stamp_ns)):
-            return frame.arrived_s + self.timeout_s
-        # complete, waiting only for odometry past its stamp (else drain() released it already)
-        return frame.arrived_s + min(self.pose_wait_s, self.timeout_s)
+        located = self._locate(frame.stamp_ns)
+        awaited = [name for name in self._waiting_for(frame, located) if name != "pose"]
+        if located is not None and (not awaited or self._results_overtaken(frame)):
+            # results settled, waiting only for odometry past its stamp (else drain() released it already)
+            return frame.arrived_s + min(self.pose_wait_s, self.timeout_s)
+        return frame.arrived_s + self.timeout_s
 
     def flush(self) -> list[JoinedFrame[ImageT]]:
         """Give up waiting: emit every pending frame, ready or skipped (shutdown, map save)."""
