@@ -4,23 +4,22 @@ A best-effort reader hears a reliable writer, but DDS then delivers a large frag
 if every fragment arrives first time: 640x480 rgb8 frames from a reliable publisher were lost at
 half the rate of the camera. A reliable reader does not hear a best-effort writer at all. So,
 like ros2cli's ``choose_qos``, the subscription is reliable when every publisher found is reliable
-(and while none is found), best effort otherwise, and it is made again when the publishers change:
-the ``matched`` and ``incompatible_qos`` events say when, a short one-shot timer later the graph
-says what (discovery fills the graph cache a little after the event).
+(and while none is found), best effort otherwise, and it is made again when the publishers change,
+as a look at the graph every ``RECHECK_PERIOD_S`` finds. (Not on the subscription's ``matched``
+events: rclpy's executor adds a destroyed event handler to its wait set when another thread of a
+MultiThreadedExecutor destroys it meanwhile, and the spin thread dies; a plain subscription it skips.)
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
 
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 
-#: seconds between a graph event and the look at the publishers it announced
-RECHECK_DELAY_S = 0.2
+#: seconds between looks at the topic's publishers
+RECHECK_PERIOD_S = 1.0
 
 
 def choose_reliability(publisher_reliabilities: list[ReliabilityPolicy], current: ReliabilityPolicy) -> ReliabilityPolicy:
@@ -59,7 +58,7 @@ class SensorSubscription:
         self.publishers = 0  # publishers found at the last look (events update it)
         self.generation = 0  # counts the rclpy subscriptions made: a new one hears a writer afresh
         self._subscription: Subscription | None = None
-        self._recheck = node.create_timer(RECHECK_DELAY_S, self._recheck_publishers, autostart=False)
+        self._recheck = node.create_timer(RECHECK_PERIOD_S, self._recheck_publishers)
         self._subscribe()
         self._choose_reliability()  # the owner is told of publishers only once it holds this subscription
 
@@ -87,16 +86,9 @@ class SensorSubscription:
 
     def _subscribe(self) -> None:
         self.generation += 1
-        events = SubscriptionEventCallbacks(matched=self._on_graph_event, incompatible_qos=self._on_graph_event)
-        self._subscription = self._node.create_subscription(
-            self._msg_type, self.topic, self._callback, self._qos(), event_callbacks=events
-        )
-
-    def _on_graph_event(self, _info: Any) -> None:
-        self._recheck.reset()
+        self._subscription = self._node.create_subscription(self._msg_type, self.topic, self._callback, self._qos())
 
     def _recheck_publishers(self) -> None:
-        self._recheck.cancel()
         if self._subscription is None:
             return
         self._choose_reliability()
