@@ -177,7 +177,7 @@ class BagReplayer:
         if not sensor:
             return RESULT_QOS
         if self.options.lockstep or self.options.reliable:
-            # Reliable publishers are heard by best-effort (SENSOR_QOS) subscribers too.
+            # the nodes' subscriptions follow their publishers: reliable here, so large frames are not lost
             return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50, reliability=ReliabilityPolicy.RELIABLE)
         return SENSOR_QOS
 

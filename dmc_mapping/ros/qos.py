@@ -11,7 +11,8 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 
-#: camera and odometry input: best effort, keep last 5 (a best-effort subscriber also hears reliable publishers)
+#: a best-effort camera or odometry publisher (a replay with --no-reliable, a test's driver); the nodes'
+#: own camera and odometry subscriptions follow their publishers (``ros.sensor_subscription``)
 SENSOR_QOS: QoSProfile = qos_profile_sensor_data
 
 #: per-frame results and decisions: reliable, deep enough that a slow consumer does not lose a burst
