@@ -85,6 +85,19 @@ class OdometryTracker:
         with self._lock:
             return self._trajectory.path_position_at(stamp_ns)
 
+    def motion_since(self, stamp_ns: int) -> tuple[PoseSample, PoseSample, float] | None:
+        """(pose at ``stamp_ns``, newest pose, metres driven between them), read under one lock;
+        None when the stamp is outside the buffer. The localizer moves a match to "now" with it."""
+        with self._lock:
+            then = self._trajectory.pose_at(stamp_ns)
+            newest = self._trajectory.latest
+            if then is None or newest is None:
+                return None
+            start = self._trajectory.path_position_at(stamp_ns)
+            end = self._trajectory.path_position_at(newest.stamp_ns)
+        travelled = abs(end - start) if start is not None and end is not None else 0.0
+        return then, newest, travelled
+
     def admit(self, stamp_ns: int, min_distance: float) -> tuple[bool, float | None]:
         """(process this frame?, its path position). With ``min_distance`` > 0, a frame closer than
         that to the last processed one is refused and counted ``skipped_distance``; a frame without
