@@ -1,0 +1,93 @@
+"""From a place match to what a navigation stack reads: the robot's pose in the map frame now,
+its uncertainty, and the map→odom correction (REP 105).
+
+A match says "the query image was taken near keyframe K", so the robot's pose at the query stamp
+is taken to be K's (the map's odometry pose at K's image stamp). Odometry then carries it to the
+newest odometry sample: with ``O_q`` the odometry pose at the query stamp and ``O_now`` the newest,
+the pose now is ``K ∘ O_q⁻¹ ∘ O_now`` and the correction is ``map→odom = K ∘ O_q⁻¹``: the same for
+every odometry pose, which is what lets tf2 chain it with odom→base. Without odometry, or with a
+keyframe whose orientation is unknown (an older live map), the pose is K at the query stamp and no
+correction exists.
+
+The position standard deviation combines, in quadrature: the keyframe's own offset from the robot
+(``keyframe_stddev_m``: the mapper keeps a keyframe every few metres, so a match is only that
+close); with tracking, the route filter's spread (its belief already weighs ambiguous matches);
+without tracking, that offset inflated as the match grows ambiguous (its margin below
+``min_margin``, up to ``unconfident_inflation`` times with no runner-up to compare); and odometry
+drift over the distance driven since the query.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from dmc_mapping.core.localization import MatchResult
+from dmc_mapping.core.rigid_transform import RigidTransform
+from dmc_mapping.core.trajectory import PoseSample
+
+
+@dataclass(frozen=True)
+class UncertaintyParams:
+    keyframe_stddev_m: float = 5.0  # a matched keyframe's distance from the robot (1 sigma)
+    odom_drift: float = 0.05  # odometry position error per metre driven (1 sigma)
+    unconfident_inflation: float = 10.0  # keyframe_stddev_m multiplier for a match with no margin at all
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    stamp_ns: int  # the newest odometry stamp the match was carried to, else the query's
+    pose: RigidTransform  # the robot (odometry child frame) in the map frame
+    map_to_odom: RigidTransform | None  # None without odometry or without the keyframe's orientation
+    position_stddev_m: float
+    orientation_known: bool
+
+
+def ambiguity(margin: float, min_margin: float) -> float:
+    """0 for a match whose margin reaches ``min_margin``, rising linearly to 1 at margin 0 or when
+    there is no runner-up to measure a margin against (nan)."""
+    if not math.isfinite(margin):
+        return 1.0
+    if min_margin <= 0.0:
+        return 0.0
+    return min(max(1.0 - margin / min_margin, 0.0), 1.0)
+
+
+def position_stddev(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams) -> float:
+    """The estimate's position standard deviation (metres), as the module docstring explains."""
+    drift = params.odom_drift * abs(travelled_m)
+    if math.isfinite(result.spread_m):
+        return math.hypot(params.keyframe_stddev_m, result.spread_m, drift)
+    inflation = 1.0 + (params.unconfident_inflation - 1.0) * ambiguity(result.margin, min_margin)
+    return math.hypot(params.keyframe_stddev_m * inflation, drift)
+
+
+def estimate_pose(
+    result: MatchResult,
+    keyframe_orientation: tuple[float, float, float, float] | None,
+    query_stamp_ns: int,
+    motion: tuple[PoseSample, PoseSample, float] | None,
+    min_margin: float,
+    params: UncertaintyParams,
+) -> PoseEstimate:
+    """The robot's pose now from a match. ``motion``: (odometry pose at the query stamp, newest
+    odometry pose, metres driven between them), None without odometry around the query."""
+    if keyframe_orientation is not None:
+        try:
+            keyframe = RigidTransform(result.position, keyframe_orientation)
+        except ValueError:  # a zero quaternion in an old map: the orientation is unknown after all
+            keyframe_orientation = None
+    if keyframe_orientation is None or motion is None:
+        stddev = position_stddev(result, min_margin, 0.0, params)
+        keyframe = RigidTransform(result.position, keyframe_orientation or (0.0, 0.0, 0.0, 1.0))
+        return PoseEstimate(query_stamp_ns, keyframe, None, stddev, keyframe_orientation is not None)
+    then, newest, travelled = motion
+    try:
+        odom_then = RigidTransform(then.position, then.orientation)
+        odom_now = RigidTransform(newest.position, newest.orientation)
+    except ValueError:  # odometry that the trajectory accepted but that holds no rotation
+        return estimate_pose(result, keyframe_orientation, query_stamp_ns, None, min_margin, params)
+    map_to_odom = keyframe.compose(odom_then.inverse())
+    stddev = position_stddev(result, min_margin, travelled, params)
+    stamp_ns = max(newest.stamp_ns, query_stamp_ns)  # odometry that ends before the query holds its last pose
+    return PoseEstimate(stamp_ns, map_to_odom.compose(odom_now), map_to_odom, stddev, True)

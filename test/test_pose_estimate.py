@@ -1,0 +1,111 @@
+"""Rigid transforms and the localizer's pose estimate: composition with odometry, the map→odom
+correction, and an uncertainty that grows with ambiguity and distance driven."""
+
+from __future__ import annotations
+
+import math
+from itertools import pairwise
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from dmc_mapping.core.localization import MatchResult
+from dmc_mapping.core.pose_estimate import UncertaintyParams, ambiguity, estimate_pose, position_stddev
+from dmc_mapping.core.rigid_transform import RigidTransform, rotate
+from dmc_mapping.core.trajectory import PoseSample
+
+
+def yaw(angle: float) -> tuple[float, float, float, float]:
+    return (0.0, 0.0, math.sin(angle / 2.0), math.cos(angle / 2.0))
+
+
+def match(position=(10.0, 5.0, 0.0), margin: float = 2.0, spread_m: float = math.nan) -> MatchResult:
+    return MatchResult(
+        keyframe_id=7, row=6, distance=0.1, score=0.1, margin=margin, confident=margin >= 0.5, global_search=True,
+        window_start_id=1, window_end_id=30, n_candidates=30, velocity=1.0, scene_class="station",
+        position=position, spread_m=spread_m,
+    )  # fmt: skip
+
+
+finite = st.floats(-100.0, 100.0)
+angles = st.floats(-math.pi, math.pi)
+
+
+@given(finite, finite, angles, finite, finite, angles)
+def test_a_transform_composed_with_its_inverse_is_the_identity(x, y, a, u, v, b):
+    first = RigidTransform((x, y, 0.5), yaw(a))
+    second = RigidTransform((u, v, -1.0), yaw(b))
+    identity = first.compose(first.inverse())
+    assert identity.translation == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+    assert abs(identity.rotation[3]) == pytest.approx(1.0)
+    back = first.inverse().compose(first.compose(second))
+    assert back.translation == pytest.approx(second.translation, abs=1e-9)
+
+
+def test_compose_rotates_the_child_translation_into_the_parent():
+    parent = RigidTransform((1.0, 0.0, 0.0), yaw(math.pi / 2))
+    moved = parent.compose(RigidTransform((2.0, 0.0, 0.0)))
+    assert moved.translation == pytest.approx((1.0, 2.0, 0.0))
+    assert rotate(yaw(math.pi), (1.0, 0.0, 0.0)) == pytest.approx((-1.0, 0.0, 0.0))
+
+
+@pytest.mark.parametrize("bad", [(0.0, 0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 1.0)])
+def test_a_quaternion_that_is_no_rotation_is_refused(bad):
+    with pytest.raises(ValueError, match="not a rotation"):
+        RigidTransform((0.0, 0.0, 0.0), bad)
+
+
+def test_the_match_is_carried_to_the_newest_odometry_and_gives_map_to_odom():
+    # mapped heading +y at (10, 5); this run's odometry: heading +x at (100, 0) at the query, 3 m further now
+    then = PoseSample(1_000, (100.0, 0.0, 0.0), yaw(0.0))
+    now = PoseSample(2_000, (103.0, 0.0, 0.0), yaw(0.0))
+    estimate = estimate_pose(match(), yaw(math.pi / 2), 1_000, (then, now, 3.0), 0.5, UncertaintyParams())
+    assert estimate.stamp_ns == 2_000
+    assert estimate.pose.translation == pytest.approx((10.0, 8.0, 0.0))  # 3 m along the keyframe's heading
+    assert estimate.map_to_odom is not None
+    # the correction maps every odometry pose: map→odom ∘ odom→base == map→base, at both times
+    assert estimate.map_to_odom.compose(RigidTransform(then.position, then.orientation)).translation == pytest.approx(
+        (10.0, 5.0, 0.0)
+    )
+    assert estimate.map_to_odom.compose(RigidTransform(now.position, now.orientation)).translation == pytest.approx(
+        estimate.pose.translation
+    )
+
+
+def test_without_odometry_or_orientation_the_pose_is_the_keyframe_at_the_query_stamp():
+    then = PoseSample(1_000, (0.0, 0.0, 0.0), yaw(0.0))
+    for orientation, motion in ((yaw(0.3), None), (None, (then, then, 0.0)), ((0.0, 0.0, 0.0, 0.0), None)):
+        estimate = estimate_pose(match(), orientation, 1_000, motion, 0.5, UncertaintyParams())
+        assert estimate.stamp_ns == 1_000 and estimate.map_to_odom is None
+        assert estimate.pose.translation == (10.0, 5.0, 0.0)
+    assert not estimate.orientation_known
+
+
+def test_odometry_that_ends_before_the_query_keeps_the_query_stamp():
+    held = PoseSample(900, (0.0, 0.0, 0.0), yaw(0.0))
+    estimate = estimate_pose(match(), yaw(0.0), 1_000, (held, held, 0.0), 0.5, UncertaintyParams())
+    assert estimate.stamp_ns == 1_000
+
+
+def test_ambiguity_rises_as_the_margin_shrinks():
+    assert ambiguity(1.0, 0.5) == 0.0
+    assert ambiguity(0.25, 0.5) == pytest.approx(0.5)
+    assert ambiguity(0.0, 0.5) == 1.0
+    assert ambiguity(math.nan, 0.5) == 1.0
+    assert ambiguity(0.1, 0.0) == 0.0
+
+
+def test_the_stddev_grows_with_ambiguity_and_with_distance_driven():
+    params = UncertaintyParams(keyframe_stddev_m=2.0, odom_drift=0.1, unconfident_inflation=10.0)
+    margins = [2.0, 0.5, 0.4, 0.2, 0.0, math.nan]
+    stddevs = [position_stddev(match(margin=m), 0.5, 0.0, params) for m in margins]
+    assert stddevs[0] == stddevs[1] == pytest.approx(2.0)
+    assert all(a < b for a, b in pairwise(stddevs[1:-1]))
+    assert stddevs[-1] == stddevs[-2] == pytest.approx(20.0)
+    assert position_stddev(match(), 0.5, 30.0, params) == pytest.approx(math.hypot(2.0, 3.0))
+
+
+def test_with_tracking_the_stddev_is_the_route_filter_spread_in_quadrature():
+    params = UncertaintyParams(keyframe_stddev_m=1.0, odom_drift=0.0)
+    assert position_stddev(match(margin=0.0, spread_m=4.0), 0.5, 0.0, params) == pytest.approx(math.hypot(1.0, 4.0))
