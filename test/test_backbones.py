@@ -10,7 +10,10 @@ import torch
 from torch import nn
 
 from dmc_mapping.models.backbones import (
+    BACKBONE_NAMES,
+    BACKBONES,
     RESMEM_TRUNK_PREFIX,
+    TORCHVISION_PREFIX,
     BackboneSpec,
     CheckpointError,
     build_backbone,
@@ -25,6 +28,10 @@ def _resnet18_state(num_classes: int = 1000) -> dict[str, torch.Tensor]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(1)
         return resnet18(num_classes=num_classes).state_dict()
+
+
+def test_the_registry_builds_every_named_backbone_and_the_torchvision_family() -> None:
+    assert set(BACKBONES) == {*BACKBONE_NAMES, TORCHVISION_PREFIX}
 
 
 def test_tiny_is_deterministic_and_exposes_the_trunk_interface() -> None:

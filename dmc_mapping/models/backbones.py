@@ -13,16 +13,27 @@ from __future__ import annotations
 import importlib.util
 import pathlib
 import pickle
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import torch
 from torch import nn
+from torchvision import models as torchvision_models
 
-DEFAULT_BACKBONE = "resnet152_imagenet"
-TINY_BACKBONE = "tiny"
-TORCHVISION_PREFIX = "torchvision:"
+from dmc_mapping.models.backbone_spec import (
+    BACKBONE_NAMES,
+    DEFAULT_BACKBONE,
+    TINY_BACKBONE,
+    TORCHVISION_PREFIX,
+    BackboneSpec,
+)
+
+__all__ = [
+    "BACKBONES", "BACKBONE_NAMES", "DEFAULT_BACKBONE", "TINY_BACKBONE", "TORCHVISION_PREFIX", "Backbone",
+    "BackboneOutput", "BackboneSpec", "CheckpointError", "build_backbone", "load_state_dict", "load_strict",
+    "resmem_checkpoint_path",
+]
+
 #: prefix of the ResNet-152 trunk entries inside resmem's model.pt
 RESMEM_TRUNK_PREFIX = "features."
 #: keys under which training scripts commonly nest the weights
@@ -31,17 +42,6 @@ _NESTED_STATE_KEYS = ("state_dict", "model_state_dict", "model")
 
 class CheckpointError(RuntimeError):
     """A checkpoint cannot be used: the message names the file and what did not match."""
-
-
-@dataclass(frozen=True)
-class BackboneSpec:
-    """Which trunk to build: a registry name and, for ``torchvision:<arch>``, its checkpoint."""
-
-    name: str = DEFAULT_BACKBONE
-    checkpoint_path: str = ""
-
-    def describe(self) -> str:
-        return f"{self.name} ({self.checkpoint_path})" if self.checkpoint_path else self.name
 
 
 class BackboneOutput(NamedTuple):
@@ -193,15 +193,28 @@ class Backbone(nn.Module):
         return BackboneOutput(pooled, logits if self.has_classifier else None, maps)
 
 
-def _build_torchvision(arch: str, checkpoint: str) -> Backbone:
-    from torchvision import models
+def _build_resnet152_imagenet(spec: BackboneSpec) -> Backbone:
+    path = pathlib.Path(spec.checkpoint_path) if spec.checkpoint_path else resmem_checkpoint_path()
+    network = torchvision_models.resnet152()
+    load_strict(network, load_state_dict(path, prefix=RESMEM_TRUNK_PREFIX), str(path))
+    return Backbone(DEFAULT_BACKBONE, network, ("layer3", "layer4"), has_classifier=True)
 
-    if arch not in models.list_models(module=models):
+
+def _build_tiny(_spec: BackboneSpec) -> Backbone:
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        network = _TinyNet()
+    return Backbone(TINY_BACKBONE, network, ("layer3", "layer4"), has_classifier=True)
+
+
+def _build_torchvision(spec: BackboneSpec) -> Backbone:
+    arch, checkpoint = spec.name[len(TORCHVISION_PREFIX) :], spec.checkpoint_path
+    if arch not in torchvision_models.list_models(module=torchvision_models):
         raise ValueError(f"unknown torchvision classification architecture {arch!r}")
     if not checkpoint:
         raise ValueError(f"backbone torchvision:{arch} needs checkpoint_path (nothing is downloaded)")
     state = load_state_dict(checkpoint)
-    network = models.get_model(arch, weights=None)
+    network = torchvision_models.get_model(arch, weights=None)
     last = _last_linear(network)
     classifier_prefix = ""
     if last is not None:
@@ -210,7 +223,7 @@ def _build_torchvision(arch: str, checkpoint: str) -> Backbone:
         weight = state.get(f"{last_name}.weight")
         if weight is not None and weight.ndim == 2 and weight.shape[0] != last_layer.out_features:
             # e.g. Places365: the same architecture with a 365-way classifier
-            network = models.get_model(arch, weights=None, num_classes=int(weight.shape[0]))
+            network = torchvision_models.get_model(arch, weights=None, num_classes=int(weight.shape[0]))
     has_classifier = load_strict(network, state, checkpoint, optional_prefix=classifier_prefix)
     if hasattr(network, "layer4"):
         layers: tuple[str, ...] = ("layer3", "layer4")
@@ -221,22 +234,20 @@ def _build_torchvision(arch: str, checkpoint: str) -> Backbone:
     return Backbone(f"{TORCHVISION_PREFIX}{arch}", network, layers, has_classifier)
 
 
+#: name -> builder of the trunk; ``TORCHVISION_PREFIX`` builds every ``torchvision:<arch>``
+BACKBONES: dict[str, Callable[[BackboneSpec], Backbone]] = {
+    DEFAULT_BACKBONE: _build_resnet152_imagenet,
+    TINY_BACKBONE: _build_tiny,
+    TORCHVISION_PREFIX: _build_torchvision,
+}
+
+
 def build_backbone(spec: BackboneSpec) -> Backbone:
     """Build the trunk that ``spec`` names, weights loaded, in eval mode on the CPU."""
-    if spec.name == DEFAULT_BACKBONE:
-        from torchvision.models import resnet152
-
-        path = pathlib.Path(spec.checkpoint_path) if spec.checkpoint_path else resmem_checkpoint_path()
-        network = resnet152()
-        load_strict(network, load_state_dict(path, prefix=RESMEM_TRUNK_PREFIX), str(path))
-        return Backbone(DEFAULT_BACKBONE, network, ("layer3", "layer4"), has_classifier=True)
-    if spec.name == TINY_BACKBONE:
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(0)
-            network = _TinyNet()
-        return Backbone(TINY_BACKBONE, network, ("layer3", "layer4"), has_classifier=True)
-    if spec.name.startswith(TORCHVISION_PREFIX):
-        return _build_torchvision(spec.name[len(TORCHVISION_PREFIX) :], spec.checkpoint_path)
-    raise ValueError(
-        f"unknown backbone {spec.name!r}: use {DEFAULT_BACKBONE!r}, {TINY_BACKBONE!r} or '{TORCHVISION_PREFIX}<arch>'"
-    )
+    key = TORCHVISION_PREFIX if spec.name.startswith(TORCHVISION_PREFIX) else spec.name
+    builder = BACKBONES.get(key)
+    if builder is None:
+        raise ValueError(
+            f"unknown backbone {spec.name!r}: use {', '.join(map(repr, BACKBONE_NAMES))} or '{TORCHVISION_PREFIX}<arch>'"
+        )
+    return builder(spec)

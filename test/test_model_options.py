@@ -1,0 +1,76 @@
+"""The model options helper: one spelling and one default each, a command shows only what it uses."""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+
+import pytest
+
+from dmc_mapping.model_options import PREPROCESSINGS, TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
+from dmc_mapping.models.engine import PREPROCESSINGS as ENGINE_PREPROCESSINGS
+
+
+def _parser(which: ModelOption = ModelOption.ALL, defaults: ModelSettings = ModelSettings()) -> argparse.ArgumentParser:  # noqa: B008
+    parser = argparse.ArgumentParser()
+    add_model_arguments(parser, which, defaults)
+    return parser
+
+
+def test_defaults_are_the_settings_defaults() -> None:
+    settings = ModelSettings.from_args(_parser().parse_args([]))
+    assert settings == ModelSettings()
+    assert (settings.backbone, settings.device, settings.threads) == (DEFAULT_BACKBONE, "auto", 0)
+    assert (settings.inference_backend, settings.precision, settings.preprocessing) == ("auto", "fp32", "resmem")
+
+
+def test_every_option_lands_on_its_field() -> None:
+    argv = ["--backbone", "torchvision:resnet18", "--checkpoint", "w.pt", "--head", "h.pt", "--preprocessing",
+            "imagenet", "--device", "cpu", "--threads", "3", "--inference-backend", "onnxruntime", "--precision", "int8"]
+    settings = ModelSettings.from_args(_parser().parse_args(argv))
+    assert settings == ModelSettings("torchvision:resnet18", "w.pt", "h.pt", "imagenet", "cpu", 3, "onnxruntime", "int8")
+    assert settings.backbone_spec == BackboneSpec("torchvision:resnet18", "w.pt")
+
+
+def test_a_command_shows_only_the_options_it_chose() -> None:
+    parser = _parser(ModelOption.TRUNK)
+    help_text = parser.format_help()
+    assert "--backbone" in help_text and "--checkpoint" in help_text and "--threads" in help_text
+    assert "--head" not in help_text and "--inference-backend" not in help_text
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--head", "h.pt"])
+    # options left out keep their defaults in the settings
+    assert ModelSettings.from_args(parser.parse_args(["--device", "cpu"])) == ModelSettings(device="cpu")
+
+
+def test_one_spelling_each() -> None:
+    parser = _parser()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--checkpoint-path", "w.pt"])
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--head-path", "h.pt"])
+
+
+def test_choices_and_ranges_are_checked_by_argparse() -> None:
+    parser = _parser()
+    for argv in (["--inference-backend", "tensorflow"], ["--precision", "fp16"], ["--preprocessing", "clip"],
+                 ["--threads", "-1"]):
+        with pytest.raises(SystemExit):
+            parser.parse_args(argv)
+
+
+def test_a_benchmark_of_the_torch_reference_changes_only_the_backend_default() -> None:
+    assert ModelSettings(inference_backend="torch") == TORCH_REFERENCE
+    assert ModelSettings.from_args(_parser(defaults=TORCH_REFERENCE).parse_args([])) == TORCH_REFERENCE
+
+
+def test_preprocessings_match_the_engine() -> None:
+    assert tuple(ENGINE_PREPROCESSINGS) == PREPROCESSINGS
+
+
+def test_importing_the_helper_loads_neither_torch_nor_rclpy() -> None:
+    code = "import sys, dmc_mapping.model_options; print('torch' in sys.modules, 'rclpy' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False False"
