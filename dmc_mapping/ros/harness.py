@@ -168,8 +168,9 @@ class RosHarness:
         for node in (self.node, *self._nodes):
             self._executor.add_node(node)
         if self.spin_in_thread:
-            self._thread = threading.Thread(target=self._spin, args=(self._executor,),
-                                            name=f"{self.node.get_name()}_spin", daemon=True)
+            self._thread = threading.Thread(
+                target=self._spin, args=(self._executor,), name=f"{self.node.get_name()}_spin", daemon=True
+            )
             self._thread.start()
 
     def _stop_executor(self) -> None:
