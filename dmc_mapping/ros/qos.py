@@ -32,6 +32,14 @@ DECISIONS_QOS = QoSProfile(
     durability=DurabilityPolicy.VOLATILE,
 )
 
+#: ``initialpose``, as RViz's 2D Pose Estimate tool publishes it (reliable, volatile, latest only)
+INITIAL_POSE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
 #: /diagnostics, as diagnostic_aggregator expects
 DIAGNOSTICS_QOS = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
