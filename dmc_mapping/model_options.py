@@ -55,11 +55,11 @@ class ModelSettings:
         return BackboneSpec(self.backbone, self.checkpoint_path)
 
     @classmethod
-    def from_args(cls, args: argparse.Namespace) -> ModelSettings:
+    def from_args(cls, args: argparse.Namespace, defaults: ModelSettings | None = None) -> ModelSettings:
         """The settings of a namespace parsed with :func:`add_model_arguments`; options the command
-        does not show keep their defaults."""
+        does not show keep ``defaults`` (the ones it passed to :func:`add_model_arguments`)."""
         given = vars(args)
-        return cls(**{f.name: given[f.name] for f in fields(cls) if f.name in given})
+        return replace(defaults or cls(), **{f.name: given[f.name] for f in fields(cls) if f.name in given})
 
 
 def _non_negative_int(text: str) -> int:

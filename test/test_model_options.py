@@ -64,6 +64,9 @@ def test_choices_and_ranges_are_checked_by_argparse() -> None:
 def test_a_benchmark_of_the_torch_reference_changes_only_the_backend_default() -> None:
     assert ModelSettings(inference_backend="torch") == TORCH_REFERENCE
     assert ModelSettings.from_args(_parser(defaults=TORCH_REFERENCE).parse_args([])) == TORCH_REFERENCE
+    # a command that does not show --inference-backend still runs its default
+    trunk_only = _parser(ModelOption.TRUNK, TORCH_REFERENCE).parse_args([])
+    assert ModelSettings.from_args(trunk_only, TORCH_REFERENCE).inference_backend == "torch"
 
 
 def test_preprocessings_match_the_engine() -> None:

@@ -18,15 +18,19 @@ Two inputs:
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import math
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.localization import (
     FAISS_INDEXES,
@@ -43,7 +47,13 @@ from dmc_mapping.core.localization import (
     build_index,
     load_map_descriptors,
 )
+from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.datasets.bag_io import BagError, decode_image, iter_messages, read_labels_from_bag, stamp_of, summarize
+from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
 from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, significant
+from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.descriptors import DESCRIPTOR_KINDS, CnnDescriptorParams, create_describer
 
 UNDEFINED = "undefined"
 #: the paper's window: "a windowed search of approximately 100 nearby frames"
@@ -148,8 +158,6 @@ def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iter
                      ) -> tuple[list[QueryOutcome], float]:  # fmt: skip
     """Outcomes of the queries in order, and the mean search time per query (ms, descriptor excluded).
     ``records`` collects one :data:`PER_QUERY_COLUMNS` row per query when given."""
-    from tqdm import tqdm
-
     localizer = Localizer(index, params)
     id_to_row = {int(kid): row for row, kid in enumerate(index.ids)}
     outcomes: list[QueryOutcome] = []
@@ -187,37 +195,70 @@ def localize_queries(index: DescriptorIndex, params: SearchParams, queries: Iter
 # ----------------------------------------------------------------------------- descriptors
 
 
-def describer_from_args(args: argparse.Namespace) -> Describer:
-    from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
+@dataclass(frozen=True)
+class LocalizationSettings:
+    """How ``evaluate localization`` describes, indexes, searches and scores: its options, typed, so
+    the evaluation runs without a command line."""
 
+    descriptor: str = "patchnorm"  # one of models.descriptors.DESCRIPTOR_KINDS
+    patchnorm: PatchNormParams = field(default_factory=PatchNormParams)
+    cnn_layers: tuple[str, ...] = ("layer4",)
+    gem_p: float = 3.0
+    metric: Metric = Metric.COSINE  # the cnn descriptor's distance
+    #: the network of the cnn descriptor; torch, as before the backend choice existed
+    model: ModelSettings = TORCH_REFERENCE
+    pca_dim: int = 0  # cnn: PCA fitted on the map (0 = off)
+    whiten: bool = False
+    faiss_threshold: int = 50000  # map size from which faiss is used
+    faiss_index: str = "sq8"
+    prior: Prior = Prior.KNOWN
+    window: float | None = None  # None: the paper's ~100 frames (see search_params)
+    window_unit: WindowUnit | None = None  # None: keyframes
+    sequence: int = 1
+    min_margin: float = SearchParams().min_margin
+    exclusion: int = SearchParams().exclusion
+    contrast_radius: int = SearchParams().contrast_radius
+    tolerance_m: float | None = None  # bags: correct within this many metres (None: use tolerance_frames)
+    tolerance_frames: int | None = None  # folders (default 1) or, on bags, keyframes from the nearest
+    labels: str | None = None  # scene labels csv of the queries
+    frame_odometry: bool = True  # folders: frames are path steps
+    batch_size: int = 16
+    store: bool = True  # write computed descriptors back into the map
+    progress: bool = True
+
+
+def create_evaluation_describer(settings: LocalizationSettings) -> Describer:
+    """The describer ``settings`` name (a network only for the cnn descriptor)."""
+    model = settings.model
     cnn = CnnDescriptorParams(
-        backbone=args.backbone, checkpoint_path=args.checkpoint, layers=tuple(args.layers), gem_p=args.gem_p,
-        preprocessing=args.preprocessing, metric=Metric(args.metric),
-    )
-    patchnorm = PatchNormParams(*args.patchnorm, clahe=args.patchnorm_clahe)
-    return create_describer(args.descriptor, patchnorm=patchnorm, cnn=cnn, device=args.device, threads=args.threads)
+        backbone=model.backbone, checkpoint_path=model.checkpoint_path, layers=settings.cnn_layers,
+        gem_p=settings.gem_p, preprocessing=model.preprocessing, metric=settings.metric,
+    )  # fmt: skip
+    return create_describer(settings.descriptor, patchnorm=settings.patchnorm, cnn=cnn, device=model.device,
+                            threads=model.threads, backend=model.inference_backend, precision=model.precision)
 
 
-def search_from_args(args: argparse.Namespace) -> SearchParams:
+def search_params(settings: LocalizationSettings, frame_spacing_m: float | None) -> SearchParams:
+    """The search, with an unset window filled in: the paper's ~100 frames, counted in keyframes for
+    folders and in metres for bags (100 x the query traversal's mean spacing between frames), so a
+    sparse map's window is still ~100 frames of route and not the whole map."""
+    unit = settings.window_unit or WindowUnit.KEYFRAMES
+    window = settings.window
+    if window is None:
+        window = float(PAPER_WINDOW_FRAMES)
+        if frame_spacing_m is not None and frame_spacing_m > 0:
+            window, unit = PAPER_WINDOW_FRAMES * frame_spacing_m, WindowUnit.METRES
     return SearchParams(
-        prior=Prior(args.prior), window=float(PAPER_WINDOW_FRAMES if args.window is None else args.window),
-        window_unit=WindowUnit(args.window_unit or WindowUnit.KEYFRAMES.value),
-        sequence_length=args.sequence, min_margin=args.min_margin, contrast_radius=args.contrast_radius,
-        exclusion=args.exclusion,
+        prior=settings.prior, window=float(window), window_unit=unit, sequence_length=settings.sequence,
+        min_margin=settings.min_margin, contrast_radius=settings.contrast_radius, exclusion=settings.exclusion,
     ).replace()
 
 
-def resolve_window(args: argparse.Namespace, frame_spacing_m: float | None) -> None:
-    """Fill in an unset ``--window``: the paper's ~100 frames, counted in keyframes for folders
-    and in metres for bags (100 x the query traversal's mean spacing between frames), so a sparse
-    map's window is still ~100 frames of route and not the whole map."""
-    if args.window is not None:
-        args.window_unit = args.window_unit or WindowUnit.KEYFRAMES.value
-        return
-    if frame_spacing_m is None or not frame_spacing_m > 0:
-        args.window, args.window_unit = float(PAPER_WINDOW_FRAMES), args.window_unit or WindowUnit.KEYFRAMES.value
-        return
-    args.window, args.window_unit = PAPER_WINDOW_FRAMES * frame_spacing_m, WindowUnit.METRES.value
+class MapEvaluation(NamedTuple):
+    """One map's figures and the search that produced them (its window resolved)."""
+
+    summary: dict[str, object]
+    search: SearchParams
 
 
 def _describe_batches(describer: Describer, images: Iterator[np.ndarray], batch_size: int) -> Iterator[np.ndarray]:
@@ -232,12 +273,12 @@ def _describe_batches(describer: Describer, images: Iterator[np.ndarray], batch_
 
 
 def _index(
-    rows: MapDescriptors, describer: Describer, args: argparse.Namespace
+    rows: MapDescriptors, describer: Describer, settings: LocalizationSettings
 ) -> tuple[DescriptorIndex, PcaProjection | None]:
     pca = None
-    if args.pca_dim > 0 and describer.metric is not Metric.MAD:
-        pca = PcaProjection.fit(rows.matrix, args.pca_dim, args.whiten)
-    return build_index(rows, describer.metric, pca, args.faiss_threshold, args.faiss_index), pca
+    if settings.pca_dim > 0 and describer.metric is not Metric.MAD:
+        pca = PcaProjection.fit(rows.matrix, settings.pca_dim, settings.whiten)
+    return build_index(rows, describer.metric, pca, settings.faiss_threshold, settings.faiss_index), pca
 
 
 def _project(vector: np.ndarray, pca: PcaProjection | None) -> np.ndarray:
@@ -257,8 +298,6 @@ def list_images(folder: Path) -> list[Path]:
 
 
 def read_rgb(path: Path) -> np.ndarray | None:
-    import cv2
-
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 
@@ -278,9 +317,9 @@ def load_ground_truth(path: Path, allow_pickle: bool) -> dict[int, set[int]]:
     return truth
 
 
-def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_dir: Path, query_dir: Path,
+def evaluate_frames(settings: LocalizationSettings, describer: Describer, reference_dir: Path, query_dir: Path,
                     ground_truth: dict[int, set[int]] | None = None,
-                    records: list[dict[str, object]] | None = None) -> dict[str, object]:  # fmt: skip
+                    records: list[dict[str, object]] | None = None) -> MapEvaluation:  # fmt: skip
     """Index-aligned folders: query i belongs to reference i (+- tolerance) or to ``ground_truth[i]``."""
     references, queries = list_images(reference_dir), list_images(query_dir)
     ref_ids, ref_images = [], []
@@ -290,12 +329,12 @@ def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_di
             ref_ids.append(i)
             ref_images.append(image)
     unreadable = len(references) - len(ref_ids)
-    matrix = np.stack(list(_describe_batches(describer, iter(ref_images), args.batch_size)))
+    matrix = np.stack(list(_describe_batches(describer, iter(ref_images), settings.batch_size)))
     ids = np.asarray(ref_ids, dtype=np.int64)
     rows = MapDescriptors(describer.name, ids, matrix, ids.astype(float), np.zeros((len(ids), 3)), [""] * len(ids))
-    index, pca = _index(rows, describer, args)
-    labels = _read_labels(args.labels) if args.labels else None
-    tolerance = args.tolerance_frames if args.tolerance_frames is not None else 1
+    index, pca = _index(rows, describer, settings)
+    labels = _read_labels(settings.labels) if settings.labels else None
+    tolerance = settings.tolerance_frames if settings.tolerance_frames is not None else 1
 
     readable = [(i, path) for i, path in enumerate(queries)]
     query_images = ((i, read_rgb(path)) for i, path in readable)
@@ -312,59 +351,45 @@ def evaluate_frames(args: argparse.Namespace, describer: Describer, reference_di
             return lambda: np.isin(ids, list(accepted))
         return lambda: np.abs(ids - i) <= tolerance
 
-    vectors = _describe_batches(describer, (image for _, image in kept), args.batch_size)
+    vectors = _describe_batches(describer, (image for _, image in kept), settings.batch_size)
     stream = (
-        Query(_project(v, pca), float(i) if args.frame_odometry else None, correct_for(i),
+        Query(_project(v, pca), float(i) if settings.frame_odometry else None, correct_for(i),
               labels.label_for(i, -1) if labels is not None else None, i, true_path(i))
         for (i, _), v in zip(kept, vectors, strict=True)
     )  # fmt: skip
-    resolve_window(args, None)
-    outcomes, search_ms = localize_queries(
-        index, search_from_args(args), stream, len(kept), not args.quiet, records
-    )
+    search = search_params(settings, None)
+    outcomes, search_ms = localize_queries(index, search, stream, len(kept), settings.progress, records)
     summary = summarise(outcomes)
     summary.update(
         map=str(reference_dir), queries=str(query_dir), n_keyframes=len(index), unreadable_images=unreadable,
         tolerance=("ground_truth" if ground_truth is not None else f"{tolerance} frames"), search_ms=search_ms,
     )
-    return summary
+    return MapEvaluation(summary, search)
 
 
 # ----------------------------------------------------------------------------- bags
 
 
-def _read_labels(path: str):
-    from dmc_mapping.datasets.labels import LabelError, read_labels
-
+def _read_labels(path: str) -> Labels:
     try:
         return read_labels(path)
     except LabelError as exc:
         raise EvaluationError(str(exc)) from exc
 
 
-def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path, bag: Path,
-                 records: list[dict[str, object]] | None = None) -> dict[str, object]:  # fmt: skip
+def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path: Path, bag: Path,
+                 records: list[dict[str, object]] | None = None) -> MapEvaluation:  # fmt: skip
     """A map store against a query bag; truth from the bag's odometry (and labels)."""
-    from dmc_mapping.core.trajectory import PoseSample, Trajectory
-    from dmc_mapping.core.visual_map import MapStoreError, VisualMap
-    from dmc_mapping.datasets.bag_io import (
-        BagError,
-        decode_image,
-        iter_messages,
-        read_labels_from_bag,
-        stamp_of,
-        summarize,
-    )
-
     try:
-        mode = "append" if args.store and _writable(map_path) else "read"
+        mode = "append" if settings.store and _writable(map_path) else "read"
         with VisualMap.open(map_path, mode) as store:
-            rows = load_map_descriptors(store, describer, args.batch_size, progress=not args.quiet, store=args.store)
+            rows = load_map_descriptors(store, describer, settings.batch_size, progress=settings.progress,
+                                        store=settings.store)  # fmt: skip
     except MapStoreError as exc:
         raise EvaluationError(str(exc)) from exc
     if len(rows) == 0:
         raise EvaluationError(f"map {map_path} has no keyframes")
-    index, pca = _index(rows, describer, args)
+    index, pca = _index(rows, describer, settings)
     try:
         summary_bag = summarize(bag, require_odom=True)
         trajectory = Trajectory(max_samples=summary_bag.topics[summary_bag.odom_topic][1] + 2)
@@ -376,8 +401,8 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
         raise EvaluationError(str(exc)) from exc
     image_count = summary_bag.topics[summary_bag.image_topic][1]
     route_length = trajectory.path_length
-    resolve_window(args, route_length / image_count if image_count else None)
-    csv_labels = _read_labels(args.labels) if args.labels else None
+    search = search_params(settings, route_length / image_count if image_count else None)
+    csv_labels = _read_labels(settings.labels) if settings.labels else None
     positions = index.positions
     keyframe_path = index.path_positions
     skipped = {"no_pose": 0, "bad_image": 0}
@@ -392,10 +417,10 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
     def correct_for(true_position: np.ndarray) -> Callable[[], np.ndarray]:
         def rows_within() -> np.ndarray:
             distances = np.linalg.norm(positions - true_position, axis=1)
-            if args.tolerance_frames is None:
-                return distances <= args.tolerance_m
+            if settings.tolerance_frames is None:
+                return distances <= settings.tolerance_m
             nearest = int(np.argmin(distances))
-            return np.abs(np.arange(len(positions)) - nearest) <= args.tolerance_frames
+            return np.abs(np.arange(len(positions)) - nearest) <= settings.tolerance_frames
 
         return rows_within
 
@@ -418,27 +443,26 @@ def evaluate_bag(args: argparse.Namespace, describer: Describer, map_path: Path,
 
         for item in frames():
             pending.append(item)
-            if len(pending) == args.batch_size:
+            if len(pending) == settings.batch_size:
                 yield from flush()
         if pending:
             yield from flush()
 
     try:
         total = summary_bag.topics[summary_bag.image_topic][1]
-        outcomes, search_ms = localize_queries(
-            index, search_from_args(args), queries(), total, not args.quiet, records
-        )
+        outcomes, search_ms = localize_queries(index, search, queries(), total, settings.progress, records)
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
     summary = summarise(outcomes)
-    tolerance = f"{args.tolerance_m:g} m" if args.tolerance_frames is None else f"{args.tolerance_frames} keyframes"
+    tolerance = (f"{settings.tolerance_m:g} m" if settings.tolerance_frames is None
+                 else f"{settings.tolerance_frames} keyframes")  # fmt: skip
     summary.update(
         map=str(map_path), queries=str(bag), n_keyframes=len(index), descriptors_computed=rows.computed,
         map_path_length=float(keyframe_path[-1] - keyframe_path[0]) if len(keyframe_path) else 0.0,
         skipped_no_pose=skipped["no_pose"], skipped_bad_image=skipped["bad_image"], tolerance=tolerance,
         search_ms=search_ms,
     )  # fmt: skip
-    return summary
+    return MapEvaluation(summary, search)
 
 
 def _writable(path: Path) -> bool:
@@ -467,18 +491,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     truth.add_argument("--tolerance-frames", type=int, default=None,
                        help="correct within this many frames (folders; default 1) or keyframes (bags)")
     method = parser.add_argument_group("method")
-    method.add_argument("--descriptor", choices=("patchnorm", "cnn"), default="patchnorm")
+    d = LocalizationSettings()
+    method.add_argument("--descriptor", choices=DESCRIPTOR_KINDS, default=d.descriptor)
     method.add_argument("--patchnorm", type=int, nargs=3, default=(64, 32, 8), metavar=("W", "H", "PATCH"))
     method.add_argument("--patchnorm-clahe", action="store_true", help="patchnorm: CLAHE before the thumbnail")
-    method.add_argument("--backbone", default="resnet152_imagenet")
-    method.add_argument("--checkpoint", default="", help="checkpoint for torchvision:<arch> backbones")
-    method.add_argument("--layers", nargs="+", default=["layer4"])
-    method.add_argument("--gem-p", type=float, default=3.0)
-    method.add_argument("--preprocessing", choices=("resmem", "imagenet"), default="resmem")
-    method.add_argument("--metric", choices=("cosine", "euclidean"), default="cosine", help="cnn distance")
-    method.add_argument("--pca-dim", type=int, default=0, help="cnn: PCA fitted on the map (0 = off)")
+    add_model_arguments(method, ModelOption.BACKBONE | ModelOption.CHECKPOINT | ModelOption.PREPROCESSING, d.model)
+    method.add_argument("--layers", nargs="+", default=list(d.cnn_layers))
+    method.add_argument("--gem-p", type=float, default=d.gem_p)
+    method.add_argument("--metric", choices=("cosine", "euclidean"), default=d.metric.value, help="cnn distance")
+    method.add_argument("--pca-dim", type=int, default=d.pca_dim, help="cnn: PCA fitted on the map (0 = off)")
     method.add_argument("--whiten", action="store_true")
-    method.add_argument("--prior", choices=[p.value for p in Prior], default=Prior.KNOWN.value,
+    method.add_argument("--prior", choices=[p.value for p in Prior], default=d.prior.value,
                         help="window centre: the query's true place (known, the paper's protocol), the route "
                              "filter's estimate (tracking: a robot without a prior) or none (global)")
     method.add_argument("--window", type=float, default=None,
@@ -486,24 +509,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "in keyframes for folders, in metres at the query's frame spacing for bags)")
     method.add_argument("--window-unit", choices=[u.value for u in WindowUnit], default=None,
                         help="unit of --window (default keyframes)")
-    method.add_argument("--sequence", type=int, default=1, help="sequence length (1 = single frame)")
-    method.add_argument("--min-margin", type=float, default=SearchParams().min_margin)
-    method.add_argument("--exclusion", type=int, default=SearchParams().exclusion,
+    method.add_argument("--sequence", type=int, default=d.sequence, help="sequence length (1 = single frame)")
+    method.add_argument("--min-margin", type=float, default=d.min_margin)
+    method.add_argument("--exclusion", type=int, default=d.exclusion,
                         help="keyframes either side of a match ignored for its margin")
-    method.add_argument("--contrast-radius", type=int, default=SearchParams().contrast_radius,
+    method.add_argument("--contrast-radius", type=int, default=d.contrast_radius,
                         help="sequence: SeqSLAM contrast enhancement radius in keyframes (0 = off)")
-    method.add_argument("--faiss-threshold", type=int, default=50000, help="map size from which faiss is used")
-    method.add_argument("--faiss-index", choices=FAISS_INDEXES, default="sq8", help="faiss candidate index")
+    method.add_argument("--faiss-threshold", type=int, default=d.faiss_threshold,
+                        help="map size from which faiss is used")
+    method.add_argument("--faiss-index", choices=FAISS_INDEXES, default=d.faiss_index, help="faiss candidate index")
     method.add_argument("--no-frame-odometry", dest="frame_odometry", action="store_false",
                         help="folders: do not treat frames as path steps (windows then stay on the last match)")
     run = parser.add_argument_group("run")
-    run.add_argument("--device", default="auto")
-    run.add_argument("--threads", type=int, default=0)
-    run.add_argument("--batch-size", type=int, default=16)
+    add_model_arguments(run, ModelOption.DEVICE | ModelOption.THREADS, d.model)
+    run.add_argument("--batch-size", type=int, default=d.batch_size)
     run.add_argument("--no-store", dest="store", action="store_false", help="do not write computed descriptors to the map")
     run.add_argument("--json", type=Path, help="write the figures here")
     run.add_argument("--per-query", type=Path, help="write one csv row per query (match, correctness, margin)")
     run.add_argument("--quiet", action="store_true", help="no progress bars")
+
+
+def settings_from_args(args: argparse.Namespace) -> LocalizationSettings:
+    """The command line's settings; ``--tolerance-m`` is 5 when neither tolerance is given."""
+    tolerance_m = 5.0 if args.tolerance_m is None and args.tolerance_frames is None else args.tolerance_m
+    return LocalizationSettings(
+        descriptor=args.descriptor, patchnorm=PatchNormParams(*args.patchnorm, clahe=args.patchnorm_clahe),
+        cnn_layers=tuple(args.layers), gem_p=args.gem_p, metric=Metric(args.metric),
+        model=ModelSettings.from_args(args, TORCH_REFERENCE), pca_dim=args.pca_dim, whiten=args.whiten,
+        faiss_threshold=args.faiss_threshold, faiss_index=args.faiss_index, prior=Prior(args.prior),
+        window=args.window, window_unit=WindowUnit(args.window_unit) if args.window_unit else None,
+        sequence=args.sequence, min_margin=args.min_margin, exclusion=args.exclusion,
+        contrast_radius=args.contrast_radius, tolerance_m=tolerance_m, tolerance_frames=args.tolerance_frames,
+        labels=args.labels, frame_odometry=args.frame_odometry, batch_size=args.batch_size, store=args.store,
+        progress=not args.quiet,
+    )  # fmt: skip
 
 
 def _format_interval(interval: object) -> str:
@@ -528,33 +567,34 @@ def run(args: argparse.Namespace) -> int:
         print("evaluate localization: give --map MAP --queries BAG, or --frames REF_DIR --query-frames DIR",
               file=sys.stderr)  # fmt: skip
         return 2
-    if args.tolerance_m is None and args.tolerance_frames is None:
-        args.tolerance_m = 5.0
-    if (args.tolerance_m is not None and not (math.isfinite(args.tolerance_m) and args.tolerance_m >= 0)) or (
-        args.tolerance_frames is not None and args.tolerance_frames < 0
+    settings = settings_from_args(args)
+    if (settings.tolerance_m is not None and not (math.isfinite(settings.tolerance_m) and settings.tolerance_m >= 0)) or (
+        settings.tolerance_frames is not None and settings.tolerance_frames < 0
     ):
         print("evaluate localization: tolerances must be >= 0", file=sys.stderr)
         return 2
     try:
-        describer = describer_from_args(args)
-        search_from_args(args)
+        describer = create_evaluation_describer(settings)
+        search_params(settings, None)  # refuse a bad search before the networks run
         results: dict[str, dict[str, object]] = {}
         records: list[dict[str, object]] = []
         if folders:
             truth = load_ground_truth(args.ground_truth, args.allow_pickle) if args.ground_truth else None
-            results["map"] = evaluate_frames(args, describer, args.frames, args.query_frames, truth, records)
+            results["map"], search = evaluate_frames(settings, describer, args.frames, args.query_frames, truth,
+                                                     records)  # fmt: skip
         else:
-            results["map"] = evaluate_bag(args, describer, args.map, args.queries, records)
+            results["map"], search = evaluate_bag(settings, describer, args.map, args.queries, records)
             if args.baseline is not None:
                 baseline_records: list[dict[str, object]] = []
-                results["baseline"] = evaluate_bag(args, describer, args.baseline, args.queries, baseline_records)
+                results["baseline"], _ = evaluate_bag(settings, describer, args.baseline, args.queries,
+                                                      baseline_records)  # fmt: skip
                 changes = change_intervals(records, baseline_records)
     except (EvaluationError, ValueError, RuntimeError) as exc:
         print(f"evaluate localization: {exc}", file=sys.stderr)
         return 2
     output = dict(results["map"])
-    output.update(descriptor=describer.name, prior=args.prior, window=args.window, window_unit=args.window_unit,
-                  sequence=args.sequence)
+    output.update(descriptor=describer.name, prior=settings.prior.value, window=search.window,
+                  window_unit=search.window_unit.value, sequence=settings.sequence)
     if "baseline" in results:
         base = results["baseline"]
         output["baseline"] = base
@@ -564,8 +604,8 @@ def run(args: argparse.Namespace) -> int:
         }
         output["percent_change_ci"] = {key: value["ci"] for key, value in changes.items()}
         output["percent_change_significant"] = {key: value["significant"] for key, value in changes.items()}
-    print(f"descriptor {describer.name}, prior {args.prior}, window {args.window:g} {args.window_unit}, "
-          f"sequence {args.sequence}, tolerance {output['tolerance']}")  # fmt: skip
+    print(f"descriptor {describer.name}, prior {settings.prior.value}, window {search.window:g} "
+          f"{search.window_unit.value}, sequence {settings.sequence}, tolerance {output['tolerance']}")  # fmt: skip
     print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes")
     for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "chance_rate"):
         line = f"  {key:<22} {_format(output[key])}{_format_interval(output.get(f'{key}_ci'))}"
@@ -582,8 +622,6 @@ def run(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(output, indent=2, default=str) + "\n")
     if args.per_query is not None:
-        import csv
-
         args.per_query.parent.mkdir(parents=True, exist_ok=True)
         with args.per_query.open("w", newline="", encoding="utf-8") as handle:
             writer = csv.DictWriter(handle, fieldnames=PER_QUERY_COLUMNS, lineterminator="\n")
