@@ -27,9 +27,19 @@ from typing import Any
 
 import numpy as np
 
+from dmc_mapping.core.localization import Prior, SearchParams
 from dmc_mapping.core.sampling import Strategy
+from dmc_mapping.core.scene_retrieval import SceneClassesError
+from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.datasets.bag_io import BagError
 from dmc_mapping.evaluation import plots
+from dmc_mapping.evaluation.cache import CacheError, CacheSettings, NetworkProducers, ScoreCache, build_cache
+from dmc_mapping.evaluation.localization_sweep import LocalizationSweep, SweepSettings
+from dmc_mapping.evaluation.localization_sweep import format_table as sweep_table
+from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings
 from dmc_mapping.evaluation.metrics import confusion_matrix, format_number
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import CheckpointError
 
 THUMBNAILS_PER_CLASS = 8
 STYLE = """
@@ -59,8 +69,8 @@ class ReportSettings:
     map_traversal: str | None = None
     query_traversals: list[str] | None = None  # None: every other traversal
     example_share: float = 0.6  # share of the DMC map drawn when no map store is given
-    mapping: Any = None  # MappingSettings
-    sweep: Any = None  # SweepSettings
+    mapping: MappingSettings | None = None
+    sweep: SweepSettings | None = None
 
 
 def _table(header: Sequence[str], rows: Sequence[Sequence[Any]], styles: Sequence[Sequence[str]] | None = None,
@@ -102,8 +112,6 @@ def _settings_rows(prefix: str, values: dict[str, Any]) -> list[list[str]]:
 
 
 def map_view_from_store(path: Path) -> MapView:
-    from dmc_mapping.core.visual_map import VisualMap
-
     with VisualMap.open(path, "read") as visual_map:
         keyframes = list(visual_map.iter_keyframes(with_images=True))
         metadata = visual_map.metadata()
@@ -114,7 +122,7 @@ def map_view_from_store(path: Path) -> MapView:
                    [kf.image for kf in keyframes], {k: v for k, v in metadata.items() if not isinstance(v, (dict, list))})
 
 
-def map_view_from_experiment(experiment: Any, share: float) -> MapView:
+def map_view_from_experiment(experiment: MappingExperiment, share: float) -> MapView:
     """The DMC map of seed 0 at ``share``: what the mapper would keep with the reported thresholds."""
     selection = experiment.select(Strategy.DMC, share, 0)
     rows = np.flatnonzero(selection.accepted)
@@ -129,7 +137,7 @@ def map_view_from_experiment(experiment: Any, share: float) -> MapView:
                    list(frames.thumbnails[rows]), settings)
 
 
-def scene_confusion(cache: Any, experiment: Any) -> tuple[np.ndarray, list[str], str]:
+def scene_confusion(cache: ScoreCache, experiment: MappingExperiment) -> tuple[np.ndarray, list[str], str]:
     """Confusion of scene retrieval: the cache's reference classes on every labelled frame, or (a
     cache without classes) the classes drawn from the map traversal for seed 0, on its other frames."""
     if cache.classes:
@@ -152,13 +160,9 @@ def scene_confusion(cache: Any, experiment: Any) -> tuple[np.ndarray, list[str],
     return confusion_matrix(truth, predicted, classes), classes, source
 
 
-def build_report(out_dir: Path, cache: Any, settings: ReportSettings, map_path: Path | None = None,
+def build_report(out_dir: Path, cache: ScoreCache, settings: ReportSettings, map_path: Path | None = None,
                  progress: bool = True, arguments: dict[str, Any] | None = None) -> Path:
     """Run the experiments on ``cache`` and write ``out_dir/index.html`` with its PNGs; returns the page."""
-    from dmc_mapping.evaluation.localization_sweep import LocalizationSweep, SweepSettings
-    from dmc_mapping.evaluation.localization_sweep import format_table as sweep_table
-    from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings
-
     out_dir.mkdir(parents=True, exist_ok=True)
     mapping_settings = settings.mapping or MappingSettings()
     map_name = settings.map_traversal or cache.traversal_names[0]
@@ -282,17 +286,19 @@ def build_report(out_dir: Path, cache: Any, settings: ReportSettings, map_path: 
     return page
 
 
-def cache_for_bags(bags_dir: Path, out_dir: Path, args: argparse.Namespace) -> Any:
+def cache_for_bags(bags_dir: Path, out_dir: Path, model: ModelSettings = ModelSettings(),  # noqa: B008
+                   resmem: bool = True) -> ScoreCache:
     """``out_dir/cache.npz`` for the traversals of ``bags_dir``: reused when made with the same
-    settings and bags, otherwise (re)built with the networks."""
-    from dmc_mapping.evaluation.cache import CacheSettings, NetworkProducers, ScoreCache, build_cache
-
+    settings and bags, otherwise (re)built with the networks (``model``; ResMem unless ``resmem`` is off)."""
     bags = sorted(p for p in bags_dir.glob("traversal_*") if p.is_dir())
     if not bags:
         raise ValueError(f"{bags_dir} has no traversal_* bags (make them with: dmc-mapping synth --out {bags_dir})")
     classes = bags_dir / "scene_classes"
-    producers = NetworkProducers(CacheSettings(backbone=args.backbone, device=args.device, threads=args.threads,
-                                               resmem=not args.no_resmem))
+    producers = NetworkProducers(CacheSettings(
+        backbone=model.backbone, checkpoint_path=model.checkpoint_path, head_path=model.head_path,
+        preprocessing=model.preprocessing, device=model.device, threads=model.threads,
+        inference_backend=model.inference_backend, precision=model.precision, resmem=resmem,
+    ))  # fmt: skip
     path = out_dir / "cache.npz"
     if path.is_file():
         cache = ScoreCache.load(path)
@@ -306,8 +312,6 @@ def cache_for_bags(bags_dir: Path, out_dir: Path, args: argparse.Namespace) -> A
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dmc_mapping.evaluation.mapping import MappingSettings
-
     m = MappingSettings()
     parser.add_argument("out_dir", type=Path, help="folder for index.html and its PNGs")
     source = parser.add_mutually_exclusive_group(required=True)
@@ -322,25 +326,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--example-share", type=float, default=0.6, help="share of the DMC map drawn without --map")
     parser.add_argument("--tolerance-m", type=float, default=10.0, help="correct-match radius for localization")
     parser.add_argument("--window", type=float, default=100.0, help="localization search window (keyframes)")
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="with --bags: backbone for the cache")
-    parser.add_argument("--device", default="auto", help="with --bags: auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=2, help="with --bags: torch CPU threads")
-    parser.add_argument("--no-resmem", action="store_true", help="with --bags: leave ResMem out")
     parser.add_argument("--no-progress", action="store_true")
+    networks = parser.add_argument_group("with --bags: the networks that score the cache")
+    add_model_arguments(networks, ModelOption.ALL)
+    networks.add_argument("--no-resmem", action="store_true", help="leave ResMem out")
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.core.localization import Prior, SearchParams
-    from dmc_mapping.core.scene_retrieval import SceneClassesError
-    from dmc_mapping.core.visual_map import MapStoreError
-    from dmc_mapping.datasets.bag_io import BagError
-    from dmc_mapping.evaluation.cache import CacheError, ScoreCache
-    from dmc_mapping.evaluation.localization_sweep import SweepSettings
-    from dmc_mapping.evaluation.mapping import MappingSettings
-    from dmc_mapping.models.backbones import CheckpointError
-
     try:
-        cache = ScoreCache.load(args.cache) if args.cache else cache_for_bags(args.bags, args.out_dir, args)
+        cache = (ScoreCache.load(args.cache) if args.cache
+                 else cache_for_bags(args.bags, args.out_dir, ModelSettings.from_args(args), not args.no_resmem))
         queries = [q.strip() for q in args.query_traversals.split(",") if q.strip()] if args.query_traversals else None
         settings = ReportSettings(
             map_traversal=args.map_traversal, query_traversals=queries, example_share=args.example_share,

@@ -1,7 +1,8 @@
-"""Backbone names and ``BackboneSpec``, without torch.
+"""Backbone names, ``BackboneSpec`` and ``CheckpointError``, without torch.
 
 They live apart from :mod:`dmc_mapping.models.backbones` (which builds the networks in torch) so
-that command lines, settings and ``dmc-mapping --help`` can name a backbone without importing torch.
+that command lines, settings and the commands' error handling can name a backbone, and catch a bad
+checkpoint, without importing torch.
 """
 
 from __future__ import annotations
@@ -13,6 +14,10 @@ TINY_BACKBONE = "tiny"
 TORCHVISION_PREFIX = "torchvision:"
 #: the backbones known by name (``backbones.BACKBONES`` builds each); any ``torchvision:<arch>`` too
 BACKBONE_NAMES = (DEFAULT_BACKBONE, TINY_BACKBONE)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint cannot be used: the message names the file and what did not match."""
 
 
 @dataclass(frozen=True)

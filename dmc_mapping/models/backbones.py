@@ -26,6 +26,7 @@ from dmc_mapping.models.backbone_spec import (
     TINY_BACKBONE,
     TORCHVISION_PREFIX,
     BackboneSpec,
+    CheckpointError,
 )
 
 __all__ = [
@@ -38,10 +39,6 @@ __all__ = [
 RESMEM_TRUNK_PREFIX = "features."
 #: keys under which training scripts commonly nest the weights
 _NESTED_STATE_KEYS = ("state_dict", "model_state_dict", "model")
-
-
-class CheckpointError(RuntimeError):
-    """A checkpoint cannot be used: the message names the file and what did not match."""
 
 
 class BackboneOutput(NamedTuple):
