@@ -111,7 +111,12 @@ localizer_node:
     keyframe_history: 1000                    # read-only; live map: transient-local depth asked of the keyframe topics
     store_descriptors: true                   # write descriptors computed on load back into the map file
     map_retry_s: 5.0                          # seconds between loads of a missing, empty or unreadable map
-    map_frame: ""                             # frame_id of /localizer/pose; "": the map's recorded frame, else odom
+    # --- frames (REP 105) and the navigation outputs ---
+    map_frame: map                            # frame_id of localizer/pose, parent of map_to_odom (the frame the map's poses were recorded in)
+    odom_frame: ""                            # child of map_to_odom; "": the odometry's header frame_id (else odom)
+    base_frame: ""                            # the robot frame localizer/pose locates; "": the odometry's child_frame_id (else base_link)
+    # publish_tf: left to the node: true where tf2_ros is importable (a full ROS install), else false
+    transform_tolerance_s: 0.5                # map->odom on /tf is stamped this far ahead (amcl's transform_tolerance)
     # --- descriptor (a change re-describes the map) ---
     descriptor: patchnorm                     # patchnorm (SeqSLAM thumbnails, no model) | cnn (GeM-pooled backbone)
     patchnorm_width: 64                       # patchnorm thumbnail width (px)
@@ -147,6 +152,7 @@ localizer_node:
     image_transport: auto                     # auto (whichever has publishers) | raw | compressed
     max_image_pixels: 8847360                 # frames larger than this (4096x2160) are refused before decoding
     odom_topic: odom                          # nav_msgs/Odometry: distance travelled moves the window
-    pose_stddev_m: 5.0                        # position std dev (m) of the matched keyframe; tracking adds the filter's spread in quadrature (x10 unconfident with prior none)
+    pose_stddev_m: 5.0                        # position std dev (m) of the matched keyframe; tracking adds the filter's spread in quadrature, without it grows up to x10 as the margin falls
+    odom_drift: 0.05                          # position std dev added per metre driven since the query frame
     time_jump_reset_s: 2.0                    # odometry this much older than the newest: a restart (looped bag)
 # localizer_node: END

@@ -3,15 +3,18 @@ later, a live map from the mapper's latched topics, bad input and parameter chan
 
 from __future__ import annotations
 
+import sys
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
@@ -21,7 +24,8 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
-from dmc_mapping.nodes.localizer_node import LocalizerNode
+from dmc_mapping.nodes import localizer_node
+from dmc_mapping.nodes.localizer_node import LocalizerLifecycleNode, LocalizerNode
 from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_array, result_values
 from dmc_mapping.ros.image_conversion import rgb_to_image
@@ -101,16 +105,20 @@ class Harness:
             self.executor.spin_once(timeout_sec=0.05)
         return condition()
 
+    def publish_odometry(self, stamp_ns: int, x: float, frame_id: str = "odom") -> None:
+        odom = Odometry()
+        odom.header.stamp = ns_to_stamp(stamp_ns)
+        odom.header.frame_id = frame_id
+        odom.child_frame_id = "base_link"
+        odom.pose.pose.position.x = x
+        odom.pose.pose.orientation.w = 1.0
+        self.odom.publish(odom)
+        self.executor.spin_once(timeout_sec=0.01)
+
     def query(self, image: np.ndarray, stamp_ns: int, x: float | None = None) -> dict[str, str] | None:
         """Publish one frame (and odometry at its stamp) and wait for its match."""
         if x is not None:
-            odom = Odometry()
-            odom.header.stamp = ns_to_stamp(stamp_ns)
-            odom.header.frame_id = "odom"
-            odom.pose.pose.position.x = x
-            odom.pose.pose.orientation.w = 1.0
-            self.odom.publish(odom)
-            self.executor.spin_once(timeout_sec=0.01)
+            self.publish_odometry(stamp_ns, x)
         self.camera.publish(rgb_to_image(image, Header(stamp=ns_to_stamp(stamp_ns), frame_id="camera")))
         found = self.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == stamp_ns for m in self.matches), 10.0)
         if not found:
@@ -164,7 +172,7 @@ def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness
     assert first["window"] == "global"
     assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in harness.poses))
     pose = next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp)
-    assert pose.header.frame_id == "world"
+    assert pose.header.frame_id == "map"  # REP 105's map frame, whatever the mapping run called its poses' frame
     assert pose.pose.pose.position.x == pytest.approx(38.0) and pose.pose.pose.position.y == pytest.approx(1.0)
     assert pose.pose.covariance[0] > 0
 
@@ -337,7 +345,8 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
 
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
     values = config["localizer_node"]["ros__parameters"]
-    assert values == {spec.name: spec.default for spec in PARAMETERS}
+    # publish_tf is left to the node: its default is whether tf2_ros is installed
+    assert values == {spec.name: spec.default for spec in PARAMETERS if spec.name != "publish_tf"}
     values["map_path"] = str(tmp_path / "none.db")
     node = LocalizerNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
     try:
@@ -398,3 +407,167 @@ def test_compressed_transport(tmp_path, harness_factory):
     compressed.publish(rgb_to_compressed(place_image(2), header, fmt="png"))
     assert harness.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == 42_000 for m in harness.matches))
     assert int(result_values(harness.matches[-1])[1]["keyframe_id"]) == 3
+
+
+def pose_at(harness: Harness, stamp_ns: int) -> PoseWithCovarianceStamped:
+    assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp_ns for p in harness.poses))
+    return next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp_ns)
+
+
+def track(harness: Harness, places: range, first_stamp: int) -> int:
+    """Query each place in turn with odometry at its stamp; the last stamp."""
+    for step, place in enumerate(places):
+        stamp = first_stamp + step * 100_000_000
+        values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
+        assert values is not None and int(values["keyframe_id"]) == place + 1
+    return stamp
+
+
+def test_the_pose_is_carried_to_the_newest_odometry_and_map_to_odom_corrects_it(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0, pose_stddev_m=1.0, odom_drift=0.1)
+    corrections: list[TransformStamped] = []
+    harness.probe.create_subscription(TransformStamped, "localizer/map_to_odom", corrections.append, RESULT_QOS)
+    harness.start()
+    stamp = track(harness, range(10, 18), 70_000_000_000)
+    assert harness.wait_for(lambda: corrections)  # tracking is confident by now
+    # The robot drives 3 m on between the next frame's exposure and its processing.
+    query_stamp, now = stamp + 100_000_000, stamp + 600_000_000
+    harness.publish_odometry(query_stamp, 36.0)
+    harness.publish_odometry(now, 39.0)
+    harness.camera.publish(rgb_to_image(noisy(place_image(18), 99), Header(stamp=ns_to_stamp(query_stamp))))
+    pose = pose_at(harness, now)  # stamped with the odometry it was carried to, not the image
+    assert pose.header.frame_id == "map"
+    assert (pose.pose.pose.position.x, pose.pose.pose.position.y) == pytest.approx((39.0, 1.0))
+    assert pose.pose.covariance[0] > 1.0  # 3 m of drift adds to the keyframe's 1 m
+    assert harness.wait_for(lambda: any(stamp_to_ns(c.header.stamp) == now for c in corrections))
+    correction = next(c for c in corrections if stamp_to_ns(c.header.stamp) == now)
+    assert (correction.header.frame_id, correction.child_frame_id) == ("map", "odom")
+    t = correction.transform.translation
+    assert (t.x, t.y, t.z) == pytest.approx((0.0, 1.0, 0.0))  # keyframe 19 at (36, 1) against odometry at (36, 0)
+
+
+def test_the_covariance_grows_when_the_match_is_ambiguous(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    # a clear match stands ~5 score std devs clear of its runner-up, an unknown place ~1
+    harness = harness_factory(map_path=str(path), prior="none", pose_stddev_m=1.0, odom_drift=0.0, min_margin=3.0)
+    harness.start()
+    clear = harness.query(place_image(5), 1_000_000_000)
+    unknown = np.random.default_rng(7).integers(0, 256, size=(48, 64, 3), dtype=np.uint8)  # no place of the map
+    ambiguous = harness.query(unknown, 2_000_000_000)
+    assert clear is not None and ambiguous is not None
+    assert float(ambiguous["margin"]) < float(clear["margin"])
+    assert float(ambiguous["position_stddev_m"]) > float(clear["position_stddev_m"]) == pytest.approx(1.0)
+    assert pose_at(harness, 2_000_000_000).pose.covariance[0] > pose_at(harness, 1_000_000_000).pose.covariance[0]
+
+
+def test_initialpose_restarts_tracking_around_the_keyframe_nearest_it(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=6.0)
+    node = harness.start()
+    track(harness, range(10, 18), 80_000_000_000)
+    initial = harness.probe.create_publisher(PoseWithCovarianceStamped, "initialpose", 1)
+    assert harness.wait_for(lambda: initial.get_subscription_count() > 0)
+    kidnapped = PoseWithCovarianceStamped()
+    kidnapped.header.frame_id = "map"
+    kidnapped.pose.pose.position.x, kidnapped.pose.pose.position.y = 50.0, 1.0  # keyframe 26 at (50, 1)
+    kidnapped.pose.covariance[0] = kidnapped.pose.covariance[7] = 4.0
+    initial.publish(kidnapped)
+    assert harness.wait_for(lambda: node._stats.get("initial_poses") == 1)
+    values = harness.query(noisy(place_image(25), 5), 90_000_000_000, x=300.0)
+    assert values is not None and int(values["keyframe_id"]) == 26
+    assert values["window"] != "global"  # searched around the given pose at once
+    elsewhere = PoseWithCovarianceStamped()
+    elsewhere.header.frame_id = "odom"  # not the map frame: refused, counted
+    initial.publish(elsewhere)
+    assert harness.wait_for(lambda: node._stats.get("initialpose_refused") == 1)
+
+
+def test_odometry_in_another_frame_is_counted_not_used(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 6)
+    harness = harness_factory(map_path=str(path), odom_frame="odom")
+    node = harness.start()
+    harness.publish_odometry(1_000, 0.0, frame_id="gps")
+    assert harness.wait_for(lambda: node._stats.get("odom_other_frame") == 1)
+    refused = node.set_parameters([Parameter("map_frame", value="odom")])[0]
+    assert not refused.successful and "differ" in refused.reason
+
+
+class FakeBroadcaster:
+    """tf2_ros.TransformBroadcaster's interface, recording what the node sends."""
+
+    sent: ClassVar[list[TransformStamped]] = []
+
+    def __init__(self, node) -> None:
+        self.pub_tf = node.create_publisher(TransformStamped, "fake_tf", 10)
+
+    def sendTransform(self, transform: TransformStamped) -> None:  # tf2_ros's spelling
+        FakeBroadcaster.sent.append(transform)
+
+
+def test_map_to_odom_goes_on_tf_where_tf2_ros_is_installed(tmp_path, harness_factory, monkeypatch):
+    monkeypatch.setitem(sys.modules, "tf2_ros", types.SimpleNamespace(TransformBroadcaster=FakeBroadcaster))
+    monkeypatch.setattr(localizer_node, "TF2_AVAILABLE", True)
+    FakeBroadcaster.sent.clear()
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0, publish_tf=True, transform_tolerance_s=0.5)
+    harness.start()
+    stamp = track(harness, range(10, 18), 95_000_000_000)
+    assert harness.wait_for(lambda: FakeBroadcaster.sent)
+    last = FakeBroadcaster.sent[-1]
+    assert (last.header.frame_id, last.child_frame_id) == ("map", "odom")
+    assert stamp_to_ns(last.header.stamp) == stamp + 500_000_000  # ahead by the tolerance, as amcl stamps it
+
+
+def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context):
+    """configure loads the map, inactive frames are dropped (counted), activate localizes, cleanup
+    lets the map go, and map_path may change before the next configure, not while configured."""
+    from lifecycle_msgs.msg import Transition
+    from lifecycle_msgs.srv import ChangeState, GetState
+
+    make_map(tmp_path / "first.db", 8)
+    make_map(tmp_path / "second.db", 12)
+    harness = Harness(context, map_path=str(tmp_path / "first.db"), map_retry_s=3600.0)
+    node = LocalizerLifecycleNode(
+        context=context, parameter_overrides=[Parameter(n, value=v) for n, v in harness.parameters.items()]
+    )
+    harness.node = node
+    harness.executor.add_node(node)
+
+    def call(service_type, name: str, request):
+        client = harness.probe.create_client(service_type, f"/localizer_node/{name}")
+        assert harness.wait_for(client.service_is_ready)
+        future = client.call_async(request)
+        assert harness.wait_for(future.done)
+        harness.probe.destroy_client(client)
+        return future.result()
+
+    def transition(transition_id: int) -> bool:
+        return call(ChangeState, "change_state", ChangeState.Request(transition=Transition(id=transition_id))).success
+
+    def state() -> str:
+        return call(GetState, "get_state", GetState.Request()).current_state.label
+
+    assert state() == "unconfigured" and not harness.matches_connected()
+    assert transition(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
+    assert node._stats.snapshot().get("map_keyframes") == 8
+    assert harness.wait_for(lambda: harness.camera.get_subscription_count() > 0 and harness.matches_connected())
+    harness.camera.publish(rgb_to_image(place_image(2), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
+    assert harness.wait_for(lambda: node._stats.get("skipped_inactive") >= 1)
+    assert transition(Transition.TRANSITION_ACTIVATE) and state() == "active"
+    values = harness.query(place_image(2), 2_000)
+    assert values is not None and int(values["keyframe_id"]) == 3
+    refused = node.set_parameters([Parameter("image_topic", value="other/image_raw")])[0]
+    assert not refused.successful and "unconfigured" in refused.reason
+    assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
+    assert node.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0].successful
+    assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
+    assert node._stats.snapshot().get("map_keyframes") == 12
+    assert harness.wait_for(lambda: harness.camera.get_subscription_count() > 0)
+    values = harness.query(place_image(10), 3_000)
+    assert values is not None and int(values["keyframe_id"]) == 11

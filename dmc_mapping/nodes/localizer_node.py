@@ -2,11 +2,21 @@
 
 The map comes from a map store file (``map_path``, reloaded with ``~/reload_map``) or, with
 ``follow_live_map``, from the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info``
-as they arrive. Each processed frame gives ``localizer/pose`` (the matched keyframe's pose, stamped
-with the query image's stamp) and ``localizer/match`` (id, distance, margin, class, window). Every
+as they arrive. Each processed frame gives ``localizer/match`` (id, distance, margin, class, window,
+stamped with the query image) and what a navigation stack reads (``core.pose_estimate``):
+``localizer/pose``, the robot's pose in ``map_frame`` (the matched keyframe's pose carried to the
+newest odometry, stamped with it) with a covariance that grows with ambiguity and distance driven;
+``localizer/map_to_odom``, the correction of a confident match; and, where ``tf2_ros`` is importable
+(a full ROS install), the same map→odom broadcast on /tf (``publish_tf``), re-sent with every frame.
+``initialpose`` (RViz's 2D Pose Estimate) restarts tracking around the keyframe nearest it. Every
 name is relative (``__ns`` moves them).
 With ``prior: tracking`` (default) a route filter over the map's path follows the robot from its
-odometry and the belief's spread is the pose's covariance; ``prior: none`` searches globally.
+odometry and the belief's spread enters the pose's covariance; ``prior: none`` searches globally.
+
+``localizer_lifecycle_node`` is the managed variant (``LocalizerLifecycleNode``): configure loads
+the descriptor and the map and subscribes, activate starts localizing, deactivate pauses (frames are
+dropped, counted ``skipped_inactive``), cleanup lets the map go; ``map_path`` and the other start-up
+parameters may change between cleanup and configure.
 
 Frames go through a latest-only queue: the node always works on the newest frame, drops counted.
 A missing, empty or unreadable map never stops the node: it says so once, retries, and recovers.
@@ -14,17 +24,20 @@ A missing, empty or unreadable map never stops the node: it says so once, retrie
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
+from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -45,9 +58,11 @@ from dmc_mapping.core.localization import (
     build_index,
     load_map_descriptors,
 )
-from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
+from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
+from dmc_mapping.core.rigid_transform import RigidTransform
+from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.ros.conversions import stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
 from dmc_mapping.ros.diagnostics import (
     WARN,
     Health,
@@ -64,16 +79,17 @@ from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_su
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import INITIAL_POSE_QOS, RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "localizer_node"
-#: pose frame when neither the parameter nor the map names one (the mapper's odometry frame default)
-DEFAULT_POSE_FRAME = "odom"
+#: REP 105 frame names, used when the odometry does not name its own frames
+DEFAULT_ODOM_FRAME = "odom"
+DEFAULT_BASE_FRAME = "base_link"
+#: a full ROS install: map→odom goes on /tf too
+TF2_AVAILABLE = importlib.util.find_spec("tf2_ros") is not None
 #: keyframe images or infos waiting for their partner (same stamp) before the oldest is dropped
 MAX_PENDING_KEYFRAMES = 200
-#: pose standard deviation is multiplied by this for an unconfident match
-UNCONFIDENT_INFLATION = 10.0
 #: the priors a live robot has: the paper's known place exists only in evaluations
 LIVE_PRIORS = (Prior.TRACKING.value, Prior.NONE.value)
 #: a dummy frame described at load to learn the descriptor's length (a map of another length is refused)
@@ -102,7 +118,16 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "next load is instant."),
     ParamSpec("map_retry_s", 5.0, "Seconds between attempts to load a missing, empty or unreadable map.",
               min=0.1, max=3600.0),
-    ParamSpec("map_frame", "", "frame_id of /localizer/pose; empty: the frame recorded in the map, else odom."),
+    ParamSpec("map_frame", "map", "REP 105 map frame: frame_id of localizer/pose and parent of map_to_odom (the "
+              "frame the map's keyframe poses were recorded in, whatever it was called while mapping)."),
+    ParamSpec("odom_frame", "", "Child frame of map_to_odom; empty: the odometry's header frame_id (else odom). "
+              "Odometry in another frame is counted odom_other_frame."),
+    ParamSpec("base_frame", "", "The robot frame localizer/pose locates; empty: the odometry's child_frame_id "
+              "(else base_link). Odometry of another child frame is counted odom_other_frame."),
+    ParamSpec("publish_tf", TF2_AVAILABLE, "Broadcast map->odom on /tf (needs tf2_ros: a full ROS install; "
+              "localizer/map_to_odom is published either way).", read_only=True),
+    ParamSpec("transform_tolerance_s", 0.5, "map->odom on /tf is stamped this far ahead, as amcl does, so "
+              "lookups at the newest odometry succeed between frames.", min=0.0, max=10.0),
     # --- descriptor ---
     ParamSpec("descriptor", "patchnorm", "patchnorm: SeqSLAM thumbnails (no model); cnn: GeM-pooled backbone "
               "features.", choices=("patchnorm", "cnn")),
@@ -160,10 +185,17 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_topic", "odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
               read_only=True),
     ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) of a matched keyframe against the robot; "
-              "tracking adds the route filter's spread in quadrature.", min=0.0, max=1.0e6),
+              "tracking adds the route filter's spread in quadrature, without tracking it grows up to 10x as "
+              "the margin falls below min_margin.", min=0.0, max=1.0e6),
+    ParamSpec("odom_drift", 0.05, "Position standard deviation added per metre driven since the query frame "
+              "(odometry drift), in quadrature.", min=0.0, max=10.0),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
               "(a looped bag): trajectory and tracking restart.", min=0.1, max=1.0e6),
 )  # fmt: skip
+
+
+#: start-up parameters: read-only on the plain node, changeable between cleanup and configure on the managed one
+FIXED_WHILE_RUNNING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
 
 
 def search_params(values: dict[str, object]) -> SearchParams:
@@ -209,7 +241,6 @@ class _MapState:
     localizer: Localizer
     orientations: list[tuple[float, float, float, float] | None]  # per index row
     pca: PcaProjection | None
-    frame_id: str
     source: str  # the map file, or "live"
 
 
@@ -222,26 +253,44 @@ class _Query:
 class LocalizerNode(Node):
     """Per-frame place recognition against the visual map, with odometry-predicted search windows."""
 
+    #: a managed (lifecycle) node starts unconfigured and localizes only while active
+    MANAGED: ClassVar[bool] = False
+
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self, rules=(transport_health, map_health))
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._apply_parameters, validate=self._refusal)
+        self._params = ParameterSet(self, parameter_specs(self.MANAGED), on_change=self._apply_parameters,
+                                    validate=self._refusal)  # fmt: skip
+        self._state_lock = threading.Lock()  # guards _state, _describer, _correction
+        self._load_lock = threading.Lock()  # one map load at a time
+        self._running = False
+        self._active = not self.MANAGED
+        if not self.MANAGED:
+            self._start()
+
+    def _start(self) -> None:
+        """Load the descriptor and the map and make the node's entities (at construction, or on configure)."""
         values = self._params.values
         self._live = bool(values["follow_live_map"])
-        self._state_lock = threading.Lock()  # guards _state, _describer
-        self._load_lock = threading.Lock()  # one map load at a time
         self._state: _MapState | None = None
         self._describer: Describer | None = None
+        self._correction: TransformStamped | None = None  # the last confident map->odom
+        self._odom_frames = (DEFAULT_ODOM_FRAME, DEFAULT_BASE_FRAME)  # as the odometry names them
         self._odometry = OdometryTracker(
             self._stats, lambda: float(self._params["time_jump_reset_s"]), on_restart=self._restart_tracking  # type: ignore[arg-type]
         )
-        self._closed = False
-
+        self._tf_broadcaster = self._make_tf_broadcaster() if values["publish_tf"] else None
         self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "localizer/pose", RESULT_QOS)
         self._match_pub = self.create_publisher(DiagnosticArray, "localizer/match", RESULT_QOS)
+        self._correction_pub = self.create_publisher(TransformStamped, "localizer/map_to_odom", RESULT_QOS)
+        self._publishers = [self._pose_pub, self._match_pub, self._correction_pub]
         self._worker: LatestFrameWorker[_Query] = LatestFrameWorker(self._process, self._stats, "localizer")
         self._build_describer()
-
+        self._subscriptions_made = [
+            self.create_subscription(PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, INITIAL_POSE_QOS)
+        ]
+        self._services_made = []
+        self._retry_timer = None
         if self._live:
             self._pending_images: dict[int, Image] = {}
             self._pending_infos: dict[int, DiagnosticArray] = {}
@@ -250,28 +299,67 @@ class LocalizerNode(Node):
             self._indexer = threading.Thread(target=self._index_keyframes, name="localizer-indexer", daemon=True)
             self._indexer.start()
             keyframe_qos = latched_qos(int(values["keyframe_history"]))
-            self.create_subscription(Image, "visual_map/keyframes", self._on_keyframe_image, keyframe_qos)
-            self.create_subscription(DiagnosticArray, "visual_map/keyframe_info", self._on_keyframe_info, keyframe_qos)
+            self._subscriptions_made += [
+                self.create_subscription(Image, "visual_map/keyframes", self._on_keyframe_image, keyframe_qos),
+                self.create_subscription(DiagnosticArray, "visual_map/keyframe_info", self._on_keyframe_info,
+                                         keyframe_qos),
+            ]  # fmt: skip
             source = "the live map on /visual_map/keyframes"
             if int(values["pca_dim"]) > 0:
                 self.get_logger().warning("pca_dim is ignored for a live map (PCA is fitted on a whole map file)")
         else:
-            self.create_service(Trigger, "~/reload_map", self._on_reload_map)
+            self._services_made.append(self.create_service(Trigger, "~/reload_map", self._on_reload_map))
             self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
             self._load_map()
             source = str(values["map_path"])
 
-        SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
-        create_image_subscription(
+        self._odom_input = SensorSubscription(self, Odometry, str(values["odom_topic"]), self._on_odometry, IMAGE_DEPTH)
+        self._image_input = create_image_subscription(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
             max_image_pixels=lambda: int(self._params["max_image_pixels"]),  # type: ignore[call-overload]
         )  # fmt: skip
+        self._running = True
         self.get_logger().info(
             f"localizing {values['image_topic']} ({values['image_transport']}) against {source} "
             f"with {values['descriptor']} descriptors, prior {values['prior']}, "
             f"window {values['window']:g} {values['window_unit']}, "
             f"sequence {values['sequence_length']}"
         )
+
+    def _make_tf_broadcaster(self):
+        """tf2_ros's broadcaster where it is installed; without it map->odom is on localizer/map_to_odom only."""
+        if not TF2_AVAILABLE:
+            self.get_logger().warning("publish_tf: tf2_ros is not importable here; map->odom is published on "
+                                      "localizer/map_to_odom only")  # fmt: skip
+            return None
+        from tf2_ros import TransformBroadcaster  # a full ROS install only
+
+        return TransformBroadcaster(self)
+
+    def _stop(self) -> None:
+        """Stop the worker and remove the node's entities (destroy, or cleanup); the map is let go."""
+        self._running = False
+        self._worker.stop()
+        if self._live:
+            self._keyframes.put(None)
+            self._indexer.join(5.0)
+        with self._state_lock:
+            self._state = None
+        if not self.context.ok():
+            return  # the node goes with its context
+        self._image_input.destroy()
+        self._odom_input.destroy()
+        for subscription in self._subscriptions_made:
+            self.destroy_subscription(subscription)
+        for service in self._services_made:
+            self.destroy_service(service)
+        for publisher in self._publishers:
+            self.destroy_publisher(publisher)
+        if self._retry_timer is not None:
+            self.destroy_timer(self._retry_timer)
+        if self._tf_broadcaster is not None:
+            self.destroy_publisher(self._tf_broadcaster.pub_tf)
+        self._stats.set("map_keyframes", 0)
 
     # --- parameters -----------------------------------------------------------------------
 
@@ -285,11 +373,21 @@ class LocalizerNode(Node):
             return str(error)
         if not candidate["cnn_layers"]:
             return "cnn_layers must name at least one layer"
-        if getattr(self, "_live", False) and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
+        running = getattr(self, "_running", False)
+        if running and (fixed := [name for name in FIXED_WHILE_RUNNING if candidate[name] != self._params.values[name]]):
+            return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"
+        if running and self._live and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
             return "a live map's descriptors cannot be changed at run time (its images are not kept): restart the node"
+        if not candidate["map_frame"]:
+            return "map_frame must name a frame"
+        if candidate["map_frame"] == candidate["odom_frame"]:
+            return "map_frame and odom_frame must differ: map->odom connects two frames"
         return None
 
     def _apply_parameters(self, changed: dict[str, object]) -> None:
+        """Applied at once while running; an unconfigured managed node takes them at configure."""
+        if not self._running:
+            return
         values = self._params.values
         if changed.keys() & set(SEARCH_FIELDS):
             with self._state_lock:
@@ -350,7 +448,6 @@ class LocalizerNode(Node):
             mode = "append" if values["store_descriptors"] and _writable(path) else "read"
             with VisualMap.open(path, mode) as store:
                 rows = load_map_descriptors(store, describer, store=bool(values["store_descriptors"]))
-                recorded_frame = store.metadata().get(METADATA_POSE_FRAME)
         except (MapStoreError, ValueError, OSError) as error:
             return False, f"cannot load map {path}: {error}"
         for reason in rows.skipped:
@@ -368,16 +465,15 @@ class LocalizerNode(Node):
             except ValueError as error:
                 self.get_logger().warning(f"PCA not applied: {error}")
         index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]), str(values["faiss_index"]))
-        frame_id = str(values["map_frame"]) or str(recorded_frame or DEFAULT_POSE_FRAME)
         orientations = [tuple(float(v) for v in q) for q in rows.orientations]
-        self._install(describer, index, orientations, pca, frame_id, str(path))  # type: ignore[arg-type]
+        self._install(describer, index, orientations, pca, str(path))  # type: ignore[arg-type]
         computed = f", computed {rows.computed} missing descriptors ({rows.stored} stored)" if rows.computed else ""
         return True, f"loaded map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
 
-    def _install(self, describer, index: DescriptorIndex, orientations, pca, frame_id: str, source: str) -> None:
+    def _install(self, describer, index: DescriptorIndex, orientations, pca, source: str) -> None:
         localizer = Localizer(index, search_params(self._params.values))
         with self._state_lock:
-            self._state = _MapState(describer, localizer, orientations, pca, frame_id, source)
+            self._state = _MapState(describer, localizer, orientations, pca, source)
         self._stats.set("map_keyframes", len(index))
         self._stats.set("map", source)
 
@@ -423,6 +519,8 @@ class LocalizerNode(Node):
         if keyframe_id in self._seen_ids:
             return
         position = tuple(parse_float(values, key) or 0.0 for key in ("x", "y", "z"))
+        quaternion = tuple(parse_float(values, key) for key in ("qx", "qy", "qz", "qw"))
+        orientation = None if None in quaternion else quaternion  # an older mapper sends no orientation
         path_position = parse_float(values, "path_position")
         with self._state_lock:
             describer, state = self._describer, self._state
@@ -442,14 +540,13 @@ class LocalizerNode(Node):
             index = DescriptorIndex(
                 describer.metric, vector.shape[0], int(self._params["faiss_threshold"]), str(self._params["faiss_index"])
             )
-            frame_id = str(self._params["map_frame"]) or DEFAULT_POSE_FRAME
-            self._install(describer, index, [], None, frame_id, "live")
+            self._install(describer, index, [], None, "live")
             with self._state_lock:
                 state = self._state
         assert state is not None
         with self._state_lock:
             state.localizer.index.append(keyframe_id, vector, path_position, position, scene_class)
-            state.orientations.append(None)
+            state.orientations.append(orientation)  # type: ignore[arg-type]
             size = len(state.localizer.index)
         self._seen_ids.add(keyframe_id)
         self._stats.set("map_keyframes", size)
@@ -461,8 +558,53 @@ class LocalizerNode(Node):
         with self._state_lock:
             if self._state is not None:
                 self._state.localizer.reset()
+            self._correction = None  # it was against the odometry that just restarted
+
+    def _on_odometry(self, msg: Odometry) -> None:
+        """Odometry names the frames map->odom connects; odometry of other frames is counted, not mixed in."""
+        frames = (msg.header.frame_id or DEFAULT_ODOM_FRAME, msg.child_frame_id or DEFAULT_BASE_FRAME)
+        wanted = (str(self._params["odom_frame"]) or frames[0], str(self._params["base_frame"]) or frames[1])
+        if frames != wanted:
+            self._stats.count("odom_other_frame")
+            self._stats.warn_throttled("odom_frame", f"odometry {frames[0]} -> {frames[1]} ignored: odom_frame and "
+                                       f"base_frame say {wanted[0]} -> {wanted[1]}")  # fmt: skip
+            return
+        self._odom_frames = frames
+        self._odometry.on_odometry(msg)
+
+    def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
+        """RViz's 2D Pose Estimate (or a GPS fix): tracking restarts around the keyframe nearest it,
+        as amcl re-seeds its particles; its position spread is the prior's width."""
+        frame = msg.header.frame_id or str(self._params["map_frame"])
+        p = msg.pose.pose.position
+        position = (float(p.x), float(p.y), float(p.z))
+        covariance = msg.pose.covariance
+        stddev = math.sqrt(max(float(covariance[0]), float(covariance[7]), 0.0))
+        if frame != self._params["map_frame"] or not all(math.isfinite(v) for v in (*position, stddev)):
+            self._stats.count("initialpose_refused")
+            self.get_logger().warning(f"initialpose refused: frame {frame!r} (map_frame is "
+                                      f"{self._params['map_frame']!r}) or a non-finite pose or covariance")  # fmt: skip
+            return
+        if self._params["prior"] != Prior.TRACKING.value:
+            self._stats.count("initialpose_refused")
+            self.get_logger().warning("initialpose ignored: prior none searches the whole map every frame")
+            return
+        stddev = stddev or float(self._params["pose_stddev_m"])  # type: ignore[arg-type]
+        with self._state_lock:
+            state = self._state
+            if state is None or len(state.localizer.index) == 0:
+                self._stats.count("initialpose_refused")
+                self.get_logger().warning("initialpose ignored: no map loaded yet")
+                return
+            state.localizer.reset()
+            state.localizer.narrow(position, max(stddev, 1e-3))
+        self._stats.count("initial_poses")
+        self.get_logger().info(f"initial pose ({position[0]:.1f}, {position[1]:.1f}) +- {stddev:.1f} m: tracking restarted")
 
     def _on_image(self, header: Header, rgb: np.ndarray) -> None:
+        if not self._active:
+            self._stats.count("skipped_inactive")
+            return
         self._worker.submit(_Query(header, rgb))
 
     def _process(self, query: _Query) -> None:
@@ -499,7 +641,12 @@ class LocalizerNode(Node):
             tracking = state.localizer.tracking  # read under the lock: a live map may grow meanwhile
         if result is None:
             return
-        self._publish(query.header, state, result, orientation, path_position)
+        uncertainty = UncertaintyParams(float(self._params["pose_stddev_m"]), float(self._params["odom_drift"]))  # type: ignore[arg-type]
+        estimate = estimate_pose(result, orientation, stamp_ns, self._odometry.motion_since(stamp_ns),
+                                 state.localizer.params.min_margin, uncertainty)  # fmt: skip
+        self._publish_pose(estimate)
+        self._publish_correction(estimate, result.confident)
+        self._publish_match(query.header, state, result, estimate, path_position)
         self._stats.count("processed")
         self._stats.count("confident" if result.confident else "unconfident")
         if result.global_search:
@@ -507,27 +654,47 @@ class LocalizerNode(Node):
         self._stats.set("tracking", tracking)
         self._stats.record_latency(time.perf_counter() - started)
 
-    def _publish(
-        self,
-        header: Header,
-        state: _MapState,
-        result: MatchResult,
-        orientation: tuple[float, float, float, float] | None,
-        path_position: float | None,
-    ) -> None:
+    def _publish_pose(self, estimate: PoseEstimate) -> None:
         pose = PoseWithCovarianceStamped()
-        pose.header.stamp = header.stamp
-        pose.header.frame_id = state.frame_id
-        pose.pose.pose.position.x, pose.pose.pose.position.y, pose.pose.pose.position.z = result.position
-        o = pose.pose.pose.orientation
-        o.x, o.y, o.z, o.w = orientation if orientation is not None else (0.0, 0.0, 0.0, 1.0)
-        stddev = pose_stddev(float(self._params["pose_stddev_m"]), result)  # type: ignore[arg-type]
-        rotation = ORIENTATION_VARIANCE if orientation is not None else UNKNOWN_ORIENTATION_VARIANCE
-        pose.pose.covariance = [0.0] * 36
+        pose.header.stamp = ns_to_stamp(estimate.stamp_ns)
+        pose.header.frame_id = str(self._params["map_frame"])
+        position, o = pose.pose.pose.position, pose.pose.pose.orientation
+        position.x, position.y, position.z = estimate.pose.translation
+        o.x, o.y, o.z, o.w = estimate.pose.rotation
+        rotation = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_ORIENTATION_VARIANCE
+        covariance = [0.0] * 36
         for axis in range(3):
-            pose.pose.covariance[axis * 7] = stddev * stddev
-            pose.pose.covariance[(axis + 3) * 7] = rotation
+            covariance[axis * 7] = estimate.position_stddev_m**2
+            covariance[(axis + 3) * 7] = rotation
+        pose.pose.covariance = covariance
         self._pose_pub.publish(pose)
+
+    def _publish_correction(self, estimate: PoseEstimate, confident: bool) -> None:
+        """A confident match updates map->odom (topic and /tf); every frame re-sends the last one on
+        /tf, stamped ahead by ``transform_tolerance_s``, as amcl does between its updates."""
+        map_frame = str(self._params["map_frame"])
+        if self._odom_frames[0] == map_frame:  # e.g. converted bags whose "odometry" is GPS in the map frame
+            self._stats.warn_throttled("same_frame", f"the odometry is in {map_frame} already: no map->odom", 600.0)
+            return
+        if confident and estimate.map_to_odom is not None:
+            correction = transform_message(estimate.map_to_odom, estimate.stamp_ns, map_frame, self._odom_frames[0])
+            with self._state_lock:
+                self._correction = correction
+            self._correction_pub.publish(correction)
+            self._stats.count("corrections")
+        with self._state_lock:
+            last = self._correction
+        if self._tf_broadcaster is None or last is None:
+            return
+        ahead = int(float(self._params["transform_tolerance_s"]) * 1e9)  # type: ignore[arg-type]
+        sent = TransformStamped(header=Header(stamp=ns_to_stamp(estimate.stamp_ns + ahead),
+                                              frame_id=last.header.frame_id),
+                                child_frame_id=last.child_frame_id, transform=last.transform)  # fmt: skip
+        self._tf_broadcaster.sendTransform(sent)
+
+    def _publish_match(
+        self, header: Header, state: _MapState, result: MatchResult, estimate: PoseEstimate, path_position: float | None
+    ) -> None:
         values = {
             "keyframe_id": result.keyframe_id,
             "distance": result.distance,
@@ -542,6 +709,8 @@ class LocalizerNode(Node):
             "velocity": result.velocity,
             "prior": str(state.localizer.params.prior),
             "spread_m": result.spread_m if math.isfinite(result.spread_m) else "nan",
+            "position_stddev_m": estimate.position_stddev_m,
+            "pose_stamp_ns": estimate.stamp_ns,
             "descriptor": state.describer.name,
             "path_position": "" if path_position is None else path_position,
         }
@@ -550,21 +719,54 @@ class LocalizerNode(Node):
         self._match_pub.publish(result_array(match_header, NODE_NAME, message, values))
 
     def destroy_node(self) -> None:
-        if not self._closed:
-            self._closed = True
-            self._worker.stop()
-            if self._live:
-                self._keyframes.put(None)
-                self._indexer.join(5.0)
+        if self._running:
+            self._stop()
         super().destroy_node()
 
 
-def pose_stddev(keyframe_stddev_m: float, result: MatchResult) -> float:
-    """Position standard deviation of a match: with tracking, the keyframe's own offset and the
-    route filter's spread in quadrature; without, the keyframe's, inflated when not confident."""
-    if math.isfinite(result.spread_m):
-        return math.hypot(keyframe_stddev_m, result.spread_m)
-    return keyframe_stddev_m * (1.0 if result.confident else UNCONFIDENT_INFLATION)
+class LocalizerLifecycleNode(LocalizerNode, LifecycleNode):
+    """The localizer as a managed node (nav2-style bringup); see the module docstring."""
+
+    MANAGED = True
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        try:
+            self._start()
+        except (ValueError, OSError) as error:
+            self.get_logger().error(f"cannot configure: {error}")
+            return TransitionCallbackReturn.FAILURE
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: State) -> TransitionCallbackReturn:
+        self._active = True
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
+        self._active = False
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
+        self._stop()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
+        self._active = False
+        if self._running:
+            self._stop()
+        return TransitionCallbackReturn.SUCCESS
+
+
+def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
+    """A managed node may change its start-up parameters between cleanup and configure."""
+    return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
+
+
+def transform_message(transform: RigidTransform, stamp_ns: int, parent: str, child: str) -> TransformStamped:
+    message = TransformStamped(header=Header(stamp=ns_to_stamp(stamp_ns), frame_id=parent), child_frame_id=child)
+    t, r = message.transform.translation, message.transform.rotation
+    t.x, t.y, t.z = transform.translation
+    r.x, r.y, r.z, r.w = transform.rotation
+    return message
 
 
 def _writable(path: Path) -> bool:
@@ -577,6 +779,10 @@ def _writable(path: Path) -> bool:
 
 def main(args: list[str] | None = None) -> int:
     return run_node(LocalizerNode, NODE_NAME, args)
+
+
+def main_managed(args: list[str] | None = None) -> int:
+    return run_node(LocalizerLifecycleNode, NODE_NAME, args)
 
 
 if __name__ == "__main__":
