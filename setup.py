@@ -35,6 +35,7 @@ setup(
             "dmc_mapper_node = dmc_mapping.nodes.dmc_mapper_node:main",
             "dmc_mapper_lifecycle_node = dmc_mapping.nodes.dmc_mapper_node:main_managed",
             "localizer_node = dmc_mapping.nodes.localizer_node:main",
+            "localizer_lifecycle_node = dmc_mapping.nodes.localizer_node:main_managed",
             "dmc-mapping = dmc_mapping.cli:main",
         ],
     },

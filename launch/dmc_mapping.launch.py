@@ -7,8 +7,9 @@
 Every topic of the nodes is relative, so ``namespace`` moves all of them (``/robot1/camera/image_raw``,
 ``/robot1/visual_map/keyframes``, ...). ``map_path`` is the one map of the mapper and the localizer.
 An argument left empty keeps the params file's value. With ``managed:=true`` the mapper is a
-lifecycle node that waits, unconfigured, for a lifecycle manager (or ``ros2 lifecycle set``) to
-configure and activate it (the localizer has no managed variant yet and starts as usual).
+and the localizer are lifecycle nodes that wait, unconfigured, for a lifecycle manager (nav2's
+``lifecycle_manager`` with ``node_names: [dmc_mapper_node, localizer_node]``, or ``ros2 lifecycle
+set``) to configure and activate them; the scene classifier and memorability nodes start as usual.
 
 The params file's node sections are read here and handed to each node as its own parameters, so a
 file keyed by plain node names (``dmc_mapper_node:``) also applies inside a namespace.
@@ -34,7 +35,10 @@ from launch_ros.parameter_descriptions import ParameterValue
 PACKAGE = "dmc_mapping"
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
 #: the managed (lifecycle) executables that replace these nodes with managed:=true
-LIFECYCLE_EXECUTABLES = {"dmc_mapper_node": "dmc_mapper_lifecycle_node"}
+LIFECYCLE_EXECUTABLES = {
+    "dmc_mapper_node": "dmc_mapper_lifecycle_node",
+    "localizer_node": "localizer_lifecycle_node",
+}
 #: nodes that read or write the map store: all get the same map_path
 MAP_NODES = ("dmc_mapper_node", "localizer_node")
 DEFAULT_MAP_PATH = "maps/visual_map.db"  # the nodes' own default
@@ -49,7 +53,7 @@ ARGUMENTS = {
     "odom_topic": ("", "odometry topic (e.g. odom); empty: the params file's"),
     "image_transport": ("auto", "auto (whichever of raw or compressed has publishers) | raw | compressed"),
     "use_sim_time": ("false", "follow /clock (bag replay)"),
-    "managed": ("false", "true: the mapper as a lifecycle node"),
+    "managed": ("false", "true: the mapper and the localizer as lifecycle nodes"),
 }
 #: parameters set from the launch argument of the same name, when it is not empty, per node
 NODE_ARGUMENTS = {

@@ -284,11 +284,13 @@ def test_arguments_reach_the_nodes_that_have_the_parameter(
     assert defaults["memorability_node"].parameters["image_topic"] == file_topic  # empty argument: the file's
 
 
-def test_managed_starts_the_lifecycle_mapper(expand: Callable[..., list[Started]], params_file: str, repo_root) -> None:
+def test_managed_starts_the_lifecycle_mapper_and_localizer(
+    expand: Callable[..., list[Started]], params_file: str, repo_root
+) -> None:
     nodes = by_name(expand(params_file=params_file, managed="true"))
     assert nodes["dmc_mapper_node"].executable == "dmc_mapper_lifecycle_node"
-    assert {name for name, node in nodes.items() if node.lifecycle} == {"dmc_mapper_node"}
-    assert nodes["localizer_node"].executable == "localizer_node"  # no managed localizer yet
+    assert nodes["localizer_node"].executable == "localizer_lifecycle_node"
+    assert {name for name, node in nodes.items() if node.lifecycle} == {"dmc_mapper_node", "localizer_node"}
     assert nodes["memorability_node"].executable == "memorability_node"
     scripts = (repo_root / "setup.py").read_text()
     for node in nodes.values():  # every executable the launch file starts is a console script of the package
