@@ -9,6 +9,7 @@ import pathlib
 import pytest
 
 from dmc_mapping.evaluation import scenes as command
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, TINY_BACKBONE
 
 
 @pytest.fixture(autouse=True)
@@ -33,8 +34,8 @@ def _accuracies(report: dict) -> list[tuple]:
 
 
 def test_default_backend_gives_torchs_accuracy_on_the_sample_tiny(repo_root, tmp_path) -> None:
-    reference = _evaluate(repo_root, tmp_path / "torch.json", "tiny", "torch")
-    default = _evaluate(repo_root, tmp_path / "auto.json", "tiny", "auto")
+    reference = _evaluate(repo_root, tmp_path / "torch.json", TINY_BACKBONE, "torch")
+    default = _evaluate(repo_root, tmp_path / "auto.json", TINY_BACKBONE, "auto")
     assert (reference["inference_backend"], default["inference_backend"]) == ("torch", "openvino")
     assert _accuracies(default) == _accuracies(reference)
 
@@ -42,8 +43,8 @@ def test_default_backend_gives_torchs_accuracy_on_the_sample_tiny(repo_root, tmp
 @pytest.mark.real_weights
 @pytest.mark.slow
 def test_default_backend_gives_torchs_accuracy_on_the_sample(repo_root, tmp_path) -> None:
-    reference = _evaluate(repo_root, tmp_path / "torch.json", "resnet152_imagenet", "torch")
-    default = _evaluate(repo_root, tmp_path / "auto.json", "resnet152_imagenet", "auto")
+    reference = _evaluate(repo_root, tmp_path / "torch.json", DEFAULT_BACKBONE, "torch")
+    default = _evaluate(repo_root, tmp_path / "auto.json", DEFAULT_BACKBONE, "auto")
     assert default["inference_backend"] == "openvino"
     assert _accuracies(default) == _accuracies(reference)
     assert [r["confusion"] for r in default["results"]] == [r["confusion"] for r in reference["results"]]

@@ -10,17 +10,18 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
 
 #: one colour per strategy, reused wherever a strategy is drawn (the paper's figure order)
 STRATEGY_COLOURS = {"distance": "#7f7f7f", "memorability": "#ff7f0e", "context": "#1f77b4", "dmc": "#2ca02c"}
 REASON_COLOURS = {"distance": "#7f7f7f", "memorability": "#ff7f0e", "context": "#1f77b4"}
 
 
-def _figure(width: float, height: float) -> Any:
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
+def _figure(width: float, height: float) -> Figure:
     figure = Figure(figsize=(width, height), dpi=100, layout="constrained")
     FigureCanvasAgg(figure)
     return figure
@@ -28,8 +29,6 @@ def _figure(width: float, height: float) -> Any:
 
 def class_colours(classes: Sequence[str]) -> dict[str, Any]:
     """A stable colour per class name (tab10 in the given order, grey for ``undefined``)."""
-    from matplotlib import colormaps
-
     palette = colormaps["tab10"]
     named = [c for c in classes if c != "undefined"]
     colours: dict[str, Any] = {name: palette(i % 10) for i, name in enumerate(named)}
@@ -111,8 +110,6 @@ def confusion(matrix: np.ndarray, classes: Sequence[str], path: Path, title: str
 
 def thumbnail_strip(images: Sequence[np.ndarray], path: Path, height: int = 72, gap: int = 2) -> None:
     """Images side by side at one height (RGB), as a PNG, written losslessly with OpenCV."""
-    import cv2
-
     if not images:
         raise ValueError("no images for a thumbnail strip")
     tiles = []

@@ -17,20 +17,42 @@ import json
 import math
 import pathlib
 import sys
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from tqdm import tqdm
 
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
 from dmc_mapping.core.scene_retrieval import (
+    IMAGE_SUFFIXES,
     Aggregation,
     ReferenceClasses,
     Rejection,
     RetrievalParams,
     SceneClassifier,
+    read_rgb,
 )
-from dmc_mapping.models.inference_backends import add_inference_arguments
+from dmc_mapping.datasets.bag_io import (
+    IMAGE_TOPIC,
+    LABEL_TOPIC,
+    BagError,
+    decode_image,
+    iter_messages,
+    read_labels_from_bag,
+    stamp_of,
+    summarize,
+)
+from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import CheckpointError
+from dmc_mapping.models.engine import InferenceEngine, get_engine
+from dmc_mapping.models.heads import SceneEmbedder, load_head
+
+#: a function from a batch of RGB frames to their [N, D] embeddings
+Embed = Callable[[list[np.ndarray]], np.ndarray]
 
 
 @dataclass(frozen=True)
@@ -170,16 +192,13 @@ def evaluate(
 
 
 def plot_confusion(evaluation: SceneEvaluation, path: pathlib.Path, title: str) -> None:
-    """Row-normalised confusion matrix with counts, as a PNG (matplotlib, Agg backend)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Row-normalised confusion matrix with counts, as a PNG (matplotlib's Agg canvas, no pyplot state)."""
     counts = evaluation.confusion
     rates = counts / np.maximum(counts.sum(axis=1, keepdims=True), 1)
     size = 1.2 + 0.7 * max(len(evaluation.predicted_labels), 3)
-    fig, ax = plt.subplots(figsize=(size + 1.5, size))
+    fig = Figure(figsize=(size + 1.5, size))
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
     image = ax.imshow(rates, cmap="Blues", vmin=0.0, vmax=1.0)
     ax.set_xticks(range(len(evaluation.predicted_labels)), evaluation.predicted_labels, rotation=45, ha="right")
     ax.set_yticks(range(len(evaluation.classes)), evaluation.classes)
@@ -194,27 +213,22 @@ def plot_confusion(evaluation: SceneEvaluation, path: pathlib.Path, title: str) 
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 # --- reading a traversal ---------------------------------------------------------------------
 
 
 def _frame_files(folder: pathlib.Path) -> list[pathlib.Path]:
-    from dmc_mapping.core.scene_retrieval import IMAGE_SUFFIXES
-
     if not folder.is_dir():
         raise ValueError(f"frames folder {folder} does not exist")
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def labelled_frames_from_folder(folder: pathlib.Path, labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
+def labelled_frames_from_folder(folder: pathlib.Path, labels: Labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
     """(frame index, label, RGB or None when unreadable) of a folder's labelled frames.
 
     The frame index is the position in sorted file-name order, as a converted bag numbers them.
     """
-    from dmc_mapping.core.scene_retrieval import read_rgb
-
     if labels.key != "frame":
         raise ValueError(f"{labels.source}: a frames folder is labelled by frame,class (it has no stamps)")
     for index, path in enumerate(_frame_files(folder)):
@@ -223,10 +237,8 @@ def labelled_frames_from_folder(folder: pathlib.Path, labels) -> Iterator[tuple[
             yield index, label, read_rgb(path)
 
 
-def labelled_frames_from_bag(bag: pathlib.Path, labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
+def labelled_frames_from_bag(bag: pathlib.Path, labels: Labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
     """(frame index or stamp, label, RGB or None when undecodable) of a bag's labelled images."""
-    from dmc_mapping.datasets.bag_io import IMAGE_TOPIC, decode_image, iter_messages, stamp_of, summarize
-
     image_topic = summarize(bag, require_odom=False).image_topic or IMAGE_TOPIC
     for index, (_, _, msg) in enumerate(iter_messages(bag, (image_topic,))):
         stamp_ns = stamp_of(msg)
@@ -242,14 +254,12 @@ def labelled_frames_from_bag(bag: pathlib.Path, labels) -> Iterator[tuple[int, s
 
 def embed_labelled(
     frames: Iterator[tuple[int, str, np.ndarray | None]],
-    embed,
+    embed: Embed,
     batch_size: int = 8,
     progress: bool = True,
     total: int | None = None,
 ) -> tuple[LabelledEmbeddings, list[int]]:
     """Embed labelled frames in batches; returns the embeddings and the keys of unreadable frames."""
-    from tqdm import tqdm
-
     vectors, labels, keys, unreadable = [], [], [], []
     batch: list[np.ndarray] = []
 
@@ -285,13 +295,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=pathlib.Path,
         help="csv frame,class or stamp_ns,class (a bag without it: its /ground_truth/scene topic)",
     )
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | torchvision:<arch> | tiny")
-    parser.add_argument("--checkpoint-path", default="", help="weights for a torchvision:<arch> backbone")
-    parser.add_argument("--head", default="", help="projection head from dmc-mapping train-scene")
-    parser.add_argument("--preprocessing", default="resmem", choices=("resmem", "imagenet"))
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    add_inference_arguments(parser)
+    add_model_arguments(parser, ModelOption.ALL)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument(
         "--aggregation",
@@ -334,29 +338,36 @@ def _print_table(evaluation: SceneEvaluation) -> None:
         print(f"  excluded {name}: {why}")
 
 
-def _labels(args: argparse.Namespace):
-    """The --labels csv, or the ground-truth label topic of a bag converted or generated by the package."""
-    from dmc_mapping.datasets.labels import Labels, read_labels
-
-    if args.labels is not None:
-        return read_labels(args.labels)
-    if args.bag is None:
+def traversal_labels(labels_csv: pathlib.Path | None, bag: pathlib.Path | None) -> Labels:
+    """The labels csv, or the ground-truth label topic of a bag converted or generated by the package."""
+    if labels_csv is not None:
+        return read_labels(labels_csv)
+    if bag is None:
         raise ValueError("--frames needs --labels (a csv frame,class)")
-    from dmc_mapping.datasets.bag_io import LABEL_TOPIC, read_labels_from_bag
-
-    by_stamp = read_labels_from_bag(args.bag)
+    by_stamp = read_labels_from_bag(bag)
     if not by_stamp:
-        raise ValueError(f"bag {args.bag} has no labels on {LABEL_TOPIC}: pass --labels")
-    return Labels(key="stamp_ns", by_key=by_stamp, source=f"{args.bag}:{LABEL_TOPIC}")
+        raise ValueError(f"bag {bag} has no labels on {LABEL_TOPIC}: pass --labels")
+    return Labels(key="stamp_ns", by_key=by_stamp, source=f"{bag}:{LABEL_TOPIC}")
+
+
+def scene_embedding(model: ModelSettings, batch_size: int = 8) -> tuple[InferenceEngine, Embed]:
+    """The engine ``model`` names and the embedding the scene classifier takes from it (through the
+    head when ``model.head_path`` is set)."""
+    engine = get_engine(model.backbone_spec, model.preprocessing, model.device, model.threads,
+                        model.inference_backend, model.precision)  # fmt: skip
+    head = None
+    if model.head_path:
+        head = load_head(model.head_path, backbone=model.backbone, feature_dim=engine.feature_dim)[0]
+    embedder = SceneEmbedder(head, engine.device)
+
+    def embed(images: list[np.ndarray]) -> np.ndarray:
+        return embedder(engine.trunk(images, batch_size=batch_size).pooled)
+
+    return engine, embed
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.datasets.bag_io import BagError
-    from dmc_mapping.datasets.labels import LabelError
-    from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
-    from dmc_mapping.models.engine import get_engine
-    from dmc_mapping.models.heads import SceneEmbedder, load_head
-
+    model = ModelSettings.from_args(args)
     try:
         rules = _rules(args.aggregation)
         params = [
@@ -365,15 +376,8 @@ def run(args: argparse.Namespace) -> int:
         ]
         for p in params:
             p.validate()
-        labels = _labels(args)
-        spec = BackboneSpec(args.backbone, args.checkpoint_path)
-        engine = get_engine(spec, args.preprocessing, args.device, args.threads, args.inference_backend, args.precision)
-        head = load_head(args.head, backbone=spec.name, feature_dim=engine.feature_dim)[0] if args.head else None
-        embedder = SceneEmbedder(head, engine.device)
-
-        def embed(images: list[np.ndarray]) -> np.ndarray:
-            return embedder(engine.trunk(images, batch_size=args.batch_size).pooled)
-
+        labels = traversal_labels(args.labels, args.bag)
+        engine, embed = scene_embedding(model, args.batch_size)
         source = args.bag if args.bag is not None else args.frames
         frames = (
             labelled_frames_from_bag(args.bag, labels)
@@ -393,8 +397,8 @@ def run(args: argparse.Namespace) -> int:
     if missing:
         print(f"{missing} labelled frames are not in {source}", file=sys.stderr)
     counts = {c: data.labels.count(c) for c in sorted(set(data.labels))}
-    print(f"{source}: {len(data.labels)} labelled frames {counts}; {spec.describe()}, {args.preprocessing}, "
-          f"{engine.backend} {engine.precision}, head {args.head or 'none'}; "
+    print(f"{source}: {len(data.labels)} labelled frames {counts}; {model.backbone_spec.describe()}, "
+          f"{model.preprocessing}, {engine.backend} {engine.precision}, head {model.head_path or 'none'}; "
           f"{args.sections} sequential sections")  # fmt: skip
     for evaluation in evaluations:
         _print_table(evaluation)
@@ -407,10 +411,10 @@ def run(args: argparse.Namespace) -> int:
         report = {
             "source": str(source),
             "labels": labels.source,
-            "backbone": spec.name,
-            "checkpoint_path": spec.checkpoint_path,
-            "head": args.head,
-            "preprocessing": args.preprocessing,
+            "backbone": model.backbone,
+            "checkpoint_path": model.checkpoint_path,
+            "head": model.head_path,
+            "preprocessing": model.preprocessing,
             "inference_backend": engine.backend,
             "precision": engine.precision,
             "sections": args.sections,
