@@ -314,12 +314,6 @@ class Harness:
         self.executor.shutdown()
 
 
-def sampler_params_from(values: dict[str, object]) -> SamplerParams:
-    fields = ("strategy", "undefined_policy", "b_mem", "threshold_s", "threshold_mem", "dist_min", "dist_max",
-              "distance_interval")  # fmt: skip
-    return SamplerParams(**{name: values[name] for name in fields if name in values})
-
-
 def accepted(decisions: list[Decision]) -> list[int]:
     return [i for i, d in enumerate(decisions) if d.accepted]
 

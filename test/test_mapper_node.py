@@ -29,7 +29,6 @@ from helpers_mapper import (
     odometry_msg,
     odometry_samples,
     per_frame,
-    sampler_params_from,
 )
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
@@ -42,7 +41,7 @@ from dmc_mapping.core.map_views import class_colour
 from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, Strategy
 from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
-from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, DmcMapperNode
+from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, SAMPLER, DmcMapperNode
 from dmc_mapping.ros.diagnostics import WARN
 from dmc_mapping.ros.image_conversion import image_to_rgb
 
@@ -460,7 +459,7 @@ def test_create_mode_refuses_an_existing_map(context, in_process, tmp_path) -> N
 
 def config_params(repo_root: Path) -> SamplerParams:
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
-    return sampler_params_from(config["dmc_mapper_node"]["ros__parameters"])
+    return SAMPLER.build(config["dmc_mapper_node"]["ros__parameters"])
 
 
 def start_mapper_process(repo_root: Path, map_path: Path, log_path: Path) -> subprocess.Popen:

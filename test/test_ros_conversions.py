@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 from builtin_interfaces.msg import Time
 from nav_msgs.msg import Odometry
 
-from dmc_mapping.core.trajectory import PoseSample
-from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_msg, stamp_to_ns
+from dmc_mapping.core.trajectory import PoseSample, odometry_to_pose, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp, pose_to_msg
 
 
 @pytest.mark.parametrize("ns", [0, 1, 999_999_999, 1_000_000_000, 1_700_000_000_123_456_789])
@@ -19,6 +21,7 @@ def test_stamp_round_trip(ns: int) -> None:
 
 def test_stamp_to_ns_of_a_message_stamp() -> None:
     assert stamp_to_ns(Time(sec=12, nanosec=5)) == 12_000_000_005
+    assert stamp_to_ns(SimpleNamespace(sec=12, nanosec=5)) == 12_000_000_005  # a rosbags stamp: fields only
 
 
 def test_odometry_pose_round_trip() -> None:

@@ -17,11 +17,12 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
+from dmc_mapping.core.sampling import SamplerParams, Strategy
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.image_input import DecodedFrames, create_image_subscription, image_topic_for
-from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS
 
 pytestmark = pytest.mark.ros
@@ -103,6 +104,42 @@ def test_invalid_initial_parameters_fail_construction_with_reason() -> None:
         node.destroy_node()
     finally:
         rclpy.shutdown(context=context)
+
+
+def test_dataclass_parameters_are_the_fields_declarations(node: Node) -> None:
+    sampler = DataclassParameters(SamplerParams, prefix="sampler_", names={"b_mem": "bias"},
+                                  fields=("strategy", "b_mem", "distance_interval"),
+                                  overrides={"strategy": {"choices": ("dmc", "distance")}})  # fmt: skip
+    specs = {spec.name: spec for spec in sampler.specs()}
+    assert list(specs) == ["sampler_strategy", "bias", "sampler_distance_interval"] == sorted(
+        sampler.parameter_names, key=list(specs).index
+    )
+    assert specs["sampler_strategy"].default == "dmc" and type(specs["sampler_strategy"].default) is str
+    assert specs["sampler_strategy"].choices == ("dmc", "distance")  # the node's narrower choice
+    assert (specs["bias"].default, specs["bias"].min, specs["bias"].max) == (-0.5, -1.0, 1.0)
+    params = ParameterSet(node, sampler.specs(), validate=_refusal_of(sampler))
+    assert node.describe_parameter("bias").floating_point_range[0].from_value == -1.0
+    assert "greater than 0.0" in node.describe_parameter("sampler_distance_interval").additional_constraints
+    refused = node.set_parameters([Parameter("sampler_distance_interval", value=0.0)])[0]
+    assert not refused.successful and "sampler_distance_interval must be > 0.0" in refused.reason
+    assert node.set_parameters([Parameter("sampler_strategy", value="distance")])[0].successful
+    built = sampler.build(params.values)
+    assert built == SamplerParams(strategy=Strategy.DISTANCE) and built.strategy is Strategy.DISTANCE
+    with pytest.raises(ValueError, match="b_mem"):
+        sampler.build({**params.values, "bias": 2.0})
+    with pytest.raises(TypeError, match="no param\\(\\) field speed"):
+        DataclassParameters(SamplerParams, fields=("speed",))
+
+
+def _refusal_of(parameters: DataclassParameters):
+    def refusal(values) -> str | None:
+        try:
+            parameters.build(values)
+        except ValueError as error:
+            return str(error)
+        return None
+
+    return refusal
 
 
 def test_result_array_round_trip_keeps_float_precision() -> None:

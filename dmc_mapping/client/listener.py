@@ -31,7 +31,7 @@ from dmc_mapping.client.records import (
     PosePart,
     parse_info,
 )
-from dmc_mapping.ros.conversions import stamp_to_ns
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_values
 from dmc_mapping.ros.image_conversion import ImageConversionError, message_to_rgb
 from dmc_mapping.ros.qos import latched_qos

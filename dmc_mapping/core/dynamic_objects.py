@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dmc_mapping.core.memorability import Box, check_image
+from dmc_mapping.core.parameters import param, validate_fields
 
 
 class DetectorUnavailable(RuntimeError):
@@ -28,20 +29,17 @@ def hog_available() -> bool:
 
 @dataclass(frozen=True)
 class HogParams:
-    win_stride: int = 8  # pixels between detection windows (larger = faster, coarser)
-    scale: float = 1.05  # image pyramid step (larger = faster, misses sizes between levels)
-    hit_threshold: float = 0.0  # SVM margin a window must exceed
-    max_side: int = 640  # frames are downscaled to this longest side before detection (speed)
+    """The HOG detector's settings, each declared once (``core.parameters``); the memorability node
+    exposes them as ``hog_*`` parameters."""
+
+    win_stride: int = param(8, "HOG window stride (px): larger is faster and coarser.", min=4, max=64)
+    scale: float = param(1.05, "HOG pyramid scale step (larger is faster, misses sizes between levels).",
+                         min=1.01, max=2.0)
+    hit_threshold: float = param(0.0, "HOG SVM margin a window must exceed.", min=-2.0, max=5.0)
+    max_side: int = param(640, "Frames are downscaled to this longest side (px) for HOG (speed).", min=128, max=4096)
 
     def validate(self) -> None:
-        if not 4 <= self.win_stride <= 64:
-            raise ValueError(f"hog win_stride must be in 4..64 pixels, got {self.win_stride!r}")
-        if not 1.01 <= self.scale <= 2.0:
-            raise ValueError(f"hog scale must be in 1.01..2.0, got {self.scale!r}")
-        if not -2.0 <= self.hit_threshold <= 5.0:
-            raise ValueError(f"hog hit_threshold must be in -2..5, got {self.hit_threshold!r}")
-        if not 128 <= self.max_side <= 4096:
-            raise ValueError(f"hog max_side must be in 128..4096 pixels, got {self.max_side!r}")
+        validate_fields(self)
 
 
 class HogPeopleDetector:

@@ -15,6 +15,8 @@ from enum import StrEnum
 
 import numpy as np
 
+from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
+
 #: An axis-aligned box in pixel coordinates of the image given to the detector: (x0, y0, x1, y1).
 Box = tuple[float, float, float, float]
 #: A dynamic-object detector: HxWx3 uint8 RGB -> boxes of the people / vehicles it found.
@@ -45,34 +47,29 @@ class MemorabilityResult:
 
 @dataclass(frozen=True)
 class MemorabilityParams:
-    """Weights of the combination and the entropy filter; ``validate`` names the faulty field."""
+    """Weights of the combination and the entropy filter, each declared once (``core.parameters``):
+    the memorability node's parameters come from these fields; ``validate`` names the faulty field."""
 
-    w_memorability: float = 1.0
-    w_entropy: float = 1.0
-    w_staticity: float = 1.0
-    entropy_footprint: Footprint = Footprint.DISK
-    entropy_radius: int = 4  # neighbourhood radius in pixels of the downscaled image (square side 2r+1)
-    entropy_size: int = 128  # longest side of the downscaled grey image the entropy is computed on
+    w_memorability: float = param(1.0, "Weight of the ResMem score; 0 switches ResMem off.", min=0.0)
+    w_entropy: float = param(1.0, "Weight of the local-entropy score; 0 switches it off.", min=0.0)
+    w_staticity: float = param(1.0, "Weight of staticity (1 - dynamic-object area); 0 switches the detector off.",
+                               min=0.0)
+    entropy_footprint: Footprint = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        Footprint.DISK, "Neighbourhood of the local entropy.")
+    entropy_radius: int = param(4, "Neighbourhood radius (px of the downscaled image; square side 2r+1).",
+                                min=1, max=32)
+    entropy_size: int = param(128, "Longest side (px) the grey image is downscaled to first.", min=8, max=4096)
+
+    def __post_init__(self) -> None:
+        coerce_choices(self)
 
     def validate(self) -> None:
-        for name in ("w_memorability", "w_entropy", "w_staticity"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name} must be a finite weight >= 0, got {value!r}")
+        validate_fields(self)
         if self.w_memorability + self.w_entropy + self.w_staticity <= 0.0:
             raise ValueError("at least one of w_memorability, w_entropy, w_staticity must be > 0")
-        if self.entropy_footprint not in tuple(Footprint):
-            choices = [f.value for f in Footprint]
-            raise ValueError(f"entropy_footprint must be one of {choices}, got {self.entropy_footprint!r}")
-        if not 1 <= self.entropy_radius <= 32:
-            raise ValueError(f"entropy_radius must be in 1..32 pixels, got {self.entropy_radius!r}")
-        if not 8 <= self.entropy_size <= 4096:
-            raise ValueError(f"entropy_size must be in 8..4096 pixels, got {self.entropy_size!r}")
 
     def replace(self, **changes: object) -> MemorabilityParams:
         """A validated copy with ``changes`` applied."""
-        if "entropy_footprint" in changes:
-            changes["entropy_footprint"] = Footprint(changes["entropy_footprint"])
         params = replace(self, **changes)
         params.validate()
         return params

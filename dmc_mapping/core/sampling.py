@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from dataclasses import dataclass
 from enum import StrEnum
+
+from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
 
 UNDEFINED_CLASS = "undefined"
 
@@ -64,7 +65,8 @@ def _finite(value: float | None) -> float | None:
 
 @dataclass(frozen=True)
 class SamplerParams:
-    """Thresholds of Algorithm 1.
+    """Thresholds of Algorithm 1, each declared once (``core.parameters``): the mapper node's parameters
+    and every other caller's validation come from these fields.
 
     ``threshold_s`` and ``threshold_mem`` suit the default models (ImageNet ResNet-152 without a
     head, whose biased scene distances lay in 0.33..0.44 on the sample bags, and the combined
@@ -72,48 +74,30 @@ class SamplerParams:
     heads or data need their own (``dmc-mapping evaluate mapping`` searches them for a map share).
     """
 
-    strategy: Strategy = Strategy.DMC
-    undefined_policy: UndefinedPolicy = UndefinedPolicy.FALLTHROUGH
-    #: memorability bias: s' = s + s * b_mem * mem; b_mem < 0 favours memorable frames
-    b_mem: float = -0.5
-    #: accept for context when the (biased) scene score is below this (scores are distances, lower = surer)
-    threshold_s: float = 0.38
-    #: accept for memorability when the combined score exceeds this (and dist > dist_min); 0..1
-    threshold_mem: float = 0.75
-    #: metres since the last keyframe before a memorable frame may be taken
-    dist_min: float = 2.0
-    #: metres since the last keyframe after which any frame is taken (coverage fallback); 0 = off
-    dist_max: float = 20.0
-    #: metres between keyframes of the ``distance`` baseline
-    distance_interval: float = 5.0
+    strategy: Strategy = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        Strategy.DMC, "dmc: the paper's Algorithm 1; distance, memorability, context: its baselines.")
+    undefined_policy: UndefinedPolicy = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        UndefinedPolicy.FALLTHROUGH, "fallthrough: undefined frames may still be taken for memorability or distance; "
+        "discard: the printed listing.")
+    b_mem: float = param(-0.5, "B_mem, memorability bias of the scene score: s' = s + s*B_mem*mem (negative favours "
+                         "memorable frames).", min=-1.0, max=1.0)
+    threshold_s: float = param(0.38, "threshold_S: accept for context when the biased scene score (a distance, "
+                               "lower = surer) is below it.", min=0.0)
+    threshold_mem: float = param(0.75, "threshold_mem: accept for memorability above this combined score once "
+                                 "dist_min is covered.", min=0.0, max=1.0)
+    dist_min: float = param(2.0, "dist_min (m): path length since the last keyframe before a memorable frame may "
+                            "be taken.", min=0.0)
+    dist_max: float = param(20.0, "dist_max (m): take any frame after this much path without a keyframe "
+                            "(coverage); 0 disables.", min=0.0)
+    distance_interval: float = param(5.0, "Keyframe spacing (m) of strategy distance.", min=0.0, min_exclusive=True)
 
     def __post_init__(self) -> None:
-        # Accept plain strings (ROS parameters, YAML) and keep the enums in the frozen instance.
-        for name, enum in (("strategy", Strategy), ("undefined_policy", UndefinedPolicy)):
-            value = getattr(self, name)
-            if not isinstance(value, enum):
-                try:
-                    object.__setattr__(self, name, enum(value))
-                except ValueError:
-                    choices = ", ".join(member.value for member in enum)
-                    raise ValueError(f"{name}: {value!r} is not one of {choices}") from None
+        # Plain strings (ROS parameters, YAML) become the enums, kept in the frozen instance.
+        coerce_choices(self)
 
     def validate(self) -> None:
         """Raise ValueError naming the first field whose value the sampler cannot work with."""
-        for name in ("b_mem", "threshold_s", "threshold_mem", "dist_min", "dist_max", "distance_interval"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Real):
-                raise ValueError(f"{name}: {value!r} is not a number")
-            if not math.isfinite(value):
-                raise ValueError(f"{name}: {value!r} must be finite")
-        if not 0.0 <= self.threshold_mem <= 1.0:
-            raise ValueError(f"threshold_mem: {self.threshold_mem} must lie in [0, 1] (memorability is a 0..1 score)")
-        if self.dist_min < 0.0:
-            raise ValueError(f"dist_min: {self.dist_min} must be >= 0 metres")
-        if self.dist_max < 0.0:
-            raise ValueError(f"dist_max: {self.dist_max} must be >= 0 metres (0 disables the coverage fallback)")
-        if self.distance_interval <= 0.0:
-            raise ValueError(f"distance_interval: {self.distance_interval} must be > 0 metres")
+        validate_fields(self)
 
     def replace(self, **changes: object) -> SamplerParams:
         """A validated copy with some fields changed (unknown field names raise TypeError)."""

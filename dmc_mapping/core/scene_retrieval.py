@@ -27,6 +27,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
 
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp"})
@@ -53,24 +54,27 @@ class Rejection(StrEnum):
 
 @dataclass(frozen=True)
 class RetrievalParams:
-    """How distances are aggregated per class and when a frame is rejected as ``undefined``."""
+    """How distances are aggregated per class and when a frame is rejected as ``undefined``, each
+    setting declared once (``core.parameters``): the scene classifier node's parameters come from here."""
 
-    aggregation: Aggregation = Aggregation.MEAN_DISTANCE
-    knn_k: int = 3
-    rejection: Rejection = Rejection.NONE
-    rejection_threshold: float = 1.0  # distance above which a frame is undefined (rejection: global)
-    rejection_percentile: float = 95.0  # of leave-one-out reference distances (rejection: per_class)
+    aggregation: Aggregation = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        Aggregation.MEAN_DISTANCE, "mean_distance (the paper: mean distance to the class's references), prototype "
+        "(distance to their mean) or knn (vote of the knn_k nearest).")
+    knn_k: int = param(3, "k of the knn aggregation.", min=1)
+    rejection: Rejection = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        Rejection.NONE, "Open-set rejection to 'undefined': none, global (score above rejection_threshold) or "
+        "per_class (thresholds calibrated by leave-one-out).")
+    rejection_threshold: float = param(1.0, "Distance above which a frame is undefined (rejection: global).",
+                                       min=0.0, min_exclusive=True)
+    rejection_percentile: float = param(95.0, "Percentile of the references' leave-one-out distances that bounds a "
+                                        "class (rejection: per_class).", min=0.0, max=100.0, min_exclusive=True)
+
+    def __post_init__(self) -> None:
+        coerce_choices(self)
 
     def validate(self) -> None:
         """Raise ValueError naming the field that is out of range."""
-        Aggregation(self.aggregation)
-        Rejection(self.rejection)
-        if self.knn_k < 1:
-            raise ValueError(f"knn_k must be >= 1, got {self.knn_k}")
-        if not (math.isfinite(self.rejection_threshold) and self.rejection_threshold > 0):
-            raise ValueError(f"rejection_threshold must be a positive distance, got {self.rejection_threshold}")
-        if not 0.0 < self.rejection_percentile <= 100.0:
-            raise ValueError(f"rejection_percentile must be in (0, 100], got {self.rejection_percentile}")
+        validate_fields(self)
 
 
 @dataclass(frozen=True)

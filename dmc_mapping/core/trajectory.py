@@ -10,6 +10,9 @@ followed by samples that are all "far" from the last good one. When ``jump_confi
 consecutive far samples agree with each other (each within ``max_jump_m`` of the one before), the
 last of them starts a new segment: the path length does not grow across the break and no pose is
 interpolated across it.
+
+``stamp_to_ns`` and ``odometry_to_pose`` read ROS messages by their fields only, so the same two
+functions serve rclpy messages in the nodes and rosbags messages read from a bag.
 """
 
 from __future__ import annotations
@@ -18,11 +21,13 @@ import bisect
 import math
 from collections import Counter, deque
 from dataclasses import dataclass
+from typing import Any
 
 Vector3 = tuple[float, float, float]
 Quaternion = tuple[float, float, float, float]  # x, y, z, w
 
 _NLERP_DOT = 0.9995  # above this cosine, slerp and normalised lerp agree to ~1e-7
+_NS_PER_S = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,23 @@ class PoseSample:
     stamp_ns: int
     position: Vector3
     orientation: Quaternion  # x, y, z, w
+
+
+def stamp_to_ns(stamp: Any) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time`` (anything with ``sec`` and ``nanosec``: rclpy or rosbags)."""
+    return int(stamp.sec) * _NS_PER_S + int(stamp.nanosec)
+
+
+def odometry_to_pose(msg: Any) -> PoseSample:
+    """The pose of a ``nav_msgs/Odometry`` (rclpy or rosbags) at its header stamp; validity (NaN,
+    jumps) is judged by the Trajectory."""
+    p = msg.pose.pose.position
+    q = msg.pose.pose.orientation
+    return PoseSample(
+        stamp_ns=stamp_to_ns(msg.header.stamp),
+        position=(float(p.x), float(p.y), float(p.z)),
+        orientation=(float(q.x), float(q.y), float(q.z), float(q.w)),
+    )
 
 
 def _distance(a: Vector3, b: Vector3) -> float:

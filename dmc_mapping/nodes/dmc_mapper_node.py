@@ -44,10 +44,8 @@ from dmc_mapping.core.sampling import (
     KeyframeSampler,
     Observation,
     SamplerParams,
-    Strategy,
-    UndefinedPolicy,
 )
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.trajectory import PoseSample, Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import (
     IMAGE_FORMATS,
     METADATA_POSE_FRAME,
@@ -57,7 +55,7 @@ from dmc_mapping.core.visual_map import (
     VisualMap,
     keyframe_info,
 )
-from dmc_mapping.ros.conversions import ns_to_stamp, odometry_to_pose, pose_to_msg, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp, pose_to_msg
 from dmc_mapping.ros.diagnostics import (
     ERROR,
     WARN,
@@ -72,7 +70,7 @@ from dmc_mapping.ros.frame_worker import OrderedWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, rgb_to_image
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
 from dmc_mapping.ros.node_main import run_node
-from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
@@ -91,9 +89,8 @@ VIEW_PERIOD_S = 1.0
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
 
-_DEFAULTS = SamplerParams()
-SAMPLER_FIELDS = ("strategy", "undefined_policy", "b_mem", "threshold_s", "threshold_mem", "dist_min", "dist_max",
-                  "distance_interval")  # fmt: skip
+#: Algorithm 1's thresholds: parameters named, described and ranged by SamplerParams's fields
+SAMPLER = DataclassParameters(SamplerParams)
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (fixed while mapping: topics are subscribed once) ---
@@ -125,23 +122,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("map_busy_timeout_s", 2.0, "Seconds a keyframe write waits for another process's lock on the map "
               "file before the frame is answered map_busy.", min=0.01, max=600.0, read_only=True),
     # --- Algorithm 1 ---
-    ParamSpec("strategy", str(_DEFAULTS.strategy), "dmc: the paper's Algorithm 1; distance, memorability, "
-              "context: its baselines.", choices=tuple(s.value for s in Strategy)),
-    ParamSpec("undefined_policy", str(_DEFAULTS.undefined_policy), "fallthrough: undefined frames may still be "
-              "taken for memorability or distance; discard: the printed listing.",
-              choices=tuple(p.value for p in UndefinedPolicy)),
-    ParamSpec("b_mem", _DEFAULTS.b_mem, "B_mem, memorability bias of the scene score: s' = s + s*B_mem*mem "
-              "(negative favours memorable frames).", min=-1.0, max=1.0),
-    ParamSpec("threshold_s", _DEFAULTS.threshold_s, "threshold_S: accept for context when the biased scene "
-              "score (a distance, lower = surer) is below it.", min=0.0, max=100.0),
-    ParamSpec("threshold_mem", _DEFAULTS.threshold_mem, "threshold_mem: accept for memorability above this "
-              "combined score once dist_min is covered.", min=0.0, max=1.0),
-    ParamSpec("dist_min", _DEFAULTS.dist_min, "dist_min (m): path length since the last keyframe before a "
-              "memorable frame may be taken.", min=0.0, max=100000.0),
-    ParamSpec("dist_max", _DEFAULTS.dist_max, "dist_max (m): take any frame after this much path without a "
-              "keyframe (coverage); 0 disables.", min=0.0, max=100000.0),
-    ParamSpec("distance_interval", _DEFAULTS.distance_interval, "Keyframe spacing (m) of strategy distance.",
-              min=0.001, max=100000.0),
+    *SAMPLER.specs(),
     # --- joining and robustness ---
     ParamSpec("join_timeout_s", 2.0, "Wall seconds a frame waits for its results and pose (wall time, so any "
               "replay rate works); then it is decided by the branches it has inputs for, or skipped without a "
@@ -236,13 +217,6 @@ def _number(values: dict[str, str], key: str) -> float:
     return number
 
 
-def sampler_params(values: dict[str, object]) -> SamplerParams:
-    """The sampler thresholds of a parameter set (validated: ValueError names the bad field)."""
-    params = SamplerParams(**{name: values[name] for name in SAMPLER_FIELDS})  # type: ignore[arg-type]
-    params.validate()
-    return params
-
-
 class DmcMapperNode(Node):
     """Keyframe selection over joined frames, written to the map store, announced after the write."""
 
@@ -261,7 +235,7 @@ class DmcMapperNode(Node):
     def _start(self) -> None:
         """Open the map and make the node's entities (at construction, or on configure)."""
         values = self._params.values
-        self._sampler = KeyframeSampler(sampler_params(values))
+        self._sampler = KeyframeSampler(SAMPLER.build(values))
         self._trajectory = Trajectory(max_jump_m=float(values["max_jump_m"]))
         self._join: StampJoin[CameraFrame] = StampJoin(
             self._trajectory,
@@ -346,7 +320,7 @@ class DmcMapperNode(Node):
 
     def _refusal(self, candidate: dict[str, object]) -> str | None:
         try:
-            sampler_params(candidate)
+            SAMPLER.build(candidate)
         except ValueError as error:
             return str(error)
         if getattr(self, "_running", False):  # a managed node between cleanup and configure may change these
@@ -359,8 +333,8 @@ class DmcMapperNode(Node):
         if not self._running:
             return  # read when the node is configured
         values = self._params.values
-        if changed.keys() & set(SAMPLER_FIELDS):
-            self._sampler.params = sampler_params(values)
+        if changed.keys() & SAMPLER.parameter_names:
+            self._sampler.params = SAMPLER.build(values)
         self._join.required = self._required_channels(values)
         self._join.timeout_s = float(values["join_timeout_s"])
         self._join.pose_wait_s = float(values["join_pose_wait_s"])

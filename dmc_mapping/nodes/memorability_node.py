@@ -24,16 +24,16 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
-from dmc_mapping.core.memorability import Detector, Footprint, MemorabilityParams, score_frame
+from dmc_mapping.core.memorability import Detector, MemorabilityParams, score_frame
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
-from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
@@ -44,8 +44,9 @@ DEVICES = ("auto", "cpu", "cuda")
 #: ResMem for one frame: (engine frame key, HxWx3 uint8 RGB) -> memorability in [0, 1]
 MemorabilityModel = Callable[[Hashable, np.ndarray], float]
 
-_CORE = MemorabilityParams()
-_HOG = HogParams()
+#: the scoring parameters and the HOG detector's: named, described and ranged by their core dataclasses
+MEMORABILITY = DataclassParameters(MemorabilityParams)
+HOG = DataclassParameters(HogParams, prefix="hog_", names={"win_stride": "hog_stride"})
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (subscribed once) ---
@@ -59,20 +60,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("min_process_distance", 0.0, "Skip frames taken less than this path length (m) after the last "
               "processed frame; 0 processes every frame. Frames without odometry are processed.",
               min=0.0, max=10000.0),
-    # --- the combination ---
-    ParamSpec("w_memorability", _CORE.w_memorability, "Weight of the ResMem score; 0 switches ResMem off.",
-              min=0.0, max=100.0),
-    ParamSpec("w_entropy", _CORE.w_entropy, "Weight of the local-entropy score; 0 switches it off.",
-              min=0.0, max=100.0),
-    ParamSpec("w_staticity", _CORE.w_staticity, "Weight of staticity (1 - dynamic-object area); 0 switches "
-              "the detector off.", min=0.0, max=100.0),
-    # --- entropy ---
-    ParamSpec("entropy_footprint", str(_CORE.entropy_footprint), "Neighbourhood of the local entropy.",
-              choices=tuple(f.value for f in Footprint)),
-    ParamSpec("entropy_radius", _CORE.entropy_radius, "Neighbourhood radius (px of the downscaled image).",
-              min=1, max=32),
-    ParamSpec("entropy_size", _CORE.entropy_size, "Longest side (px) the grey image is downscaled to first.",
-              min=8, max=4096),
+    # --- the combination and the entropy ---
+    *MEMORABILITY.specs(),
     # --- staticity ---
     ParamSpec("detector", "hog", "Dynamic-object detector: hog (OpenCV's people detector, where the installed "
               "OpenCV has it), torchvision (needs detector_weights), none (staticity off).", choices=DETECTORS),
@@ -80,11 +69,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("detector_arch", "fasterrcnn_mobilenet_v3_large_320_fpn", "torchvision detection architecture."),
     ParamSpec("detector_score_threshold", 0.5, "torchvision detections below this score are ignored.",
               min=0.0, max=1.0),
-    ParamSpec("hog_stride", _HOG.win_stride, "HOG window stride (px): larger is faster and coarser.", min=4, max=64),
-    ParamSpec("hog_scale", _HOG.scale, "HOG pyramid scale step.", min=1.01, max=2.0),
-    ParamSpec("hog_hit_threshold", _HOG.hit_threshold, "HOG SVM margin a window must exceed.", min=-2.0, max=5.0),
-    ParamSpec("hog_max_side", _HOG.max_side, "Frames are downscaled to this longest side (px) for HOG.",
-              min=128, max=4096),
+    *HOG.specs(),
     # --- compute ---
     ParamSpec("device", "auto", "Where ResMem and the torchvision detector run (auto: a GPU when present).",
               choices=DEVICES),
@@ -103,39 +88,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 #: parameters whose change means the ResMem model or the detector must be rebuilt
 _RESMEM_KEYS = ("device", "threads", "resmem_checkpoint", "inference_backend", "precision")
 _DETECTOR_KEYS = ("detector", "detector_weights", "detector_arch", "detector_score_threshold", "device",
-                  "hog_stride", "hog_scale", "hog_hit_threshold", "hog_max_side")  # fmt: skip
-
-
-def core_params(values: Mapping[str, object]) -> MemorabilityParams:
-    """The scoring parameters of a parameter set (ValueError names the bad field)."""
-    params = MemorabilityParams(
-        w_memorability=float(values["w_memorability"]),  # type: ignore[arg-type]
-        w_entropy=float(values["w_entropy"]),  # type: ignore[arg-type]
-        w_staticity=float(values["w_staticity"]),  # type: ignore[arg-type]
-        entropy_footprint=Footprint(str(values["entropy_footprint"])),
-        entropy_radius=int(values["entropy_radius"]),  # type: ignore[call-overload]
-        entropy_size=int(values["entropy_size"]),  # type: ignore[call-overload]
-    )
-    params.validate()
-    return params
-
-
-def hog_params(values: Mapping[str, object]) -> HogParams:
-    params = HogParams(
-        win_stride=int(values["hog_stride"]),  # type: ignore[call-overload]
-        scale=float(values["hog_scale"]),  # type: ignore[arg-type]
-        hit_threshold=float(values["hog_hit_threshold"]),  # type: ignore[arg-type]
-        max_side=int(values["hog_max_side"]),  # type: ignore[call-overload]
-    )
-    params.validate()
-    return params
+                  *sorted(HOG.parameter_names))  # fmt: skip
 
 
 def parameter_refusal(values: Mapping[str, object]) -> str | None:
     """Cross-field rules: a reason to refuse the candidate values, or None."""
     try:
-        core_params(values)
-        hog_params(values)
+        MEMORABILITY.build(values)
+        HOG.build(values)
     except ValueError as error:
         return str(error)
     if values["detector"] == "torchvision" and not str(values["detector_weights"]):
@@ -236,7 +196,7 @@ class MemorabilityNode(Node):
         if not changed:
             return self._components
         rebuild_all = "*" in changed
-        params = core_params(values)
+        params = MEMORABILITY.build(values)
         resmem, detector = self._components.resmem, self._components.detector
         if rebuild_all or changed & {*_RESMEM_KEYS, "w_memorability"}:
             resmem = self._build_resmem(values, params)
@@ -254,7 +214,7 @@ class MemorabilityNode(Node):
         if reason is not None or not hasattr(self, "_params"):  # at start-up a failing model is switched off
             return reason
         changed = {name for name, value in candidate.items() if self._params.values.get(name) != value}
-        params = core_params(candidate)
+        params = MEMORABILITY.build(candidate)
         try:
             if changed & {*_RESMEM_KEYS, "w_memorability"} and params.uses_memorability:
                 self._staged[_staging_key("resmem", candidate)] = self._make_resmem(candidate)
@@ -313,7 +273,7 @@ class MemorabilityNode(Node):
             return None
         try:
             if choice == "hog":
-                return HogPeopleDetector(hog_params(values))
+                return HogPeopleDetector(HOG.build(values))
             from dmc_mapping.models.detection import TorchvisionDetector
             from dmc_mapping.models.engine import resolve_device
 

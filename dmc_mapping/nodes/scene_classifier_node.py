@@ -27,22 +27,20 @@ from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
 from dmc_mapping.core.scene_retrieval import (
-    Aggregation,
     ReferenceClasses,
-    Rejection,
     RetrievalParams,
     SceneClassesError,
     SceneClassifier,
 )
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.ros.conversions import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
-from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
@@ -53,7 +51,8 @@ PREPROCESSING_CHOICES = ("resmem", "imagenet")
 #: reference images embedded per trunk call
 REFERENCE_BATCH = 8
 
-_RETRIEVAL = RetrievalParams()
+#: the classification rule's parameters: named, described and ranged by RetrievalParams's fields
+RETRIEVAL = DataclassParameters(RetrievalParams)
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- inputs (subscribed once) ---
@@ -90,17 +89,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "within its accuracy budget).", choices=PRECISIONS),
     ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
     # --- classification ---
-    ParamSpec("aggregation", str(_RETRIEVAL.aggregation), "mean_distance (the paper: mean distance to the "
-              "class's references), prototype (distance to their mean) or knn (vote of the knn_k nearest).",
-              choices=tuple(a.value for a in Aggregation)),
-    ParamSpec("knn_k", _RETRIEVAL.knn_k, "k of the knn aggregation.", min=1, max=1000),
-    ParamSpec("rejection", str(_RETRIEVAL.rejection), "Open-set rejection to 'undefined': none, global "
-              "(score above rejection_threshold) or per_class (thresholds calibrated by leave-one-out).",
-              choices=tuple(r.value for r in Rejection)),
-    ParamSpec("rejection_threshold", _RETRIEVAL.rejection_threshold, "Distance above which a frame is "
-              "undefined (rejection: global).", min=1e-9, max=1e9),
-    ParamSpec("rejection_percentile", _RETRIEVAL.rejection_percentile, "Percentile of the references' "
-              "leave-one-out distances that bounds a class (rejection: per_class).", min=0.1, max=100.0),
+    *RETRIEVAL.specs(),
 )  # fmt: skip
 
 #: parameters whose change means the backbone/head must be rebuilt and the references re-embedded
@@ -109,25 +98,13 @@ _MODEL_KEYS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocess
 #: ... the references re-read and re-embedded (the model is kept)
 _CLASS_KEYS = frozenset({"scene_classes_dir"})
 #: ... only the classifier rebuilt from the embedded references
-_RULE_KEYS = frozenset({"aggregation", "knn_k", "rejection", "rejection_threshold", "rejection_percentile"})
-
-
-def retrieval_params(values: Mapping[str, object]) -> RetrievalParams:
-    params = RetrievalParams(
-        aggregation=Aggregation(str(values["aggregation"])),
-        knn_k=int(values["knn_k"]),  # type: ignore[call-overload]
-        rejection=Rejection(str(values["rejection"])),
-        rejection_threshold=float(values["rejection_threshold"]),  # type: ignore[arg-type]
-        rejection_percentile=float(values["rejection_percentile"]),  # type: ignore[arg-type]
-    )
-    params.validate()
-    return params
+_RULE_KEYS = RETRIEVAL.parameter_names
 
 
 def parameter_refusal(values: Mapping[str, object]) -> str | None:
     """Cross-field rules: a reason to refuse the candidate values, or None."""
     try:
-        retrieval_params(values)
+        RETRIEVAL.build(values)
     except ValueError as error:
         return str(error)
     backbone = str(values["backbone"])
@@ -233,7 +210,7 @@ class SceneClassifierNode(Node):
             return model, None, None
         if changed & (_MODEL_KEYS | _CLASS_KEYS) or references is None:
             references = self._read_references(values, model)
-        classifier = SceneClassifier(references, retrieval_params(values))
+        classifier = SceneClassifier(references, RETRIEVAL.build(values))
         if classifier.uncalibrated:
             self.get_logger().warning(
                 f"per-class rejection: classes {list(classifier.uncalibrated)} have a single reference "

@@ -18,8 +18,7 @@ import numpy as np
 from nav_msgs.msg import Odometry
 from std_msgs.msg import Header
 
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
-from dmc_mapping.ros.conversions import odometry_to_pose, stamp_to_ns
+from dmc_mapping.core.trajectory import PoseSample, Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics
 from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
 

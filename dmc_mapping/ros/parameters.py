@@ -4,13 +4,21 @@ Each node lists its parameters once as ``ParamSpec``s. ``ParameterSet`` declares
 descriptors (so ``ros2 param describe`` shows ranges), refuses an invalid change with a reason
 (range, choice, or a node's cross-field rule) and hands accepted changes to the node after they
 are set, so a new threshold really applies from the next frame.
+
+A node parameter that mirrors a field of a core parameter dataclass (``SamplerParams``,
+``MemorabilityParams``, ...) is not written here again: ``DataclassParameters`` makes its
+``ParamSpec`` from the field's ``core.parameters.param()`` declaration and builds the validated
+dataclass back from the node's values, so default, description and rule have one source.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import threading
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from enum import Enum
+from typing import Any, Generic, Protocol, TypeVar
 
 from rcl_interfaces.msg import (
     FloatingPointRange,
@@ -22,6 +30,8 @@ from rcl_interfaces.msg import (
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+
+from dmc_mapping.core.parameters import param_fields
 
 ParamValue = bool | int | float | str | list[str]
 
@@ -35,6 +45,7 @@ class ParamSpec:
     max: float | int | None = None
     choices: tuple[str, ...] = ()
     read_only: bool = False
+    min_exclusive: bool = False  # the value must be above min (a ROS range cannot say so: the check does)
 
     def descriptor(self) -> ParameterDescriptor:
         text = self.description
@@ -45,6 +56,8 @@ class ParamSpec:
         )
         if self.choices:
             descriptor.additional_constraints = f"one of {', '.join(self.choices)}"
+        elif self.min_exclusive:
+            descriptor.additional_constraints = f"greater than {self.min}"
         if self.min is not None or self.max is not None:
             if isinstance(self.default, bool) or not isinstance(self.default, int | float):
                 raise TypeError(f"parameter {self.name}: a range needs a numeric default")
@@ -61,6 +74,8 @@ class ParamSpec:
         if self.choices and value not in self.choices:
             return f"{self.name} must be one of {', '.join(self.choices)}, not {value!r}"
         if isinstance(value, int | float) and not isinstance(value, bool):
+            if self.min is not None and self.min_exclusive and value <= self.min:
+                return f"{self.name} must be > {self.min}, not {value}"
             if self.min is not None and value < self.min:
                 return f"{self.name} must be >= {self.min}, not {value}"
             if self.max is not None and value > self.max:
@@ -77,6 +92,71 @@ class ParamSpec:
         if isinstance(self.default, str):
             return ParameterType.PARAMETER_STRING
         return ParameterType.PARAMETER_STRING_ARRAY
+
+
+class ValidatedParams(Protocol):
+    """A core parameter dataclass: ``validate()`` raises ValueError naming the faulty field."""
+
+    def validate(self) -> None: ...
+
+
+P = TypeVar("P", bound=ValidatedParams)
+
+
+class DataclassParameters(Generic[P]):
+    """The node parameters that mirror a core parameter dataclass's ``param()`` fields.
+
+    ``prefix`` and ``names`` (field -> parameter name) say what the node calls a field,
+    ``fields`` picks the fields the node exposes (the others keep their defaults), and
+    ``overrides`` (field -> ``ParamSpec`` attributes) states what the node alone adds, e.g. narrower
+    ``choices``. ``specs()`` goes into the node's ``ParamSpec`` table, ``build(values)`` makes the
+    validated dataclass from the node's values (ValueError names the field), and
+    ``parameter_names`` tells whether a change concerns it::
+
+        SAMPLER = DataclassParameters(SamplerParams)
+        HOG = DataclassParameters(HogParams, prefix="hog_", names={"win_stride": "hog_stride"})
+        PARAMETERS = (ParamSpec("image_topic", ...), *SAMPLER.specs(), ...)
+        sampler = KeyframeSampler(SAMPLER.build(parameter_set.values))
+    """
+
+    def __init__(
+        self,
+        params_type: type[P],
+        *,
+        prefix: str = "",
+        names: Mapping[str, str] | None = None,
+        fields: Sequence[str] | None = None,
+        overrides: Mapping[str, Mapping[str, Any]] | None = None,
+    ) -> None:
+        declared = {field.name: (field, info) for field, info in param_fields(params_type)}
+        chosen = tuple(declared) if fields is None else tuple(fields)
+        unknown = (set(chosen) | set(names or {}) | set(overrides or {})) - set(declared)
+        if unknown:
+            raise TypeError(f"{params_type.__name__} declares no param() field {', '.join(sorted(unknown))}")
+        self._type = params_type
+        self._declared = {name: declared[name] for name in chosen}
+        self._names = {name: (names or {}).get(name, prefix + name) for name in chosen}
+        self._overrides = dict(overrides or {})
+
+    @property
+    def parameter_names(self) -> frozenset[str]:
+        return frozenset(self._names.values())
+
+    def specs(self) -> tuple[ParamSpec, ...]:
+        """One ``ParamSpec`` per exposed field, in declaration order."""
+        specs = []
+        for name, (field, info) in self._declared.items():
+            default = field.default.value if isinstance(field.default, Enum) else field.default
+            spec = ParamSpec(self._names[name], default, info.description, info.min, info.max, info.choices,
+                             info.read_only, info.min_exclusive)  # fmt: skip
+            specs.append(dataclasses.replace(spec, **self._overrides.get(name, {})))
+        return tuple(specs)
+
+    def build(self, values: Mapping[str, object]) -> P:
+        """The dataclass of the node's values, validated by its own ``validate()``."""
+        params = self._type(**{name: values[self._names[name]] for name in self._declared})
+        params.validate()
+        return params
 
 
 def _bound(value: float | int | None, fallback: float | int) -> float | int:
