@@ -25,10 +25,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.sampling import Strategy
-from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, MapSelection, scene_frames
+from dmc_mapping.evaluation.cache import CacheError, ScoreCache
+from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, MapSelection, parse_steps, scene_frames
 from dmc_mapping.evaluation.metrics import (
     bootstrap_change,
     bootstrap_recall,
@@ -123,7 +125,7 @@ def _recalls(outcome: QueryOutcome) -> dict[str, float]:
 class LocalizationSweep:
     """Maps of the mapping experiment on one traversal, localized with the others' frames."""
 
-    def __init__(self, cache: Any, map_traversal: str, query_traversals: Sequence[str],
+    def __init__(self, cache: ScoreCache, map_traversal: str, query_traversals: Sequence[str],
                  mapping: MappingSettings | None = None, settings: SweepSettings | None = None) -> None:
         mapping = mapping or MappingSettings()
         settings = settings or SweepSettings()
@@ -154,8 +156,6 @@ class LocalizationSweep:
         return self._baselines[key]
 
     def run(self, descriptors: Sequence[str] | None = None, progress: bool = True) -> dict[str, Any]:
-        from tqdm import tqdm
-
         descriptors = list(descriptors or self.cache.descriptor_metrics)
         unknown = sorted(set(descriptors) - set(self.cache.descriptor_metrics))
         if unknown:
@@ -228,8 +228,6 @@ def _names(text: str) -> list[str]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from dmc_mapping.evaluation.mapping import parse_steps
-
     d, m = SearchParams(), MappingSettings()
     parser.add_argument("cache", type=Path, help="score cache (dmc-mapping evaluate cache)")
     parser.add_argument("--map-traversal", required=True, help="traversal the maps are built from")
@@ -251,8 +249,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.evaluation.cache import CacheError, ScoreCache
-
     try:
         cache = ScoreCache.load(args.cache)
         search = SearchParams(prior=Prior(args.prior), window=args.window, window_unit=WindowUnit(args.window_unit),

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.sampling import (
     UNDEFINED_CLASS,
@@ -46,6 +47,8 @@ from dmc_mapping.core.sampling import (
     Strategy,
     UndefinedPolicy,
 )
+from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
+from dmc_mapping.evaluation.cache import CacheError, ScoreCache
 from dmc_mapping.evaluation.metrics import inclusion, mean_std
 
 STRATEGIES = (Strategy.DISTANCE, Strategy.MEMORABILITY, Strategy.CONTEXT, Strategy.DMC)
@@ -143,8 +146,6 @@ def classify_with_references(embeddings: np.ndarray, labels: np.ndarray, referen
                              ) -> tuple[np.ndarray, np.ndarray]:
     """Predicted class and score of every frame against classes made of the reference frames
     (H3's mean-distance rule): the paper's protocol of drawing examples from the traversal."""
-    from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
-
     labels = np.asarray(labels, dtype=str)
     classes = {name: embeddings[references & (labels == name)] for name in sorted(set(labels[references].tolist()) - {""})}
     classifier = SceneClassifier(ReferenceClasses(classes))
@@ -351,8 +352,6 @@ class MappingExperiment:
 
     def run(self, strategies: Sequence[Strategy] = STRATEGIES, progress: bool = True) -> dict[str, Any]:
         """``{strategy: [{share, inclusion_mean, inclusion_std, ...}], "settings": {...}}``."""
-        from tqdm import tqdm
-
         settings = self.settings
         jobs = [(Strategy(s), share) for s in strategies for share in settings.steps]
         result: dict[str, Any] = {}
@@ -426,7 +425,7 @@ def parse_steps(text: str) -> tuple[float, ...]:
     return steps
 
 
-def pick_traversal(cache: Any, name: str | None) -> str:
+def pick_traversal(cache: ScoreCache, name: str | None) -> str:
     """The named traversal, or the cache's first one."""
     if name is None:
         return cache.traversal_names[0]
@@ -475,8 +474,6 @@ def settings_from_args(args: argparse.Namespace) -> MappingSettings:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dmc_mapping.evaluation.cache import CacheError, ScoreCache
-
     try:
         cache = ScoreCache.load(args.cache)
         name = pick_traversal(cache, args.traversal)
