@@ -17,6 +17,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
+# the suite includes test/test_architecture.py, which runs lint-imports on the layer contracts
 test: setup
 	$(PY) -m pytest
 
@@ -34,6 +35,7 @@ bench: setup
 
 lint: setup
 	$(VENV)/bin/ruff check dmc_mapping test
+	$(VENV)/bin/lint-imports --no-cache
 
 clean:
 	rm -rf build install log .pytest_cache

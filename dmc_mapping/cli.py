@@ -12,9 +12,9 @@ import sys
 
 #: name -> (module implementing it, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("dmc_mapping.datasets.demo", "build a map from the sample bag and localize a second traversal"),
-    "run": ("dmc_mapping.nodes.pipeline", "run the four nodes in one process with one shared inference engine"),
-    "map": ("dmc_mapping.core.map_commands", "inspect or export a map store (info, export)"),
+    "demo": ("dmc_mapping.apps.demo", "build a map from the sample bag and localize a second traversal"),
+    "run": ("dmc_mapping.nodes.one_process", "run the four nodes in one process with one shared inference engine"),
+    "map": ("dmc_mapping.apps.map_commands", "inspect or export a map store (info, export)"),
     "convert": ("dmc_mapping.datasets.convert", "convert St. Lucia, Nordland or frame folders to rosbag2"),
     "synth": ("dmc_mapping.datasets.synth", "generate synthetic traversals of a route with known scene classes"),
     "replay": ("dmc_mapping.datasets.replay", "replay a bag (raw CDR, /clock, optional lock-step)"),

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from dmc_mapping.benchmarks.pipeline import copy_rounds
+from dmc_mapping.benchmarks.end_to_end import copy_rounds
 from dmc_mapping.datasets.bag_io import iter_images, open_reader, raw_header_stamp
 
 
@@ -69,7 +69,7 @@ def test_bench_pipeline_runs_every_frame_through_the_nodes_and_writes_its_figure
 
 
 def test_networks_alone_run_on_the_chosen_backend(repo_root: Path, tmp_path: Path, monkeypatch) -> None:
-    from dmc_mapping.benchmarks.pipeline import BenchSettings, NetworksAlone
+    from dmc_mapping.benchmarks.end_to_end import BenchSettings, NetworksAlone
 
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg_cache"))
     _topic, (copy,) = copy_rounds(repo_root / "bags" / "traversal_0", tmp_path, frames=3, rounds=1)
@@ -82,7 +82,7 @@ def test_networks_alone_run_on_the_chosen_backend(repo_root: Path, tmp_path: Pat
 
 
 def _nodes_read_inference_backend() -> bool:
-    from dmc_mapping.benchmarks.pipeline import nodes_missing_backend_parameter
+    from dmc_mapping.benchmarks.end_to_end import nodes_missing_backend_parameter
 
     return not nodes_missing_backend_parameter()
 

@@ -12,7 +12,7 @@ import pytest
 from dmc_mapping.benchmarks.commands import BENCHMARKS
 from dmc_mapping.cli import COMMANDS, main, split_ros_args
 from dmc_mapping.evaluation.commands import EXPERIMENTS
-from dmc_mapping.nodes.pipeline import NODE_CLASSES, ros_arguments
+from dmc_mapping.nodes.one_process import NODE_CLASSES, ros_arguments
 
 
 def test_help_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:

@@ -18,19 +18,16 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dmc_mapping.datasets.demo import (
-    DemoError,
-    TraversalTruth,
+from dmc_mapping.apps.demo import distance_map_path
+from dmc_mapping.datasets.ground_truth import TraversalTruth, read_truth, write_truth_map
+from dmc_mapping.datasets.sample_bags import SampleError, find_sample
+from dmc_mapping.datasets.synth import SynthConfig, generate
+from dmc_mapping.evaluation.demo_figures import (
     distance_interval_selection,
-    distance_map_path,
-    find_sample,
     inclusion_fraction,
     paper_window_m,
     query_outcomes,
-    read_truth,
-    write_distance_map,
 )
-from dmc_mapping.datasets.synth import SynthConfig, generate
 
 REQUIRED_KEYS = ("keyframes", "frames", "scene_class_inclusion", "distance_baseline_inclusion",
                  "recall_at_1_scene", "recall_at_1_undefined")  # fmt: skip
@@ -107,7 +104,7 @@ def test_the_localization_window_is_the_papers_100_frames_in_metres() -> None:
     truth = TraversalTruth(np.arange(6), ["undefined"] * 6, np.zeros((6, 3)), path, np.zeros((6, 4)))
     assert paper_window_m(truth) == pytest.approx(150.0)
     still = TraversalTruth(np.arange(3), ["undefined"] * 3, np.zeros((3, 3)), np.zeros(3), np.zeros((3, 4)))
-    with pytest.raises(DemoError, match="odometry path"):
+    with pytest.raises(SampleError, match="odometry path"):
         paper_window_m(still)
 
 
@@ -128,7 +125,7 @@ def test_distance_map_holds_the_chosen_frames_with_their_poses_and_true_classes(
     chosen = distance_interval_selection(truth.path, 6)
     path = distance_map_path(tmp_path / "demo.db")
     assert path.name == "demo_distance.db"
-    assert write_distance_map(path, small_bags / "traversal_0", truth, chosen) == 6
+    assert write_truth_map(path, small_bags / "traversal_0", truth, chosen) == 6
     with VisualMap.open(path, "read") as store:
         keyframes = list(store.iter_keyframes())
     assert [kf.stamp_ns for kf in keyframes] == truth.stamps[chosen].tolist()
@@ -137,15 +134,15 @@ def test_distance_map_holds_the_chosen_frames_with_their_poses_and_true_classes(
     assert np.allclose([kf.position for kf in keyframes], truth.positions[chosen])
     assert keyframes[0].image.shape == (240, 320, 3)
     # written again, the map is replaced rather than appended to
-    assert write_distance_map(path, small_bags / "traversal_0", truth, chosen[:2]) == 2
+    assert write_truth_map(path, small_bags / "traversal_0", truth, chosen[:2]) == 2
 
 
 def test_find_sample_names_what_is_missing(tmp_path: Path, small_bags: Path) -> None:
-    with pytest.raises(DemoError, match="does not exist"):
+    with pytest.raises(SampleError, match="does not exist"):
         find_sample(tmp_path / "nowhere", "traversal_0", "traversal_1")
-    with pytest.raises(DemoError, match="no traversal traversal_5"):
+    with pytest.raises(SampleError, match="no traversal traversal_5"):
         find_sample(small_bags, "traversal_0", "traversal_5")
-    with pytest.raises(DemoError, match="must differ"):
+    with pytest.raises(SampleError, match="must differ"):
         find_sample(small_bags, "traversal_0", "traversal_0")
     sample = find_sample(small_bags, "traversal_0", "traversal_1")
     assert sample.image_transport == "compressed" and sample.image_topic == "/camera/image_raw"
@@ -184,20 +181,14 @@ def test_demo_stops_at_once_when_no_reference_image_is_readable(tmp_path: Path, 
 
 @pytest.mark.ros
 def test_demo_refuses_to_mix_its_replay_with_another_publisher(tmp_path: Path, small_bags: Path) -> None:
-    import rclpy
     from nav_msgs.msg import Odometry
-    from rclpy.context import Context
 
-    context = Context()
-    rclpy.init(context=context)
-    try:
-        intruder = rclpy.create_node("odometry_intruder", context=context)
-        intruder.create_publisher(Odometry, "/odom", 10)
+    from dmc_mapping.ros.harness import RosHarness
+
+    with RosHarness("odometry_intruder") as intruder:
+        intruder.node.create_publisher(Odometry, "/odom", 10)
         result = run_demo(tmp_path, "--bags", str(small_bags), "--map", str(tmp_path / "demo.db"),
                           "--backbone", "tiny", "--quiet")
-        intruder.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
     assert result.returncode == 2, result.stderr[-2000:]
     assert "publishes /odom" in result.stderr and "ROS_DOMAIN_ID" in result.stderr
     assert "Traceback" not in result.stderr

@@ -13,6 +13,7 @@ import pytest
 
 from dmc_mapping.datasets import synth
 from dmc_mapping.datasets.bag_io import BagError, BagWriter, open_reader
+from dmc_mapping.ros.harness import RosHarness
 
 pytestmark = pytest.mark.ros
 
@@ -36,40 +37,6 @@ def _recorded(bag: Path) -> dict[str, list[bytes]]:
         reader.close()
 
 
-class _Spinner:
-    """A node in its own context, spun in a thread, for the test's side of the wire."""
-
-    def __init__(self, name: str) -> None:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-
-        self.context = Context()
-        rclpy.init(context=self.context)
-        self.node = Node(name, context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        try:
-            self.executor.spin()
-        except ExternalShutdownException:
-            return
-
-    def close(self) -> None:
-        import rclpy
-
-        self.executor.shutdown()
-        self.node.destroy_node()
-        rclpy.try_shutdown(context=self.context)
-        self.thread.join(timeout=5)
-
-
 def test_round_trip_every_message_byte_identical(bag: Path) -> None:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rosgraph_msgs.msg import Clock
@@ -80,7 +47,7 @@ def test_round_trip_every_message_byte_identical(bag: Path) -> None:
     received: dict[str, list[bytes]] = {topic: [] for topic in recorded}
     clocks: list[int] = []
     lock = threading.Lock()
-    side = _Spinner("round_trip_listener")
+    side = RosHarness("round_trip_listener")
     qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
     summary_types = {c.topic: c.msgtype for c in open_reader(bag).connections}
     for topic in recorded:
@@ -115,7 +82,7 @@ def test_lockstep_waits_for_one_answer_per_image(bag: Path) -> None:
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
     from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
 
-    side = _Spinner("decision_stand_in")
+    side = RosHarness("decision_stand_in")
     seen: list[int] = []
     odom_before_image: list[bool] = []
     last_odom: list[int] = []
@@ -162,7 +129,7 @@ def test_remap_publishes_under_the_new_name(bag: Path) -> None:
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
     from dmc_mapping.ros.qos import RESULT_QOS
 
-    side = _Spinner("remap_listener")
+    side = RosHarness("remap_listener")
     got: list[int] = []
     side.node.create_subscription(Image, "/front/image", lambda m: got.append(m.width), RESULT_QOS)
     try:
@@ -230,17 +197,14 @@ def test_bad_options_are_refused(bag: Path) -> None:
 
 def test_lockstep_through_the_real_mapper_gives_one_decision_per_image(bag: Path, tmp_path: Path) -> None:
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.parameter import Parameter
 
     from dmc_mapping.datasets.bag_io import iter_images
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
     from dmc_mapping.ros.qos import RESULT_QOS
 
-    side = _Spinner("mapper_host")
-    mapper = DmcMapperNode(context=side.context, parameter_overrides=[
-        Parameter("map_path", value=str(tmp_path / "map.db")), Parameter("strategy", value="distance")])
-    side.executor.add_node(mapper)
+    side = RosHarness("mapper_host")
+    side.add_node(DmcMapperNode, {"map_path": str(tmp_path / "map.db"), "strategy": "distance"})
     decisions: list[int] = []
 
     def on_decision(msg: DiagnosticArray) -> None:
@@ -256,8 +220,6 @@ def test_lockstep_through_the_real_mapper_gives_one_decision_per_image(bag: Path
                 break
             threading.Event().wait(0.05)
     finally:
-        side.executor.remove_node(mapper)
-        mapper.destroy_node()
         side.close()
     stamps = [s for s, _ in iter_images(bag)]
     assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
@@ -310,15 +272,11 @@ def test_unreadable_messages_fail_the_replay_with_the_count_unless_skip_corrupt(
 
 
 def test_lockstep_into_a_namespace_reaches_a_mapper_there(bag: Path, tmp_path: Path) -> None:
-    from rclpy.parameter import Parameter
-
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
 
-    side = _Spinner("namespaced_mapper_host")
-    mapper = DmcMapperNode(context=side.context, namespace="/robot1", parameter_overrides=[
-        Parameter("map_path", value=str(tmp_path / "map.db")), Parameter("strategy", value="distance")])
-    side.executor.add_node(mapper)
+    side = RosHarness("namespaced_mapper_host")
+    side.add_node(DmcMapperNode, {"map_path": str(tmp_path / "map.db"), "strategy": "distance"}, namespace="/robot1")
     try:
         options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=30.0, wait_for_subscribers_s=30.0,
                                 namespace="robot1")
@@ -326,8 +284,6 @@ def test_lockstep_into_a_namespace_reaches_a_mapper_there(bag: Path, tmp_path: P
             assert replayer.options.topic("/camera/image_raw") == "/robot1/camera/image_raw"
             counts = replayer.run()
     finally:
-        side.executor.remove_node(mapper)
-        mapper.destroy_node()
         side.close()
     assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
     with pytest.raises(ValueError, match="namespace"):

@@ -20,7 +20,7 @@ BENCHMARKS = {
     "localizer": ("dmc_mapping.benchmarks.localizer", "query latency and memory against map size"),
     "datasets": ("dmc_mapping.benchmarks.datasets", "conversion and replay throughput"),
     "inference": ("dmc_mapping.benchmarks.inference", "torch, OpenVINO, ONNX Runtime (FP32, INT8): speed and accuracy"),
-    "pipeline": ("dmc_mapping.benchmarks.pipeline", "all stages and the four nodes as a whole"),
+    "pipeline": ("dmc_mapping.benchmarks.end_to_end", "all stages and the four nodes as a whole"),
     "soak": ("dmc_mapping.benchmarks.soak", "a live raw stream into the four nodes for minutes: loss, RSS, latency"),
 }
 #: run only when named: they take minutes

@@ -23,7 +23,6 @@ import os
 import shutil
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -76,58 +75,35 @@ def _convert(video: Path, gps: Path, out: Path, compressed: bool) -> tuple[float
 
 
 def _replay(bag: Path, lockstep: bool) -> dict[str, float]:
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.context import Context
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-    from rclpy.node import Node
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
     from dmc_mapping.datasets.replay import BagReplayer, ReplayOptions
+    from dmc_mapping.ros.harness import RosHarness
     from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS
 
-    context = Context()
-    rclpy.init(context=context)
-    node = Node("bench_replay_listener", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    received: list[int] = []
-    decisions = node.create_publisher(DiagnosticArray, "/visual_map/decisions", RESULT_QOS)
+    with RosHarness("bench_replay_listener") as harness:
+        node = harness.node
+        received: list[int] = []
+        decisions = node.create_publisher(DiagnosticArray, "/visual_map/decisions", RESULT_QOS)
 
-    def on_image(data: bytes) -> None:
-        received.append(len(data))
+        def on_image(data: bytes) -> None:
+            received.append(len(data))
 
-    def answer(msg: Image) -> None:
-        decisions.publish(DiagnosticArray(header=msg.header))
+        def answer(msg: Image) -> None:
+            decisions.publish(DiagnosticArray(header=msg.header))
 
-    if lockstep:
-        node.create_subscription(Image, "/camera/image_raw", answer, SENSOR_QOS)
-    else:
-        node.create_subscription(Image, "/camera/image_raw", on_image,
-                                 QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE), raw=True)
-
-    def spin() -> None:
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            return
-
-    thread = threading.Thread(target=spin, daemon=True)
-    thread.start()
-    try:
+        if lockstep:
+            node.create_subscription(Image, "/camera/image_raw", answer, SENSOR_QOS)
+        else:
+            node.create_subscription(Image, "/camera/image_raw", on_image,
+                                     QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE), raw=True)
         options = ReplayOptions(rate=0.0, lockstep=lockstep, reliable=True, wait_for_subscribers_s=10.0)
         with BagReplayer(bag, options) as replayer:
             counts = replayer.run()
         if not lockstep:
-            deadline = time.monotonic() + 10.0
-            while len(received) < counts.images and time.monotonic() < deadline:
-                time.sleep(0.01)
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        thread.join(timeout=5.0)
+            harness.spin_until(lambda: len(received) >= counts.images, 10.0)
     result = {"images_per_s": counts.images / counts.elapsed_s, "images": float(counts.images)}
     if lockstep:
         result["answered"] = float(counts.answered)

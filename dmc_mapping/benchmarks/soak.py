@@ -223,32 +223,24 @@ class Listener:
             return int(float(self.diagnostics.get(node, {}).get(key, 0)))
 
 
-def listen(context: Any) -> tuple[Any, Listener]:
+def listen(node: Any) -> Listener:
+    """Subscribe ``node`` to the decisions and ``/diagnostics`` as a client of the topic contract."""
     from diagnostic_msgs.msg import DiagnosticArray
-    from rclpy.node import Node
 
     from dmc_mapping.ros.qos import DECISIONS_QOS, DIAGNOSTICS_QOS
 
-    node = Node("soak_listener", context=context)
     listener = Listener()
     node.create_subscription(DiagnosticArray, "visual_map/decisions", listener.on_decision, DECISIONS_QOS)
     node.create_subscription(DiagnosticArray, "/diagnostics", listener.on_diagnostics, DIAGNOSTICS_QOS)
-    return node, listener
+    return listener
 
 
 def soak(settings: SoakSettings, mode: str, workdir: Path) -> dict[str, Any]:
     """One run: the nodes up, the stream for ``minutes``, RSS sampled throughout, the figures."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
+    from dmc_mapping.ros.harness import RosHarness
 
-    context = Context()
-    rclpy.init(context=context)
-    node, listener = listen(context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
+    harness = RosHarness("soak_listener")
+    listener = listen(harness.node)
     processes = start_nodes(mode, parameters_file(settings, workdir), workdir)
     rss: dict[str, list[tuple[float, float]]] = {name: [] for name in processes}
     try:
@@ -277,9 +269,7 @@ def soak(settings: SoakSettings, mode: str, workdir: Path) -> dict[str, Any]:
             rss[name].append((time.monotonic() - started, process_memory_mb(process.pid)))
     finally:
         stop(processes)
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        harness.close()
     return figures(settings, mode, stream, listener, rss)
 
 

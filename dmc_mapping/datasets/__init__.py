@@ -1,1 +1,1 @@
-"""Dataset converters to rosbag2, the synthetic route generator, bag replay and the demo."""
+"""Dataset converters to rosbag2, the synthetic route generator, bag replay, the sample bags and their ground truth."""

@@ -11,7 +11,6 @@ go out in bag order before the image they precede.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import re
 import sys
@@ -114,8 +113,9 @@ class BagReplayer:
     """Replays one bag on a node.
 
     Pass a ``node`` that the caller spins (in another thread: :meth:`run` blocks while waiting
-    for decisions), or none and the replayer creates its own node in a private context and spins
-    it itself. ``on_progress(images_done, images_total)`` is called after every image.
+    for decisions), or none and the replayer hosts its own node in a ``ros.harness.RosHarness``
+    (a private context spun in a thread). ``on_progress(images_done, images_total)`` is called
+    after every image.
     """
 
     def __init__(self, bag: Path | str, options: ReplayOptions | None = None, node: Any | None = None,
@@ -125,11 +125,12 @@ class BagReplayer:
         self.options.validate()
         self.summary = summarize(self.bag)
         self.on_progress = on_progress
-        self._own_context = None
-        self._executor = None
-        self._spin_thread: threading.Thread | None = None
+        self._harness: Any = None  # a ros.harness.RosHarness when the replayer hosts its own node
         if node is None:
-            node = self._create_node()
+            from dmc_mapping.ros.harness import RosHarness
+
+            self._harness = RosHarness("bag_replayer")
+            node = self._harness.node
         self.node = node
         self._answered: set[int] = set()
         self._condition = threading.Condition()
@@ -146,28 +147,6 @@ class BagReplayer:
                 DiagnosticArray, self.options.topic(self.options.decisions_topic), self._on_decision, RESULT_QOS)
 
     # ------------------------------------------------------------------------------ set-up
-    def _create_node(self) -> Any:
-        import rclpy
-        from rclpy.context import Context
-        from rclpy.executors import SingleThreadedExecutor
-        from rclpy.node import Node
-
-        self._own_context = Context()
-        rclpy.init(context=self._own_context)
-        node = Node("bag_replayer", context=self._own_context)
-        self._executor = SingleThreadedExecutor(context=self._own_context)
-        self._executor.add_node(node)
-        self._spin_thread = threading.Thread(target=self._spin, name="bag_replayer_spin", daemon=True)
-        self._spin_thread.start()
-        return node
-
-    def _spin(self) -> None:
-        from rclpy.executors import ExternalShutdownException
-
-        assert self._executor is not None
-        with contextlib.suppress(ExternalShutdownException):
-            self._executor.spin()
-
     def _qos_for(self, msgtype: str) -> Any:
         from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -293,7 +272,14 @@ class BagReplayer:
         return time.monotonic() - start
 
     def close(self) -> None:
-        """Destroy what the replayer created (the node too when it made it)."""
+        """Destroy what the replayer created: its harness (node and all) when it hosts its own node,
+        else its entities on the caller's node (stop that node's executor meanwhile: ``ros.harness``)."""
+        if self._harness is not None:
+            self._harness.close()
+            self._harness = None
+            self._publishers.clear()
+            self._clock = self._decisions = None
+            return
         for pub in self._publishers.values():
             self.node.destroy_publisher(pub)
         self._publishers.clear()
@@ -303,16 +289,6 @@ class BagReplayer:
         if self._decisions is not None:
             self.node.destroy_subscription(self._decisions)
             self._decisions = None
-        if self._own_context is not None:
-            import rclpy
-
-            assert self._executor is not None
-            self._executor.shutdown()
-            self.node.destroy_node()
-            rclpy.try_shutdown(context=self._own_context)
-            if self._spin_thread is not None:
-                self._spin_thread.join(timeout=5.0)
-            self._own_context = None
 
     def __enter__(self) -> BagReplayer:
         return self

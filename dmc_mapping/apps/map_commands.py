@@ -1,8 +1,9 @@
 """``dmc-mapping map info|export``: inspect a map store, or write it as a rosbag2 bag.
 
-This module is the command line; the bag writing lives in ``datasets/map_export.py`` beside the
-other bag code (rosbags messages, no rclpy, so a map opens in Foxglove or plays with ``ros2 bag
-play`` on a machine without the package's nodes).
+This module is only the command line, at the application level: the map store is ``core.visual_map``,
+and the bag writing lives in ``datasets/map_export.py``, beside the other bag code and its message
+factory (rosbags messages, no rclpy, so a map opens in Foxglove or plays with ``ros2 bag play`` on a
+machine without the package's nodes).
 """
 
 from __future__ import annotations

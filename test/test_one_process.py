@@ -6,14 +6,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
+
+from dmc_mapping.ros.harness import RosHarness
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -34,21 +31,16 @@ def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: P
     ]
     process = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = Node("pipeline_probe", context=context)
-    reporting: set[str] = set()
-    node.create_subscription(
-        DiagnosticArray, "/diagnostics",
-        lambda msg: reporting.update(status.name.lstrip("/") for status in msg.status), 50,
-    )
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
+    harness = RosHarness("one_process_probe", spin_in_thread=False)
+    diagnostics = harness.watch_diagnostics()
+
+    def reporting() -> set[str]:
+        with diagnostics.lock:
+            return {name.lstrip("/") for name in diagnostics.latest}
+
     try:
-        deadline = time.monotonic() + 120
-        while not reporting.issuperset(NODES) and time.monotonic() < deadline and process.poll() is None:
-            executor.spin_once(timeout_sec=0.2)
-        assert reporting.issuperset(NODES), f"only {sorted(reporting)} reported; process exit {process.poll()}"
+        harness.spin_until(lambda: reporting().issuperset(NODES) or process.poll() is not None, 120.0)
+        assert reporting().issuperset(NODES), f"only {sorted(reporting())} reported; process exit {process.poll()}"
         process.send_signal(signal.SIGINT)
         output, _ = process.communicate(timeout=60)
         assert process.returncode == 0, output[-3000:]
@@ -56,6 +48,4 @@ def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: P
         if process.poll() is None:
             process.kill()
             process.communicate()
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+        harness.close()

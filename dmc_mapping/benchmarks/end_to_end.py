@@ -1,4 +1,4 @@
-"""``dmc-mapping bench pipeline``: the four nodes as a whole against the networks alone.
+"""``dmc-mapping bench pipeline``: the four nodes end to end against the networks alone.
 
 A bag is replayed in lock-step (each image only after the mapper's decision on the previous one,
 so no frame is lost and the figure is throughput, not drops) through the scene classifier, the
@@ -179,25 +179,31 @@ def node_parameters(
     }
 
 
-def probe_node_for(context: Any) -> Any:
-    """The node of the probe and the replayer: the camera side, not part of the pipeline, so it
-    carries no parameter services or rosout (entities the executor would scan on every wake-up)."""
-    from rclpy.node import Node
+#: the harness's own node carries the probe and the replayer: the camera side, not one of the four
+#: nodes, so it has no parameter services or rosout (entities the executor would scan on every wake-up)
+PROBE_NODE_OPTIONS = {"start_parameter_services": False, "enable_rosout": False}
 
-    return Node("bench_probe", context=context, start_parameter_services=False, enable_rosout=False)
+
+def probe_harness() -> Any:
+    """A ``ros.harness.RosHarness`` whose own node is the probe's."""
+    from dmc_mapping.ros.harness import RosHarness
+
+    return RosHarness("bench_probe", node_options=PROBE_NODE_OPTIONS)
 
 
 class Probe:
-    """Keyframe arrival times (by header stamp) on the node that also carries the replayer, so the
-    replayer's publishers live in a participant that has already discovered every node."""
+    """Keyframe arrival times (by header stamp) on the harness's node, which also carries the
+    replayer, so the replayer's publishers live in a participant that has already discovered every
+    node."""
 
-    def __init__(self, node: Any) -> None:
+    def __init__(self, harness: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import Image
 
         from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, latched_qos
 
-        self.node = node
+        self.harness = harness
+        self.node = node = harness.node
         self.keyframes: dict[int, float] = {}
         self.node_latencies: dict[str, list[float]] = {}  # node -> per-period p50 of its own latency
         self.recording = False
@@ -250,11 +256,15 @@ def measure(copy: BagCopy, image_topic: str, warmup: int, probe: Probe, timeout_
     options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=timeout_s, wait_for_subscribers_s=timeout_s,
                             publish_clock=False)
     published: list[float] = []
-    with BagReplayer(copy.path, options, node=probe.node,
-                     on_progress=lambda done, total: published.append(time.perf_counter())) as replayer:
+    replayer = BagReplayer(copy.path, options, node=probe.node,
+                           on_progress=lambda done, total: published.append(time.perf_counter()))
+    try:
         probe.recording = True  # the replayer itself waits for its publishers' matches before the first image
         counts = replayer.run()
         finished = time.perf_counter()
+    finally:
+        with probe.harness.paused():  # its publishers go while nothing spins (ros.harness)
+            replayer.close()
     time.sleep(1.0)  # the last keyframe's arrival; one more statistics period
     probe.recording = False
     latencies = []
@@ -299,33 +309,17 @@ def nodes_missing_backend_parameter() -> list[str]:
 
 def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[BagCopy], workdir: Path,
                     networks: NetworksAlone, backend: str = "torch") -> tuple[dict[str, Any], dict[str, Any]]:
-    """The four nodes and a probe on one executor, as ``dmc-mapping run`` does; in each round the
-    networks alone, then the pipeline, on the round's copy of the frames. Returns the pipeline's
-    figures and the networks-alone figures."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-    from rclpy.parameter import Parameter
-
-    from dmc_mapping.nodes.pipeline import node_class
+    """The four nodes and a probe on one single-threaded executor, as ``dmc-mapping run`` has them;
+    in each round the networks alone, then the four nodes, on the round's copy of the frames.
+    Returns the nodes' figures and the networks-alone figures."""
+    from dmc_mapping.nodes.one_process import node_class
 
     transport = "compressed" if image_topic.endswith("/compressed") else "raw"
-    context = Context()
-    rclpy.init(context=context)
-    nodes = []
-    executor = SingleThreadedExecutor(context=context)  # as dmc-mapping run (see nodes/pipeline.py)
-    try:
+    with probe_harness() as harness:
         database = workdir / f"one_process_{backend}.db"
         for name, values in node_parameters(settings, transport, database, settings.threads, backend).items():
-            overrides = [Parameter(key, value=value) for key, value in values.items()]
-            nodes.append(node_class(name)(context=context, parameter_overrides=overrides))
-        probe_node = probe_node_for(context)
-        nodes.append(probe_node)
-        probe = Probe(probe_node)
-        for node in nodes:
-            executor.add_node(node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
+            harness.add_node(node_class(name), values)
+        probe = Probe(harness)
         engine = networks.engine  # the nodes' shared engine (the registry hands every node the same one)
         alone, replays, passes = [], [], 0
         for copy in tqdm(copies, desc="bench pipeline rounds", unit="round"):
@@ -336,11 +330,6 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
         result = summarise_replays(replays, probe)
         # one pass per frame when the scene classifier and memorability share the trunk
         result["trunk_passes_per_frame"] = passes / sum(len(copy.stamps) for copy in copies)
-    finally:
-        executor.shutdown()
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
     result["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     fps = [block["fps"] for block in alone]
     return result, {"frames": alone[0]["frames"], "fps": statistics.median(fps), "fps_per_round": fps,
@@ -349,17 +338,10 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
 
 def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagCopy, workdir: Path) -> dict[str, Any]:
     """Each node in its own ``python -m`` process; replayer and probe here."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
-
     transport = "compressed" if image_topic.endswith("/compressed") else "raw"
     processes: dict[str, subprocess.Popen] = {}
     logs = contextlib.ExitStack()
-    context = Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    probe_node = probe_node_for(context)
+    harness = probe_harness()
     try:
         for name, values in node_parameters(settings, transport, workdir / "separate.db",
                                              settings.threads_per_separate_node, settings.inference_backend).items():
@@ -368,10 +350,7 @@ def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagC
                 command += ["-p", f"{key}:={json.dumps(value) if isinstance(value, bool) else value}"]
             log = logs.enter_context(open(workdir / f"{name}.log", "w"))  # noqa: SIM115 - closed by the ExitStack
             processes[name] = subprocess.Popen(command, env=os.environ.copy(), stdout=subprocess.DEVNULL, stderr=log)
-        probe = Probe(probe_node)
-        executor.add_node(probe_node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
+        probe = Probe(harness)
         result = summarise_replays([measure(copy, image_topic, settings.warmup, probe, settings.timeout_s)], probe)
         peaks = {name: process_memory_mb(p.pid, "VmHWM") for name, p in processes.items()}
     finally:
@@ -384,9 +363,7 @@ def run_separate_processes(settings: BenchSettings, image_topic: str, copy: BagC
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
-        executor.shutdown()
-        probe_node.destroy_node()
-        rclpy.try_shutdown(context=context)
+        harness.close()
         logs.close()
     result["peak_rss_mb_per_node"] = peaks
     result["peak_rss_mb"] = sum(peaks.values())
