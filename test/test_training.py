@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from dmc_mapping.models.backbones import CheckpointError
+from dmc_mapping.models.backbones import DEFAULT_BACKBONE, CheckpointError
 from dmc_mapping.models.heads import HeadInfo, ProjectionHead, SceneEmbedder, load_head, save_head
 from dmc_mapping.models.training import (
     TrainingConfig,
@@ -124,7 +124,7 @@ def test_head_that_does_not_fit_is_a_checkpoint_error(tmp_path: pathlib.Path) ->
     with pytest.raises(CheckpointError, match="takes 16-d features, the backbone gives 2048-d"):
         load_head(path, feature_dim=2048)
     with pytest.raises(CheckpointError, match="trained on backbone 'tiny'"):
-        load_head(path, backbone="resnet152_imagenet")
+        load_head(path, backbone=DEFAULT_BACKBONE)
     with pytest.raises(CheckpointError, match="not found"):
         load_head(tmp_path / "absent.pt")
     (tmp_path / "corrupt.pt").write_bytes(b"garbage" * 20)

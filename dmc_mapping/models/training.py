@@ -22,9 +22,15 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import torch
 from tqdm import tqdm
 
 from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassesError, SceneClassifier, read_class_folders
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, TORCHVISION_PREFIX, CheckpointError
+from dmc_mapping.models.backbones import build_backbone
+from dmc_mapping.models.engine import get_engine
+from dmc_mapping.models.heads import HeadInfo, ProjectionHead, save_head
 from dmc_mapping.models.torch_thread import on_torch_thread
 
 MINING = ("random", "semihard")
@@ -141,10 +147,6 @@ def train_head(
     progress: bool = True,
 ) -> TrainingResult:
     """Train a ProjectionHead on cached features [N, D] with integer labels into ``classes``."""
-    import torch
-
-    from dmc_mapping.models.heads import ProjectionHead
-
     config.validate()
     features = np.asarray(features, dtype=np.float32)
     labels = np.asarray(labels, dtype=np.int64)
@@ -235,11 +237,6 @@ def fine_tune(
     smaller learning rate than the head's. Same triplets, split and best-epoch rule as
     :func:`train_head`; the images are preprocessed once, as the engine does.
     """
-    import torch
-
-    from dmc_mapping.models.backbones import build_backbone
-    from dmc_mapping.models.heads import ProjectionHead
-
     config.validate()
     if not (math.isfinite(backbone_lr) and backbone_lr > 0):
         raise ValueError(f"backbone_lr must be > 0, got {backbone_lr}")
@@ -348,11 +345,7 @@ def extract_features(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", required=True, type=pathlib.Path, help="folder with one sub-folder of images per class")
     parser.add_argument("--out", required=True, type=pathlib.Path, help="where to write the trained head (.pt)")
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | torchvision:<arch> | tiny")
-    parser.add_argument("--checkpoint-path", default="", help="weights for a torchvision:<arch> backbone")
-    parser.add_argument("--preprocessing", default="resmem", choices=("resmem", "imagenet"))
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
+    add_model_arguments(parser, ModelOption.TRUNK)  # training runs torch: no --inference-backend
     parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--batch-size", type=int, default=8, help="triplets per step (the paper: 8)")
     parser.add_argument("--margin", type=float, default=0.2, help="triplet margin (the paper: 0.2)")
@@ -373,18 +366,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _fine_tuned_backbone_name(spec_name: str) -> str:
     """The registry name a fine-tuned network is loaded back with (a plain torchvision checkpoint)."""
-    from dmc_mapping.models.backbones import DEFAULT_BACKBONE, TORCHVISION_PREFIX
-
     return f"{TORCHVISION_PREFIX}resnet152" if spec_name == DEFAULT_BACKBONE else spec_name
 
 
 def run(args: argparse.Namespace) -> int:
-    import torch
-
-    from dmc_mapping.models.backbones import TORCHVISION_PREFIX, BackboneSpec, CheckpointError
-    from dmc_mapping.models.engine import get_engine
-    from dmc_mapping.models.heads import HeadInfo, save_head
-
+    model = ModelSettings.from_args(args)
     config = TrainingConfig(
         epochs=args.epochs,
         batch_size=args.batch_size,
@@ -398,8 +384,8 @@ def run(args: argparse.Namespace) -> int:
     )
     try:
         config.validate()
-        spec = BackboneSpec(args.backbone, args.checkpoint_path)
-        engine = get_engine(spec, args.preprocessing, args.device, args.threads)
+        spec = model.backbone_spec
+        engine = get_engine(spec, model.preprocessing, model.device, model.threads)
         if args.fine_tune:
             if engine.device.type != "cuda":
                 raise ValueError(
@@ -473,7 +459,7 @@ def run(args: argparse.Namespace) -> int:
         in_dim=feature_dim,
         out_dim=config.out_dim,
         hidden_dim=config.hidden_dim,
-        preprocessing=args.preprocessing,
+        preprocessing=model.preprocessing,
         training=training,
     )
     save_head(args.out, result.head, info)  # type: ignore[arg-type]
