@@ -29,7 +29,9 @@ class ModelOption(enum.Flag):
     PREPROCESSING = enum.auto()
     DEVICE = enum.auto()
     THREADS = enum.auto()
-    INFERENCE = enum.auto()  # --inference-backend and --precision
+    INFERENCE_BACKEND = enum.auto()
+    PRECISION = enum.auto()
+    INFERENCE = INFERENCE_BACKEND | PRECISION
     #: what builds and runs a trunk: every command that embeds frames
     TRUNK = BACKBONE | CHECKPOINT | PREPROCESSING | DEVICE | THREADS
     ALL = TRUNK | HEAD | INFERENCE
@@ -100,13 +102,14 @@ def add_model_arguments(
         parser.add_argument("--threads", type=_non_negative_int, default=d.threads,
                             help="inference threads of torch / OpenVINO / ONNX Runtime "
                             "(default %(default)s: the library's own, one per core)")
-    if ModelOption.INFERENCE in which:
+    if ModelOption.INFERENCE_BACKEND in which:
         parser.add_argument("--inference-backend", default=d.inference_backend, choices=BACKENDS,
                             help="auto: OpenVINO on the CPU, torch on CUDA; torch is the reference "
                             "(default: %(default)s)")
+    if ModelOption.PRECISION in which:
         parser.add_argument("--precision", default=d.precision, choices=PRECISIONS,
-                            help="int8: the NNCF-quantized OpenVINO trunk built by export-models, "
-                            "if it met its accuracy budget (default: %(default)s)")
+                            help="int8: the NNCF-quantized OpenVINO trunk, which export-models builds "
+                            "within an accuracy budget (default: %(default)s)")
 
 
 #: the benches that time the torch reference: their figures compare with earlier runs
