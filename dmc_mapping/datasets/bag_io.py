@@ -12,7 +12,7 @@ from __future__ import annotations
 import functools
 import shutil
 import struct
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -80,19 +80,23 @@ def with_raw_header_stamp(raw: bytes | memoryview, stamp_ns: int) -> bytes:
     return bytes(changed)
 
 
-def image_message(rgb: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
-    """``sensor_msgs/Image`` rgb8 (mono images are written mono8)."""
-    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
-    if rgb.ndim == 2:
-        encoding, channels = "mono8", 1
-    elif rgb.ndim == 3 and rgb.shape[2] == 3:
-        encoding, channels = "rgb8", 3
+def image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> Any:
+    """``sensor_msgs/Image``: rgb8 (HxWx3), mono8 (HxW), or mono16 for an HxW uint16 image (little
+    endian, as a map store may hold depth-like keyframes); anything else is written as 8 bits."""
+    if image.ndim == 2 and image.dtype == np.uint16:
+        encoding, pixels = "mono16", np.ascontiguousarray(image, dtype="<u2")
     else:
-        raise ValueError(f"image of shape {rgb.shape} is neither HxW nor HxWx3")
-    height, width = rgb.shape[:2]
+        pixels = np.ascontiguousarray(image, dtype=np.uint8)
+        if pixels.ndim == 2:
+            encoding = "mono8"
+        elif pixels.ndim == 3 and pixels.shape[2] == 3:
+            encoding = "rgb8"
+        else:
+            raise ValueError(f"image of shape {pixels.shape} is neither HxW nor HxWx3")
+    height, width = pixels.shape[:2]
     return _msg(IMAGE_TYPE)(
         header=header(stamp_ns, frame_id), height=height, width=width, encoding=encoding,
-        is_bigendian=0, step=width * channels, data=rgb.reshape(-1),
+        is_bigendian=0, step=pixels.nbytes // max(height, 1), data=pixels.reshape(-1).view(np.uint8),
     )
 
 
@@ -113,25 +117,30 @@ def compressed_message(rgb: np.ndarray, stamp_ns: int, frame_id: str, quality: i
     return _msg(COMPRESSED_TYPE)(header=header(stamp_ns, frame_id), format="rgb8; jpeg compressed bgr8", data=data)
 
 
+def pose_message(position: Sequence[float], orientation: Sequence[float]) -> Any:
+    """``geometry_msgs/Pose`` from a position (x, y, z) and a quaternion (x, y, z, w)."""
+    geo = typestore().types
+    x, y, z = (float(v) for v in position)
+    qx, qy, qz, qw = (float(v) for v in orientation)
+    return geo["geometry_msgs/msg/Pose"](
+        position=geo["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+        orientation=geo["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+    )
+
+
 def odometry_message(
     stamp_ns: int, position: tuple[float, float, float], orientation: tuple[float, float, float, float],
     frame_id: str = "map", child_frame_id: str = "base_link", speed: float = 0.0,
 ) -> Any:
     """Odometry with pose and forward speed; covariances zero (unknown) as the converters have no model."""
     geo = typestore().types
-    pose = geo["geometry_msgs/msg/Pose"](
-        position=geo["geometry_msgs/msg/Point"](x=float(position[0]), y=float(position[1]), z=float(position[2])),
-        orientation=geo["geometry_msgs/msg/Quaternion"](
-            x=float(orientation[0]), y=float(orientation[1]), z=float(orientation[2]), w=float(orientation[3])
-        ),
-    )
     vector3 = geo["geometry_msgs/msg/Vector3"]
     twist = geo["geometry_msgs/msg/Twist"](
         linear=vector3(x=float(speed), y=0.0, z=0.0), angular=vector3(x=0.0, y=0.0, z=0.0)
     )
     return _msg(ODOM_TYPE)(
         header=header(stamp_ns, frame_id), child_frame_id=child_frame_id,
-        pose=geo["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        pose=geo["geometry_msgs/msg/PoseWithCovariance"](pose=pose_message(position, orientation), covariance=np.zeros(36)),
         twist=geo["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
     )
 

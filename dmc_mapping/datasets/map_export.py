@@ -31,7 +31,9 @@ from dmc_mapping.datasets.bag_io import (
     BagWriter,
     encode_jpeg,
     header,
+    image_message,
     latched_qos_profiles,
+    pose_message,
     typestore,
 )
 
@@ -78,21 +80,9 @@ def format_value(value: object) -> str:
     return str(value)
 
 
-def image_message(kf: Keyframe) -> Any:
+def keyframe_image_message(kf: Keyframe) -> Any:
     """``sensor_msgs/Image`` of a stored keyframe: rgb8, mono8 or mono16 (little endian)."""
-    image = kf.image
-    height, width = image.shape[:2]
-    if image.ndim == 3:
-        encoding, step = "rgb8", 3 * width
-    elif image.dtype == np.uint16:
-        encoding, step = "mono16", 2 * width
-    else:
-        encoding, step = "mono8", width
-    data = np.frombuffer(np.ascontiguousarray(image).astype(image.dtype.newbyteorder("<")).tobytes(), np.uint8)
-    return _types()[IMAGE_TYPE](
-        header=header(kf.stamp_ns, kf.frame_id), height=height, width=width, encoding=encoding,
-        is_bigendian=0, step=step, data=data,
-    )
+    return image_message(kf.image, kf.stamp_ns, kf.frame_id)
 
 
 def compressed_image_message(kf: Keyframe, jpeg_quality: int = 90) -> Any:
@@ -115,18 +105,9 @@ def compressed_image_message(kf: Keyframe, jpeg_quality: int = 90) -> Any:
     )
 
 
-def _pose(kf: Keyframe) -> Any:
-    t = _types()
-    (x, y, z), (qx, qy, qz, qw) = kf.position, kf.orientation
-    return t["geometry_msgs/msg/Pose"](
-        position=t["geometry_msgs/msg/Point"](x=float(x), y=float(y), z=float(z)),
-        orientation=t["geometry_msgs/msg/Quaternion"](x=float(qx), y=float(qy), z=float(qz), w=float(qw)),
-    )
-
-
-def pose_message(kf: Keyframe, pose_frame: str) -> Any:
+def keyframe_pose_message(kf: Keyframe, pose_frame: str) -> Any:
     """``geometry_msgs/PoseStamped`` of a keyframe: the image's stamp, in the map's pose frame."""
-    return _types()[POSE_TYPE](header=header(kf.stamp_ns, pose_frame), pose=_pose(kf))
+    return _types()[POSE_TYPE](header=header(kf.stamp_ns, pose_frame), pose=pose_message(kf.position, kf.orientation))
 
 
 def keyframe_info_message(kf: Keyframe) -> Any:
@@ -141,7 +122,7 @@ def keyframe_info_message(kf: Keyframe) -> Any:
 
 def path_message(keyframes: list[Keyframe], stamp_ns: int, pose_frame: str) -> Any:
     return _types()[PATH_TYPE](
-        header=header(stamp_ns, pose_frame), poses=[pose_message(kf, pose_frame) for kf in keyframes]
+        header=header(stamp_ns, pose_frame), poses=[keyframe_pose_message(kf, pose_frame) for kf in keyframes]
     )
 
 
@@ -245,8 +226,8 @@ def export_map(
                         print(f"warning: {exc}", file=sys.stderr)
                         result.skipped.append(str(exc))
                         continue
-                    image = compressed_image_message(kf, jpeg_quality) if compressed else image_message(kf)
-                    writer.write(KEYFRAME_POSES_TOPIC, POSE_TYPE, kf.stamp_ns, pose_message(kf, frame))
+                    image = compressed_image_message(kf, jpeg_quality) if compressed else keyframe_image_message(kf)
+                    writer.write(KEYFRAME_POSES_TOPIC, POSE_TYPE, kf.stamp_ns, keyframe_pose_message(kf, frame))
                     writer.write(KEYFRAME_INFO_TOPIC, DIAGNOSTIC_ARRAY_TYPE, kf.stamp_ns, keyframe_info_message(kf))
                     writer.write(image_topic, image_type, kf.stamp_ns, image)
                     result.keyframes += 1
