@@ -21,6 +21,7 @@ from typing import Protocol
 
 import numpy as np
 
+from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
 from dmc_mapping.core.route_filter import FilterParams, RouteFilter
 
 #: Keyframe rows inside +-this many rows of the best match are "the same place" when the margin
@@ -62,16 +63,15 @@ CLAHE_TILES = 4
 
 @dataclass(frozen=True)
 class PatchNormParams:
-    width: int = 64
-    height: int = 32
-    patch: int = 8
-    clahe: bool = False  # contrast-limited histogram equalisation of the grey image before the thumbnail
+    """SeqSLAM's descriptor: a grey thumbnail normalised patch by patch (``core.parameters`` fields)."""
+
+    width: int = param(64, "patchnorm thumbnail width (px).", min=8, max=1024)
+    height: int = param(32, "patchnorm thumbnail height (px).", min=8, max=1024)
+    patch: int = param(8, "patchnorm normalisation patch (px); divides width and height.", min=2, max=128)
+    clahe: bool = param(False, "patchnorm: contrast-limited histogram equalisation before the thumbnail.")
 
     def validate(self) -> None:
-        if self.width < 1 or self.height < 1:
-            raise ValueError(f"patchnorm thumbnail size must be positive, got {self.width}x{self.height}")
-        if self.patch < 2:
-            raise ValueError(f"patchnorm patch must be at least 2 pixels, got {self.patch}")
+        validate_fields(self)
         if self.width % self.patch or self.height % self.patch:
             raise ValueError(
                 f"patchnorm thumbnail {self.width}x{self.height} is not a whole number of {self.patch}x{self.patch} patches"
@@ -430,41 +430,38 @@ CONFIDENT_BELIEF = 0.5
 
 @dataclass(frozen=True)
 class SearchParams:
-    prior: Prior = Prior.TRACKING
-    window: float = 100.0  # candidates around the prior's place (total width); 0 = always global
-    window_unit: WindowUnit = WindowUnit.KEYFRAMES
-    sequence_length: int = 1  # 1 = single-frame matching
-    velocity_min: float = 0.8  # map advance per query advance (path ratio with odometry, rows per frame without)
-    velocity_max: float = 1.25
-    velocity_steps: int = 5
-    min_margin: float = 0.5  # confident when margin >= this (gap to the runner-up in score std devs)
-    exclusion: int = DEFAULT_EXCLUSION  # rows around the match ignored when measuring the margin
-    faiss_candidates: int = 64  # top-k taken from faiss (single-frame global search) for the margin
-    contrast_radius: int = 5  # sequence matching: rows each side for SeqSLAM's local contrast enhancement
+    """Where and how a query is searched for, each field declared once (``core.parameters``): the
+    localizer node's parameters and the evaluations' validation come from these fields."""
+
+    prior: Prior = param(  # noqa: RUF009 - param() returns a dataclasses.field
+        Prior.TRACKING, "tracking: a route filter driven by odometry centres the window and its spread enters the "
+        "pose covariance; none: always global; known: the query's true place (evaluations only).")
+    window: float = param(100.0, "Candidates around the prior's place, total width (0 = always global).",
+                          min=0.0, max=1.0e9)
+    window_unit: WindowUnit = param(WindowUnit.KEYFRAMES, "Unit of window.")  # noqa: RUF009 - a dataclasses.field
+    sequence_length: int = param(1, "Query frames matched as a sequence (1 = single frame).", min=1, max=200)
+    velocity_min: float = param(0.8, "Sequence: slowest map advance per query advance (path ratio with odometry, "
+                                "rows per frame without).", min=0.0, max=100.0, min_exclusive=True)
+    velocity_max: float = param(1.25, "Sequence: fastest map advance per query advance.", min=0.0, max=100.0,
+                                min_exclusive=True)
+    velocity_steps: int = param(5, "Sequence: velocities tried between velocity_min and velocity_max.", min=1, max=100)
+    min_margin: float = param(0.5, "A match is confident when its margin (runner-up gap in score standard "
+                              "deviations) reaches this.", min=0.0, max=100.0)
+    exclusion: int = param(DEFAULT_EXCLUSION, "Keyframes either side of a match ignored for its margin.",
+                           min=0, max=1000)
+    faiss_candidates: int = param(64, "Top-k taken from faiss (single-frame global search) for the margin.",
+                                  min=2, max=100000)
+    contrast_radius: int = param(5, "Sequence: keyframes either side for SeqSLAM contrast enhancement (0 = off).",
+                                 min=0, max=1000)
     route_filter: FilterParams = field(default_factory=FilterParams)  # tracking: motion and measurement model
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "window_unit", WindowUnit(self.window_unit))
-        object.__setattr__(self, "prior", Prior(self.prior))
+        coerce_choices(self)  # "none", "metres" (ROS parameters, command lines) become the enums
 
     def validate(self) -> None:
-        if not math.isfinite(self.window) or self.window < 0:
-            raise ValueError(f"window must be >= 0 (0 = global), got {self.window}")
-        WindowUnit(self.window_unit)
-        if self.sequence_length < 1:
-            raise ValueError(f"sequence_length must be >= 1, got {self.sequence_length}")
-        if not (0 < self.velocity_min <= self.velocity_max) or not math.isfinite(self.velocity_max):
+        validate_fields(self)
+        if self.velocity_min > self.velocity_max:
             raise ValueError(f"velocity range must satisfy 0 < min <= max, got {self.velocity_min}..{self.velocity_max}")
-        if self.velocity_steps < 1:
-            raise ValueError(f"velocity_steps must be >= 1, got {self.velocity_steps}")
-        if not (math.isfinite(self.min_margin) and self.min_margin >= 0):
-            raise ValueError(f"min_margin must be a finite value >= 0, got {self.min_margin}")
-        if self.exclusion < 0:
-            raise ValueError(f"exclusion must be >= 0, got {self.exclusion}")
-        if self.contrast_radius < 0:
-            raise ValueError(f"contrast_radius must be >= 0, got {self.contrast_radius}")
-        if self.faiss_candidates < 2:
-            raise ValueError(f"faiss_candidates must be >= 2, got {self.faiss_candidates}")
         self.route_filter.validate()
 
     def replace(self, **changes) -> SearchParams:

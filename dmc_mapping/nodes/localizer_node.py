@@ -54,7 +54,6 @@ from dmc_mapping.core.localization import (
     PcaProjection,
     Prior,
     SearchParams,
-    WindowUnit,
     build_index,
     load_map_descriptors,
 )
@@ -78,7 +77,7 @@ from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConv
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
-from dmc_mapping.ros.parameters import ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import INITIAL_POSE_QOS, RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
@@ -98,9 +97,15 @@ PROBE_IMAGE_SHAPE = (64, 64, 3)
 ORIENTATION_VARIANCE = 0.25
 UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
 
-_SEARCH = SearchParams()
-SEARCH_FIELDS = ("prior", "window", "window_unit", "sequence_length", "velocity_min", "velocity_max", "min_margin",
-                 "exclusion", "contrast_radius")  # fmt: skip
+#: the search settings a live robot tunes, named, described and ranged by SearchParams's fields
+SEARCH = DataclassParameters(
+    SearchParams,
+    fields=("prior", "window", "window_unit", "sequence_length", "velocity_min", "velocity_max", "min_margin",
+            "exclusion", "contrast_radius"),
+    overrides={"prior": {"choices": LIVE_PRIORS}},
+)  # fmt: skip
+#: the patchnorm thumbnail, from PatchNormParams's fields
+PATCHNORM = DataclassParameters(PatchNormParams, prefix="patchnorm_")
 #: parameters that change the stored descriptor or its index: a change re-describes the map
 DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "patchnorm_clahe",
                      "cnn_backbone", "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim",
@@ -131,10 +136,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     # --- descriptor ---
     ParamSpec("descriptor", "patchnorm", "patchnorm: SeqSLAM thumbnails (no model); cnn: GeM-pooled backbone "
               "features.", choices=("patchnorm", "cnn")),
-    ParamSpec("patchnorm_width", 64, "patchnorm thumbnail width (px).", min=8, max=1024),
-    ParamSpec("patchnorm_height", 32, "patchnorm thumbnail height (px).", min=8, max=1024),
-    ParamSpec("patchnorm_patch", 8, "patchnorm normalisation patch (px); divides width and height.", min=2, max=128),
-    ParamSpec("patchnorm_clahe", False, "patchnorm: contrast-limited histogram equalisation before the thumbnail."),
+    *PATCHNORM.specs(),
     ParamSpec("cnn_backbone", "resnet152_imagenet", "cnn: backbone (resnet152_imagenet, torchvision:<arch>, tiny)."),
     ParamSpec("cnn_checkpoint", "", "cnn: checkpoint file for torchvision:<arch> backbones."),
     ParamSpec("cnn_layers", ["layer4"], "cnn: backbone stages pooled and concatenated (layer3, layer4)."),
@@ -153,23 +155,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "accuracy budget).", choices=PRECISIONS),
     ParamSpec("threads", 0, "cnn: torch threads (0 = torch default).", min=0, max=256, read_only=True),
     # --- search ---
-    ParamSpec("prior", str(_SEARCH.prior), "tracking: a route filter driven by odometry centres the window and "
-              "its spread is the pose covariance; none: always global.", choices=LIVE_PRIORS),
-    ParamSpec("window", _SEARCH.window, "Candidates around the tracked place (0 = always global).",
-              min=0.0, max=1.0e9),
-    ParamSpec("window_unit", str(_SEARCH.window_unit), "Unit of window.", choices=tuple(u.value for u in WindowUnit)),
-    ParamSpec("sequence_length", _SEARCH.sequence_length, "Query frames matched as a sequence (1 = single "
-              "frame).", min=1, max=200),
-    ParamSpec("velocity_min", _SEARCH.velocity_min, "Sequence: slowest map advance per query advance.",
-              min=0.01, max=100.0),
-    ParamSpec("velocity_max", _SEARCH.velocity_max, "Sequence: fastest map advance per query advance.",
-              min=0.01, max=100.0),
-    ParamSpec("min_margin", _SEARCH.min_margin, "A match is confident when its margin (runner-up gap in score "
-              "standard deviations) reaches this.", min=0.0, max=100.0),
-    ParamSpec("exclusion", _SEARCH.exclusion, "Keyframes either side of a match ignored for its margin.",
-              min=0, max=1000),
-    ParamSpec("contrast_radius", _SEARCH.contrast_radius, "Sequence: keyframes either side for SeqSLAM "
-              "contrast enhancement (0 = off).", min=0, max=1000),
+    *SEARCH.specs(),
     ParamSpec("faiss_threshold", 50000, "Map size from which global single-frame search uses faiss (0 = never).",
               min=0, max=10**9),
     ParamSpec("faiss_index", "sq8", "faiss candidates from 8-bit codes (sq8, a quarter of the memory traffic) or "
@@ -198,13 +184,6 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 FIXED_WHILE_RUNNING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
 
 
-def search_params(values: dict[str, object]) -> SearchParams:
-    """Search settings of a parameter set (ValueError names the bad field)."""
-    params = SearchParams(**{name: values[name] for name in SEARCH_FIELDS})  # type: ignore[arg-type]
-    params.validate()
-    return params
-
-
 def map_health(period: Period) -> Health | None:
     """Idle without a map to localize against (missing, empty or unreadable: the node retries)."""
     return None if period.values.get("map_keyframes") else Health(WARN, "idle: no map loaded yet")
@@ -214,10 +193,7 @@ def create_describer_for(values: dict[str, object]) -> Describer:
     """The describer the parameters name; cnn imports torch and loads the backbone (shared engine)."""
     from dmc_mapping.models.descriptors import CnnDescriptorParams, create_describer
 
-    patchnorm = PatchNormParams(
-        int(values["patchnorm_width"]), int(values["patchnorm_height"]), int(values["patchnorm_patch"]),
-        bool(values["patchnorm_clahe"]),
-    )
+    patchnorm = PATCHNORM.build(values)
     cnn = CnnDescriptorParams(
         backbone=str(values["cnn_backbone"]),
         checkpoint_path=str(values["cnn_checkpoint"]),
@@ -365,10 +341,8 @@ class LocalizerNode(Node):
 
     def _refusal(self, candidate: dict[str, object]) -> str | None:
         try:
-            search_params(candidate)
-            PatchNormParams(
-                int(candidate["patchnorm_width"]), int(candidate["patchnorm_height"]), int(candidate["patchnorm_patch"])
-            ).validate()
+            SEARCH.build(candidate)
+            PATCHNORM.build(candidate)
         except ValueError as error:
             return str(error)
         if not candidate["cnn_layers"]:
@@ -389,10 +363,10 @@ class LocalizerNode(Node):
         if not self._running:
             return
         values = self._params.values
-        if changed.keys() & set(SEARCH_FIELDS):
+        if changed.keys() & SEARCH.parameter_names:
             with self._state_lock:
                 if self._state is not None:
-                    self._state.localizer.params = search_params(values)
+                    self._state.localizer.params = SEARCH.build(values)
         if "map_retry_s" in changed and not self._live:
             self._retry_timer.cancel()
             self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
@@ -471,7 +445,7 @@ class LocalizerNode(Node):
         return True, f"loaded map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
 
     def _install(self, describer, index: DescriptorIndex, orientations, pca, source: str) -> None:
-        localizer = Localizer(index, search_params(self._params.values))
+        localizer = Localizer(index, SEARCH.build(self._params.values))
         with self._state_lock:
             self._state = _MapState(describer, localizer, orientations, pca, source)
         self._stats.set("map_keyframes", len(index))
