@@ -11,7 +11,7 @@ from dmc_mapping.cli import main
 from dmc_mapping.datasets import bag_io
 from dmc_mapping.datasets.labels import read_labels
 from dmc_mapping.datasets.synth import SynthConfig, generate
-from dmc_mapping.evaluation.cache import CacheError, ScoreCache
+from dmc_mapping.evaluation.cache_format import CacheError, ScoreCache
 
 TINY = ["--backbone", "tiny", "--no-resmem", "--device", "cpu", "--threads", "1"]
 
@@ -187,7 +187,7 @@ def test_a_setting_added_later_enters_the_fingerprint_unless_declared_neutral():
     value, so every engine that builds from the settings stamps it and caches of two values never mix."""
     import dataclasses
 
-    from dmc_mapping.evaluation.cache import (
+    from dmc_mapping.evaluation.cache_producers import (
         FINGERPRINTED_SETTINGS,
         SETTINGS_OUTSIDE_FINGERPRINT,
         CacheSettings,

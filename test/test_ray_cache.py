@@ -19,7 +19,6 @@ from test_eval_mapping import FINGERPRINT, synthetic_cache
 
 from dmc_mapping.cli import main
 from dmc_mapping.datasets import bag_io
-from dmc_mapping.evaluation.cache import CacheSettings, ScoreCache
 from dmc_mapping.evaluation.cache_chunks import (
     ChunkResult,
     ChunkStore,
@@ -28,7 +27,8 @@ from dmc_mapping.evaluation.cache_chunks import (
     merge_chunks,
     plan_chunks,
 )
-from dmc_mapping.evaluation.cache_format import CacheError
+from dmc_mapping.evaluation.cache_format import CacheError, ScoreCache
+from dmc_mapping.evaluation.cache_producers import CacheSettings
 
 REPO = Path(__file__).resolve().parents[1]
 BAGS = [REPO / "bags" / f"traversal_{i}" for i in range(3)]

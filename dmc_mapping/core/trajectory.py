@@ -28,6 +28,8 @@ Quaternion = tuple[float, float, float, float]  # x, y, z, w
 
 _NLERP_DOT = 0.9995  # above this cosine, slerp and normalised lerp agree to ~1e-7
 _NS_PER_S = 1_000_000_000
+#: odometry steps longer than this (m) are glitches unless a caller says otherwise
+DEFAULT_MAX_JUMP_M = 50.0
 
 
 @dataclass(frozen=True)
@@ -93,7 +95,7 @@ class Trajectory:
 
     def __init__(
         self,
-        max_jump_m: float = 50.0,
+        max_jump_m: float = DEFAULT_MAX_JUMP_M,
         max_extrapolation_ns: int = 100_000_000,
         max_samples: int = 10_000,
         jump_confirmations: int = 3,

@@ -28,15 +28,10 @@ from typing import Any
 
 import numpy as np
 
-from dmc_mapping.evaluation.cache import (
-    CacheSettings,
-    FramePose,
-    NetworkProducers,
-    bag_labels,
-    bag_trajectory,
+from dmc_mapping.core.trajectory import stamp_to_ns
+from dmc_mapping.evaluation.bag_frames import FramePose, bag_labels, bag_trajectory, pose_at, posed_frame
+from dmc_mapping.evaluation.cache_build import (
     batched,
-    pose_at,
-    posed_frame,
     scene_distances,
     score_batch,
     settings_header,
@@ -56,6 +51,7 @@ from dmc_mapping.evaluation.cache_chunks import (
     plan_chunks,
 )
 from dmc_mapping.evaluation.cache_format import CacheError, ScoreCache, folder_digest
+from dmc_mapping.evaluation.cache_producers import CacheSettings, NetworkProducers
 
 RAY_REQUIREMENT = "ray==2.61.0"
 #: chunks queued per worker: one running, one waiting, so a worker never idles on a round trip
@@ -180,7 +176,7 @@ def build_cache_on_ray(
     existing: ScoreCache | None = None,
     progress: bool = True,
 ) -> tuple[ScoreCache, RayRunStats]:
-    """The cache of ``bags`` as :func:`~dmc_mapping.evaluation.cache.build_cache` makes it, scored on Ray.
+    """The cache of ``bags`` as :func:`~dmc_mapping.evaluation.cache_build.build_cache` makes it, scored on Ray.
 
     Finished chunks stay in :func:`chunks_folder` (the caller removes it once the cache is saved).
     ``existing`` (``--append``) is checked against the workers' fingerprint before any chunk is scored.
@@ -224,7 +220,7 @@ def _plan_traversal(index: int, bag: Path, labels_csv: Path | None, name: str, c
 
     summary = bag_io.summarize(bag)
     skipped: Counter[str] = Counter()
-    trajectory = bag_trajectory(bag, skipped, settings.max_jump_m)
+    trajectory = bag_trajectory(bag, settings.max_jump_m, skipped)
     label_of, labels_source = bag_labels(bag, labels_csv)
     chunks = plan_chunks(index, name, bag_identity(bag), summary.topics[summary.image_topic][1], chunk_frames)
     return TraversalPlan(name, str(bag), chunks, skipped, label_of, labels_source), trajectory
@@ -237,7 +233,7 @@ def _thumbnail_size(bag: Path, plan: TraversalPlan, trajectory: Any, settings: C
     skipped = Counter(plan.odometry_skipped)
     summary = bag_io.summarize(bag)
     for index, (_, _, msg) in enumerate(bag_io.iter_messages(bag, (summary.image_topic,))):
-        frame = posed_frame(index, msg, pose_at(trajectory, bag_io.stamp_of(msg)), skipped)
+        frame = posed_frame(index, msg, pose_at(trajectory, stamp_to_ns(msg.header.stamp)), skipped)
         if frame is not None:
             return thumbnail_size(frame.image.shape, settings.thumbnail_height)
     raise CacheError(f"bag {bag} gave no usable frame (skipped: {dict(skipped) or 'none'})")
