@@ -1,5 +1,11 @@
-"""The QoS profiles of the topic contract (docs/design.md), defined once so publishers and
-subscribers of the same topic always agree."""
+"""The fixed QoS profiles of the topic contract (docs/design.md): results, the mapper's decisions and
+latched map topics, ``initialpose``, ``/diagnostics``; defined once so publishers and subscribers of
+the same topic agree.
+
+One profile is not fixed, so it is not here: a node's camera and odometry subscription takes the
+reliability its publishers offer, chosen at run time by ``ros.sensor_subscription``. The replay's
+and the benchmarks' publishers pick theirs per run (best effort, or reliable for ``--lockstep``).
+"""
 
 from __future__ import annotations
 
