@@ -11,6 +11,8 @@ import pytest
 
 from dmc_mapping.cli import main
 
+pytestmark = pytest.mark.slow  # minutes of real recordings: not part of the quick run
+
 
 def evaluate(tmp_path, *argv: str) -> dict:
     report = tmp_path / "figures.json"
@@ -50,7 +52,6 @@ def test_nordland_summer_map_winter_queries(tmp_path, nordland, sequence):
         assert figures["recall_at_1"] > single["recall_at_1"]
 
 
-@pytest.mark.slow
 def test_nordland_tracking_without_a_prior_keeps_most_of_the_known_prior_recall(tmp_path, nordland):
     common = ("--frames", str(nordland / "summer"), "--query-frames", str(nordland / "winter"),
               "--tolerance-frames", "1", "--window", "100", "--patchnorm", "64", "32", "16", "--patchnorm-clahe")
@@ -71,7 +72,6 @@ def test_corridor_with_its_ground_truth(tmp_path, corridor):
 
 
 @pytest.mark.real_weights
-@pytest.mark.slow
 def test_corridor_with_resnet152_gem(tmp_path, corridor):
     pytest.importorskip("resmem")
     figures = evaluate(

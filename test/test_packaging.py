@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # a real colcon build into a temporary prefix: not part of the quick run
+
 PACKAGE = "dmc_mapping"
 NODE_EXECUTABLES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
 EXECUTABLES = (*NODE_EXECUTABLES, "dmc-mapping")
