@@ -429,13 +429,15 @@ def test_the_pose_is_carried_to_the_newest_odometry_and_map_to_odom_corrects_it(
     harness = harness_factory(map_path=str(path), window=10.0, pose_stddev_m=1.0, odom_drift=0.1)
     corrections: list[TransformStamped] = []
     harness.probe.create_subscription(TransformStamped, "localizer/map_to_odom", corrections.append, RESULT_QOS)
-    harness.start()
+    node = harness.start()
     stamp = track(harness, range(10, 18), 70_000_000_000)
     assert harness.wait_for(lambda: corrections)  # tracking is confident by now
     # The robot drives 3 m on between the next frame's exposure and its processing.
     query_stamp, now = stamp + 100_000_000, stamp + 600_000_000
+    received = node._stats.get("odom_in")
     harness.publish_odometry(query_stamp, 36.0)
     harness.publish_odometry(now, 39.0)
+    assert harness.wait_for(lambda: node._stats.get("odom_in") == received + 2)  # before the frame, not after it
     harness.camera.publish(rgb_to_image(noisy(place_image(18), 99), Header(stamp=ns_to_stamp(query_stamp))))
     pose = pose_at(harness, now)  # stamped with the odometry it was carried to, not the image
     assert pose.header.frame_id == "map"
