@@ -281,8 +281,3 @@ class RouteFilter:
         wanted[np.asarray(rows, dtype=np.int64)] = True
         return float(self._belief[wanted[self.cell_row]].sum())
 
-    def mass_within(self, path_position: float, half_width_m: float) -> float:
-        """Belief within +-half_width_m of a path position."""
-        lo = int(np.searchsorted(self.centres, path_position - half_width_m, side="left"))
-        hi = int(np.searchsorted(self.centres, path_position + half_width_m, side="right"))
-        return float(self._belief[lo:hi].sum())

@@ -37,7 +37,6 @@ KEYFRAME_INFO_KEYS = (
     "qx", "qy", "qz", "qw", "path_position",
 )
 
-ImageFormat = Literal["png", "jpeg", "zstd"]
 IMAGE_FORMATS: tuple[str, ...] = ("png", "jpeg", "zstd")
 OpenMode = Literal["read", "append", "create"]
 
@@ -381,10 +380,6 @@ class VisualMap:
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
-
-    @property
-    def closed(self) -> bool:
-        return self._conn is None
 
     def _connection(self) -> sqlite3.Connection:
         if self._conn is None:

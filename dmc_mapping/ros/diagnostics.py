@@ -154,9 +154,6 @@ class NodeStatistics:
             if key == "frames_in":
                 self._last_input_s = time.monotonic()
 
-    def add_rule(self, rule: HealthRule) -> None:
-        self._rules.append(rule)
-
     def set(self, key: str, value: object) -> None:
         with self._lock:
             self._gauges[key] = value
