@@ -16,9 +16,19 @@ import statistics
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+from tqdm import tqdm
+
+from dmc_mapping.core.scene_retrieval import read_class_folders
+from dmc_mapping.datasets.bag_io import BagError, iter_images
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import CheckpointError
+from dmc_mapping.models.engine import resolve_device
+from dmc_mapping.models.inference_backends import resolve_backend
+from dmc_mapping.models.quantization import BUDGET, compare, measure
+from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer
+from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
 
 GOAL_SPEEDUP = 2.0
 VARIANTS = (("torch", "fp32"), ("openvino", "fp32"), ("onnxruntime", "fp32"), ("openvino", "int8"))
@@ -30,14 +40,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="reference classes for the top-1 agreement (default: %(default)s)")  # fmt: skip
     parser.add_argument("--frames", type=int, default=8, help="frames per round (evenly spread over the bag)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (after one warm-up frame)")
-    parser.add_argument("--device", default="cpu", help="cpu | cuda (cuda: torch only)")
-    parser.add_argument("--threads", type=int, default=2, help="inference threads of every backend")
+    add_model_arguments(parser, ModelOption.DEVICE | ModelOption.THREADS)  # on CUDA only torch runs
     parser.add_argument("--json", dest="json_out", type=Path, help="write the figures to this JSON file")
 
 
 def _frames(bag: Path, count: int) -> list[np.ndarray]:
-    from dmc_mapping.datasets.bag_io import iter_images
-
     frames = [rgb for _, rgb in iter_images(bag)]
     if not frames:
         raise ValueError(f"bag {bag} has no images")
@@ -45,16 +52,15 @@ def _frames(bag: Path, count: int) -> list[np.ndarray]:
     return [frames[i] for i in picks]
 
 
-def _load_variants(device: str, threads: int) -> tuple[dict[tuple[str, str], Any], dict[tuple[str, str], str]]:
+def _load_variants(model: ModelSettings) -> tuple[dict[tuple[str, str], ResMemScorer], dict[tuple[str, str], str]]:
     """Scorers (engine + ResMem head) per variant; the variants that cannot run here, with why."""
-    from dmc_mapping.models.inference_backends import resolve_backend
-    from dmc_mapping.models.resmem import get_resmem_scorer
-
+    device_type = resolve_device(model.device).type
     scorers, unavailable = {}, {}
     for backend, precision in VARIANTS:
         try:
-            resolve_backend(backend, "cuda" if device.startswith("cuda") else "cpu")
-            scorers[(backend, precision)] = get_resmem_scorer(device, threads, backend=backend, precision=precision)
+            resolve_backend(backend, device_type)
+            scorers[(backend, precision)] = get_resmem_scorer(model.device, model.threads, backend=backend,
+                                                              precision=precision)  # fmt: skip
         except (ValueError, RuntimeError) as error:
             unavailable[(backend, precision)] = str(error)
     return scorers, unavailable
@@ -64,21 +70,13 @@ def run(args: argparse.Namespace) -> int:
     if args.frames < 1 or args.rounds < 1:
         print("dmc-mapping bench inference: --frames and --rounds must be >= 1", file=sys.stderr)
         return 2
-    from tqdm import tqdm
-
-    from dmc_mapping.core.scene_retrieval import read_class_folders
-    from dmc_mapping.datasets.bag_io import BagError
-    from dmc_mapping.models.backbones import CheckpointError
-    from dmc_mapping.models.inference_backends import resolve_backend
-    from dmc_mapping.models.quantization import BUDGET, compare, measure
-    from dmc_mapping.models.torch_thread import set_torch_threads
-
+    model = ModelSettings.from_args(args)
     try:
-        if args.threads > 0:
-            set_torch_threads(args.threads)
+        if model.threads > 0:
+            set_torch_threads(model.threads)
         frames = _frames(args.bag, args.frames + 1)
         references = read_class_folders(args.scene_classes).images if args.scene_classes.is_dir() else None
-        scorers, unavailable = _load_variants(args.device, args.threads)
+        scorers, unavailable = _load_variants(model)
     except (ValueError, RuntimeError, OSError, BagError, CheckpointError) as error:
         print(f"dmc-mapping bench inference: {error}", file=sys.stderr)
         return 2
@@ -124,13 +122,13 @@ def run(args: argparse.Namespace) -> int:
         "default": {"backend": default[0], "precision": default[1]},
         "backends": rows,
         "conditions": {
-            "frames": len(timed), "rounds": args.rounds, "bag": str(args.bag), "device": str(args.device),
-            "threads": args.threads, "budget": BUDGET.__dict__, "goal_default_speedup": GOAL_SPEEDUP,
+            "frames": len(timed), "rounds": args.rounds, "bag": str(args.bag), "device": device_type,
+            "threads": torch_threads(), "budget": BUDGET.__dict__, "goal_default_speedup": GOAL_SPEEDUP,
         },
     }
 
     print(f"inference, ResNet-152 trunk + ResMem head per frame, {len(timed)} frames x {args.rounds} rounds, "
-          f"{args.threads} threads, {args.device}:")  # fmt: skip
+          f"{torch_threads()} threads, {device_type}:")  # fmt: skip
     print(f"  {'backend':<12} {'prec':<5} {'ms/frame':>9} {'x torch':>8} {'cos p5':>8} {'|dM| p95':>9} {'top-1':>6}  budget")
     for row in rows:
         if row["ms_per_frame"] is None:

@@ -18,10 +18,14 @@ import statistics
 import time
 from pathlib import Path
 
+import faiss
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, PatchNormDescriber, Prior, SearchParams
 from dmc_mapping.core.route_filter import RouteFilter
+from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.descriptors import CnnDescriber
 
 GOAL_WINDOWED_MS = 2.0
 GOAL_GLOBAL_MS = 20.0
@@ -94,8 +98,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--window", type=int, default=100, help="windowed search width (keyframes)")
     parser.add_argument("--sequence", type=int, default=10, help="also time sequence matching of this length (1 = off)")
     parser.add_argument("--cnn", action="store_true", help="also time the ResNet-152 GeM descriptor (loads weights)")
-    parser.add_argument("--device", default="cpu", help="device of the cnn descriptor")
-    parser.add_argument("--threads", type=int, default=2, help="torch threads for the cnn descriptor")
+    cnn = parser.add_argument_group("with --cnn: the network of the cnn descriptor (torch, as its figures were measured)")
+    add_model_arguments(cnn, ModelOption.DEVICE | ModelOption.THREADS, TORCH_REFERENCE)
     parser.add_argument("--faiss-threads", type=int, default=1,
                         help="faiss OpenMP threads (0 = faiss default; one query gains little from more)")
     parser.add_argument("--seed", type=int, default=0)
@@ -106,19 +110,13 @@ def run(args: argparse.Namespace) -> int:
     if args.dim < 1 or args.queries < 1 or any(size < args.window + 2 for size in args.sizes):
         print("bench localizer: --dim and --queries must be >= 1 and every size larger than --window")
         return 2
-    from tqdm import tqdm
-
     rng = np.random.default_rng(args.seed)
     frames = [rng.integers(0, 256, size=(480, 640, 3), dtype=np.uint8) for _ in range(10)]
     descriptor_ms = {"patchnorm-64x32-8": time_descriptor(PatchNormDescriber(), frames)}
     if args.cnn:
-        from dmc_mapping.models.descriptors import CnnDescriber
-
-        cnn = CnnDescriber(device=args.device, threads=args.threads)
+        model = ModelSettings.from_args(args, TORCH_REFERENCE)
+        cnn = CnnDescriber(device=model.device, threads=model.threads, backend=model.inference_backend)
         descriptor_ms[cnn.name] = time_descriptor(cnn, frames[:3])
-
-    import faiss
-
     if args.faiss_threads > 0:
         faiss.omp_set_num_threads(args.faiss_threads)
     windowed = SearchParams(prior=Prior.KNOWN, window=args.window)

@@ -15,7 +15,9 @@ import tempfile
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.sampling import KeyframeSampler, Observation, SamplerParams
 from dmc_mapping.core.visual_map import IMAGE_FORMATS, Keyframe, VisualMap
@@ -37,8 +39,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def camera_like_image(seed: int = 0) -> np.ndarray:
     """A deterministic 640x480 RGB frame that compresses like a camera image (smooth regions, edges,
     sensor noise), not like white noise (incompressible) or a flat colour (trivially compressible)."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH].astype(np.float32)
     image = np.stack([120 + 80 * np.sin(xx / 90.0), 100 + 60 * np.cos(yy / 70.0), 90 + 0.2 * xx], axis=-1)
@@ -52,8 +52,6 @@ def camera_like_image(seed: int = 0) -> np.ndarray:
 
 
 def _load_image(path: Path) -> np.ndarray:
-    import cv2
-
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None:
         raise ValueError(f"{path}: not a readable image")
@@ -92,8 +90,6 @@ def bench_decide(frames: int) -> dict[str, float]:
 
 
 def bench_append(image: np.ndarray, image_format: str, frames: int, folder: Path, progress: bool) -> dict[str, float]:
-    from tqdm import tqdm
-
     sampler = KeyframeSampler(SamplerParams())
     observations = _observations(frames, seed=2)
     samples = []
@@ -119,8 +115,6 @@ def bench_append(image: np.ndarray, image_format: str, frames: int, folder: Path
 
 def bench_png_settings(image: np.ndarray, repeats: int = 20) -> list[dict[str, object]]:
     """Encode-only cost and size of PNG settings, to choose the store's default."""
-    import cv2
-
     bgr = cv2.cvtColor(image, cv2.COLOR_RGB2BGR)
     settings = {
         "level 1 (adaptive filters)": [cv2.IMWRITE_PNG_COMPRESSION, 1],

@@ -15,9 +15,19 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
-from dmc_mapping.models.inference_backends import add_inference_arguments
+from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
+from dmc_mapping.core.memorability import MemorabilityParams, local_entropy, staticity
+from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import CheckpointError
+from dmc_mapping.models.detection import TorchvisionDetector
+from dmc_mapping.models.engine import InferenceEngine, TrunkOutput
+from dmc_mapping.models.heads import SceneEmbedder
+from dmc_mapping.models.resmem import get_resmem_scorer
+from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
 
 GOAL_SHARED_OVER_RESMEM = 1.15
 
@@ -26,9 +36,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=10, help="frames timed per variant (after one warm-up)")
     parser.add_argument("--width", type=int, default=640, help="width of the generated frames")
     parser.add_argument("--height", type=int, default=480, help="height of the generated frames")
-    parser.add_argument("--device", default="cpu", help="auto | cpu | cuda")
-    parser.add_argument("--threads", type=int, default=2, help="torch intra-op threads (0: torch's default)")
-    add_inference_arguments(parser, default_backend="torch")  # torch: figures comparable with earlier runs
+    # the ResMem network on the default backbone; torch by default: figures comparable with earlier runs
+    add_model_arguments(parser, ModelOption.DEVICE | ModelOption.THREADS | ModelOption.INFERENCE, TORCH_REFERENCE)
     parser.add_argument("--references", type=int, default=100, help="scene reference embeddings to score against")
     parser.add_argument("--detector-weights", default="", help="also time the torchvision detector with this file")
     parser.add_argument("--json", dest="json_out", help="write the figures to this JSON file")
@@ -36,8 +45,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def synthetic_frames(count: int, height: int, width: int, seed: int = 0) -> list[np.ndarray]:
     """Camera-like frames (smooth structure plus noise), so entropy and HOG see texture, not white noise."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     frames = []
     for _ in range(count):
@@ -62,20 +69,12 @@ def run(args: argparse.Namespace) -> int:
     if args.frames < 1:
         print("dmc-mapping bench memorability: --frames must be >= 1", file=sys.stderr)
         return 2
-    from tqdm import tqdm
-
-    from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
-    from dmc_mapping.core.memorability import MemorabilityParams, local_entropy, staticity
-    from dmc_mapping.models.backbones import CheckpointError
-    from dmc_mapping.models.engine import InferenceEngine
-    from dmc_mapping.models.heads import SceneEmbedder
-    from dmc_mapping.models.resmem import get_resmem_scorer
-    from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
-
-    if args.threads > 0:
-        set_torch_threads(args.threads)
+    model = ModelSettings.from_args(args, TORCH_REFERENCE)
+    if model.threads > 0:
+        set_torch_threads(model.threads)
     try:
-        scorer = get_resmem_scorer(args.device, args.threads, backend=args.inference_backend, precision=args.precision)
+        scorer = get_resmem_scorer(model.device, model.threads, backend=model.inference_backend,
+                                   precision=model.precision)  # fmt: skip
     except (CheckpointError, ValueError, RuntimeError) as error:
         print(f"dmc-mapping bench memorability: {error}", file=sys.stderr)
         return 1
@@ -89,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     references = np.random.default_rng(1).normal(size=(args.references, shared.feature_dim)).astype(np.float32)
     references /= np.linalg.norm(references, axis=1, keepdims=True)
 
-    def classify(trunk) -> float:
+    def classify(trunk: TrunkOutput) -> float:
         embedding = embedder(trunk.pooled)
         return float(np.linalg.norm(references - embedding, axis=1).mean())  # the mean-distance rule's cost
 
@@ -97,8 +96,6 @@ def run(args: argparse.Namespace) -> int:
     hog = HogPeopleDetector() if hog_available() else None
     torchvision_detector = None
     if args.detector_weights:
-        from dmc_mapping.models.detection import TorchvisionDetector
-
         torchvision_detector = TorchvisionDetector.from_file(args.detector_weights, device=shared.device)
 
     frames = synthetic_frames(args.frames + 1, args.height, args.width)

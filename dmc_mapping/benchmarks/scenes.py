@@ -11,26 +11,30 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
+import platform
 import statistics
 import sys
 import time
 from collections.abc import Callable
 
 import numpy as np
+import torch
 
 from dmc_mapping.core.scene_retrieval import Aggregation, ReferenceClasses, Rejection, RetrievalParams, SceneClassifier
-from dmc_mapping.models.inference_backends import add_inference_arguments
+from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import CheckpointError
+from dmc_mapping.models.engine import InferenceEngine, get_engine
+from dmc_mapping.models.heads import ProjectionHead, SceneEmbedder
+from dmc_mapping.models.torch_thread import torch_threads
 
 WIDTH, HEIGHT = 640, 480
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | torchvision:<arch> | tiny")
-    parser.add_argument("--checkpoint-path", default="")
-    parser.add_argument("--preprocessing", default="resmem", choices=("resmem", "imagenet"))
+    # torch by default: figures comparable with earlier runs; every device of --devices in one run
+    shown = ModelOption.BACKBONE | ModelOption.CHECKPOINT | ModelOption.PREPROCESSING | ModelOption.THREADS
+    add_model_arguments(parser, shown | ModelOption.INFERENCE, TORCH_REFERENCE)
     parser.add_argument("--devices", default="auto", help="comma-separated: cpu,cuda; auto = cpu plus cuda when present")
-    parser.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch's default)")
-    add_inference_arguments(parser, default_backend="torch")  # torch: figures comparable with earlier runs
     parser.add_argument("--repeats", type=int, default=3, help="timed repetitions per batch size (median reported)")
     parser.add_argument("--classes", type=int, default=5)
     parser.add_argument("--references", type=int, default=100, help="references per class")
@@ -50,12 +54,8 @@ def _median_ms(work: Callable[[], object], repeats: int, synchronize: Callable[[
     return 1000.0 * statistics.median(times)
 
 
-def bench_embedding(engine, repeats: int, head_dim: int) -> dict[str, float]:
+def bench_embedding(engine: InferenceEngine, repeats: int, head_dim: int) -> dict[str, float]:
     """ms per frame: preprocessing alone, and preprocessing + trunk + head, at batch 1 and 8."""
-    import torch
-
-    from dmc_mapping.models.heads import ProjectionHead, SceneEmbedder
-
     rng = np.random.default_rng(0)
     frames = [rng.integers(0, 256, (HEIGHT, WIDTH, 3), dtype=np.uint8) for _ in range(8)]
     embedder = SceneEmbedder(ProjectionHead(engine.feature_dim, head_dim), engine.device)
@@ -106,29 +106,20 @@ def bench_classification(classes: int, references: int, dims: tuple[int, ...]) -
 
 
 def _devices(text: str) -> list[str]:
-    import torch
-
     if text == "auto":
         return ["cpu", "cuda"] if torch.cuda.is_available() else ["cpu"]
     return [d.strip() for d in text.split(",") if d.strip()]
 
 
 def run(args: argparse.Namespace) -> int:
-    import platform
-
-    import torch
-
-    from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
-    from dmc_mapping.models.engine import get_engine
-    from dmc_mapping.models.torch_thread import torch_threads
-
     if args.repeats < 1:
         print("bench scenes: --repeats must be >= 1", file=sys.stderr)
         return 2
-    spec = BackboneSpec(args.backbone, args.checkpoint_path)
+    model = ModelSettings.from_args(args, TORCH_REFERENCE)
+    spec = model.backbone_spec
     report: dict[str, object] = {
         "backbone": spec.describe(),
-        "preprocessing": args.preprocessing,
+        "preprocessing": model.preprocessing,
         "frame": f"{WIDTH}x{HEIGHT}",
         "machine": platform.processor() or platform.machine(),
         "torch_threads": None,
@@ -137,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     feature_dim = args.feature_dim
     try:
         for device in [] if args.no_embedding else _devices(args.devices):
-            engine = get_engine(spec, args.preprocessing, device, args.threads, args.inference_backend, args.precision)
+            engine = get_engine(spec, model.preprocessing, device, model.threads, model.inference_backend, model.precision)
             report["torch_threads"] = torch_threads()
             report.setdefault("inference_backend", {})[str(engine.device)] = f"{engine.backend} {engine.precision}"  # type: ignore[index]
             name = torch.cuda.get_device_name(engine.device) if engine.device.type == "cuda" else "cpu"
