@@ -21,7 +21,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -294,11 +294,7 @@ def cache_for_bags(bags_dir: Path, out_dir: Path, model: ModelSettings = ModelSe
     if not bags:
         raise ValueError(f"{bags_dir} has no traversal_* bags (make them with: dmc-mapping synth --out {bags_dir})")
     classes = bags_dir / "scene_classes"
-    producers = NetworkProducers(CacheSettings(
-        backbone=model.backbone, checkpoint_path=model.checkpoint_path, head_path=model.head_path,
-        preprocessing=model.preprocessing, device=model.device, threads=model.threads,
-        inference_backend=model.inference_backend, precision=model.precision, resmem=resmem,
-    ))  # fmt: skip
+    producers = NetworkProducers(CacheSettings(**asdict(model), resmem=resmem))
     path = out_dir / "cache.npz"
     if path.is_file():
         cache = ScoreCache.load(path)

@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from dmc_mapping.core.localization import Metric, PatchNormDescriber, PatchNormParams, l2_normalise
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
 from dmc_mapping.models.torch_thread import on_torch_thread
 
 if TYPE_CHECKING:
@@ -46,7 +47,7 @@ def _slug(text: str) -> str:
 
 @dataclass(frozen=True)
 class CnnDescriptorParams:
-    backbone: str = "resnet152_imagenet"
+    backbone: str = DEFAULT_BACKBONE
     checkpoint_path: str = ""
     layers: tuple[str, ...] = ("layer4",)
     gem_p: float = 3.0
@@ -94,8 +95,7 @@ class CnnDescriber:
         self.name = params.name
         self.metric = Metric(params.metric)
         if engine is None:
-            from dmc_mapping.models.backbones import BackboneSpec
-            from dmc_mapping.models.engine import get_engine
+            from dmc_mapping.models.engine import get_engine  # torch: only for a cnn describer
 
             spec = BackboneSpec(params.backbone, params.checkpoint_path)
             engine = get_engine(spec, params.preprocessing, device, threads, backend, precision)

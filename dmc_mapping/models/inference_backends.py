@@ -14,7 +14,6 @@ Every call of a runner happens on the torch thread (the engine's and scorer's me
 
 from __future__ import annotations
 
-import argparse
 import pathlib
 import tempfile
 import warnings
@@ -66,18 +65,6 @@ def check_precision(backend: str, precision: str) -> str:
     if name == "int8" and backend != "openvino":
         raise ValueError(f"precision int8 needs the openvino backend, not {backend}")
     return name
-
-
-def add_inference_arguments(parser: argparse.ArgumentParser, default_backend: str = "auto") -> None:
-    """``--inference-backend`` and ``--precision`` for a command that runs the networks."""
-    parser.add_argument(
-        "--inference-backend", default=default_backend, choices=BACKENDS,
-        help="auto: OpenVINO on the CPU, torch on CUDA; torch is the reference (default: %(default)s)",
-    )  # fmt: skip
-    parser.add_argument(
-        "--precision", default="fp32", choices=PRECISIONS,
-        help="int8: the NNCF-quantized OpenVINO trunk built by export-models, if it met its accuracy budget",
-    )  # fmt: skip
 
 
 class GraphRunner(Protocol):
