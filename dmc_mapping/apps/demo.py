@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -38,7 +39,7 @@ from dmc_mapping.evaluation.demo_figures import (
     summarize_demo,
     write_details,
 )
-from dmc_mapping.models.inference_backends import BACKENDS
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -66,6 +67,9 @@ DIAGNOSTICS_WAIT_S = 5.0
 #: nearly every frame. threshold_S is ``--threshold-s``.
 DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.75, "dist_min": 2.0, "dist_max": 20.0}
 DEMO_THRESHOLD_S = 0.38
+#: the nodes' networks: the defaults of every command (model_options); the demo shows --backbone,
+#: --device and --inference-backend of them
+DEMO_MODEL = ModelSettings()
 
 
 class DemoError(RuntimeError):
@@ -79,9 +83,7 @@ class DemoConfig:
     bags: Path = Path("bags")
     map_path: Path = Path("maps/demo.db")
     json_path: Path | None = None
-    backbone: str = "resnet152_imagenet"
-    device: str = "auto"
-    inference_backend: str = "auto"  # the nodes' inference_backend (models.inference_backends)
+    model: ModelSettings = DEMO_MODEL
     descriptor: str = "patchnorm"
     tolerance_m: float = 10.0
     map_traversal: str = "traversal_0"
@@ -92,12 +94,12 @@ class DemoConfig:
     quiet: bool = False
 
     def validate(self) -> None:
-        if self.backbone not in BACKBONES:
-            raise DemoError(f"backbone {self.backbone!r} is not one of {', '.join(BACKBONES)}")
+        if self.model.backbone not in BACKBONES:  # tiny, or the ResNet-152 that ResMem shares
+            raise DemoError(f"backbone {self.model.backbone!r} is not one of {', '.join(BACKBONES)}")
         if self.descriptor not in DESCRIPTORS:
             raise DemoError(f"descriptor {self.descriptor!r} is not one of {', '.join(DESCRIPTORS)}")
-        if self.device not in DEVICES:
-            raise DemoError(f"device {self.device!r} is not one of {', '.join(DEVICES)}")
+        if self.model.device not in DEVICES and not re.fullmatch(r"cuda:\d+", self.model.device):
+            raise DemoError(f"device {self.model.device!r} is not one of {', '.join(DEVICES)}")
         if not (math.isfinite(self.threshold_s) and self.threshold_s >= 0):
             raise DemoError(f"--threshold-s {self.threshold_s} must be a number >= 0 (a scene distance)")
         if not (math.isfinite(self.tolerance_m) and self.tolerance_m > 0):
@@ -123,20 +125,20 @@ def node_overrides(config: DemoConfig, sample: SampleSet) -> dict[str, dict[str,
     from dmc_mapping.core.dynamic_objects import hog_available
 
     inputs = {"image_topic": sample.image_topic, "image_transport": sample.image_transport}
-    networks = {"device": config.device, "inference_backend": config.inference_backend}
+    networks = {"device": config.model.device, "inference_backend": config.model.inference_backend}
     memorability: dict[str, object] = {**inputs, **networks}
-    if config.backbone == "tiny":
+    if config.model.backbone == "tiny":
         memorability["w_memorability"] = 0.0
     if config.params_file is None and not hog_available():
         memorability["detector"] = "none"  # staticity off, said once in the summary rather than as an error
     return {
         "scene_classifier_node": {**inputs, "scene_classes_dir": str(sample.scene_classes),
-                                  "backbone": config.backbone, **networks},
+                                  "backbone": config.model.backbone, **networks},
         "memorability_node": memorability,
         "dmc_mapper_node": {**inputs, "map_path": str(config.map_path), "map_mode": "create",
                             "join_timeout_s": JOIN_TIMEOUT_S, "join_max_frames": 1000, **sampler_settings(config)},
         "localizer_node": {**inputs, "map_path": str(config.map_path), "descriptor": config.descriptor,
-                           "cnn_backbone": config.backbone, **networks, "map_retry_s": 3600.0},
+                           "cnn_backbone": config.model.backbone, **networks, "map_retry_s": 3600.0},
     }
 
 
@@ -158,10 +160,10 @@ def shared_engine(config: DemoConfig) -> InferenceEngine | None:
     chosen other settings (asking would build another engine)."""
     if config.params_file is not None:
         return None
-    from dmc_mapping.models.backbones import BackboneSpec
     from dmc_mapping.models.engine import get_engine
 
-    return get_engine(BackboneSpec(config.backbone), "resmem", config.device, backend=config.inference_backend)
+    model = config.model
+    return get_engine(model.backbone_spec, "resmem", model.device, backend=model.inference_backend)
 
 
 def check_classifier(diagnostics: DiagnosticsWatcher) -> None:
@@ -256,7 +258,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
     with RosHarness("dmc_demo", ros_args) as harness:
         diagnostics = harness.watch_diagnostics()
         started = time.monotonic()
-        log(f"starting the scene classifier ({config.backbone}), memorability and mapper nodes ...")
+        log(f"starting the scene classifier ({config.model.backbone}), memorability and mapper nodes ...")
         workers = []
         try:
             for name in ("scene_classifier_node", "memorability_node", "dmc_mapper_node"):
@@ -288,7 +290,7 @@ def run_demo(config: DemoConfig, log: Callable[[str], None] = print) -> dict[str
         baseline = replay_phase(harness, sample.query_bag, MATCH_TOPIC, "localize against the distance map",
                                 config.quiet)  # fmt: skip
         timings["baseline_localization_s"] = baseline.seconds
-    run_description = {"backbone": config.backbone, "descriptor": config.descriptor,
+    run_description = {"backbone": config.model.backbone, "descriptor": config.descriptor,
                        "map_traversal": str(sample.map_bag), "query_traversal": str(sample.query_bag),
                        "sampler": sampler_settings(config)}  # fmt: skip
     figures = summarize_demo(config.map_path, config.tolerance_m, truth_map, truth_query, mapping, localizing,
@@ -315,11 +317,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--map", dest="map_path", type=Path, default=d.map_path,
                         help="map store to build; replaced on every run (default %(default)s)")
     parser.add_argument("--json", dest="json_path", type=Path, default=None, help="write the figures as JSON here")
-    parser.add_argument("--backbone", choices=BACKBONES, default=d.backbone,
-                        help="scene-retrieval network (tiny: random test network, ResMem off) (default %(default)s)")
-    parser.add_argument("--device", choices=DEVICES, default=d.device, help="inference device (default %(default)s)")
-    parser.add_argument("--inference-backend", choices=BACKENDS, default=d.inference_backend,
-                        help="what runs the networks (default %(default)s: OpenVINO on a CPU; docs/inference.md)")
+    # the demo runs resnet152_imagenet or tiny (a random test network, ResMem off): DemoConfig.validate
+    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.DEVICE | ModelOption.INFERENCE_BACKEND, DEMO_MODEL)
     parser.add_argument("--descriptor", choices=DESCRIPTORS, default=d.descriptor,
                         help="localization descriptor (default %(default)s)")
     parser.add_argument("--tolerance-m", type=float, default=d.tolerance_m,
@@ -337,8 +336,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    config = DemoConfig(bags=args.bags, map_path=args.map_path, json_path=args.json_path, backbone=args.backbone,
-                        device=args.device, inference_backend=args.inference_backend, descriptor=args.descriptor,
+    config = DemoConfig(bags=args.bags, map_path=args.map_path, json_path=args.json_path,
+                        model=ModelSettings.from_args(args, DEMO_MODEL), descriptor=args.descriptor,
                         tolerance_m=args.tolerance_m,
                         map_traversal=args.map_traversal, query_traversal=args.query_traversal,
                         params_file=args.params_file, threshold_s=args.threshold_s, details_dir=args.details_dir,

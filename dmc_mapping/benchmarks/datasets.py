@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from dmc_mapping.model_options import ModelOption, add_model_arguments
+
 WIDTH, HEIGHT = 640, 480
 
 
@@ -38,8 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-replay", action="store_true", help="conversion only (no DDS)")
     parser.add_argument("--engine", choices=("local", "ray"), help="also time evaluate cache on the JPEG bag: "
                         "local, or local against Ray with 1 and 2 workers")
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="evaluate cache's backbone (tiny: a quick run)")
-    parser.add_argument("--device", default="auto", help="evaluate cache's device: auto | cpu | cuda")
+    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.DEVICE)  # evaluate cache's (tiny: a quick run)
     parser.add_argument("--chunk-frames", type=int, default=16, help="images per Ray chunk (default %(default)s)")
     parser.add_argument("--address", default="", help="Ray cluster for the Ray runs (default: a Ray instance here)")
     parser.add_argument("--rounds", type=int, default=3, help="rounds of evaluate cache runs, order rotated "

@@ -44,15 +44,18 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from tqdm import tqdm
 
 from dmc_mapping.benchmarks import process_memory_mb
+from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
 OVERHEAD_GOAL = 0.9
+#: torch first (the reference of every run), two torch threads for the one-process run and the networks alone
+MODEL_DEFAULTS = replace(TORCH_REFERENCE, threads=2)
 NODE_MODULES = {
     "scene_classifier_node": "dmc_mapping.nodes.scene_classifier_node",
     "memorability_node": "dmc_mapping.nodes.memorability_node",
@@ -428,18 +431,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scene-classes", type=Path, default=Path("bags/scene_classes"))
     parser.add_argument("--frames", type=int, default=20, help="timed frames per round (default %(default)s)")
     parser.add_argument("--warmup", type=int, default=3, help="untimed frames replayed first (default %(default)s)")
-    parser.add_argument("--backbone", default="resnet152_imagenet", help="resnet152_imagenet | tiny (ResMem off)")
-    parser.add_argument("--device", default="auto", help="auto | cpu | cuda")
     parser.add_argument("--rounds", type=int, default=5,
                         help="rounds of networks alone then pipeline, alternating (default %(default)s)")
-    parser.add_argument("--threads", type=int, default=2,
-                        help="torch threads of the one-process run and the networks alone (default %(default)s)")
+    # --threads: of the one-process run and the networks alone; --inference-backend not torch: the
+    # one-process rounds run on torch, then on this backend; --backbone tiny: ResMem off
+    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.DEVICE | ModelOption.THREADS
+                        | ModelOption.INFERENCE_BACKEND, MODEL_DEFAULTS)  # fmt: skip
     parser.add_argument("--separate-threads", type=int, default=0,
                         help="torch threads of each network node in separate processes (default: --threads / 2)")
     parser.add_argument("--no-separate", action="store_true", help="skip the separate-process run")
     parser.add_argument("--timeout-s", type=float, default=120.0, help="lock-step and result-join timeout per frame")
-    parser.add_argument("--inference-backend", default="torch", choices=("torch", "auto", "openvino", "onnxruntime"),
-                        help="not torch: the one-process rounds run on torch, then on this backend (default %(default)s)")
     parser.add_argument("--json", type=Path, help="write the figures here")
 
 
@@ -451,11 +452,12 @@ def run(args: argparse.Namespace) -> int:
     from dmc_mapping.models.inference_backends import resolve_backend
     from dmc_mapping.models.torch_thread import set_torch_threads
 
+    model = ModelSettings.from_args(args, MODEL_DEFAULTS)
     try:
-        backend = resolve_backend(args.inference_backend, resolve_device(args.device).type)
-        settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, args.backbone, args.device,
-                                 args.threads, args.rounds, args.separate_threads, not args.no_separate, args.timeout_s,
-                                 backend)  # fmt: skip
+        backend = resolve_backend(model.inference_backend, resolve_device(model.device).type)
+        settings = BenchSettings(args.bag, args.scene_classes, args.frames, args.warmup, model.backbone, model.device,
+                                 model.threads, args.rounds, args.separate_threads, not args.no_separate,
+                                 args.timeout_s, backend)  # fmt: skip
         settings.validate()
         if backend != "torch" and (missing := nodes_missing_backend_parameter()):
             raise ValueError(f"{', '.join(missing)} declare no inference_backend parameter: they would run torch, "

@@ -29,7 +29,7 @@ import sys
 import tempfile
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from tqdm import tqdm
 
 from dmc_mapping.benchmarks import process_memory_mb
 from dmc_mapping.datasets.convert import size_argument
+from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
 DEFAULT_CLASSES = Path("bags/scene_classes")
@@ -47,6 +48,8 @@ DEFAULT_FRAMES_BAG = Path("bags/traversal_0")
 STARTUP_TIMEOUT_S = 300.0
 #: seconds after the stream ends for the last answers to come
 DRAIN_S = 5.0
+#: the nodes' default networks, two threads each
+MODEL_DEFAULTS = replace(ModelSettings(), threads=2)
 
 
 @dataclass(frozen=True)
@@ -57,11 +60,11 @@ class SoakSettings:
     rate_hz: float = 30.0
     speed_m_s: float = 10.0
     modes: tuple[str, ...] = ("one", "separate")
-    backbone: str = "resnet152_imagenet"
+    backbone: str = MODEL_DEFAULTS.backbone
     scene_classes: Path = DEFAULT_CLASSES
     frames_bag: Path = DEFAULT_FRAMES_BAG
     rss_period_s: float = 10.0
-    threads: int = 2
+    threads: int = MODEL_DEFAULTS.threads
 
     def validate(self) -> None:
         if not self.minutes > 0 or not self.rate_hz > 0 or not self.rss_period_s > 0:
@@ -331,10 +334,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=size_argument, default=(d.width, d.height), help="frame size WxH (default 640x480)")
     parser.add_argument("--rate", type=float, default=d.rate_hz, help="camera rate, Hz (default %(default)s)")
     parser.add_argument("--modes", default=",".join(d.modes), help="one and/or separate (default %(default)s)")
-    parser.add_argument("--backbone", default=d.backbone, help="scene backbone (default %(default)s; tiny for a check)")
     parser.add_argument("--scene-classes", type=Path, default=d.scene_classes, help="scene classes folder")
     parser.add_argument("--rss-period", type=float, default=d.rss_period_s, help="seconds between RSS samples")
-    parser.add_argument("--threads", type=int, default=d.threads, help="torch threads of the network nodes")
+    # the scene classifier's backbone (tiny for a check) and the network nodes' threads
+    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.THREADS, MODEL_DEFAULTS)
     parser.add_argument("--json", type=Path, help="write the figures here")
     parser.add_argument("--publish", action="store_true", help=argparse.SUPPRESS)  # the publisher process
     parser.add_argument("--seconds", type=float, default=60.0, help=argparse.SUPPRESS)
@@ -342,11 +345,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     width, height = args.size
+    model = ModelSettings.from_args(args, MODEL_DEFAULTS)
     try:
         settings = SoakSettings(minutes=args.minutes, width=width, height=height, rate_hz=args.rate,
                                 modes=tuple(m.strip() for m in args.modes.split(",") if m.strip()),
-                                backbone=args.backbone, scene_classes=args.scene_classes,
-                                rss_period_s=args.rss_period, threads=args.threads)  # fmt: skip
+                                backbone=model.backbone, scene_classes=args.scene_classes,
+                                rss_period_s=args.rss_period, threads=model.threads)  # fmt: skip
         settings.validate()
     except ValueError as error:
         print(f"dmc-mapping bench soak: {error}", file=sys.stderr)
