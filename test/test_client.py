@@ -168,17 +168,11 @@ def test_read_map_skips_an_unreadable_keyframe_only_when_asked(tmp_path: Path) -
 
 @pytest.fixture
 def ros() -> Iterator[object]:
-    """One rclpy context and executor per test."""
-    import rclpy
-    from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
+    """One rclpy context and executor per test, which the test spins itself."""
+    from dmc_mapping.ros.harness import RosHarness
 
-    context = Context()
-    rclpy.init(context=context)
-    executor = SingleThreadedExecutor(context=context)
-    yield context, executor
-    executor.shutdown()
-    rclpy.try_shutdown(context=context)
+    with RosHarness("client_test", spin_in_thread=False) as harness:
+        yield harness.context, harness.executor
 
 
 class ContractPublisher:

@@ -8,7 +8,6 @@ and a localizer match), and the map store passes ``PRAGMA integrity_check``.
 
 from __future__ import annotations
 
-import contextlib
 import sqlite3
 import threading
 import time
@@ -19,10 +18,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from nav_msgs.msg import Odometry
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image
@@ -36,6 +33,7 @@ from dmc_mapping.nodes.memorability_node import MemorabilityNode
 from dmc_mapping.nodes.scene_classifier_node import SceneClassifierNode
 from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS
 
@@ -68,14 +66,12 @@ def _map(path: Path) -> Path:
 
 
 @dataclass
-class Pipeline:
-    """The four nodes and a peer in one context, spun on a background thread."""
+class FourNodes:
+    """The four nodes on one ``RosHarness``, whose own node is the peer that feeds and watches them."""
 
     transport: str
     map_path: Path
-    context: rclpy.Context
-    executor: SingleThreadedExecutor
-    peer: Node
+    harness: RosHarness
     nodes: dict[str, Node]
     decisions: dict[int, str] = field(default_factory=dict)  # image stamp -> reason
     decision_values: dict[int, dict[str, str]] = field(default_factory=dict)
@@ -86,6 +82,7 @@ class Pipeline:
 
     def __post_init__(self) -> None:
         self.lock = threading.Lock()
+        self.peer = self.harness.node
         self.peer.create_subscription(DiagnosticArray, "visual_map/decisions", self._on_decision, RESULT_QOS)
         self.peer.create_subscription(DiagnosticArray, "scene_classifier/scene", self._seen(self.scenes), RESULT_QOS)
         self.peer.create_subscription(DiagnosticArray, "memorability/score", self._seen(self.scores), RESULT_QOS)
@@ -96,13 +93,7 @@ class Pipeline:
         self.odometry = self.peer.create_publisher(Odometry, "odom", RELIABLE_SENSOR)
         self.scene_results = self.peer.create_publisher(DiagnosticArray, "scene_classifier/scene", RESULT_QOS)
         self.memorability_results = self.peer.create_publisher(DiagnosticArray, "memorability/score", RESULT_QOS)
-        self.thread = threading.Thread(target=self._spin, daemon=True)
-        self.thread.start()
         assert self.wait(lambda: self.images.get_subscription_count() >= 4 and self.odometry.get_subscription_count() >= 4)
-
-    def _spin(self) -> None:
-        with contextlib.suppress(ExternalShutdownException):
-            self.executor.spin()
 
     def _on_decision(self, msg: DiagnosticArray) -> None:
         _, values = result_values(msg)
@@ -160,7 +151,7 @@ class Pipeline:
         assert self.wait(with_answers), f"no answer for a good frame at {stamp} (decided {stamp in self.decisions})"
         assert self.wait(lambda: stamp in self.matches), "the localizer did not match a good frame"
         assert self.decisions[stamp] not in ("bad_image", "future_stamp"), self.decisions[stamp]
-        assert all(thread.is_alive() for thread in (self.thread,))
+        assert self.harness.is_spinning
         with sqlite3.connect(self.map_path) as connection:
             assert connection.execute("PRAGMA integrity_check").fetchone() == ("ok",)
         return stamp
@@ -172,12 +163,10 @@ class FakeResMem:
 
 
 @pytest.fixture(scope="module", params=["raw", "compressed"])
-def pipeline(request, tmp_path_factory) -> Iterator[Pipeline]:
+def pipeline(request, tmp_path_factory) -> Iterator[FourNodes]:
     transport = request.param
     folder = tmp_path_factory.mktemp(f"fuzz_{transport}")
     map_path = folder / "map.db"
-    context = rclpy.Context()
-    rclpy.init(context=context)
     common = {"image_transport": transport}
     overrides = {
         "scene_classifier_node": {**common, "backbone": "tiny", "device": "cpu",
@@ -189,23 +178,15 @@ def pipeline(request, tmp_path_factory) -> Iterator[Pipeline]:
     }  # fmt: skip
     classes = {"scene_classifier_node": SceneClassifierNode, "memorability_node": MemorabilityNode,
                "dmc_mapper_node": DmcMapperNode, "localizer_node": LocalizerNode}  # fmt: skip
+    harness = RosHarness("fuzz_peer")
     nodes: dict[str, Node] = {}
     for name, cls in classes.items():
         extra = {"memorability_model": FakeResMem()} if cls is MemorabilityNode else {}
-        params = [Parameter(k, value=v) for k, v in overrides[name].items()]
-        nodes[name] = cls(context=context, parameter_overrides=params, **extra)
-    peer = Node("fuzz_peer", context=context)
-    executor = SingleThreadedExecutor(context=context)
-    for node in (*nodes.values(), peer):
-        executor.add_node(node)
-    pipe = Pipeline(transport, map_path, context, executor, peer, nodes)
+        nodes[name] = harness.add_node(cls, overrides[name], **extra)
+    pipe = FourNodes(transport, map_path, harness, nodes)
     pipe.check_alive()
     yield pipe
-    executor.shutdown()
-    for node in (*nodes.values(), peer):
-        node.destroy_node()
-    rclpy.shutdown(context=context)
-    pipe.thread.join(timeout=5)
+    harness.close()
 
 
 # --- images ---------------------------------------------------------------------------------------
@@ -264,7 +245,7 @@ COMPRESSED_CASES: dict[str, tuple[str, bytes]] = {
 }
 
 
-def _assert_bad_image_counted(pipeline: Pipeline, msg: Image | CompressedImage) -> None:
+def _assert_bad_image_counted(pipeline: FourNodes, msg: Image | CompressedImage) -> None:
     before = {name: pipeline.value(name, "skipped_bad_image") for name in ALL_FOUR}
     stamp = stamp_to_ns(msg.header.stamp)
     pipeline.images.publish(msg)
@@ -275,19 +256,19 @@ def _assert_bad_image_counted(pipeline: Pipeline, msg: Image | CompressedImage) 
 
 @pytest.mark.parametrize("pipeline", ["raw"], indirect=True)
 @pytest.mark.parametrize("case", list(RAW_CASES))
-def test_a_bad_raw_image_is_counted_by_every_node_and_answered_by_the_mapper(pipeline: Pipeline, case: str) -> None:
+def test_a_bad_raw_image_is_counted_by_every_node_and_answered_by_the_mapper(pipeline: FourNodes, case: str) -> None:
     _assert_bad_image_counted(pipeline, _raw(pipeline.stamp(), **RAW_CASES[case]))
 
 
 @pytest.mark.parametrize("pipeline", ["compressed"], indirect=True)
 @pytest.mark.parametrize("case", list(COMPRESSED_CASES))
-def test_a_bad_compressed_image_is_counted_by_every_node_and_answered_by_the_mapper(pipeline: Pipeline, case: str) -> None:
+def test_a_bad_compressed_image_is_counted_by_every_node_and_answered_by_the_mapper(pipeline: FourNodes, case: str) -> None:
     fmt, data = COMPRESSED_CASES[case]
     header = Header(stamp=ns_to_stamp(pipeline.stamp()), frame_id="camera")
     _assert_bad_image_counted(pipeline, CompressedImage(header=header, format=fmt, data=data))
 
 
-def test_an_image_an_hour_ahead_is_refused_and_does_not_hold_back_later_frames(pipeline: Pipeline) -> None:
+def test_an_image_an_hour_ahead_is_refused_and_does_not_hold_back_later_frames(pipeline: FourNodes) -> None:
     stamp = pipeline.stamp()
     pipeline.publish_odometry(stamp)
     future = stamp + 3600 * S
@@ -298,7 +279,7 @@ def test_an_image_an_hour_ahead_is_refused_and_does_not_hold_back_later_frames(p
 
 
 @pytest.mark.parametrize(("case", "reason"), [("duplicate", "duplicate_stamp"), ("older", "out_of_order")])
-def test_duplicate_and_out_of_order_frames_are_answered(pipeline: Pipeline, case: str, reason: str) -> None:
+def test_duplicate_and_out_of_order_frames_are_answered(pipeline: FourNodes, case: str, reason: str) -> None:
     pipeline.check_alive()
     last = pipeline.next_stamp_ns
     stamp = last if case == "duplicate" else last - S // 2
@@ -319,7 +300,7 @@ ODOMETRY_CASES: dict[str, tuple[dict[str, float], str]] = {
 
 
 @pytest.mark.parametrize("case", list(ODOMETRY_CASES))
-def test_bad_odometry_is_skipped_and_counted(pipeline: Pipeline, case: str) -> None:
+def test_bad_odometry_is_skipped_and_counted(pipeline: FourNodes, case: str) -> None:
     pose, key = ODOMETRY_CASES[case]
     before = pipeline.value("dmc_mapper_node", key)
     stamp = pipeline.stamp()
@@ -328,7 +309,7 @@ def test_bad_odometry_is_skipped_and_counted(pipeline: Pipeline, case: str) -> N
     pipeline.check_alive()
 
 
-def test_odometry_an_hour_ahead_of_the_clock_is_skipped(pipeline: Pipeline) -> None:
+def test_odometry_an_hour_ahead_of_the_clock_is_skipped(pipeline: FourNodes) -> None:
     before = pipeline.value("dmc_mapper_node", "odom_skipped_future_stamp")
     now = pipeline.nodes["dmc_mapper_node"].get_clock().now().nanoseconds
     pipeline.publish_odometry(now + 3600 * S)
@@ -336,7 +317,7 @@ def test_odometry_an_hour_ahead_of_the_clock_is_skipped(pipeline: Pipeline) -> N
     pipeline.check_alive()
 
 
-def test_one_odometry_sample_from_the_past_is_skipped_as_stale_without_a_restart(pipeline: Pipeline) -> None:
+def test_one_odometry_sample_from_the_past_is_skipped_as_stale_without_a_restart(pipeline: FourNodes) -> None:
     jumps = pipeline.value("dmc_mapper_node", "time_jumps")
     stale = pipeline.value("dmc_mapper_node", "odom_skipped_stale")
     pipeline.publish_odometry(pipeline.next_stamp_ns - 60 * S)
@@ -345,7 +326,7 @@ def test_one_odometry_sample_from_the_past_is_skipped_as_stale_without_a_restart
     assert pipeline.value("dmc_mapper_node", "time_jumps") == jumps
 
 
-def test_time_going_back_for_good_restarts_the_join_not_the_node(pipeline: Pipeline) -> None:
+def test_time_going_back_for_good_restarts_the_join_not_the_node(pipeline: FourNodes) -> None:
     jumps = pipeline.value("dmc_mapper_node", "time_jumps")
     pipeline.next_stamp_ns -= 60 * S  # a bag played again from an earlier point
     for _ in range(3):
@@ -387,7 +368,7 @@ MEMORABILITY_CASES: dict[str, dict[str, str] | None] = {
 
 
 @pytest.mark.parametrize("case", list(SCENE_CASES))
-def test_a_bad_scene_result_is_refused_at_the_boundary(pipeline: Pipeline, case: str) -> None:
+def test_a_bad_scene_result_is_refused_at_the_boundary(pipeline: FourNodes, case: str) -> None:
     before = pipeline.value("dmc_mapper_node", "bad_scene_result")
     message, values = SCENE_CASES[case]
     pipeline.scene_results.publish(_result(pipeline.stamp(), message, values))
@@ -396,14 +377,14 @@ def test_a_bad_scene_result_is_refused_at_the_boundary(pipeline: Pipeline, case:
 
 
 @pytest.mark.parametrize("case", list(MEMORABILITY_CASES))
-def test_a_bad_memorability_result_is_refused_at_the_boundary(pipeline: Pipeline, case: str) -> None:
+def test_a_bad_memorability_result_is_refused_at_the_boundary(pipeline: FourNodes, case: str) -> None:
     before = pipeline.value("dmc_mapper_node", "bad_memorability_result")
     pipeline.memorability_results.publish(_result(pipeline.stamp(), "", MEMORABILITY_CASES[case]))
     assert pipeline.wait(lambda: pipeline.value("dmc_mapper_node", "bad_memorability_result") == before + 1)
     pipeline.check_alive()
 
 
-def test_a_flood_of_future_results_is_refused_and_real_results_still_match(pipeline: Pipeline) -> None:
+def test_a_flood_of_future_results_is_refused_and_real_results_still_match(pipeline: FourNodes) -> None:
     """Whatever of a burst of 1000 the reader's history keeps, every one is refused, none waits."""
     value = lambda key: pipeline.value("dmc_mapper_node", key)  # noqa: E731
     results, refused = value("join_memorability_results"), value("join_future_result")
@@ -418,7 +399,7 @@ def test_a_flood_of_future_results_is_refused_and_real_results_still_match(pipel
     assert latest["memorability"] != "" and latest["missing"] == ""  # decided with its real result
 
 
-def test_a_result_for_a_frame_already_decided_is_counted_late(pipeline: Pipeline) -> None:
+def test_a_result_for_a_frame_already_decided_is_counted_late(pipeline: FourNodes) -> None:
     decided = pipeline.check_alive()
     before = pipeline.value("dmc_mapper_node", "join_late_result")
     pipeline.scene_results.publish(_result(decided, "bright", {"class": "bright", "score": "0.1"}))
@@ -453,7 +434,7 @@ PARAMETER_CASES: dict[str, tuple[str, list[Parameter], str]] = {
 
 
 @pytest.mark.parametrize("case", list(PARAMETER_CASES))
-def test_a_parameter_change_that_would_break_a_node_is_refused_and_changes_nothing(pipeline: Pipeline, case: str) -> None:
+def test_a_parameter_change_that_would_break_a_node_is_refused_and_changes_nothing(pipeline: FourNodes, case: str) -> None:
     name, change, reason = PARAMETER_CASES[case]
     node = pipeline.nodes[name]
     values = {p.name: node.get_parameter(p.name).value for p in change}
@@ -465,7 +446,7 @@ def test_a_parameter_change_that_would_break_a_node_is_refused_and_changes_nothi
 
 # --- the map file ---------------------------------------------------------------------------------
 
-def test_a_map_file_locked_by_another_process_answers_map_busy_and_loses_nothing(pipeline: Pipeline) -> None:
+def test_a_map_file_locked_by_another_process_answers_map_busy_and_loses_nothing(pipeline: FourNodes) -> None:
     mapper = pipeline.nodes["dmc_mapper_node"]
     changed = mapper.set_parameters([Parameter("strategy", value="distance"), Parameter("distance_interval", value=0.01)])
     assert all(result.successful for result in changed)
@@ -489,7 +470,7 @@ def test_a_map_file_locked_by_another_process_answers_map_busy_and_loses_nothing
     pipeline.check_alive()
 
 
-def test_save_map_to_a_path_that_cannot_be_written_fails_and_mapping_goes_on(pipeline: Pipeline, tmp_path: Path) -> None:
+def test_save_map_to_a_path_that_cannot_be_written_fails_and_mapping_goes_on(pipeline: FourNodes, tmp_path: Path) -> None:
     blocked = tmp_path / "a_file"
     blocked.write_text("not a folder")
     mapper = pipeline.nodes["dmc_mapper_node"]
@@ -506,7 +487,7 @@ def test_save_map_to_a_path_that_cannot_be_written_fails_and_mapping_goes_on(pip
     pipeline.check_alive()
 
 
-def test_the_localizer_refuses_a_corrupt_map_and_keeps_the_one_it_has(pipeline: Pipeline, tmp_path: Path) -> None:
+def test_the_localizer_refuses_a_corrupt_map_and_keeps_the_one_it_has(pipeline: FourNodes, tmp_path: Path) -> None:
     corrupt = tmp_path / "corrupt.db"
     corrupt.write_bytes(b"SQLite format 3\x00" + bytes(RNG.integers(0, 256, 4000, dtype=np.uint8)))
     localizer = pipeline.nodes["localizer_node"]

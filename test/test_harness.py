@@ -70,10 +70,11 @@ def test_nodes_added_and_removed_between_phases_while_messages_keep_flowing(topi
         first = harness.add_node(_Answering, {"reply": "one"})
         assert harness.nodes == (first,)
         harness.remove_nodes([first])
-        assert harness.nodes == ()
+        assert harness.nodes == () and harness.is_spinning
         second = harness.add_node(_Answering, {"reply": "two"})
         assert harness.trigger("/harness_answering/ask", WAIT_S) == (True, "two")
-        with harness.paused():  # nothing spins: what is published now is delivered afterwards
+        with harness.paused():  # nothing spins: entities may go
+            assert not harness.is_spinning
             harness.node.destroy_publisher(publisher)
             publisher = harness.node.create_publisher(String, topic, 10)
         assert harness.spin_until(lambda: publisher.get_subscription_count() > 0, WAIT_S)

@@ -193,6 +193,11 @@ class RosHarness:
             raise RuntimeError("the harness is paused or closed")
         return self._executor
 
+    @property
+    def is_spinning(self) -> bool:
+        """Whether the spin thread runs (False while paused, once closed, or if a callback killed it)."""
+        return self._thread is not None and self._thread.is_alive()
+
     @contextmanager
     def paused(self) -> Iterator[None]:
         """Stop spinning for the body (destroy entities there), then spin again."""
