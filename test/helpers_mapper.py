@@ -20,8 +20,8 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from dmc_mapping.core.sampling import Decision, KeyframeSampler, Observation, SamplerParams
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.core.trajectory import PoseSample, Trajectory, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos

@@ -20,8 +20,9 @@ from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import hog_available
 from dmc_mapping.core.memorability import local_entropy
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.nodes.memorability_node import SCORE_TOPIC, MemorabilityNode
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_values
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS

@@ -21,8 +21,9 @@ from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.nodes.scene_classifier_node import PARAMETERS, SCENE_TOPIC, SceneClassifierNode
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_values
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS
