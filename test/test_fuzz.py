@@ -26,12 +26,13 @@ from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import Keyframe, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
 from dmc_mapping.nodes.localizer_node import LocalizerNode
 from dmc_mapping.nodes.memorability_node import MemorabilityNode
 from dmc_mapping.nodes.scene_classifier_node import SceneClassifierNode
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_values
 from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image

@@ -23,10 +23,11 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
 from dmc_mapping.nodes import localizer_node
 from dmc_mapping.nodes.localizer_node import LocalizerLifecycleNode, LocalizerNode
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values
 from dmc_mapping.ros.image_conversion import rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos

@@ -59,9 +59,10 @@ from dmc_mapping.core.localization import (
 )
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.rigid_transform import RigidTransform
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.ros.conversions import ns_to_stamp, stamp_to_ns
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
     WARN,
     Health,

@@ -28,7 +28,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
-from dmc_mapping.ros.conversions import stamp_to_ns
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.ros.diagnostics import NodeStatistics
 from dmc_mapping.ros.image_conversion import (
     DEFAULT_MAX_IMAGE_PIXELS,
