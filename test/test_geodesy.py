@@ -11,7 +11,6 @@ from dmc_mapping.core.geodesy import (
     Datum,
     geodetic_to_enu,
     headings_from_track,
-    interpolate_track,
     path_length,
     valid_fix_mask,
     yaw_to_quaternion,
@@ -66,13 +65,9 @@ def test_stationary_stretch_keeps_its_heading() -> None:
     assert headings_from_track(np.zeros((3, 3))) == pytest.approx([0.0] * 3)
 
 
-def test_quaternion_and_interpolation() -> None:
+def test_quaternion_of_a_yaw() -> None:
     x, y, z, w = yaw_to_quaternion(math.pi / 2)
     assert (x, y) == (0.0, 0.0) and z == pytest.approx(math.sqrt(0.5)) and w == pytest.approx(math.sqrt(0.5))
-    pts = interpolate_track(np.array([0, 10]), np.array([[0.0, 0.0], [10.0, 20.0]]), np.array([5, 20]))
-    assert pts.tolist() == [[5.0, 10.0], [10.0, 20.0]]
-    with pytest.raises(ValueError, match="strictly increasing"):
-        interpolate_track(np.array([0, 0]), np.zeros((2, 2)), np.array([0]))
 
 
 def test_track_interpolates_bridges_short_gaps_and_refuses_long_ones() -> None:

@@ -118,20 +118,6 @@ def yaw_to_quaternion(yaw: float) -> tuple[float, float, float, float]:
     return (0.0, 0.0, math.sin(half), math.cos(half))
 
 
-def interpolate_track(stamps_ns: np.ndarray, points: np.ndarray, query_ns: np.ndarray) -> np.ndarray:
-    """Linear interpolation of a track at query stamps (clamped at the ends)."""
-    stamps = np.asarray(stamps_ns, dtype=np.int64)
-    query = np.asarray(query_ns, dtype=np.int64)
-    if len(stamps) == 0:
-        raise ValueError("cannot interpolate an empty track")
-    if np.any(np.diff(stamps) <= 0):
-        raise ValueError("track stamps must be strictly increasing")
-    t = (stamps - stamps[0]).astype(float)
-    q = (query - stamps[0]).astype(float)
-    points = np.asarray(points, dtype=float)
-    return np.stack([np.interp(q, t, points[:, k]) for k in range(points.shape[1])], axis=1)
-
-
 class Track:
     """A timed ENU track (GPS fixes) answering "where and heading which way" at any stamp.
 
