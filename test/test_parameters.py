@@ -18,7 +18,7 @@ class Mode(StrEnum):
 
 @dataclass(frozen=True)
 class WidgetParams:
-    mode: Mode = param(Mode.FAST, "How fast.")  # noqa: RUF009 - param() returns a dataclasses.field
+    mode: Mode = param(Mode.FAST, "How fast.")
     gain: float = param(0.5, "A gain.", min=0.0, max=1.0)
     spacing: float = param(5.0, "Metres between widgets.", min=0.0, min_exclusive=True)
     count: int = param(3, "How many.", min=1)

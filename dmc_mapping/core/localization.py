@@ -433,12 +433,12 @@ class SearchParams:
     """Where and how a query is searched for, each field declared once (``core.parameters``): the
     localizer node's parameters and the evaluations' validation come from these fields."""
 
-    prior: Prior = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    prior: Prior = param(
         Prior.TRACKING, "tracking: a route filter driven by odometry centres the window and its spread enters the "
         "pose covariance; none: always global; known: the query's true place (evaluations only).")
     window: float = param(100.0, "Candidates around the prior's place, total width (0 = always global).",
                           min=0.0, max=1.0e9)
-    window_unit: WindowUnit = param(WindowUnit.KEYFRAMES, "Unit of window.")  # noqa: RUF009 - a dataclasses.field
+    window_unit: WindowUnit = param(WindowUnit.KEYFRAMES, "Unit of window.")
     sequence_length: int = param(1, "Query frames matched as a sequence (1 = single frame).", min=1, max=200)
     velocity_min: float = param(0.8, "Sequence: slowest map advance per query advance (path ratio with odometry, "
                                 "rows per frame without).", min=0.0, max=100.0, min_exclusive=True)

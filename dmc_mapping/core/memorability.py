@@ -54,7 +54,7 @@ class MemorabilityParams:
     w_entropy: float = param(1.0, "Weight of the local-entropy score; 0 switches it off.", min=0.0)
     w_staticity: float = param(1.0, "Weight of staticity (1 - dynamic-object area); 0 switches the detector off.",
                                min=0.0)
-    entropy_footprint: Footprint = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    entropy_footprint: Footprint = param(
         Footprint.DISK, "Neighbourhood of the local entropy.")
     entropy_radius: int = param(4, "Neighbourhood radius (px of the downscaled image; square side 2r+1).",
                                 min=1, max=32)

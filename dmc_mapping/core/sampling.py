@@ -74,9 +74,9 @@ class SamplerParams:
     heads or data need their own (``dmc-mapping evaluate mapping`` searches them for a map share).
     """
 
-    strategy: Strategy = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    strategy: Strategy = param(
         Strategy.DMC, "dmc: the paper's Algorithm 1; distance, memorability, context: its baselines.")
-    undefined_policy: UndefinedPolicy = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    undefined_policy: UndefinedPolicy = param(
         UndefinedPolicy.FALLTHROUGH, "fallthrough: undefined frames may still be taken for memorability or distance; "
         "discard: the printed listing.")
     b_mem: float = param(-0.5, "B_mem, memorability bias of the scene score: s' = s + s*B_mem*mem (negative favours "

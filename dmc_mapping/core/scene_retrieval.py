@@ -57,11 +57,11 @@ class RetrievalParams:
     """How distances are aggregated per class and when a frame is rejected as ``undefined``, each
     setting declared once (``core.parameters``): the scene classifier node's parameters come from here."""
 
-    aggregation: Aggregation = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    aggregation: Aggregation = param(
         Aggregation.MEAN_DISTANCE, "mean_distance (the paper: mean distance to the class's references), prototype "
         "(distance to their mean) or knn (vote of the knn_k nearest).")
     knn_k: int = param(3, "k of the knn aggregation.", min=1)
-    rejection: Rejection = param(  # noqa: RUF009 - param() returns a dataclasses.field
+    rejection: Rejection = param(
         Rejection.NONE, "Open-set rejection to 'undefined': none, global (score above rejection_threshold) or "
         "per_class (thresholds calibrated by leave-one-out).")
     rejection_threshold: float = param(1.0, "Distance above which a frame is undefined (rejection: global).",
