@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import subprocess
 import sys
 
 import pytest
 
+from dmc_mapping.benchmarks.commands import BENCHMARKS
+from dmc_mapping.cli import COMMANDS
+from dmc_mapping.evaluation.commands import EXPERIMENTS
 from dmc_mapping.model_options import PREPROCESSINGS, TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
 from dmc_mapping.models.engine import PREPROCESSINGS as ENGINE_PREPROCESSINGS
@@ -77,3 +81,31 @@ def test_importing_the_helper_loads_neither_torch_nor_rclpy() -> None:
     code = "import sys, dmc_mapping.model_options; print('torch' in sys.modules, 'rclpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False False"
+
+
+def _command_parsers() -> dict[str, argparse.ArgumentParser]:
+    """Every ``dmc-mapping`` command's parser, the ``evaluate`` and ``bench`` groups' included."""
+    tables = {"evaluate": EXPERIMENTS, "bench": BENCHMARKS}
+    modules = {name: module for name, (module, _) in COMMANDS.items() if name not in tables}
+    for group, table in tables.items():
+        modules.update({f"{group} {name}": module for name, (module, _) in table.items()})
+    parsers = {}
+    for name, module in modules.items():
+        parser = argparse.ArgumentParser(prog=name)
+        importlib.import_module(module).add_arguments(parser)
+        parsers[name] = parser
+    return parsers
+
+
+def test_every_command_spells_and_defaults_the_model_options_alike() -> None:
+    defaults = {"--backbone": DEFAULT_BACKBONE, "--checkpoint": "", "--head": "", "--preprocessing": "resmem",
+                "--device": "auto"}
+    seen = set()
+    for name, parser in _command_parsers().items():
+        for action in parser._actions:
+            for option in action.option_strings:
+                assert option not in ("--checkpoint-path", "--head-path"), f"{name}: {option}"
+                if option in defaults:
+                    assert action.default == defaults[option], f"{name}: {option} defaults to {action.default!r}"
+                    seen.add(option)
+    assert seen == set(defaults)
