@@ -64,6 +64,11 @@ class ModelSettings:
         return replace(defaults or cls(), **{f.name: given[f.name] for f in fields(cls) if f.name in given})
 
 
+#: the defaults of the commands whose figures were measured on torch (the stage benchmarks of the
+#: networks, evaluate localization): their figures compare with earlier runs
+TORCH_REFERENCE = replace(ModelSettings(), inference_backend="torch")
+
+
 def _non_negative_int(text: str) -> int:
     value = int(text)
     if value < 0:
@@ -111,6 +116,3 @@ def add_model_arguments(
                             help="int8: the NNCF-quantized OpenVINO trunk, which export-models builds "
                             "within an accuracy budget (default: %(default)s)")
 
-
-#: the benches that time the torch reference: their figures compare with earlier runs
-TORCH_REFERENCE = replace(ModelSettings(), inference_backend="torch")
