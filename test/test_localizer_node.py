@@ -25,8 +25,8 @@ from std_srvs.srv import Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
-from dmc_mapping.nodes import localizer_node
 from dmc_mapping.nodes.localizer_node import LocalizerLifecycleNode, LocalizerNode
+from dmc_mapping.ros import localizer_outputs
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values
 from dmc_mapping.ros.image_conversion import rgb_to_image
@@ -514,7 +514,7 @@ class FakeBroadcaster:
 
 def test_map_to_odom_goes_on_tf_where_tf2_ros_is_installed(tmp_path, harness_factory, monkeypatch):
     monkeypatch.setitem(sys.modules, "tf2_ros", types.SimpleNamespace(TransformBroadcaster=FakeBroadcaster))
-    monkeypatch.setattr(localizer_node, "TF2_AVAILABLE", True)
+    monkeypatch.setattr(localizer_outputs, "TF2_AVAILABLE", True)
     FakeBroadcaster.sent.clear()
     path = tmp_path / "map.db"
     make_map(path)

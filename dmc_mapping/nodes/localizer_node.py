@@ -24,9 +24,7 @@ A missing, empty or unreadable map never stops the node: it says so once, retrie
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import queue
 import threading
 import time
 from dataclasses import dataclass, replace
@@ -35,7 +33,7 @@ from typing import ClassVar
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
@@ -48,7 +46,6 @@ from dmc_mapping.core.localization import (
     Describer,
     DescriptorIndex,
     Localizer,
-    MatchResult,
     Metric,
     PatchNormParams,
     PcaProjection,
@@ -58,45 +55,37 @@ from dmc_mapping.core.localization import (
     load_map_descriptors,
 )
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
-from dmc_mapping.core.rigid_transform import RigidTransform
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
     WARN,
     Health,
     NodeStatistics,
     Period,
     parse_float,
-    result_array,
     result_values,
     transport_health,
 )
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConversionError, image_to_rgb
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
+from dmc_mapping.ros.live_keyframes import LiveKeyframes
+from dmc_mapping.ros.localizer_outputs import TF2_AVAILABLE, LocalizerOutputs, match_values
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import INITIAL_POSE_QOS, RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import INITIAL_POSE_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "localizer_node"
 #: REP 105 frame names, used when the odometry does not name its own frames
 DEFAULT_ODOM_FRAME = "odom"
 DEFAULT_BASE_FRAME = "base_link"
-#: a full ROS install: map→odom goes on /tf too
-TF2_AVAILABLE = importlib.util.find_spec("tf2_ros") is not None
-#: keyframe images or infos waiting for their partner (same stamp) before the oldest is dropped
-MAX_PENDING_KEYFRAMES = 200
 #: the priors a live robot has: the paper's known place exists only in evaluations
 LIVE_PRIORS = (Prior.TRACKING.value, Prior.NONE.value)
 #: a dummy frame described at load to learn the descriptor's length (a map of another length is refused)
 PROBE_IMAGE_SHAPE = (64, 64, 3)
-#: orientation variance (rad^2) of a pose: the keyframe's heading, not the query's (none for a live map)
-ORIENTATION_VARIANCE = 0.25
-UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
 
 #: the search settings a live robot tunes, named, described and ranged by SearchParams's fields
 SEARCH = DataclassParameters(
@@ -238,7 +227,7 @@ class LocalizerNode(Node):
         self._stats = NodeStatistics(self, rules=(transport_health, map_health))
         self._params = ParameterSet(self, parameter_specs(self.MANAGED), on_change=self._apply_parameters,
                                     validate=self._refusal)  # fmt: skip
-        self._state_lock = threading.Lock()  # guards _state, _describer, _correction
+        self._state_lock = threading.Lock()  # guards _state, _describer
         self._load_lock = threading.Lock()  # one map load at a time
         self._running = False
         self._active = not self.MANAGED
@@ -251,41 +240,25 @@ class LocalizerNode(Node):
         self._live = bool(values["follow_live_map"])
         self._state: _MapState | None = None
         self._describer: Describer | None = None
-        self._correction: TransformStamped | None = None  # the last confident map->odom
         self._odom_frames = (DEFAULT_ODOM_FRAME, DEFAULT_BASE_FRAME)  # as the odometry names them
         self._odometry = OdometryTracker(
             self._stats, lambda: float(self._params["time_jump_reset_s"]), on_restart=self._restart_tracking  # type: ignore[arg-type]
         )
-        self._tf_broadcaster = self._make_tf_broadcaster() if values["publish_tf"] else None
-        self._pose_pub = self.create_publisher(PoseWithCovarianceStamped, "localizer/pose", RESULT_QOS)
-        self._match_pub = self.create_publisher(DiagnosticArray, "localizer/match", RESULT_QOS)
-        self._correction_pub = self.create_publisher(TransformStamped, "localizer/map_to_odom", RESULT_QOS)
-        self._publishers = [self._pose_pub, self._match_pub, self._correction_pub]
+        self._outputs = LocalizerOutputs(self, bool(values["publish_tf"]))
         self._worker: LatestFrameWorker[_Query] = LatestFrameWorker(self._process, self._stats, "localizer")
         self._build_describer()
-        self._subscriptions_made = [
-            self.create_subscription(PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, INITIAL_POSE_QOS)
-        ]
-        self._services_made = []
-        self._retry_timer = None
+        self._initial_pose_input = self.create_subscription(
+            PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, INITIAL_POSE_QOS
+        )
+        self._reload_service = self._retry_timer = None
         if self._live:
-            self._pending_images: dict[int, Image] = {}
-            self._pending_infos: dict[int, DiagnosticArray] = {}
             self._seen_ids: set[int] = set()
-            self._keyframes: queue.Queue[tuple[Image, DiagnosticArray] | None] = queue.Queue()
-            self._indexer = threading.Thread(target=self._index_keyframes, name="localizer-indexer", daemon=True)
-            self._indexer.start()
-            keyframe_qos = latched_qos(int(values["keyframe_history"]))
-            self._subscriptions_made += [
-                self.create_subscription(Image, "visual_map/keyframes", self._on_keyframe_image, keyframe_qos),
-                self.create_subscription(DiagnosticArray, "visual_map/keyframe_info", self._on_keyframe_info,
-                                         keyframe_qos),
-            ]  # fmt: skip
+            self._live_keyframes = LiveKeyframes(self, self._stats, int(values["keyframe_history"]), self._index_keyframe)
             source = "the live map on /visual_map/keyframes"
             if int(values["pca_dim"]) > 0:
                 self.get_logger().warning("pca_dim is ignored for a live map (PCA is fitted on a whole map file)")
         else:
-            self._services_made.append(self.create_service(Trigger, "~/reload_map", self._on_reload_map))
+            self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map)
             self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
             self._load_map()
             source = str(values["map_path"])
@@ -303,39 +276,23 @@ class LocalizerNode(Node):
             f"sequence {values['sequence_length']}"
         )
 
-    def _make_tf_broadcaster(self):
-        """tf2_ros's broadcaster where it is installed; without it map->odom is on localizer/map_to_odom only."""
-        if not TF2_AVAILABLE:
-            self.get_logger().warning("publish_tf: tf2_ros is not importable here; map->odom is published on "
-                                      "localizer/map_to_odom only")  # fmt: skip
-            return None
-        from tf2_ros import TransformBroadcaster  # a full ROS install only
-
-        return TransformBroadcaster(self)
-
     def _stop(self) -> None:
         """Stop the worker and remove the node's entities (destroy, or cleanup); the map is let go."""
         self._running = False
         self._worker.stop()
         if self._live:
-            self._keyframes.put(None)
-            self._indexer.join(5.0)
+            self._live_keyframes.destroy()
         with self._state_lock:
             self._state = None
         if not self.context.ok():
             return  # the node goes with its context
         self._image_input.destroy()
         self._odom_input.destroy()
-        for subscription in self._subscriptions_made:
-            self.destroy_subscription(subscription)
-        for service in self._services_made:
-            self.destroy_service(service)
-        for publisher in self._publishers:
-            self.destroy_publisher(publisher)
-        if self._retry_timer is not None:
+        self.destroy_subscription(self._initial_pose_input)
+        self._outputs.destroy()
+        if self._reload_service is not None:
+            self.destroy_service(self._reload_service)
             self.destroy_timer(self._retry_timer)
-        if self._tf_broadcaster is not None:
-            self.destroy_publisher(self._tf_broadcaster.pub_tf)
         self._stats.set("map_keyframes", 0)
 
     # --- parameters -----------------------------------------------------------------------
@@ -458,36 +415,6 @@ class LocalizerNode(Node):
 
     # --- the live map -----------------------------------------------------------------------
 
-    def _on_keyframe_image(self, msg: Image) -> None:
-        self._pair_keyframe(stamp_to_ns(msg.header.stamp), image=msg)
-
-    def _on_keyframe_info(self, msg: DiagnosticArray) -> None:
-        self._pair_keyframe(stamp_to_ns(msg.header.stamp), info=msg)
-
-    def _pair_keyframe(self, stamp_ns: int, image: Image | None = None, info: DiagnosticArray | None = None) -> None:
-        """A keyframe is indexed once both its image and its info (same header stamp) have arrived."""
-        if image is not None:
-            self._pending_images[stamp_ns] = image
-        if info is not None:
-            self._pending_infos[stamp_ns] = info
-        if stamp_ns in self._pending_images and stamp_ns in self._pending_infos:
-            self._keyframes.put((self._pending_images.pop(stamp_ns), self._pending_infos.pop(stamp_ns)))
-        for pending in (self._pending_images, self._pending_infos):
-            while len(pending) > MAX_PENDING_KEYFRAMES:
-                pending.pop(min(pending))
-                self._stats.count("keyframes_unpaired")
-
-    def _index_keyframes(self) -> None:
-        while True:
-            item = self._keyframes.get()
-            if item is None:
-                return
-            try:
-                self._index_keyframe(*item)
-            except Exception as error:  # one bad keyframe must not stop the live index
-                self._stats.count("keyframes_skipped")
-                self._stats.warn_throttled("keyframe", f"skipping a live keyframe: {error}")
-
     def _index_keyframe(self, image: Image, info: DiagnosticArray) -> None:
         label, values = result_values(info)
         keyframe_id = int(values["id"])
@@ -533,7 +460,7 @@ class LocalizerNode(Node):
         with self._state_lock:
             if self._state is not None:
                 self._state.localizer.reset()
-            self._correction = None  # it was against the odometry that just restarted
+        self._outputs.forget_correction()  # it was against the odometry that just restarted
 
     def _on_odometry(self, msg: Odometry) -> None:
         """Odometry names the frames map->odom connects; odometry of other frames is counted, not mixed in."""
@@ -619,9 +546,11 @@ class LocalizerNode(Node):
         uncertainty = UncertaintyParams(float(self._params["pose_stddev_m"]), float(self._params["odom_drift"]))  # type: ignore[arg-type]
         estimate = estimate_pose(result, orientation, stamp_ns, self._odometry.motion_since(stamp_ns),
                                  state.localizer.params.min_margin, uncertainty)  # fmt: skip
-        self._publish_pose(estimate)
-        self._publish_correction(estimate, result.confident)
-        self._publish_match(query.header, state, result, estimate, path_position)
+        map_frame = str(self._params["map_frame"])
+        self._outputs.publish_pose(estimate, map_frame)
+        self._publish_correction(estimate, result.confident, map_frame)
+        values = match_values(result, estimate, str(state.localizer.params.prior), state.describer.name, path_position)
+        self._outputs.publish_match(query.header, result.confident, values)
         self._stats.count("processed")
         self._stats.count("confident" if result.confident else "unconfident")
         if result.global_search:
@@ -629,69 +558,13 @@ class LocalizerNode(Node):
         self._stats.set("tracking", tracking)
         self._stats.record_latency(time.perf_counter() - started)
 
-    def _publish_pose(self, estimate: PoseEstimate) -> None:
-        pose = PoseWithCovarianceStamped()
-        pose.header.stamp = ns_to_stamp(estimate.stamp_ns)
-        pose.header.frame_id = str(self._params["map_frame"])
-        position, o = pose.pose.pose.position, pose.pose.pose.orientation
-        position.x, position.y, position.z = estimate.pose.translation
-        o.x, o.y, o.z, o.w = estimate.pose.rotation
-        rotation = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_ORIENTATION_VARIANCE
-        covariance = [0.0] * 36
-        for axis in range(3):
-            covariance[axis * 7] = estimate.position_stddev_m**2
-            covariance[(axis + 3) * 7] = rotation
-        pose.pose.covariance = covariance
-        self._pose_pub.publish(pose)
-
-    def _publish_correction(self, estimate: PoseEstimate, confident: bool) -> None:
-        """A confident match updates map->odom (topic and /tf); every frame re-sends the last one on
-        /tf, stamped ahead by ``transform_tolerance_s``, as amcl does between its updates."""
-        map_frame = str(self._params["map_frame"])
+    def _publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str) -> None:
         if self._odom_frames[0] == map_frame:  # e.g. converted bags whose "odometry" is GPS in the map frame
             self._stats.warn_throttled("same_frame", f"the odometry is in {map_frame} already: no map->odom", 600.0)
             return
-        if confident and estimate.map_to_odom is not None:
-            correction = transform_message(estimate.map_to_odom, estimate.stamp_ns, map_frame, self._odom_frames[0])
-            with self._state_lock:
-                self._correction = correction
-            self._correction_pub.publish(correction)
+        tolerance_s = float(self._params["transform_tolerance_s"])  # type: ignore[arg-type]
+        if self._outputs.publish_correction(estimate, confident, map_frame, self._odom_frames[0], tolerance_s):
             self._stats.count("corrections")
-        with self._state_lock:
-            last = self._correction
-        if self._tf_broadcaster is None or last is None:
-            return
-        ahead = int(float(self._params["transform_tolerance_s"]) * 1e9)  # type: ignore[arg-type]
-        sent = TransformStamped(header=Header(stamp=ns_to_stamp(estimate.stamp_ns + ahead),
-                                              frame_id=last.header.frame_id),
-                                child_frame_id=last.child_frame_id, transform=last.transform)  # fmt: skip
-        self._tf_broadcaster.sendTransform(sent)
-
-    def _publish_match(
-        self, header: Header, state: _MapState, result: MatchResult, estimate: PoseEstimate, path_position: float | None
-    ) -> None:
-        values = {
-            "keyframe_id": result.keyframe_id,
-            "distance": result.distance,
-            "score": result.score,
-            "margin": result.margin if math.isfinite(result.margin) else "nan",
-            "confident": result.confident,
-            "scene_class": result.scene_class,
-            "window": result.window_label,
-            "window_start_id": result.window_start_id,
-            "window_end_id": result.window_end_id,
-            "candidates": result.n_candidates,
-            "velocity": result.velocity,
-            "prior": str(state.localizer.params.prior),
-            "spread_m": result.spread_m if math.isfinite(result.spread_m) else "nan",
-            "position_stddev_m": estimate.position_stddev_m,
-            "pose_stamp_ns": estimate.stamp_ns,
-            "descriptor": state.describer.name,
-            "path_position": "" if path_position is None else path_position,
-        }
-        match_header = Header(stamp=header.stamp, frame_id=header.frame_id)
-        message = "confident" if result.confident else "unconfident"
-        self._match_pub.publish(result_array(match_header, NODE_NAME, message, values))
 
     def destroy_node(self) -> None:
         if self._running:
@@ -734,14 +607,6 @@ class LocalizerLifecycleNode(LocalizerNode, LifecycleNode):
 def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
     """A managed node may change its start-up parameters between cleanup and configure."""
     return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
-
-
-def transform_message(transform: RigidTransform, stamp_ns: int, parent: str, child: str) -> TransformStamped:
-    message = TransformStamped(header=Header(stamp=ns_to_stamp(stamp_ns), frame_id=parent), child_frame_id=child)
-    t, r = message.transform.translation, message.transform.rotation
-    t.x, t.y, t.z = transform.translation
-    r.x, r.y, r.z, r.w = transform.rotation
-    return message
 
 
 def _writable(path: Path) -> bool:

@@ -1,0 +1,136 @@
+"""What the localizer publishes from a match: the messages of ``core.pose_estimate``'s estimate.
+
+``localizer/pose`` (the robot in the map frame, now), ``localizer/match`` (the search's account)
+and the map→odom correction, on ``localizer/map_to_odom`` from confident matches and, where
+``tf2_ros`` is importable (a full ROS install), on /tf with every frame: the last correction,
+stamped ``tolerance`` ahead, as amcl re-sends its transform between updates so that lookups at
+the newest odometry succeed.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import threading
+from typing import Any
+
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from rclpy.node import Node
+from std_msgs.msg import Header
+
+from dmc_mapping.core.localization import MatchResult
+from dmc_mapping.core.pose_estimate import PoseEstimate
+from dmc_mapping.core.rigid_transform import RigidTransform
+from dmc_mapping.ros.conversions import ns_to_stamp
+from dmc_mapping.ros.diagnostics import result_array
+from dmc_mapping.ros.qos import RESULT_QOS
+
+#: a full ROS install: map→odom goes on /tf too
+TF2_AVAILABLE = importlib.util.find_spec("tf2_ros") is not None
+#: orientation variance (rad^2) of a pose: the keyframe's recorded heading, or none known
+ORIENTATION_VARIANCE = 0.25
+UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
+
+
+def pose_message(estimate: PoseEstimate, map_frame: str) -> PoseWithCovarianceStamped:
+    pose = PoseWithCovarianceStamped(header=Header(stamp=ns_to_stamp(estimate.stamp_ns), frame_id=map_frame))
+    position, o = pose.pose.pose.position, pose.pose.pose.orientation
+    position.x, position.y, position.z = estimate.pose.translation
+    o.x, o.y, o.z, o.w = estimate.pose.rotation
+    rotation = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_ORIENTATION_VARIANCE
+    covariance = [0.0] * 36
+    for axis in range(3):
+        covariance[axis * 7] = estimate.position_stddev_m**2
+        covariance[(axis + 3) * 7] = rotation
+    pose.pose.covariance = covariance
+    return pose
+
+
+def transform_message(transform: RigidTransform, stamp_ns: int, parent: str, child: str) -> TransformStamped:
+    message = TransformStamped(header=Header(stamp=ns_to_stamp(stamp_ns), frame_id=parent), child_frame_id=child)
+    t, r = message.transform.translation, message.transform.rotation
+    t.x, t.y, t.z = transform.translation
+    r.x, r.y, r.z, r.w = transform.rotation
+    return message
+
+
+def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descriptor: str,
+                 path_position: float | None) -> dict[str, object]:  # fmt: skip
+    """The values of a ``localizer/match`` status (docs/localization.md lists them)."""
+    return {
+        "keyframe_id": result.keyframe_id,
+        "distance": result.distance,
+        "score": result.score,
+        "margin": result.margin if math.isfinite(result.margin) else "nan",
+        "confident": result.confident,
+        "scene_class": result.scene_class,
+        "window": result.window_label,
+        "window_start_id": result.window_start_id,
+        "window_end_id": result.window_end_id,
+        "candidates": result.n_candidates,
+        "velocity": result.velocity,
+        "prior": prior,
+        "spread_m": result.spread_m if math.isfinite(result.spread_m) else "nan",
+        "position_stddev_m": estimate.position_stddev_m,
+        "pose_stamp_ns": estimate.stamp_ns,
+        "descriptor": descriptor,
+        "path_position": "" if path_position is None else path_position,
+    }
+
+
+class LocalizerOutputs:
+    """The localizer's publishers, and the last map→odom correction they re-send."""
+
+    def __init__(self, node: Node, publish_tf: bool) -> None:
+        self._node = node
+        self._pose = node.create_publisher(PoseWithCovarianceStamped, "localizer/pose", RESULT_QOS)
+        self._match = node.create_publisher(DiagnosticArray, "localizer/match", RESULT_QOS)
+        self._correction_pub = node.create_publisher(TransformStamped, "localizer/map_to_odom", RESULT_QOS)
+        self._broadcaster = self._make_broadcaster() if publish_tf else None
+        self._lock = threading.Lock()  # the worker publishes, the odometry callback forgets
+        self._correction: TransformStamped | None = None
+
+    def _make_broadcaster(self) -> Any:
+        if not TF2_AVAILABLE:
+            self._node.get_logger().warning("publish_tf: tf2_ros is not importable here; map->odom is published "
+                                            "on localizer/map_to_odom only")  # fmt: skip
+            return None
+        from tf2_ros import TransformBroadcaster  # a full ROS install only
+
+        return TransformBroadcaster(self._node)
+
+    def publish_pose(self, estimate: PoseEstimate, map_frame: str) -> None:
+        self._pose.publish(pose_message(estimate, map_frame))
+
+    def publish_match(self, header: Header, confident: bool, values: dict[str, object]) -> None:
+        match_header = Header(stamp=header.stamp, frame_id=header.frame_id)
+        message = "confident" if confident else "unconfident"
+        self._match.publish(result_array(match_header, self._node.get_name(), message, values))
+
+    def publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str, odom_frame: str,
+                           tolerance_s: float) -> bool:  # fmt: skip
+        """A confident match with a correction updates map->odom (True); /tf gets the last one again."""
+        updated = confident and estimate.map_to_odom is not None
+        with self._lock:
+            if updated:
+                self._correction = transform_message(estimate.map_to_odom, estimate.stamp_ns, map_frame, odom_frame)  # type: ignore[arg-type]
+                self._correction_pub.publish(self._correction)
+            last = self._correction
+        if self._broadcaster is not None and last is not None:
+            ahead = Header(stamp=ns_to_stamp(estimate.stamp_ns + int(tolerance_s * 1e9)), frame_id=last.header.frame_id)
+            self._broadcaster.sendTransform(
+                TransformStamped(header=ahead, child_frame_id=last.child_frame_id, transform=last.transform)
+            )
+        return updated
+
+    def forget_correction(self) -> None:
+        """Odometry restarted: the correction was against the odometry before."""
+        with self._lock:
+            self._correction = None
+
+    def destroy(self) -> None:
+        for publisher in (self._pose, self._match, self._correction_pub):
+            self._node.destroy_publisher(publisher)
+        if self._broadcaster is not None:
+            self._node.destroy_publisher(self._broadcaster.pub_tf)
