@@ -11,7 +11,6 @@ import pytest
 import rclpy
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
@@ -20,6 +19,7 @@ from std_msgs.msg import Header
 from dmc_mapping.core.sampling import SamplerParams, Strategy
 from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.image_input import DecodedFrames, create_image_subscription, image_topic_for
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
@@ -27,31 +27,21 @@ from dmc_mapping.ros.qos import RESULT_QOS
 
 pytestmark = pytest.mark.ros
 
+#: a bound on a hang, never an assertion about speed
+SPIN_S = 10.0
+
 
 @pytest.fixture
-def node() -> Iterator[Node]:
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = Node("glue_test", context=context)
-    try:
-        yield node
-    finally:
-        node.destroy_node()
-        rclpy.shutdown(context=context)
+def ros() -> Iterator[RosHarness]:
+    """A private context whose executor spins only inside ``spin_until``: the glue runs on a real node,
+    and nothing is delivered to it behind the test's back."""
+    with RosHarness("glue_test", spin_in_thread=False) as harness:
+        yield harness
 
 
-def _spin_until(node: Node, condition, timeout_s: float = 10.0) -> bool:
-    executor = SingleThreadedExecutor(context=node.context)
-    executor.add_node(node)
-    deadline = time.monotonic() + timeout_s
-    try:
-        while time.monotonic() < deadline:
-            if condition():
-                return True
-            executor.spin_once(timeout_sec=0.05)
-        return condition()
-    finally:
-        executor.remove_node(node)
+@pytest.fixture
+def node(ros: RosHarness) -> Node:
+    return ros.node
 
 
 SPECS = [
@@ -94,16 +84,10 @@ def test_parameter_change_applies_and_invalid_values_are_refused(node: Node) -> 
     assert params["mode"] == "fast" and params["low"] == 0.1 and len(applied) == 1
 
 
-def test_invalid_initial_parameters_fail_construction_with_reason() -> None:
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        node = Node("bad", context=context, parameter_overrides=[Parameter("mode", value="warp")])
-        with pytest.raises(ValueError, match="mode must be one of fast, slow"):
-            ParameterSet(node, SPECS)
-        node.destroy_node()
-    finally:
-        rclpy.shutdown(context=context)
+def test_invalid_initial_parameters_fail_construction_with_reason(ros: RosHarness) -> None:
+    node = ros.add_node(Node, {"mode": "warp"}, node_name="bad")
+    with pytest.raises(ValueError, match="mode must be one of fast, slow"):
+        ParameterSet(node, SPECS)
 
 
 def test_dataclass_parameters_are_the_fields_declarations(node: Node) -> None:
@@ -153,13 +137,14 @@ def test_result_array_round_trip_keeps_float_precision() -> None:
         result_values(DiagnosticArray())
 
 
-def test_statistics_are_published_on_diagnostics(node: Node) -> None:
+def test_statistics_are_published_on_diagnostics(ros: RosHarness) -> None:
+    node = ros.node
     stats = NodeStatistics(node, period_s=0.1)
     stats.count("processed", 4)
     stats.record_latency(0.02)
     received: list[DiagnosticArray] = []
     node.create_subscription(DiagnosticArray, "/diagnostics", received.append, 10)
-    assert _spin_until(node, lambda: bool(received))
+    assert ros.spin_until(lambda: bool(received), SPIN_S)
     _, values = result_values(received[0])
     assert values["processed"] == "4"
     assert received[0].status[0].name == "/glue_test"
@@ -201,7 +186,8 @@ def test_latest_only_worker_drops_waiting_frames_and_survives_errors(node: Node)
 
 
 @pytest.mark.parametrize("transport", ["raw", "compressed"])
-def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport: str) -> None:
+def test_image_subscription_converts_and_counts_bad_frames(ros: RosHarness, transport: str) -> None:
+    node = ros.node
     stats = NodeStatistics(node)
     frames: list[tuple[Header, np.ndarray]] = []
     create_image_subscription(node, "/cam", transport, lambda h, rgb: frames.append((h, rgb)), stats)
@@ -217,10 +203,10 @@ def test_image_subscription_converts_and_counts_bad_frames(node: Node, transport
         good = rgb_to_compressed(rgb, Header(frame_id="cam"), fmt="png")
         bad = CompressedImage(format="jpeg", data=b"garbage")
         publisher = node.create_publisher(CompressedImage, topic, RESULT_QOS)
-    assert _spin_until(node, lambda: publisher.get_subscription_count() > 0)
+    assert ros.spin_until(lambda: publisher.get_subscription_count() > 0, SPIN_S)
     publisher.publish(bad)
     publisher.publish(good)
-    assert _spin_until(node, lambda: bool(frames))
+    assert ros.spin_until(lambda: bool(frames), SPIN_S)
     header, received = frames[0]
     assert header.frame_id == "cam"
     np.testing.assert_array_equal(received, rgb)
@@ -314,21 +300,22 @@ def test_run_node_turns_a_refused_start_up_into_one_line_and_status_1(capsys: py
     assert not rclpy.ok()  # rclpy was shut down again
 
 
-def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(node: Node) -> None:
+def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(ros: RosHarness) -> None:
     """One reliable publisher: every frame arrives and none is counted lost; a gap in its sequence
     numbers (what a lost sample leaves) is counted exactly, whatever the stamps say."""
     from dmc_mapping.ros.image_input import ImageInput
 
+    node = ros.node
     stats = NodeStatistics(node)
     frames: list[Header] = []
     image_input = ImageInput(node, "/seq_cam", "raw", lambda h, rgb: frames.append(h), stats)
     publisher = node.create_publisher(Image, "/seq_cam", RESULT_QOS)
-    assert _spin_until(node, lambda: publisher.get_subscription_count() > 0)
-    assert _spin_until(node, lambda: image_input._subscriptions["raw"].publishers == 1)
+    assert ros.spin_until(lambda: publisher.get_subscription_count() > 0, SPIN_S)
+    assert ros.spin_until(lambda: image_input._subscriptions["raw"].publishers == 1, SPIN_S)
     rgb = np.zeros((4, 4, 3), np.uint8)
     for i in range(20):
         publisher.publish(rgb_to_image(rgb, Header(frame_id="cam", stamp=Time(sec=i * 7 % 5))))  # stamps of no use
-    assert _spin_until(node, lambda: len(frames) == 20)
+    assert ros.spin_until(lambda: len(frames) == 20, SPIN_S)
     assert stats.get("lost_in_transport") == 0
     header = Header(frame_id="cam")
     image_input._on_message("raw", rgb_to_image(rgb, header), {"publication_sequence_number": 24})
