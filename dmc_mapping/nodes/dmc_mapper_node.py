@@ -18,7 +18,6 @@ import copy
 import math
 import threading
 import time
-import unicodedata
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -28,18 +27,14 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
-from nav_msgs.msg import Path as PathMsg
 from rclpy.clock import Clock, ClockType
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
-from sensor_msgs.msg import Image
-from std_msgs.msg import ColorRGBA, Header
+from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
-from visualization_msgs.msg import Marker, MarkerArray
 
-from dmc_mapping.core.map_views import UNCLASSIFIED, marker_view
+from dmc_mapping.core.map_views import UNCLASSIFIED
 from dmc_mapping.core.sampling import (
-    UNDEFINED_CLASS,
     Decision,
     KeyframeSampler,
     Observation,
@@ -53,9 +48,8 @@ from dmc_mapping.core.visual_map import (
     MapBusyError,
     MapStoreError,
     VisualMap,
-    keyframe_info,
 )
-from dmc_mapping.ros.conversions import ns_to_stamp, pose_to_msg
+from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
     ERROR,
     WARN,
@@ -67,11 +61,13 @@ from dmc_mapping.ros.diagnostics import (
     transport_health,
 )
 from dmc_mapping.ros.frame_worker import OrderedWorker
-from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, rgb_to_image
+from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
+from dmc_mapping.ros.map_topics import MapTopics, keyframe_pose
+from dmc_mapping.ros.mapper_results import MemorabilityResult, SceneResult, memorability_result, scene_result
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
 from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
@@ -82,8 +78,6 @@ BAD_IMAGE = "bad_image"
 PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
-#: a scene label longer than this, or with a control character, is refused at the boundary
-MAX_LABEL_LENGTH = 128
 #: visual_map/path and visual_map/markers carry the whole map: republished at most this often
 VIEW_PERIOD_S = 1.0
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
@@ -151,17 +145,6 @@ FIXED_WHILE_MAPPING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
 
 
 @dataclass(frozen=True)
-class SceneResult:
-    label: str
-    score: float
-
-
-@dataclass(frozen=True)
-class MemorabilityResult:
-    score: float  # the combined 0..1 score Algorithm 1 uses
-
-
-@dataclass(frozen=True)
 class _Held:
     """An input held while its stamp is stale: applied if time restarted, dropped if it was stale."""
 
@@ -174,47 +157,6 @@ class CameraFrame:
     header: Header
     rgb: np.ndarray
     received_s: float  # monotonic arrival time: the decision latency on /diagnostics counts from here
-
-
-def scene_result(message: str, values: dict[str, str]) -> SceneResult:
-    """A scene result checked at the boundary: a printable label of sane length and a finite,
-    non-negative score (a distance); ValueError says what is wrong."""
-    label = values.get("class") or message
-    if not label:
-        raise ValueError("no class")
-    if len(label) > MAX_LABEL_LENGTH:
-        raise ValueError(f"a class label of {len(label)} characters (at most {MAX_LABEL_LENGTH})")
-    if any(unicodedata.category(character).startswith("C") for character in label):
-        raise ValueError(f"a class label with control characters: {label[:40]!r}")
-    # The strings of a message end at a NUL byte in transport: "tun\0nel" arrives as "tun". The
-    # distances the contract sends for every class tell such a label from a real one.
-    scored = {key.removeprefix("distance/") for key in values if key.startswith("distance/")}
-    if scored and label not in scored | {UNDEFINED_CLASS}:
-        raise ValueError(f"class {label!r} is none of the classes the result scores ({', '.join(sorted(scored))})")
-    score = _number(values, "score")
-    if score < 0.0:
-        raise ValueError(f"a negative score {score} (scores are distances)")
-    return SceneResult(label, score)
-
-
-def memorability_result(_message: str, values: dict[str, str]) -> MemorabilityResult:
-    """A memorability result checked at the boundary: a finite combined score in [0, 1]."""
-    score = _number(values, "score")
-    if not 0.0 <= score <= 1.0:
-        raise ValueError(f"a score {score} outside [0, 1]")
-    return MemorabilityResult(score)
-
-
-def _number(values: dict[str, str], key: str) -> float:
-    try:
-        number = float(values[key])
-    except KeyError:
-        raise ValueError(f"no {key}") from None
-    except ValueError:
-        raise ValueError(f"{key} {values[key][:40]!r} is not a number") from None
-    if not math.isfinite(number):
-        raise ValueError(f"{key} {number} is not finite")
-    return number
 
 
 class DmcMapperNode(Node):
@@ -264,15 +206,8 @@ class DmcMapperNode(Node):
         self._load_existing_keyframes()
 
         history = int(values["keyframe_history"])
-        self._keyframe_qos = latched_qos(history)
-        self._keyframe_pub = self.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
-        self._keyframe_pose_pub = self.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
-        self._info_pub = self.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
+        self._map_topics = MapTopics(self, history)
         self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", DECISIONS_QOS)
-        self._path_pub = self.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
-        self._marker_pub = self.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
-        self._map_publishers = [self._keyframe_pub, self._keyframe_pose_pub, self._info_pub, self._decision_pub,
-                                self._path_pub, self._marker_pub]  # fmt: skip
 
         self._image_input = ImageInput(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
@@ -378,16 +313,9 @@ class DmcMapperNode(Node):
         for keyframe in self._map.iter_keyframes(with_images=False):
             self._remember_keyframe(keyframe)
 
-    def _keyframe_pose(self, keyframe: Keyframe) -> PoseStamped:
-        pose = PoseStamped()
-        pose.header.frame_id = self._odom_frame_id
-        pose.header.stamp = ns_to_stamp(keyframe.stamp_ns)
-        pose.pose = pose_to_msg(PoseSample(keyframe.stamp_ns, keyframe.position, keyframe.orientation))
-        return pose
-
     def _remember_keyframe(self, keyframe: Keyframe) -> None:
         with self._views_lock:
-            self._path_poses.append(self._keyframe_pose(keyframe))
+            self._path_poses.append(keyframe_pose(keyframe, self._odom_frame_id))
             self._keyframe_classes.append(keyframe.scene_class)
 
     # --- inputs ---------------------------------------------------------------------------
@@ -563,19 +491,12 @@ class DmcMapperNode(Node):
         )
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
-        self._publish_keyframe(frame.image.header, keyframe)
+        self._map_topics.publish_keyframe(frame.image.header, keyframe, self._odom_frame_id)
         self._remember_keyframe(keyframe)
         with self._views_lock:
             self._views_dirty = True
             self._stats.set("keyframes", len(self._path_poses))
         self._views_changed.trigger()  # the executor publishes the views when they are due
-
-    def _publish_keyframe(self, header: Header, keyframe: Keyframe) -> None:
-        """Image, pose and info of one keyframe, all with the image's header (an exact-time sync pairs them)."""
-        self._keyframe_pub.publish(rgb_to_image(keyframe.image, header))
-        self._keyframe_pose_pub.publish(self._keyframe_pose(keyframe))
-        # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
-        self._info_pub.publish(result_array(header, NODE_NAME, keyframe.scene_class, keyframe_info(keyframe)))
 
     def _publish_decision(
         self,
@@ -623,37 +544,7 @@ class DmcMapperNode(Node):
             self._views_dirty = False
             self._views_published_at = time.monotonic()
             poses, classes = list(self._path_poses), list(self._keyframe_classes)
-        stamp = self.get_clock().now().to_msg()
-        path = PathMsg()
-        path.header.frame_id = self._odom_frame_id
-        path.header.stamp = stamp
-        path.poses = poses
-        self._path_pub.publish(path)
-        self._marker_pub.publish(self._markers(stamp, poses, classes))
-
-    def _markers(self, stamp, poses: list[PoseStamped], classes: list[str]) -> MarkerArray:
-        """The map's view (``core.map_views``, the same one ``map export`` draws) as RViz markers."""
-        positions = [(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in poses]
-        view = marker_view(positions, classes, float(self._params["marker_scale"]))  # type: ignore[arg-type]
-        spheres = Marker(ns="keyframes", id=0, type=Marker.SPHERE_LIST, action=Marker.ADD)
-        spheres.header.frame_id = self._odom_frame_id
-        spheres.header.stamp = stamp
-        spheres.pose.orientation.w = 1.0
-        spheres.scale.x = spheres.scale.y = spheres.scale.z = view.sphere_diameter
-        spheres.points = [pose.pose.position for pose in poses]
-        spheres.colors = [ColorRGBA(r=r, g=g, b=b, a=a) for r, g, b, a in view.colours]
-        markers = [Marker(action=Marker.DELETEALL), spheres]
-        for label in view.labels:
-            text = Marker(ns="labels", id=label.keyframe_index, type=Marker.TEXT_VIEW_FACING, action=Marker.ADD,
-                          text=label.text)  # fmt: skip
-            text.header = spheres.header
-            text.pose.position.x, text.pose.position.y, text.pose.position.z = label.position
-            text.pose.orientation.w = 1.0
-            text.scale.z = view.text_height
-            r, g, b, a = label.colour
-            text.color = ColorRGBA(r=r, g=g, b=b, a=a)
-            markers.append(text)
-        return MarkerArray(markers=markers)
+        self._map_topics.publish_views(poses, classes, self._odom_frame_id, float(self._params["marker_scale"]))  # type: ignore[arg-type]
 
     # --- services -------------------------------------------------------------------------
 
@@ -694,12 +585,7 @@ class DmcMapperNode(Node):
         with self._views_lock:
             self._path_poses.clear()
             self._keyframe_classes.clear()
-        # New writers: a late subscriber must not receive keyframes of the map that was just cleared.
-        for publisher in (self._keyframe_pub, self._keyframe_pose_pub, self._info_pub):
-            self.destroy_publisher(publisher)
-        self._keyframe_pub = self.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
-        self._keyframe_pose_pub = self.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
-        self._info_pub = self.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
+        self._map_topics.forget_keyframes()
         self._publish_map_views()
         self._stats.count("resets")
         self._stats.set("keyframes", 0)
@@ -716,7 +602,7 @@ class DmcMapperNode(Node):
         try:
             for keyframe in self._map.iter_keyframes():
                 header = Header(stamp=ns_to_stamp(keyframe.stamp_ns), frame_id=keyframe.frame_id)
-                self._publish_keyframe(header, keyframe)
+                self._map_topics.publish_keyframe(header, keyframe, self._odom_frame_id)
                 count += 1
         except MapStoreError as error:
             response.success, response.message = False, f"after {count} keyframes: {error}"
@@ -760,8 +646,8 @@ class DmcMapperNode(Node):
             self.destroy_subscription(subscription)
         for service in self._map_services:
             self.destroy_service(service)
-        for publisher in self._map_publishers:
-            self.destroy_publisher(publisher)
+        self._map_topics.destroy()
+        self.destroy_publisher(self._decision_pub)
         self.destroy_timer(self._deadline_timer)
         self.destroy_guard_condition(self._views_changed)
 
