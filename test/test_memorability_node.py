@@ -3,17 +3,12 @@
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
@@ -24,6 +19,7 @@ from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.nodes.memorability_node import SCORE_TOPIC, MemorabilityNode
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS
 
@@ -34,6 +30,8 @@ ODOM = "/test_odom"
 RNG = np.random.default_rng(7)
 FRAME = RNG.integers(0, 256, (96, 128, 3), dtype=np.uint8)
 S = 1_000_000_000
+#: a bound on a hang, never an assertion about speed
+WAIT_S = 30.0
 
 
 class FakeResMem:
@@ -53,18 +51,19 @@ def left_half_detector(image: np.ndarray):
     return [(0, 0, image.shape[1] / 2, image.shape[0])]
 
 
-@dataclass
-class Harness:
-    node: MemorabilityNode
-    peer: Node
-    executor: SingleThreadedExecutor
-    transport: str = "raw"
-    results: list[DiagnosticArray] = field(default_factory=list)
+class Peer:
+    """The test's side of one memorability node: a RosHarness hosts the node, and its own node
+    publishes frames and odometry and records the results. The test drives the executor
+    (``spin_in_thread=False``), so nothing arrives between two looks at a counter."""
 
-    def __post_init__(self) -> None:
-        self.peer.create_subscription(DiagnosticArray, SCORE_TOPIC, self.results.append, RESULT_QOS)
-        image_type = CompressedImage if self.transport == "compressed" else Image
-        topic = f"{TOPIC}/compressed" if self.transport == "compressed" else TOPIC
+    def __init__(self, ros: RosHarness, node: MemorabilityNode, transport: str) -> None:
+        self.ros = ros
+        self.node = node
+        self.peer = ros.node
+        self.transport = transport
+        self.results = ros.record_messages(DiagnosticArray, SCORE_TOPIC)
+        image_type = CompressedImage if transport == "compressed" else Image
+        topic = f"{TOPIC}/compressed" if transport == "compressed" else TOPIC
         self.images = self.peer.create_publisher(image_type, topic, RESULT_QOS)
         self.odometry = self.peer.create_publisher(Odometry, ODOM, RESULT_QOS)
         assert self.spin_until(
@@ -73,13 +72,8 @@ class Harness:
             and self.peer.count_publishers(SCORE_TOPIC) > 0
         ), "DDS discovery did not match the test topics"
 
-    def spin_until(self, condition: Callable[[], bool], timeout_s: float = 30.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if condition():
-                return True
-            self.executor.spin_once(timeout_sec=0.02)
-        return condition()
+    def spin_until(self, condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
+        return self.ros.spin_until(condition, timeout_s)
 
     def count(self, key: str) -> int:
         return self.node.statistics.get(key)
@@ -92,46 +86,35 @@ class Harness:
     def settle(self, frames_in: int) -> None:
         """Wait until the node has taken ``frames_in`` frames and finished working on them."""
         assert self.spin_until(lambda: self.count("frames_in") >= frames_in and self.node._worker.idle())
-        self.executor.spin_once(timeout_sec=0.05)  # deliver a result published at the very end
+        self.ros.executor.spin_once(timeout_sec=0.05)  # deliver a result published at the very end
 
     def score(self, rgb: np.ndarray, stamp_ns: int) -> tuple[Header, dict[str, str]]:
         before = len(self.results)
         self.publish(rgb, stamp_ns)
         assert self.spin_until(lambda: len(self.results) > before), "no result for a valid frame"
-        array = self.results[-1]
+        array = self.results.snapshot()[-1]
         return array.header, result_values(array)[1]
 
 
 @pytest.fixture
-def harness_factory() -> Iterator[Callable[..., Harness]]:
-    made: list[tuple[rclpy.Context, Harness]] = []
+def start() -> Iterator[Callable[..., Peer]]:
+    """Each call: a node under test (parameters, injected models) on a RosHarness of its own."""
+    made: list[RosHarness] = []
 
-    def make(parameters: dict | None = None, transport: str = "raw", **injected) -> Harness:
-        context = rclpy.Context()
-        rclpy.init(context=context)
+    def make(parameters: dict | None = None, transport: str = "raw", **injected) -> Peer:
+        ros = RosHarness("memorability_test_peer", spin_in_thread=False)
+        made.append(ros)
         overrides = {"image_topic": TOPIC, "image_transport": transport, "odom_topic": ODOM, **(parameters or {})}
-        node = MemorabilityNode(
-            context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()], **injected
-        )
-        peer = Node("memorability_test_peer", context=context)
-        executor = SingleThreadedExecutor(context=context)
-        executor.add_node(node)
-        executor.add_node(peer)
-        harness = Harness(node, peer, executor, transport)
-        made.append((context, harness))
-        return harness
+        return Peer(ros, ros.add_node(MemorabilityNode, overrides, **injected), transport)
 
     yield make
-    for context, harness in made:
-        harness.executor.shutdown()
-        harness.node.destroy_node()
-        harness.peer.destroy_node()
-        rclpy.shutdown(context=context)
+    for ros in made:
+        ros.close()
 
 
-def test_frame_gets_every_component_and_a_malformed_frame_is_skipped_and_counted(harness_factory) -> None:
+def test_frame_gets_every_component_and_a_malformed_frame_is_skipped_and_counted(start) -> None:
     resmem = FakeResMem(0.25)
-    h = harness_factory(memorability_model=resmem, detector=left_half_detector)
+    h = start(memorability_model=resmem, detector=left_half_detector)
     header, values = h.score(FRAME, 5 * S)
     assert stamp_to_ns(header.stamp) == 5 * S and header.frame_id == "camera"
     entropy = local_entropy(FRAME)
@@ -151,13 +134,13 @@ def test_frame_gets_every_component_and_a_malformed_frame_is_skipped_and_counted
     assert h.count("processed") == 2 and h.count("errors") == 0
 
 
-def test_frames_the_scorer_refuses_are_skipped_and_counted(harness_factory) -> None:
+def test_frames_the_scorer_refuses_are_skipped_and_counted(start) -> None:
     def refuses_thin_frames(key, rgb: np.ndarray) -> float:
         if rgb.shape[1] < 2:
             raise ValueError("too thin for this model")
         return 0.5
 
-    h = harness_factory(memorability_model=refuses_thin_frames, detector=left_half_detector)
+    h = start(memorability_model=refuses_thin_frames, detector=left_half_detector)
     h.publish(np.zeros((50, 1, 3), np.uint8), 1 * S)
     h.settle(frames_in=1)
     assert h.count("skipped_bad_image") == 1 and not h.results
@@ -165,8 +148,8 @@ def test_frames_the_scorer_refuses_are_skipped_and_counted(harness_factory) -> N
     assert float(values["memorability"]) == 0.5
 
 
-def test_parameter_changes_apply_from_the_next_frame_and_invalid_ones_are_refused(harness_factory) -> None:
-    h = harness_factory(memorability_model=FakeResMem(0.25), detector=left_half_detector)
+def test_parameter_changes_apply_from_the_next_frame_and_invalid_ones_are_refused(start) -> None:
+    h = start(memorability_model=FakeResMem(0.25), detector=left_half_detector)
     _, before = h.score(FRAME, 1 * S)
 
     result = h.node.set_parameters([Parameter("w_entropy", value=0.0), Parameter("w_memorability", value=3.0)])
@@ -192,8 +175,8 @@ def test_parameter_changes_apply_from_the_next_frame_and_invalid_ones_are_refuse
     assert not h.node.set_parameters_atomically([Parameter("w_entropy", value=-1.0)]).successful  # out of range
 
 
-def test_a_change_whose_model_cannot_be_built_is_refused_and_the_working_one_kept(harness_factory, tmp_path) -> None:
-    h = harness_factory(memorability_model=FakeResMem(0.25), parameters={"detector": "hog" if hog_available() else "none"})
+def test_a_change_whose_model_cannot_be_built_is_refused_and_the_working_one_kept(start, tmp_path) -> None:
+    h = start(memorability_model=FakeResMem(0.25), parameters={"detector": "hog" if hog_available() else "none"})
     _, before = h.score(FRAME, 1 * S)
     missing = str(tmp_path / "missing_detector.pt")
     outcome = h.node.set_parameters_atomically(
@@ -206,14 +189,14 @@ def test_a_change_whose_model_cannot_be_built_is_refused_and_the_working_one_kep
     assert h.count("processed") == 2
 
 
-def test_switching_staticity_off_does_not_run_the_detector(harness_factory) -> None:
+def test_switching_staticity_off_does_not_run_the_detector(start) -> None:
     calls = []
 
     def counting_detector(image: np.ndarray):
         calls.append(image.shape)
         return []
 
-    h = harness_factory({"w_staticity": 0.0}, memorability_model=FakeResMem(0.75), detector=counting_detector)
+    h = start({"w_staticity": 0.0}, memorability_model=FakeResMem(0.75), detector=counting_detector)
     _, values = h.score(FRAME, 1 * S)
     assert math.isnan(float(values["staticity"])) and not calls
     assert h.node.set_parameters([Parameter("w_staticity", value=1.0)])[0].successful
@@ -221,8 +204,8 @@ def test_switching_staticity_off_does_not_run_the_detector(harness_factory) -> N
     assert float(values["staticity"]) == 1.0 and calls == [FRAME.shape]
 
 
-def test_min_process_distance_skips_frames_close_to_the_last_processed(harness_factory) -> None:
-    h = harness_factory({"min_process_distance": 5.0}, memorability_model=FakeResMem(), detector=left_half_detector)
+def test_min_process_distance_skips_frames_close_to_the_last_processed(start) -> None:
+    h = start({"min_process_distance": 5.0}, memorability_model=FakeResMem(), detector=left_half_detector)
     # No odometry yet: the frame is processed (distance unknown), and counted as such.
     h.score(FRAME, 1 * S)
     assert h.count("no_pose") == 1
@@ -241,20 +224,20 @@ def test_min_process_distance_skips_frames_close_to_the_last_processed(harness_f
     for frames_in, second in enumerate((2, 4, 8, 9, 14, 15), start=2):
         h.publish(FRAME, second * S)
         h.settle(frames_in)
-        stamps = [stamp_to_ns(r.header.stamp) // S for r in h.results]
+        stamps = [stamp_to_ns(r.header.stamp) // S for r in h.results.snapshot()]
     # 2 m is processed (the first with a pose), 4 m is 2 m on, 8 m is 6 m on, 9 skipped, 14 processed, 15 skipped.
     assert stamps == [1, 2, 8, 14]
     assert h.count("skipped_distance") == 3
 
 
-def test_compressed_transport(harness_factory) -> None:
-    h = harness_factory(transport="compressed", memorability_model=FakeResMem(), detector=left_half_detector)
+def test_compressed_transport(start) -> None:
+    h = start(transport="compressed", memorability_model=FakeResMem(), detector=left_half_detector)
     _, values = h.score(FRAME, 3 * S)
     assert float(values["entropy"]) == local_entropy(FRAME)  # PNG is lossless: the same pixels
 
 
-def test_hog_detector_runs_where_opencv_has_it_and_is_switched_off_with_the_reason_where_not(harness_factory) -> None:
-    h = harness_factory({"detector": "hog"}, memorability_model=FakeResMem(0.4))
+def test_hog_detector_runs_where_opencv_has_it_and_is_switched_off_with_the_reason_where_not(start) -> None:
+    h = start({"detector": "hog"}, memorability_model=FakeResMem(0.4))
     _, values = h.score(FRAME, 1 * S)
     component = str(h.node.statistics.snapshot()["staticity_component"])
     if hog_available():
@@ -266,7 +249,7 @@ def test_hog_detector_runs_where_opencv_has_it_and_is_switched_off_with_the_reas
 
 @pytest.mark.real_weights
 @pytest.mark.slow
-def test_real_resmem_in_the_node_equals_the_scorer(harness_factory, shared_data) -> None:
+def test_real_resmem_in_the_node_equals_the_scorer(start, shared_data) -> None:
     cv2 = pytest.importorskip("cv2")
     pytest.importorskip("resmem")
     from dmc_mapping.models.resmem import get_resmem_scorer
@@ -275,7 +258,7 @@ def test_real_resmem_in_the_node_equals_the_scorer(harness_factory, shared_data)
         cv2.imread(str(shared_data / "scene_class_samples" / "nordland_station_frame_with_annotation_box.png")),
         cv2.COLOR_BGR2RGB,
     )
-    h = harness_factory({"device": "cpu", "detector": "none"})
+    h = start({"device": "cpu", "detector": "none"})
     _, values = h.score(rgb, 42 * S)
     expected = float(get_resmem_scorer(device="cpu").score_images([rgb])[0])
     assert 0.0 < float(values["memorability"]) < 1.0
@@ -283,7 +266,7 @@ def test_real_resmem_in_the_node_equals_the_scorer(harness_factory, shared_data)
     assert math.isnan(float(values["staticity"]))
 
 
-def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(harness_factory, tmp_path) -> None:
+def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(start, tmp_path) -> None:
     """Both nodes in one process over real DDS: each frame's trunk runs once for the two of them, and
     the memorability equals ResMem computed on its own."""
     cv2 = pytest.importorskip("cv2")
@@ -301,32 +284,24 @@ def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(harne
     torch.manual_seed(0)
     engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu", backend="auto")  # the scene classifier's engine too
     scorer = ResMemScorer(engine, ResMemHead().eval())
-    h = harness_factory(memorability_model=scorer.score_frame, detector=left_half_detector)
+    h = start(memorability_model=scorer.score_frame, detector=left_half_detector)
     passes_before_scene_node = engine.pass_count
-    scene = SceneClassifierNode(
-        context=h.node.context,
-        parameter_overrides=[
-            Parameter("image_topic", value=TOPIC), Parameter("odom_topic", value=ODOM),
-            Parameter("scene_classes_dir", value=str(tmp_path)), Parameter("backbone", value="tiny"),
-            Parameter("preprocessing", value="resmem"), Parameter("device", value="cpu"),
-        ],
-    )  # fmt: skip
-    try:
-        assert engine.pass_count > passes_before_scene_node  # it embedded its references with this very engine
-        h.executor.add_node(scene)
-        scenes: list[DiagnosticArray] = []
-        h.peer.create_subscription(DiagnosticArray, SCENE_TOPIC, scenes.append, RESULT_QOS)
-        assert h.spin_until(lambda: h.peer.count_publishers(SCENE_TOPIC) > 0 and h.images.get_subscription_count() >= 2)
-        frames = [RNG.integers(0, 256, (72, 96, 3), dtype=np.uint8) for _ in range(3)]
-        before = engine.pass_count
-        for index, frame in enumerate(frames, start=1):
-            h.publish(frame, index * S)
-            assert h.spin_until(lambda n=index: len(h.results) >= n and len(scenes) >= n)
-        assert engine.pass_count - before == len(frames)
-        assert [stamp_to_ns(a.header.stamp) for a in scenes] == [stamp_to_ns(a.header.stamp) for a in h.results]
-        alone = scorer.score_trunk(engine.trunk(frames))
-        published = [float(result_values(a)[1]["memorability"]) for a in h.results]
-        np.testing.assert_allclose(published, alone, atol=1e-6, rtol=0)
-    finally:
-        h.executor.remove_node(scene)
-        scene.destroy_node()
+    scene_parameters = {
+        "image_topic": TOPIC, "odom_topic": ODOM, "scene_classes_dir": str(tmp_path), "backbone": "tiny",
+        "preprocessing": "resmem", "device": "cpu",
+    }  # fmt: skip
+    h.ros.add_node(SceneClassifierNode, scene_parameters)  # destroyed with the harness
+    assert engine.pass_count > passes_before_scene_node  # it embedded its references with this very engine
+    scenes = h.ros.record_messages(DiagnosticArray, SCENE_TOPIC)
+    assert h.spin_until(lambda: h.peer.count_publishers(SCENE_TOPIC) > 0 and h.images.get_subscription_count() >= 2)
+    frames = [RNG.integers(0, 256, (72, 96, 3), dtype=np.uint8) for _ in range(3)]
+    before = engine.pass_count
+    for index, frame in enumerate(frames, start=1):
+        h.publish(frame, index * S)
+        assert h.spin_until(lambda n=index: len(h.results) >= n and len(scenes) >= n)
+    assert engine.pass_count - before == len(frames)
+    results = h.results.snapshot()
+    assert [stamp_to_ns(a.header.stamp) for a in scenes.snapshot()] == [stamp_to_ns(a.header.stamp) for a in results]
+    alone = scorer.score_trunk(engine.trunk(frames))
+    published = [float(result_values(a)[1]["memorability"]) for a in results]
+    np.testing.assert_allclose(published, alone, atol=1e-6, rtol=0)
