@@ -51,6 +51,7 @@ from typing import Any
 from tqdm import tqdm
 
 from dmc_mapping.benchmarks import process_memory_mb
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
 OVERHEAD_GOAL = 0.9
@@ -225,7 +226,7 @@ class Probe:
                     self.node_latencies.setdefault(status.name.lstrip("/"), []).append(float(values["latency_ms_p50"]))
 
     def _keyframe(self, msg: Any) -> None:
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp = stamp_to_ns(msg.header.stamp)
         with self._lock:
             self.keyframes.setdefault(stamp, time.perf_counter())
 

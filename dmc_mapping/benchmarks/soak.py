@@ -38,6 +38,7 @@ import yaml
 from tqdm import tqdm
 
 from dmc_mapping.benchmarks import process_memory_mb
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets.convert import size_argument
 from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 
@@ -200,7 +201,7 @@ class Listener:
         self.lock = threading.Lock()
 
     def on_decision(self, msg: Any) -> None:
-        stamp = msg.header.stamp.sec * 1_000_000_000 + msg.header.stamp.nanosec
+        stamp = stamp_to_ns(msg.header.stamp)
         reason = next((kv.value for kv in msg.status[0].values if kv.key == "reason"), "") if msg.status else ""
         with self.lock:
             if stamp not in self.decisions:

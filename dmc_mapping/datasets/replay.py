@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets.bag_io import (
     IMAGE_TYPES,
     ODOM_TYPE,
@@ -105,10 +106,6 @@ def message_class(msgtype: str) -> Any:
     return getattr(importlib.import_module(f"{package}.msg"), name)
 
 
-def _stamp_ns(stamp: Any) -> int:
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 class BagReplayer:
     """Replays one bag on a node.
 
@@ -178,7 +175,7 @@ class BagReplayer:
 
     def _on_decision(self, msg: Any) -> None:
         with self._condition:
-            self._answered.add(_stamp_ns(msg.header.stamp))
+            self._answered.add(stamp_to_ns(msg.header.stamp))
             self._condition.notify_all()
 
     def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None) -> bool:

@@ -9,9 +9,7 @@ from __future__ import annotations
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Pose
 
-from dmc_mapping.core.trajectory import PoseSample, stamp_to_ns
-
-__all__ = ["ns_to_stamp", "pose_to_msg", "stamp_to_ns"]  # stamp_to_ns: the core's, for callers that import it here
+from dmc_mapping.core.trajectory import PoseSample
 
 _NS_PER_S = 1_000_000_000
 

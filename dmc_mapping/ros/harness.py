@@ -34,7 +34,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
 
-from dmc_mapping.ros.conversions import stamp_to_ns
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_values
 from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, RESULT_QOS
 
