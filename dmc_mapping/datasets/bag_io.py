@@ -12,6 +12,7 @@ from __future__ import annotations
 import functools
 import shutil
 import struct
+from collections import Counter
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,8 @@ from types import TracebackType
 from typing import Any
 
 import numpy as np
+
+from dmc_mapping.core.trajectory import DEFAULT_MAX_JUMP_M, Trajectory, odometry_to_pose, stamp_to_ns
 
 IMAGE_TOPIC = "/camera/image_raw"
 COMPRESSED_IMAGE_TOPIC = IMAGE_TOPIC + "/compressed"
@@ -56,8 +59,8 @@ def header(stamp_ns: int, frame_id: str) -> Any:
 
 
 def stamp_of(msg: Any) -> int:
-    """Header stamp of a deserialised rosbags message, in ns."""
-    return int(msg.header.stamp.sec) * 1_000_000_000 + int(msg.header.stamp.nanosec)
+    """Header stamp of a deserialised rosbags message, in ns (the core's one stamp reader)."""
+    return stamp_to_ns(msg.header.stamp)
 
 
 def _cdr_byte_order(raw: bytes | memoryview) -> str:
@@ -400,11 +403,26 @@ def iter_messages(
 
 def read_labels_from_bag(path: Path | str) -> dict[int, str]:
     """Ground-truth labels of a bag: image stamp ns -> class."""
-    return {stamp_of(msg): msg.status[0].message for _, _, msg in iter_messages(path, (LABEL_TOPIC,)) if msg.status}
+    messages = (msg for _, _, msg in iter_messages(path, (LABEL_TOPIC,)))
+    return {stamp_to_ns(msg.header.stamp): msg.status[0].message for msg in messages if msg.status}
 
 
 def iter_images(path: Path | str) -> Iterator[tuple[int, np.ndarray]]:
     """(header stamp ns, RGB image) for every image of a bag, in bag order."""
     image_topic = summarize(path, require_odom=False).image_topic or IMAGE_TOPIC
     for _, _, msg in iter_messages(path, (image_topic,)):
-        yield stamp_of(msg), decode_image(msg)
+        yield stamp_to_ns(msg.header.stamp), decode_image(msg)
+
+
+def bag_trajectory(bag: Path, max_jump_m: float = DEFAULT_MAX_JUMP_M, skipped: Counter[str] | None = None) -> Trajectory:
+    """The bag's odometry as a Trajectory, every sample held (glitches counted in ``skipped`` as
+    ``odometry_<reason>``); BagError when the bag has no odometry. The one reader of a bag's
+    trajectory, so a frame's pose is the same in every experiment and engine."""
+    summary = summarize(bag)
+    trajectory = Trajectory(max_jump_m=max_jump_m, max_samples=max(2, summary.topics[summary.odom_topic][1] + 1))
+    for _, _, msg in iter_messages(bag, (summary.odom_topic,)):
+        trajectory.add(odometry_to_pose(msg))
+    if skipped is not None:
+        for reason, count in trajectory.skipped.items():
+            skipped[f"odometry_{reason}"] += count
+    return trajectory

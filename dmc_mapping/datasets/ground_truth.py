@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.trajectory import Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
-from dmc_mapping.datasets.bag_io import LABEL_TOPIC, BagError, iter_images, iter_messages, stamp_of, summarize
+from dmc_mapping.datasets.bag_io import LABEL_TOPIC, BagError, iter_images, iter_messages, summarize
 from dmc_mapping.datasets.labels import LabelError, read_labels
 from dmc_mapping.datasets.sample_bags import SampleError
 
@@ -53,12 +53,11 @@ def read_truth(bag: Path) -> TraversalTruth:
         trajectory = Trajectory(max_jump_m=1.0e9, max_samples=max(odometry_count, 2))
         for topic, _, msg in iter_messages(bag, topics):
             if topic == summary.image_topic:
-                stamps.append(stamp_of(msg))
+                stamps.append(stamp_to_ns(msg.header.stamp))
             elif topic == summary.odom_topic:
-                p, q = msg.pose.pose.position, msg.pose.pose.orientation
-                trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+                trajectory.add(odometry_to_pose(msg))
             elif topic == LABEL_TOPIC and msg.status:
-                bag_labels[stamp_of(msg)] = msg.status[0].message
+                bag_labels[stamp_to_ns(msg.header.stamp)] = msg.status[0].message
     except BagError as exc:
         raise SampleError(str(exc)) from None
     if bag_labels:

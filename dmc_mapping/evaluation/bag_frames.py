@@ -1,9 +1,10 @@
 """A traversal bag as the experiments read it: its trajectory, its images with their poses, its labels.
 
-``bag_trajectory`` is the one reader of a bag's odometry: the score cache's engines (local and
-Ray) and the localization experiment take their poses and path positions from it, so a frame's
-pose is the same in every experiment. Bags are read with :mod:`dmc_mapping.datasets.bag_io`
-(imported when a bag is read, so a command's ``--help`` stays light).
+Poses come from :func:`dmc_mapping.datasets.bag_io.bag_trajectory`, the one reader of a bag's
+odometry (ground truth reads it too, so it sits in the datasets layer): the score cache's engines
+(local and Ray) take their poses and path positions from it, so a frame's pose is the same in
+every experiment. Bags are read with :mod:`dmc_mapping.datasets.bag_io` (imported when a bag is
+read, so a command's ``--help`` stays light).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from dmc_mapping.core.trajectory import DEFAULT_MAX_JUMP_M, Trajectory, odometry_to_pose, stamp_to_ns
+from dmc_mapping.core.trajectory import Trajectory, stamp_to_ns
 
 
 @dataclass
@@ -28,26 +29,11 @@ class PosedFrame:
     path_position: float
 
 
-def bag_trajectory(bag: Path, max_jump_m: float = DEFAULT_MAX_JUMP_M, skipped: Counter[str] | None = None) -> Trajectory:
-    """The bag's odometry as a Trajectory, every sample held (glitches counted in ``skipped`` as
-    ``odometry_<reason>``); BagError when the bag has no odometry."""
-    from dmc_mapping.datasets import bag_io
-
-    summary = bag_io.summarize(bag)
-    trajectory = Trajectory(max_jump_m=max_jump_m, max_samples=max(2, summary.topics[summary.odom_topic][1] + 1))
-    for _, _, msg in bag_io.iter_messages(bag, (summary.odom_topic,)):
-        trajectory.add(odometry_to_pose(msg))
-    if skipped is not None:
-        for reason, count in trajectory.skipped.items():
-            skipped[f"odometry_{reason}"] += count
-    return trajectory
-
-
 def bag_frames(bag: Path, skipped: Counter[str], max_jump_m: float) -> Iterator[PosedFrame]:
     """Every image of a bag with its interpolated pose; frames without one are counted, not yielded."""
     from dmc_mapping.datasets import bag_io
 
-    trajectory = bag_trajectory(bag, max_jump_m, skipped)
+    trajectory = bag_io.bag_trajectory(bag, max_jump_m, skipped)
     summary = bag_io.summarize(bag)
     for index, (_, _, msg) in enumerate(bag_io.iter_messages(bag, (summary.image_topic,))):
         frame = posed_frame(index, msg, pose_at(trajectory, stamp_to_ns(msg.header.stamp)), skipped)

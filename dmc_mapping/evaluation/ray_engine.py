@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.evaluation.bag_frames import FramePose, bag_labels, bag_trajectory, pose_at, posed_frame
+from dmc_mapping.evaluation.bag_frames import FramePose, bag_labels, pose_at, posed_frame
 from dmc_mapping.evaluation.cache_build import (
     batched,
     scene_distances,
@@ -220,7 +220,7 @@ def _plan_traversal(index: int, bag: Path, labels_csv: Path | None, name: str, c
 
     summary = bag_io.summarize(bag)
     skipped: Counter[str] = Counter()
-    trajectory = bag_trajectory(bag, settings.max_jump_m, skipped)
+    trajectory = bag_io.bag_trajectory(bag, settings.max_jump_m, skipped)
     label_of, labels_source = bag_labels(bag, labels_csv)
     chunks = plan_chunks(index, name, bag_identity(bag), summary.topics[summary.image_topic][1], chunk_frames)
     return TraversalPlan(name, str(bag), chunks, skipped, label_of, labels_source), trajectory
