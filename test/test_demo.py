@@ -18,7 +18,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from dmc_mapping.apps.demo import distance_map_path
+from dmc_mapping.apps.demo import DemoConfig, DemoError, distance_map_path
 from dmc_mapping.datasets.ground_truth import TraversalTruth, read_truth, write_truth_map
 from dmc_mapping.datasets.sample_bags import SampleError, find_sample
 from dmc_mapping.datasets.synth import SynthConfig, generate
@@ -146,6 +146,12 @@ def test_find_sample_names_what_is_missing(tmp_path: Path, small_bags: Path) -> 
         find_sample(small_bags, "traversal_0", "traversal_0")
     sample = find_sample(small_bags, "traversal_0", "traversal_1")
     assert sample.image_transport == "compressed" and sample.image_topic == "/camera/image_raw"
+
+
+@pytest.mark.parametrize(("threshold_s", "reason"), [(-0.1, "must be >= 0"), (math.nan, "must be finite")])
+def test_demo_refuses_the_threshold_the_mapper_would_refuse(threshold_s: float, reason: str) -> None:
+    with pytest.raises(DemoError, match=f"threshold_s: .* {reason}"):
+        DemoConfig(threshold_s=threshold_s).validate()
 
 
 # --- the command ------------------------------------------------------------------------------------

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dmc_mapping.core.sampling import SamplerParams
 from dmc_mapping.datasets.ground_truth import read_truth, remove_map, write_truth_map
 from dmc_mapping.datasets.sample_bags import SampleError, SampleSet, find_sample
 from dmc_mapping.evaluation.demo_figures import (
@@ -100,8 +101,10 @@ class DemoConfig:
             raise DemoError(f"descriptor {self.descriptor!r} is not one of {', '.join(DESCRIPTORS)}")
         if self.model.device not in DEVICES and not re.fullmatch(r"cuda:\d+", self.model.device):
             raise DemoError(f"device {self.model.device!r} is not one of {', '.join(DEVICES)}")
-        if not (math.isfinite(self.threshold_s) and self.threshold_s >= 0):
-            raise DemoError(f"--threshold-s {self.threshold_s} must be a number >= 0 (a scene distance)")
+        try:  # the mapper's own rule for Algorithm 1's settings, so the demo refuses what the node would
+            SamplerParams(**sampler_settings(self)).validate()
+        except ValueError as exc:
+            raise DemoError(str(exc)) from None
         if not (math.isfinite(self.tolerance_m) and self.tolerance_m > 0):
             raise DemoError(f"--tolerance-m {self.tolerance_m} must be a positive number of metres")
         if self.params_file is not None and not self.params_file.is_file():
