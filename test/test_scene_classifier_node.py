@@ -3,30 +3,23 @@
 from __future__ import annotations
 
 import pathlib
-import threading
-import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 import cv2
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
-from rclpy.context import Context
-from rclpy.executors import MultiThreadedExecutor
-from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
-from std_srvs.srv import Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.nodes.scene_classifier_node import PARAMETERS, SCENE_TOPIC, SceneClassifierNode
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
-from dmc_mapping.ros.qos import RESULT_QOS
 
 pytestmark = pytest.mark.ros
 
@@ -50,45 +43,32 @@ def _classes(root: pathlib.Path) -> pathlib.Path:
     return root
 
 
-def wait_for(condition: Callable[[], bool], what: str) -> None:
-    deadline = time.monotonic() + WAIT_S
-    while not condition():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.01)
+class Peer:
+    """The node under test on a RosHarness whose own node plays camera/odometry and records results.
 
+    The harness's spin thread runs one SingleThreadedExecutor, as every host of these nodes does:
+    the embedding runs on the node's worker thread, and no test needs two callbacks at once (a
+    reload is awaited before the next frame is published)."""
 
-class Harness:
-    """The node under test and a peer node that plays camera/odometry and records results."""
-
-    def __init__(self, context: Context, classes_dir: pathlib.Path | str, **params: object) -> None:
+    def __init__(self, ros: RosHarness, classes_dir: pathlib.Path | str, **params: object) -> None:
+        self.ros = ros
         overrides = {"backbone": "tiny", "device": "cpu", "scene_classes_dir": str(classes_dir), **params}
-        self.node = SceneClassifierNode(
-            context=context, parameter_overrides=[Parameter(k, value=v) for k, v in overrides.items()]
-        )
-        self.peer = Node("scene_test_peer", context=context)
-        self.results: list[DiagnosticArray] = []
-        self._lock = threading.Lock()
-        self.peer.create_subscription(DiagnosticArray, SCENE_TOPIC, self._on_result, RESULT_QOS)
+        self.node = ros.add_node(SceneClassifierNode, overrides)
+        self.peer = ros.node
+        self.results = ros.record_messages(DiagnosticArray, SCENE_TOPIC)
         self.image_pub = self.peer.create_publisher(Image, "/camera/image_raw", 10)
         self.compressed_pub = self.peer.create_publisher(CompressedImage, "/camera/image_raw/compressed", 10)
         self.odom_pub = self.peer.create_publisher(Odometry, "/odom", 10)
-        self.executor = MultiThreadedExecutor(num_threads=3, context=context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.peer)
-        self._spin = threading.Thread(target=self.executor.spin, daemon=True)
-        self._spin.start()
         camera = self.compressed_pub if params.get("image_transport") == "compressed" else self.image_pub
-        wait_for(lambda: camera.get_subscription_count() > 0, "the node's image subscription")
-        wait_for(lambda: self.peer.count_publishers(SCENE_TOPIC) > 0, "the node's result publisher")
+        self.wait_for(lambda: camera.get_subscription_count() > 0, "the node's image subscription")
+        self.wait_for(lambda: self.peer.count_publishers(SCENE_TOPIC) > 0, "the node's result publisher")
 
-    def _on_result(self, msg: DiagnosticArray) -> None:
-        with self._lock:
-            self.results.append(msg)
+    def wait_for(self, condition: Callable[[], bool], what: str) -> None:
+        if not self.ros.spin_until(condition, WAIT_S):
+            raise AssertionError(f"timed out waiting for {what}")
 
     def received(self) -> list[DiagnosticArray]:
-        with self._lock:
-            return list(self.results)
+        return self.results.snapshot()
 
     def publish(self, rgb: np.ndarray, index: int, compressed: bool = False) -> int:
         stamp_ns = START_NS + index * 100_000_000
@@ -106,140 +86,123 @@ class Harness:
         def mine() -> DiagnosticArray | None:
             return next((m for m in self.received() if stamp_to_ns(m.header.stamp) == stamp_ns), None)
 
-        wait_for(lambda: mine() is not None, f"the result of frame {index}")
+        self.wait_for(lambda: mine() is not None, f"the result of frame {index}")
         msg = mine()
         assert msg is not None
         message, values = result_values(msg)
         return message, values, stamp_ns
 
-    def call_reload(self) -> Trigger.Response:
-        client = self.peer.create_client(Trigger, "/scene_classifier_node/reload_classes")
-        assert client.wait_for_service(timeout_sec=WAIT_S)
-        future = client.call_async(Trigger.Request())
-        wait_for(future.done, "the reload_classes response")
-        return future.result()
+    def call_reload(self) -> tuple[bool, str]:
+        """~/reload_classes: (success, message)."""
+        return self.ros.trigger("/scene_classifier_node/reload_classes", timeout_s=WAIT_S)
 
     def set_parameters(self, **values: object):
         return self.node.set_parameters([Parameter(k, value=v) for k, v in values.items()])
 
-    def close(self) -> None:
-        self.executor.shutdown()
-        self._spin.join(timeout=WAIT_S)  # before the context goes: a spin still running would fail on it
-        self.node.destroy_node()
-        self.peer.destroy_node()
-
 
 @pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+def start() -> Iterator[Callable[..., Peer]]:
+    """Each call: a node under test on a RosHarness of its own, closed after the test."""
+    made: list[RosHarness] = []
 
-
-@pytest.fixture
-def start(context):
-    harnesses: list[Harness] = []
-
-    def make(classes_dir: pathlib.Path | str, **params: object) -> Harness:
-        harness = Harness(context, classes_dir, **params)
-        harnesses.append(harness)
-        return harness
+    def make(classes_dir: pathlib.Path | str, **params: object) -> Peer:
+        made.append(RosHarness("scene_test_peer"))
+        return Peer(made[-1], classes_dir, **params)
 
     yield make
-    for harness in harnesses:
-        harness.close()
+    for ros in made:
+        ros.close()
 
 
 def test_frames_are_classified_with_the_topic_contract(start, tmp_path: pathlib.Path) -> None:
-    harness = start(_classes(tmp_path / "classes"))
-    message, values, stamp_ns = harness.classify(_frame(BRIGHT, 1), 1)
+    peer = start(_classes(tmp_path / "classes"))
+    message, values, stamp_ns = peer.classify(_frame(BRIGHT, 1), 1)
     assert message == "bright" and values["class"] == "bright"
     assert set(values) == {"class", "score", "rejected", "distance/bright", "distance/dark"}
     assert float(values["score"]) == float(values["distance/bright"]) < float(values["distance/dark"])
     assert values["rejected"] == "false"
-    message, _, _ = harness.classify(_frame(DARK, 2), 2)
+    message, _, _ = peer.classify(_frame(DARK, 2), 2)
     assert message == "dark"
-    msg = next(m for m in harness.received() if stamp_to_ns(m.header.stamp) == stamp_ns)
+    msg = next(m for m in peer.received() if stamp_to_ns(m.header.stamp) == stamp_ns)
     assert msg.header.frame_id == "camera"
-    assert harness.node._stats.get("processed") == 2
+    assert peer.node._stats.get("processed") == 2
 
 
 def test_compressed_transport(start, tmp_path: pathlib.Path) -> None:
-    harness = start(_classes(tmp_path / "classes"), image_transport="compressed")
-    assert harness.classify(_frame(DARK, 3), 1, compressed=True)[0] == "dark"
+    peer = start(_classes(tmp_path / "classes"), image_transport="compressed")
+    assert peer.classify(_frame(DARK, 3), 1, compressed=True)[0] == "dark"
 
 
 def test_missing_classes_keep_the_node_up_until_a_reload_succeeds(start, tmp_path: pathlib.Path) -> None:
     classes_dir = tmp_path / "later"
-    harness = start(classes_dir)
-    harness.publish(_frame(BRIGHT, 1), 1)
-    wait_for(lambda: harness.node._stats.get("skipped_no_classes") >= 1, "the frame to be skipped")
-    assert harness.received() == []
-    failed = harness.call_reload()
-    assert not failed.success and "does not exist" in failed.message
+    peer = start(classes_dir)
+    peer.publish(_frame(BRIGHT, 1), 1)
+    peer.wait_for(lambda: peer.node._stats.get("skipped_no_classes") >= 1, "the frame to be skipped")
+    assert peer.received() == []
+    succeeded, message = peer.call_reload()
+    assert not succeeded and "does not exist" in message
     _classes(classes_dir)
-    reloaded = harness.call_reload()
-    assert reloaded.success, reloaded.message
-    assert reloaded.message == "2 classes: bright (3), dark (3); 1 files skipped"
-    assert harness.classify(_frame(BRIGHT, 2), 2)[0] == "bright"
+    succeeded, message = peer.call_reload()
+    assert succeeded, message
+    assert message == "2 classes: bright (3), dark (3); 1 files skipped"
+    assert peer.classify(_frame(BRIGHT, 2), 2)[0] == "bright"
 
 
 def test_reload_reads_new_classes_without_restarting(start, tmp_path: pathlib.Path) -> None:
     classes_dir = _classes(tmp_path / "classes")
-    harness = start(classes_dir)
+    peer = start(classes_dir)
     grey = 125
     (classes_dir / "grey").mkdir()
     for i in range(2):
         cv2.imwrite(str(classes_dir / "grey" / f"{i}.png"), _frame(grey, 300 + i))
-    assert harness.call_reload().success
-    message, values, _ = harness.classify(_frame(grey, 4), 1)
+    assert peer.call_reload()[0]
+    message, values, _ = peer.classify(_frame(grey, 4), 1)
     assert message == "grey" and "distance/grey" in values
 
 
 def test_runtime_parameters_apply_and_invalid_ones_are_refused(start, tmp_path: pathlib.Path) -> None:
-    harness = start(_classes(tmp_path / "classes"))
-    assert harness.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
-    assert all(r.successful for r in harness.set_parameters(rejection="global", rejection_threshold=1e-6))
-    message, values, _ = harness.classify(_frame(BRIGHT, 2), 2)
+    peer = start(_classes(tmp_path / "classes"))
+    assert peer.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
+    assert all(r.successful for r in peer.set_parameters(rejection="global", rejection_threshold=1e-6))
+    message, values, _ = peer.classify(_frame(BRIGHT, 2), 2)
     assert message == "undefined" and values["rejected"] == "true"
-    refused = harness.set_parameters(aggregation="vote")
+    refused = peer.set_parameters(aggregation="vote")
     assert not refused[0].successful and "aggregation" in refused[0].reason
-    refused = harness.set_parameters(backbone="vgg16_places")
+    refused = peer.set_parameters(backbone="vgg16_places")
     assert not refused[0].successful and "backbone must be" in refused[0].reason
-    refused = harness.set_parameters(backbone="torchvision:resnet18")
+    refused = peer.set_parameters(backbone="torchvision:resnet18")
     assert not refused[0].successful and "checkpoint_path" in refused[0].reason
-    assert all(r.successful for r in harness.set_parameters(rejection="none", aggregation="knn", knn_k=1))
-    assert harness.classify(_frame(DARK, 3), 3)[0] == "dark"
+    assert all(r.successful for r in peer.set_parameters(rejection="none", aggregation="knn", knn_k=1))
+    assert peer.classify(_frame(DARK, 3), 3)[0] == "dark"
 
 
 def test_changes_that_would_leave_the_node_without_a_model_are_refused(start, tmp_path: pathlib.Path) -> None:
     classes_dir = _classes(tmp_path / "classes")
-    harness = start(classes_dir)
-    assert harness.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
+    peer = start(classes_dir)
+    assert peer.classify(_frame(BRIGHT, 1), 1)[0] == "bright"
     refusals = {
         "does not exist": [Parameter("scene_classes_dir", value=str(tmp_path / "absent"))],
         "cannot build the embedding": [Parameter("backbone", value="torchvision:resnet18"),
                                        Parameter("checkpoint_path", value=str(tmp_path / "missing.pt"))],
     }  # fmt: skip
     for reason, change in refusals.items():
-        outcome = harness.node.set_parameters_atomically(change)
+        outcome = peer.node.set_parameters_atomically(change)
         assert not outcome.successful and reason in outcome.reason, outcome.reason
-    assert harness.node.get_parameter("scene_classes_dir").value == str(classes_dir)
-    assert harness.classify(_frame(DARK, 2), 2)[0] == "dark"  # the working model and classes are kept
+    assert peer.node.get_parameter("scene_classes_dir").value == str(classes_dir)
+    assert peer.classify(_frame(DARK, 2), 2)[0] == "dark"  # the working model and classes are kept
     (classes_dir / "empty_class").mkdir()  # one empty folder beside good ones is skipped, not fatal
-    reloaded = harness.call_reload()
-    assert reloaded.success and "2 classes" in reloaded.message, reloaded.message
-    assert harness.classify(_frame(BRIGHT, 3), 3)[0] == "bright"
+    succeeded, message = peer.call_reload()
+    assert succeeded and "2 classes" in message, message
+    assert peer.classify(_frame(BRIGHT, 3), 3)[0] == "bright"
 
 
 def test_a_bad_head_leaves_the_node_idle_with_a_reason(start, tmp_path: pathlib.Path) -> None:
     head = tmp_path / "head.pt"
     head.write_bytes(b"not a head")
-    harness = start(_classes(tmp_path / "classes"), head_path=str(head))
-    assert str(harness.node._stats.snapshot()["state"]).startswith("idle: cannot build the embedding")
-    response = harness.call_reload()
-    assert not response.success and "head.pt" in response.message
+    peer = start(_classes(tmp_path / "classes"), head_path=str(head))
+    assert str(peer.node._stats.snapshot()["state"]).startswith("idle: cannot build the embedding")
+    succeeded, message = peer.call_reload()
+    assert not succeeded and "head.pt" in message
 
 
 def test_a_trained_head_is_used_for_the_embedding(start, tmp_path: pathlib.Path) -> None:
@@ -252,26 +215,26 @@ def test_a_trained_head_is_used_for_the_embedding(start, tmp_path: pathlib.Path)
         head = ProjectionHead(64, 8, 16)
     path = tmp_path / "head.pt"
     save_head(path, head, HeadInfo(backbone="tiny", classes=("bright", "dark"), in_dim=64, out_dim=8, hidden_dim=16))
-    harness = start(_classes(tmp_path / "classes"), head_path=str(path))
-    assert harness.node._stats.snapshot()["state"] == "classifying"
-    assert harness.node._references is not None and harness.node._references.dim == 8  # the head's output
-    message, values, _ = harness.classify(_frame(DARK, 5), 1)
+    peer = start(_classes(tmp_path / "classes"), head_path=str(path))
+    assert peer.node._stats.snapshot()["state"] == "classifying"
+    assert peer.node._references is not None and peer.node._references.dim == 8  # the head's output
+    message, values, _ = peer.classify(_frame(DARK, 5), 1)
     assert message == "dark" and 0.0 <= float(values["score"]) <= 2.0  # distances of unit vectors
 
 
 def test_min_process_distance_skips_frames_of_a_standing_robot(start, tmp_path: pathlib.Path) -> None:
-    harness = start(_classes(tmp_path / "classes"), min_process_distance=5.0)
-    wait_for(lambda: harness.odom_pub.get_subscription_count() > 0, "the node's odometry subscription")
+    peer = start(_classes(tmp_path / "classes"), min_process_distance=5.0)
+    peer.wait_for(lambda: peer.odom_pub.get_subscription_count() > 0, "the node's odometry subscription")
     for i in range(6):  # odometry standing still at x = 0 across the frames' stamps, one sample at a time
         odom = Odometry()
         odom.header = Header(stamp=ns_to_stamp(START_NS + i * 50_000_000), frame_id="odom")
         odom.pose.pose.orientation.w = 1.0
-        harness.odom_pub.publish(odom)
-        wait_for(lambda n=i + 1: harness.node._stats.get("odom_in") == n, f"odometry sample {i}")
-    harness.classify(_frame(BRIGHT, 1), 1)
-    harness.publish(_frame(BRIGHT, 2), 2)
-    wait_for(lambda: harness.node._stats.get("skipped_distance") == 1, "the second frame to be skipped")
-    assert harness.node._stats.get("processed") == 1
+        peer.odom_pub.publish(odom)
+        peer.wait_for(lambda n=i + 1: peer.node._stats.get("odom_in") == n, f"odometry sample {i}")
+    peer.classify(_frame(BRIGHT, 1), 1)
+    peer.publish(_frame(BRIGHT, 2), 2)
+    peer.wait_for(lambda: peer.node._stats.get("skipped_distance") == 1, "the second frame to be skipped")
+    assert peer.node._stats.get("processed") == 1
 
 
 def test_parameter_table_matches_the_config_file(repo_root: pathlib.Path) -> None:
@@ -282,35 +245,23 @@ def test_parameter_table_matches_the_config_file(repo_root: pathlib.Path) -> Non
     assert section == {spec.name: spec.default for spec in PARAMETERS}
 
 
-def test_two_nodes_in_one_process_share_one_trunk_pass_per_frame(start, context, tmp_path: pathlib.Path) -> None:
+def test_two_nodes_in_one_process_share_one_trunk_pass_per_frame(start, tmp_path: pathlib.Path) -> None:
     from dmc_mapping.models.backbones import BackboneSpec
     from dmc_mapping.models.engine import get_engine
 
     classes_dir = _classes(tmp_path / "classes")
-    harness = start(classes_dir)
-    second = SceneClassifierNode(
-        "second_scene_classifier",
-        context=context,
-        parameter_overrides=[
-            Parameter("backbone", value="tiny"),
-            Parameter("device", value="cpu"),
-            Parameter("scene_classes_dir", value=str(classes_dir)),
-        ],
-    )
-    harness.executor.add_node(second)
-    try:
-        wait_for(lambda: harness.image_pub.get_subscription_count() >= 2, "both image subscriptions")
-        engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu", backend="auto")  # the nodes' default
-        passes_before = engine.pass_count
-        stamp_ns = harness.publish(_frame(DARK, 7), 777)  # a stamp no other test uses: nothing cached
+    peer = start(classes_dir)
+    second_parameters = {"backbone": "tiny", "device": "cpu", "scene_classes_dir": str(classes_dir)}
+    peer.ros.add_node(SceneClassifierNode, second_parameters, node_name="second_scene_classifier")
+    peer.wait_for(lambda: peer.image_pub.get_subscription_count() >= 2, "both image subscriptions")
+    engine = get_engine(BackboneSpec("tiny"), "resmem", "cpu", backend="auto")  # the nodes' default
+    passes_before = engine.pass_count
+    stamp_ns = peer.publish(_frame(DARK, 7), 777)  # a stamp no other test uses: nothing cached
 
-        def results() -> list[DiagnosticArray]:
-            return [m for m in harness.received() if stamp_to_ns(m.header.stamp) == stamp_ns]
+    def results() -> list[DiagnosticArray]:
+        return [m for m in peer.received() if stamp_to_ns(m.header.stamp) == stamp_ns]
 
-        wait_for(lambda: len(results()) == 2, "both nodes' results")
-        assert {result_values(m)[0] for m in results()} == {"dark"}
-        assert {m.status[0].name for m in results()} == {"/scene_classifier_node", "/second_scene_classifier"}
-        assert engine.pass_count == passes_before + 1
-    finally:
-        harness.executor.remove_node(second)
-        second.destroy_node()
+    peer.wait_for(lambda: len(results()) == 2, "both nodes' results")
+    assert {result_values(m)[0] for m in results()} == {"dark"}
+    assert {m.status[0].name for m in results()} == {"/scene_classifier_node", "/second_scene_classifier"}
+    assert engine.pass_count == passes_before + 1
