@@ -9,7 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from dmc_mapping.core.localization import Localizer, Metric, PatchNormDescriber, build_index, load_map_descriptors
+from dmc_mapping.core.descriptor_index import build_index, load_map_descriptors
+from dmc_mapping.core.localization import Localizer
+from dmc_mapping.core.place_descriptors import Metric, PatchNormDescriber
 from dmc_mapping.core.visual_map import Keyframe, VisualMap
 from dmc_mapping.models.backbones import BackboneSpec
 from dmc_mapping.models.descriptors import CnnDescriber, CnnDescriptorParams, create_describer, gem

@@ -10,20 +10,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dmc_mapping.core.localization import (
-    DescriptorIndex,
-    Localizer,
+from dmc_mapping.core.descriptor_index import DescriptorIndex, build_index, load_map_descriptors
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit, contrast_enhance
+from dmc_mapping.core.place_descriptors import (
     Metric,
     PatchNormDescriber,
     PatchNormParams,
     PcaProjection,
-    Prior,
-    SearchParams,
-    WindowUnit,
-    build_index,
-    contrast_enhance,
     distances,
-    load_map_descriptors,
     patch_normalise,
     patchnorm_descriptor,
 )

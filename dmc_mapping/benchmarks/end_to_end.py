@@ -384,8 +384,8 @@ class NetworksAlone:
 
     def __init__(self, settings: BenchSettings, backend: str = "torch") -> None:
         from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
-        from dmc_mapping.core.localization import PatchNormDescriber
         from dmc_mapping.core.memorability import MemorabilityParams
+        from dmc_mapping.core.place_descriptors import PatchNormDescriber
         from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
         from dmc_mapping.models.backbones import BackboneSpec
         from dmc_mapping.models.engine import get_engine

@@ -22,7 +22,9 @@ import faiss
 import numpy as np
 from tqdm import tqdm
 
-from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, PatchNormDescriber, Prior, SearchParams
+from dmc_mapping.core.descriptor_index import DescriptorIndex
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams
+from dmc_mapping.core.place_descriptors import Metric, PatchNormDescriber
 from dmc_mapping.core.route_filter import RouteFilter
 from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.descriptors import CnnDescriber

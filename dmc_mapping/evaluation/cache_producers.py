@@ -84,8 +84,8 @@ class NetworkProducers:
 
     def __init__(self, settings: CacheSettings) -> None:
 
-        from dmc_mapping.core.localization import PatchNormDescriber
         from dmc_mapping.core.memorability import MemorabilityParams
+        from dmc_mapping.core.place_descriptors import PatchNormDescriber
         from dmc_mapping.models.backbones import BackboneSpec
         from dmc_mapping.models.engine import get_engine
         from dmc_mapping.models.torch_thread import set_torch_threads

@@ -32,21 +32,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from dmc_mapping.core.localization import (
+from dmc_mapping.core.descriptor_index import (
     FAISS_INDEXES,
-    Describer,
     DescriptorIndex,
-    Localizer,
     MapDescriptors,
-    Metric,
-    PatchNormParams,
-    PcaProjection,
-    Prior,
-    SearchParams,
-    WindowUnit,
     build_index,
     load_map_descriptors,
 )
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
+from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.datasets.bag_io import BagError, decode_image, iter_messages, read_labels_from_bag, stamp_of, summarize

@@ -27,7 +27,9 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dmc_mapping.core.localization import DescriptorIndex, Localizer, Metric, Prior, SearchParams, WindowUnit
+from dmc_mapping.core.descriptor_index import DescriptorIndex
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
+from dmc_mapping.core.place_descriptors import Metric
 from dmc_mapping.core.sampling import Strategy
 from dmc_mapping.evaluation.cache import CacheError, ScoreCache
 from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, MapSelection, parse_steps, scene_frames

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dmc_mapping.core.localization import Metric, PatchNormDescriber, PatchNormParams, l2_normalise
+from dmc_mapping.core.place_descriptors import Metric, PatchNormDescriber, PatchNormParams, l2_normalise
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
 from dmc_mapping.models.torch_thread import on_torch_thread
 

@@ -41,19 +41,9 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from dmc_mapping.core.localization import (
-    FAISS_INDEXES,
-    Describer,
-    DescriptorIndex,
-    Localizer,
-    Metric,
-    PatchNormParams,
-    PcaProjection,
-    Prior,
-    SearchParams,
-    build_index,
-    load_map_descriptors,
-)
+from dmc_mapping.core.descriptor_index import FAISS_INDEXES, DescriptorIndex, build_index, load_map_descriptors
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams
+from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
