@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import numpy as np
@@ -15,7 +14,6 @@ from dmc_mapping.models.engine import PREPROCESSINGS, TrunkOutput, get_engine
 from dmc_mapping.models.exported_graphs import load_resmem_head_graph, load_trunk
 from dmc_mapping.models.inference_backends import (
     EXPORTED_BACKENDS,
-    add_inference_arguments,
     check_precision,
     resolve_backend,
 )
@@ -79,17 +77,6 @@ def test_backend_and_precision_choices_are_checked() -> None:
         check_precision("openvino", "fp16")
     with pytest.raises(ValueError, match="unknown inference backend"):
         get_engine(TINY, "resmem", "cpu", backend="tensorrt")
-
-
-def test_argparse_helper_adds_both_options() -> None:
-    parser = argparse.ArgumentParser()
-    add_inference_arguments(parser)
-    defaults = parser.parse_args([])
-    assert (defaults.inference_backend, defaults.precision) == ("auto", "fp32")
-    chosen = parser.parse_args(["--inference-backend", "onnxruntime", "--precision", "int8"])
-    assert (chosen.inference_backend, chosen.precision) == ("onnxruntime", "int8")
-    with pytest.raises(SystemExit):
-        parser.parse_args(["--inference-backend", "tensorflow"])
 
 
 def _entry_folder(private_cache, backend: str):

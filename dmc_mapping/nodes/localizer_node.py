@@ -47,6 +47,7 @@ from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParam
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.diagnostics import (
     WARN,
@@ -117,7 +118,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("descriptor", "patchnorm", "patchnorm: SeqSLAM thumbnails (no model); cnn: GeM-pooled backbone "
               "features.", choices=("patchnorm", "cnn")),
     *PATCHNORM.specs(),
-    ParamSpec("cnn_backbone", "resnet152_imagenet", "cnn: backbone (resnet152_imagenet, torchvision:<arch>, tiny)."),
+    ParamSpec("cnn_backbone", DEFAULT_BACKBONE, f"cnn: backbone ({', '.join(BACKBONE_NAMES)}, "
+              f"{TORCHVISION_PREFIX}<arch>)."),
     ParamSpec("cnn_checkpoint", "", "cnn: checkpoint file for torchvision:<arch> backbones."),
     ParamSpec("cnn_layers", ["layer4"], "cnn: backbone stages pooled and concatenated (layer3, layer4)."),
     ParamSpec("gem_p", 3.0, "cnn: GeM pooling exponent (1 = average pooling).", min=1.0, max=100.0),

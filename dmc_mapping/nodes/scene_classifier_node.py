@@ -33,6 +33,7 @@ from dmc_mapping.core.scene_retrieval import (
     SceneClassifier,
 )
 from dmc_mapping.core.trajectory import stamp_to_ns
+from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
@@ -73,7 +74,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "(scene_classes/<class>/*.png|jpg); 'undefined' is an ordinary class meaning none of these. "
               "Re-read by ~/reload_classes."),
     # --- embedding ---
-    ParamSpec("backbone", "resnet152_imagenet", "resnet152_imagenet (weights from the resmem package), "
+    ParamSpec("backbone", DEFAULT_BACKBONE, f"{DEFAULT_BACKBONE} (weights from the resmem package), "
               "torchvision:<arch> (needs checkpoint_path) or tiny (tests only)."),
     ParamSpec("checkpoint_path", "", "Weights of a torchvision:<arch> backbone (nothing is downloaded); empty "
               "for resnet152_imagenet keeps the resmem weights the memorability node shares."),
@@ -108,9 +109,10 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
     except ValueError as error:
         return str(error)
     backbone = str(values["backbone"])
-    if backbone not in ("resnet152_imagenet", "tiny") and not backbone.startswith("torchvision:"):
-        return f"backbone must be resnet152_imagenet, torchvision:<arch> or tiny, not {backbone!r}"
-    if backbone.startswith("torchvision:") and not str(values["checkpoint_path"]):
+    torchvision = backbone.startswith(TORCHVISION_PREFIX)
+    if backbone not in BACKBONE_NAMES and not torchvision:
+        return f"backbone must be one of {', '.join(BACKBONE_NAMES)} or {TORCHVISION_PREFIX}<arch>, not {backbone!r}"
+    if torchvision and not str(values["checkpoint_path"]):
         return f"backbone {backbone} needs checkpoint_path (nothing is downloaded)"
     if values["device"] == "cuda":
         import torch
