@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets import synth
 from dmc_mapping.datasets.bag_io import (
     COMPRESSED_IMAGE_TOPIC,
@@ -18,10 +19,10 @@ from dmc_mapping.datasets.bag_io import (
     iter_images,
     iter_messages,
     read_labels_from_bag,
-    stamp_of,
     summarize,
 )
 from dmc_mapping.datasets.labels import read_labels
+from dmc_mapping.datasets.synth_world import ALL_CLASSES, STEP_M, UNDEFINED
 
 SMALL = dict(traversals=2, frames=40, seed=3, size=(96, 72), references_per_class=2)
 
@@ -54,7 +55,7 @@ def test_bag_has_images_odometry_and_labels_at_equal_stamps(small: Path) -> None
     assert {t: n for t, (_, n) in summary.topics.items()} == {COMPRESSED_IMAGE_TOPIC: 40, ODOM_TOPIC: 40, LABEL_TOPIC: 40}
     order, stamps, positions, yaws = [], [], [], []
     for topic, timestamp, msg in iter_messages(bag, (COMPRESSED_IMAGE_TOPIC, ODOM_TOPIC, LABEL_TOPIC)):
-        assert stamp_of(msg) == timestamp          # bag time = header stamp
+        assert stamp_to_ns(msg.header.stamp) == timestamp  # bag time = header stamp
         order.append(topic)
         if topic == ODOM_TOPIC:
             stamps.append(timestamp)
@@ -67,7 +68,7 @@ def test_bag_has_images_odometry_and_labels_at_equal_stamps(small: Path) -> None
     assert np.all(np.diff(stamps) == synth.FRAME_PERIOD_NS)
     assert stamps[0] == synth.EPOCH_NS
     steps = np.diff(np.array(positions), axis=0)
-    assert np.linalg.norm(steps, axis=1) == pytest.approx(synth.STEP_M, rel=0.05)
+    assert np.linalg.norm(steps, axis=1) == pytest.approx(STEP_M, rel=0.05)
     motion = np.arctan2(steps[:, 1], steps[:, 0])
     assert np.allclose(np.angle(np.exp(1j * (np.array(yaws[:-1]) - motion))), 0.0, atol=0.05)
 
@@ -78,8 +79,8 @@ def test_labels_csv_matches_ground_truth_topic_and_covers_classes(small: Path) -
     by_stamp = read_labels_from_bag(bag)
     stamps = [s for s, _ in iter_images(bag)]
     assert [labels.by_key[i] for i in range(len(stamps))] == [by_stamp[s] for s in stamps]
-    assert set(labels.classes) <= set(synth.ALL_CLASSES)
-    assert synth.UNDEFINED in labels.classes and len(labels.classes) >= 2
+    assert set(labels.classes) <= set(ALL_CLASSES)
+    assert UNDEFINED in labels.classes and len(labels.classes) >= 2
 
 
 def test_traversals_differ_in_appearance_but_not_in_route(small: Path) -> None:
@@ -98,7 +99,7 @@ def test_scene_class_references_are_held_out_renders(tmp_path: Path) -> None:
     import cv2
 
     frames = [img for k in range(2) for _, img in iter_images(out / f"traversal_{k}")]
-    for cls in synth.ALL_CLASSES:
+    for cls in ALL_CLASSES:
         files = sorted((out / "scene_classes" / cls).glob("*.png"))
         assert len(files) == 2, cls
         for f in files:
@@ -153,7 +154,7 @@ def test_real_resnet152_separates_the_classes_far_above_chance(repo_root: Path) 
         return f / np.linalg.norm(f, axis=1, keepdims=True)
 
     refs = {}
-    for cls in synth.ALL_CLASSES:
+    for cls in ALL_CLASSES:
         files = sorted((sample / "scene_classes" / cls).glob("*.png"))
         refs[cls] = embed([cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in files])
     bag = sample / "traversal_1"
@@ -161,13 +162,13 @@ def test_real_resnet152_separates_the_classes_far_above_chance(repo_root: Path) 
     # every second frame: 75 queries keep every class instance and halve the CPU cost
     stamps, images = zip(*list(iter_images(bag))[::2], strict=True)
     query = embed(list(images))
-    scores = np.stack([np.linalg.norm(query[:, None] - refs[c][None], axis=2).mean(axis=1) for c in synth.ALL_CLASSES],
+    scores = np.stack([np.linalg.norm(query[:, None] - refs[c][None], axis=2).mean(axis=1) for c in ALL_CLASSES],
                       axis=1)
-    predicted = [synth.ALL_CLASSES[i] for i in scores.argmin(axis=1)]
+    predicted = [ALL_CLASSES[i] for i in scores.argmin(axis=1)]
     actual = [truth[s] for s in stamps]
-    per_class = [np.mean([p == c for p, a in zip(predicted, actual, strict=True) if a == c]) for c in synth.ALL_CLASSES]
+    per_class = [np.mean([p == c for p, a in zip(predicted, actual, strict=True) if a == c]) for c in ALL_CLASSES]
     balanced = float(np.mean(per_class))
     print(f"balanced accuracy {balanced:.3f}, per class "
-          + ", ".join(f"{c} {float(a):.2f}" for c, a in zip(synth.ALL_CLASSES, per_class, strict=True)))
+          + ", ".join(f"{c} {float(a):.2f}" for c, a in zip(ALL_CLASSES, per_class, strict=True)))
     assert balanced >= 0.5          # chance is 0.2 with five classes
     assert balanced < 0.98          # and the task is not trivial

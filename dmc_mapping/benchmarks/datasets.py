@@ -50,14 +50,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _make_stlucia(folder: Path, frames: int) -> tuple[Path, Path]:
     import cv2
 
-    from dmc_mapping.datasets import synth
+    from dmc_mapping.datasets.synth_render import render_frame
+    from dmc_mapping.datasets.synth_world import Appearance, build_world, route_length
 
-    world = synth.build_world(1, synth.route_length(frames))
-    appearance = synth.Appearance.sample(1, 0)
+    world = build_world(1, route_length(frames))
+    appearance = Appearance.sample(1, 0)
     video = folder / "webcam_video.avi"
     writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 15.0, (WIDTH, HEIGHT))
     for i in range(frames):
-        rgb = synth.render_frame(world, appearance, i * 1.0, (WIDTH, HEIGHT), np.random.default_rng(i))
+        rgb = render_frame(world, appearance, i * 1.0, (WIDTH, HEIGHT), np.random.default_rng(i))
         writer.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
     writer.release()
     gps = folder / "fGPS.txt"
