@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("dmc_mapping.datasets.replay", "replay a bag (raw CDR, /clock, optional lock-step)"),
     "scene-classes": ("dmc_mapping.datasets.scene_classes", "export reference examples from a labelled traversal"),
     "train-scene": ("dmc_mapping.models.training", "train the triplet embedding head on labelled images"),
-    "export-models": ("dmc_mapping.models.export_models", "export the networks for OpenVINO / ONNX Runtime ahead of time"),
+    "export-models": ("dmc_mapping.apps.export_models", "export the networks for OpenVINO / ONNX Runtime ahead of time"),
     "evaluate": ("dmc_mapping.evaluation.commands", "the paper's experiments (scenes, localization, cache, mapping, ...)"),
     "report": ("dmc_mapping.evaluation.report", "write the HTML report with plots"),
     "bench": ("dmc_mapping.benchmarks.commands", "stage and pipeline benchmarks"),

@@ -71,7 +71,7 @@ def test_int8_without_a_cached_model_refuses_and_says_how_to_build_one() -> None
 
 
 def _export_models(argv: list[str]) -> int:
-    from dmc_mapping.models import export_models
+    from dmc_mapping.apps import export_models
 
     parser = argparse.ArgumentParser()
     export_models.add_arguments(parser)
