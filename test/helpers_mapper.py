@@ -1,5 +1,5 @@
-"""Test side of the mapper's topic contract: a route with known inputs, the node that plays it to
-the mapper over real DDS, and the decisions Algorithm 1 must take for it."""
+"""Test side of the mapper's topic contract: a route with known inputs, the player that plays it to
+the mapper over real DDS from a RosHarness, and the decisions Algorithm 1 must take for it."""
 
 from __future__ import annotations
 
@@ -8,13 +8,12 @@ import random
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from nav_msgs.msg import Path as PathMsg
-from rclpy.executors import SingleThreadedExecutor
-from rclpy.node import Node
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
@@ -23,6 +22,7 @@ from dmc_mapping.core.sampling import Decision, KeyframeSampler, Observation, Sa
 from dmc_mapping.core.trajectory import PoseSample, Trajectory, stamp_to_ns
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
 
@@ -33,6 +33,8 @@ PING_NS = START_NS - 1_000_000_000  # connection pings, a second before any rout
 CLASSES = ("corridor", "tunnel", "undefined")
 #: waits are bounds on a hang, never assertions about speed
 WAIT_S = 30.0
+#: seconds between two pings while the mapper has not answered one
+PING_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -171,37 +173,43 @@ class Received:
     markers: list[MarkerArray] = field(default_factory=list)
 
 
-class RoutePlayer(Node):
-    """Publishes what the camera, odometry, scene classifier and memorability node would, and records
-    everything the mapper publishes."""
+class RoutePlayer:
+    """Publishes, from a RosHarness's own node, what the camera, odometry, scene classifier and
+    memorability node would; records everything the mapper publishes; and plays routes frame by
+    frame in lock-step. The harness must not spin in a thread of its own (``spin_in_thread=False``):
+    the player spins it while it waits, so nothing is delivered between two looks at a record."""
 
-    def __init__(self, context, name: str = "route_player", mapper: str = "dmc_mapper_node", transport: str = "raw") -> None:
-        super().__init__(name, context=context)
+    def __init__(self, ros: RosHarness, mapper: str = "dmc_mapper_node", transport: str = "raw") -> None:
+        self.ros = ros
+        self.node = ros.node
         self.mapper = mapper
         self.compressed = transport == "compressed"
         self.received = Received()
+        self.pings: list[int] = []
         if self.compressed:
-            self.image_pub = self.create_publisher(CompressedImage, "/camera/image_raw/compressed", 50)
+            self.image_pub = self.node.create_publisher(CompressedImage, "/camera/image_raw/compressed", 50)
         else:
-            self.image_pub = self.create_publisher(Image, "/camera/image_raw", 50)
-        self.odom_pub = self.create_publisher(Odometry, "/odom", 100)
-        self.scene_pub = self.create_publisher(DiagnosticArray, "/scene_classifier/scene", RESULT_QOS)
-        self.mem_pub = self.create_publisher(DiagnosticArray, "/memorability/score", RESULT_QOS)
-        self.decision_sub = self.create_subscription(DiagnosticArray, "/visual_map/decisions", self._on_decision, RESULT_QOS)
+            self.image_pub = self.node.create_publisher(Image, "/camera/image_raw", 50)
+        self.odom_pub = self.node.create_publisher(Odometry, "/odom", 100)
+        self.scene_pub = self.node.create_publisher(DiagnosticArray, "/scene_classifier/scene", RESULT_QOS)
+        self.mem_pub = self.node.create_publisher(DiagnosticArray, "/memorability/score", RESULT_QOS)
+        self.decision_sub = self.node.create_subscription(
+            DiagnosticArray, "/visual_map/decisions", self._on_decision, RESULT_QOS
+        )
         self.subscribe_map_topics(self.received)
-        self.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
+        self.node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, 50)
 
     def subscribe_map_topics(self, into: Received, history: int = 100) -> None:
         """The latched map topics; a second call from a later subscriber tests transient local."""
-        self.create_subscription(Image, "/visual_map/keyframes", into.keyframes.append, latched_qos(history))
-        self.create_subscription(
+        self.node.create_subscription(Image, "/visual_map/keyframes", into.keyframes.append, latched_qos(history))
+        self.node.create_subscription(
             DiagnosticArray,
             "/visual_map/keyframe_info",
             lambda msg: into.keyframe_info.append(result_values(msg)[1]),
             latched_qos(history),
         )
-        self.create_subscription(PathMsg, "/visual_map/path", into.paths.append, latched_qos(1))
-        self.create_subscription(MarkerArray, "/visual_map/markers", into.markers.append, latched_qos(1))
+        self.node.create_subscription(PathMsg, "/visual_map/path", into.paths.append, latched_qos(1))
+        self.node.create_subscription(MarkerArray, "/visual_map/markers", into.markers.append, latched_qos(1))
 
     def _on_decision(self, msg: DiagnosticArray) -> None:
         message, values = result_values(msg)
@@ -211,6 +219,27 @@ class RoutePlayer(Node):
         for status in msg.status:
             if status.name.endswith(self.mapper):
                 self.received.diagnostics.append({kv.key: kv.value for kv in status.values})
+
+    # --- spinning ----------------------------------------------------------------------------
+
+    def spin_until(self, condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
+        if not self.ros.spin_until(condition, timeout_s):
+            raise AssertionError(f"gave up after {timeout_s:.0f} s waiting for {what}")
+
+    def spin_for(self, seconds: float) -> None:
+        """Deliver whatever arrives within ``seconds`` (after the peer is gone, say)."""
+        self.ros.spin_until(lambda: False, seconds)
+
+    def call(self, service_type: Any, service: str, request: Any) -> Any:
+        """One call of ``service`` by a client made for it and destroyed after the answer."""
+        client = self.node.create_client(service_type, service)
+        try:
+            self.spin_until(client.service_is_ready, f"service {service}")
+            future = client.call_async(request)
+            self.spin_until(future.done, f"the {service} answer")
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
 
     # --- playing -----------------------------------------------------------------------------
 
@@ -245,73 +274,49 @@ class RoutePlayer(Node):
             self.scene_pub.publish(scene_msg(frame))
             self.mem_pub.publish(memorability_msg(frame))
 
-
-class Harness:
-    """Spins the player (and, in-process, the mapper) and plays routes frame by frame in lock-step."""
-
-    def __init__(self, context, player: RoutePlayer, *nodes: Node) -> None:
-        self.context = context
-        self.player = player
-        self.executor = SingleThreadedExecutor(context=context)
-        self.pings: list[int] = []
-        for node in (player, *nodes):
-            self.executor.add_node(node)
-
-    def spin_until(self, condition: Callable[[], bool], what: str, timeout_s: float = WAIT_S) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() > deadline:
-                raise AssertionError(f"gave up after {timeout_s:.0f} s waiting for {what}")
-            self.executor.spin_once(timeout_sec=0.05)
-
-    def spin_for(self, seconds: float) -> None:
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            self.executor.spin_once(timeout_sec=0.05)
-
     def wait_connected(self) -> None:
         """Matched on both sides, not only in the graph: a best-effort reader in another process drops
         samples from a writer it has not matched yet. So ping until a ping image has been decided (a
         malformed image: skipped at once, leaving no state) and the mapper counts odometry (a sample
         at the route's origin before its start, which adds no path length)."""
-        self.spin_until(self.player.connected, "the mapper to subscribe to the player's topics")
-        received = self.player.received
+        self.spin_until(self.connected, "the mapper to subscribe to the player's topics")
+
+        def answered() -> bool:
+            return bool(self.pings_decided()) and any(int(d.get("odom_in", 0)) for d in self.received.diagnostics)
+
         deadline = time.monotonic() + WAIT_S
-        while not (self.pings_decided() and any(int(d.get("odom_in", 0)) for d in received.diagnostics)):
+        while not answered():
             if time.monotonic() > deadline:
                 raise AssertionError("the mapper never answered a ping frame")
             stamp = PING_NS + len(self.pings)
             self.pings.append(stamp)
-            self.player.image_pub.publish(self.player.malformed_msg(stamp))
-            self.player.odom_pub.publish(odometry_msg(PoseSample(stamp, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))))
-            self.spin_for(0.2)
+            self.image_pub.publish(self.malformed_msg(stamp))
+            self.odom_pub.publish(odometry_msg(PoseSample(stamp, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))))
+            self.ros.spin_until(answered, PING_S)
 
     def pings_decided(self) -> int:
         """Ping images the mapper decided (each counts once as skipped_bad_image)."""
         pings = set(self.pings)
-        return sum(stamp in pings for stamp, _ in self.player.received.decisions)
+        return sum(stamp in pings for stamp, _ in self.received.decisions)
 
     def play(self, route: list[RouteFrame], odometry: list[PoseSample]) -> list[dict[str, str]]:
         """Publish each frame's inputs and wait for its decision before the next (lock-step replay)."""
         decisions = []
         for frame, samples in zip(route, per_frame(route, odometry), strict=True):
-            seen = len(self.player.received.decisions)
-            self.player.publish_frame_inputs(frame, samples)
+            seen = len(self.received.decisions)
+            self.publish_frame_inputs(frame, samples)
             decisions.append(self.wait_decision(frame.stamp_ns, seen))
         return decisions
 
     def wait_decision(self, stamp_ns: int, seen: int = 0) -> dict[str, str]:
         """The first decision for ``stamp_ns`` among those after the first ``seen`` ones."""
-        log = self.player.received.decisions
+        log = self.received.decisions
 
         def found() -> dict[str, str] | None:
             return next((values for stamp, values in log[seen:] if stamp == stamp_ns), None)
 
         self.spin_until(lambda: found() is not None, f"the decision for the frame at {stamp_ns}")
         return found()
-
-    def close(self) -> None:
-        self.executor.shutdown()
 
 
 def accepted(decisions: list[Decision]) -> list[int]:

@@ -9,14 +9,15 @@ import os
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
-import rclpy
 import yaml
 from helpers_mapper import (
-    Harness,
+    WAIT_S,
     Received,
     RoutePlayer,
     accepted,
@@ -33,9 +34,8 @@ from helpers_mapper import (
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
-from rclpy.context import Context
 from rclpy.parameter import Parameter
-from std_srvs.srv import SetBool, Trigger
+from std_srvs.srv import SetBool
 
 from dmc_mapping.core.map_views import class_colour
 from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, Strategy
@@ -43,6 +43,7 @@ from dmc_mapping.core.trajectory import PoseSample, Trajectory
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, SAMPLER, DmcMapperNode
 from dmc_mapping.ros.diagnostics import WARN
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import image_to_rgb
 
 pytestmark = pytest.mark.ros
@@ -53,8 +54,8 @@ IDENTITY = (0.0, 0.0, 0.0, 1.0)
 DMC_PARAMS = SamplerParams(threshold_s=0.45, threshold_mem=0.75, dist_min=2.0, dist_max=6.0)
 
 
-def overrides(map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> list[Parameter]:
-    values: dict[str, object] = {
+def mapper_parameters(map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> dict[str, object]:
+    return {
         "map_path": str(map_path),
         "strategy": str(params.strategy),
         "undefined_policy": str(params.undefined_policy),
@@ -66,34 +67,32 @@ def overrides(map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: objec
         "distance_interval": params.distance_interval,
         **extra,
     }
-    return [Parameter(name, value=value) for name, value in values.items()]
 
 
 @pytest.fixture
-def context():
-    """One rclpy context per test, so tests in one process never share nodes or graph state."""
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
+def ros() -> Iterator[RosHarness]:
+    """A private context for the player (and any node a test hosts beside it), closed after the test;
+    the player spins it while it waits."""
+    with RosHarness("route_player", spin_in_thread=False) as harness:
+        yield harness
 
 
 class InProcess:
-    """The mapper and the player in this process, on one executor."""
+    """The mapper and the player in this process, on one RosHarness."""
 
-    def __init__(self, context, map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> None:
+    def __init__(self, ros: RosHarness, map_path: Path, params: SamplerParams = DMC_PARAMS, **extra: object) -> None:
+        self.ros = ros
         self.map_path = map_path
-        self.mapper = DmcMapperNode(context=context, parameter_overrides=overrides(map_path, params, **extra))
-        self.player = RoutePlayer(context, transport=str(extra.get("image_transport", "raw")))
-        self.harness = Harness(context, self.player, self.mapper)
-        self.harness.wait_connected()
+        self.mapper = ros.add_node(DmcMapperNode, mapper_parameters(map_path, params, **extra))
+        self.player = RoutePlayer(ros, transport=str(extra.get("image_transport", "raw")))
+        self.player.wait_connected()
 
-    def call(self, service_type, name: str, request):
-        client = self.player.create_client(service_type, f"/dmc_mapper_node/{name}")
-        self.harness.spin_until(lambda: client.service_is_ready(), f"service {name}")
-        future = client.call_async(request)
-        self.harness.spin_until(future.done, f"the {name} response")
-        return future.result()
+    def call(self, service_type: Any, name: str, request: Any) -> Any:
+        return self.player.call(service_type, f"/dmc_mapper_node/{name}", request)
+
+    def trigger(self, name: str) -> tuple[bool, str]:
+        """A Trigger service of the mapper: (success, message)."""
+        return self.ros.trigger(f"/dmc_mapper_node/{name}", timeout_s=WAIT_S)
 
     def set_parameters(self, **values: object):
         request = SetParameters.Request(parameters=[Parameter(k, value=v).to_parameter_msg() for k, v in values.items()])
@@ -102,28 +101,24 @@ class InProcess:
     def play(self, route: list, odometry: list | None = None) -> list[dict[str, str]]:
         """Play a stretch of a route with its share of ``odometry`` (default: the stretch's own)."""
         samples = odometry_samples(route) if odometry is None else odometry_for(route, odometry)
-        return self.harness.play(route, samples)
+        return self.player.play(route, samples)
 
     def close(self) -> None:
-        if self.player is None:
-            return
-        self.harness.close()
-        self.mapper.destroy_node()
-        self.player.destroy_node()
-        self.player = None
+        self.ros.close()
 
 
 @pytest.fixture
-def in_process(context, tmp_path):
-    running: list[InProcess] = []
+def in_process(tmp_path):
+    """Each call: a mapper on a RosHarness of its own, with its player connected."""
+    made: list[RosHarness] = []
 
     def start(params: SamplerParams = DMC_PARAMS, map_name: str = "map.db", **extra: object) -> InProcess:
-        running.append(InProcess(context, tmp_path / map_name, params, **extra))
-        return running[-1]
+        made.append(RosHarness("route_player", spin_in_thread=False))
+        return InProcess(made[-1], tmp_path / map_name, params, **extra)
 
     yield start
-    for item in running:
-        item.close()
+    for harness in made:
+        harness.close()
 
 
 def stored(map_path: Path) -> list:
@@ -147,7 +142,7 @@ def test_keyframes_are_the_ones_algorithm_1_accepts(in_process, tmp_path) -> Non
     assert_matches(route, got, want)
     accepted_frames = [route[i] for i in accepted(want)]
     received = run.player.received
-    run.harness.spin_until(
+    run.player.spin_until(
         lambda: len(received.keyframes) == len(received.keyframe_info) == len(accepted_frames),
         "every keyframe and keyframe_info message",
     )
@@ -160,7 +155,7 @@ def test_keyframes_are_the_ones_algorithm_1_accepts(in_process, tmp_path) -> Non
     ids = [int(values["id"]) for values in received.keyframe_info]
     assert ids == [int(got[i]["keyframe_id"]) for i in accepted(want)]
 
-    run.harness.spin_until(
+    run.player.spin_until(
         lambda: any(
             d.get("accepted") == str(len(accepted_frames)) and d.get("processed") == str(len(route))
             for d in received.diagnostics
@@ -191,7 +186,7 @@ def test_late_subscriber_receives_keyframes_path_and_markers(in_process) -> None
     late = Received()
     run.player.subscribe_map_topics(late)
     # Path and markers are whole-map messages republished at most once a second: wait for the last.
-    run.harness.spin_until(
+    run.player.spin_until(
         lambda: len(late.keyframes) == len(late.keyframe_info) == n_keyframes
         and late.paths and len(late.paths[-1].poses) == n_keyframes
         and late.markers and len(spheres().points) == n_keyframes,
@@ -215,8 +210,8 @@ def test_the_mapper_wakes_for_deadlines_only_and_the_views_catch_up(in_process) 
     run.play(route)
     late = Received()
     run.player.subscribe_map_topics(late)
-    run.harness.spin_until(lambda: late.paths and len(late.paths[-1].poses) == n_keyframes, "the throttled path update")
-    run.harness.spin_until(lambda: run.mapper._deadline_timer.is_canceled(), "the idle mapper's timer to stop")
+    run.player.spin_until(lambda: late.paths and len(late.paths[-1].poses) == n_keyframes, "the throttled path update")
+    run.player.spin_until(lambda: run.mapper._deadline_timer.is_canceled(), "the idle mapper's timer to stop")
 
 
 def test_runtime_parameter_change_applies_from_the_next_frame(in_process) -> None:
@@ -273,26 +268,26 @@ def test_pause_save_and_reset_services(in_process, tmp_path) -> None:
     assert {(d["message"], d["reason"]) for d in paused} == {("skipped", "paused")}
     assert run.call(SetBool, "pause", SetBool.Request(data=False)).success
 
-    saved = run.call(Trigger, "save_map", Trigger.Request())
-    assert saved.success
-    assert f"{n_before} keyframes" in saved.message and str(tmp_path / "map.db") in saved.message
+    saved, message = run.trigger("save_map")
+    assert saved
+    assert f"{n_before} keyframes" in message and str(tmp_path / "map.db") in message
     assert len(stored(tmp_path / "map.db")) == n_before
 
-    reset = run.call(Trigger, "reset", Trigger.Request())
-    assert reset.success
+    reset, message = run.trigger("reset")
+    assert reset
     assert stored(tmp_path / "map.db") == []
     (backup,) = tmp_path.glob("map.*.db")  # the cleared map is kept beside it, named by the time
-    assert backup.name in reset.message and len(stored(backup)) == n_before
+    assert backup.name in message and len(stored(backup)) == n_before
     after = run.play(route[15:18])
     assert after[0]["accepted"] == "true" and after[0]["reason"] == "distance"  # a new map starts here
     assert stored(tmp_path / "map.db")[0].stamp_ns == route[15].stamp_ns
 
     copy = tmp_path / "saved" / "copy.db"
     assert all(r.successful for r in run.set_parameters(save_path=str(copy), reset_discards=True))
-    saved = run.call(Trigger, "save_map", Trigger.Request())
-    assert saved.success and str(copy) in saved.message
+    saved, message = run.trigger("save_map")
+    assert saved and str(copy) in message
     assert [kf.stamp_ns for kf in stored(copy)] == [kf.stamp_ns for kf in stored(tmp_path / "map.db")]
-    assert run.call(Trigger, "reset", Trigger.Request()).success
+    assert run.trigger("reset")[0]
     assert len(list(tmp_path.glob("map.*.db"))) == 1  # reset_discards: no second backup
 
 
@@ -306,7 +301,7 @@ def test_without_any_network_result_the_route_is_still_covered_by_distance(in_pr
         for sample in samples:
             run.player.odom_pub.publish(odometry_msg(sample))
         run.player.image_pub.publish(run.player.camera_msg(frame))
-        decisions.append(run.harness.wait_decision(frame.stamp_ns))
+        decisions.append(run.player.wait_decision(frame.stamp_ns))
     assert all(d["message"] != "skipped" for d in decisions)
     assert {d["missing"] for d in decisions} == {"memorability,scene"}
     reasons = {d["reason"] for d in decisions if d["accepted"] == "true"}
@@ -323,14 +318,14 @@ def test_malformed_image_is_skipped_counted_and_mapping_goes_on(in_process) -> N
     run.play(route[:3], odometry)
 
     run.player.publish_frame_inputs(route[3], odometry_for(route[3:4], odometry), malformed_image(route[3].stamp_ns))
-    decision = run.harness.wait_decision(route[3].stamp_ns)
+    decision = run.player.wait_decision(route[3].stamp_ns)
     assert (decision["message"], decision["reason"]) == ("skipped", "bad_image")
 
     rest = run.play(route[4:], odometry)
     assert all(d["message"] != "skipped" for d in rest)
     received = run.player.received
-    run.harness.spin_until(
-        lambda: any(int(d.get("skipped_bad_image", 0)) >= run.harness.pings_decided() + 1 for d in received.diagnostics),
+    run.player.spin_until(
+        lambda: any(int(d.get("skipped_bad_image", 0)) >= run.player.pings_decided() + 1 for d in received.diagnostics),
         "skipped_bad_image on /diagnostics",
     )
 
@@ -342,20 +337,20 @@ def test_bad_odometry_is_skipped_and_frames_without_pose_are_skipped_not_accepte
     # The first frame comes before any odometry: it can only be skipped, never become a keyframe.
     first = route[0]
     run.player.publish_frame_inputs(first, [])
-    assert run.harness.wait_decision(first.stamp_ns)["reason"] == "no_pose"
+    assert run.player.wait_decision(first.stamp_ns)["reason"] == "no_pose"
 
     glitches = [
         PoseSample(route[1].stamp_ns - 1, (math.nan, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0)),
         PoseSample(route[1].stamp_ns - 2, (0.0, math.inf, 0.0), (0.0, 0.0, 0.0, 1.0)),
     ]
-    decisions = run.harness.play(route[1:2], glitches + odometry_for(route[1:2], odometry))
+    decisions = run.player.play(route[1:2], glitches + odometry_for(route[1:2], odometry))
     backwards = PoseSample(route[1].stamp_ns - FRAME_BACK, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-    decisions += run.harness.play(route[2:], [backwards, *odometry_for(route[2:], odometry)])
+    decisions += run.player.play(route[2:], [backwards, *odometry_for(route[2:], odometry)])
 
     want = expected_decisions(route[1:], DMC_PARAMS, odometry_for(route[1:], odometry))
     assert_matches(route[1:], decisions, want)
     received = run.player.received
-    run.harness.spin_until(
+    run.player.spin_until(
         lambda: any(
             int(d.get("odom_skipped_non_finite", 0)) == 2 and int(d.get("odom_skipped_time_backwards", 0)) == 1
             for d in received.diagnostics
@@ -372,7 +367,7 @@ def test_lock_step_replay_that_holds_odometry_back_still_maps(in_process) -> Non
     decided; the frame then takes the last pose held instead of waiting for the (huge) timeout."""
     run = in_process(join_timeout_s=600.0)
     route = make_route(15)
-    # (the route starts at the harness's ping odometry, x = 0, so it adds no path length)
+    # (the route starts at the player's ping odometry, x = 0, so it adds no path length)
     before = [PoseSample(f.stamp_ns - 30 * MS, (f.x, 0.0, 0.0), IDENTITY) for f in route]
     after = [PoseSample(f.stamp_ns + 20 * MS, (f.x + 0.1, 0.0, 0.0), IDENTITY) for f in route]
     trajectory, sampler, want, got = Trajectory(), KeyframeSampler(DMC_PARAMS), [], []
@@ -382,7 +377,7 @@ def test_lock_step_replay_that_holds_odometry_back_still_maps(in_process) -> Non
             trajectory.add(sample)
         seen = len(run.player.received.decisions)
         run.player.publish_frame_inputs(frame, batch)
-        got.append(run.harness.wait_decision(frame.stamp_ns, seen))
+        got.append(run.player.wait_decision(frame.stamp_ns, seen))
         want.append(sampler.decide(observation(frame, trajectory.path_length)))  # held: the pose 30 ms before
     assert_matches(route, got, want)
     keyframes = stored(run.map_path)
@@ -410,8 +405,8 @@ def test_a_failed_map_write_is_never_acknowledged_and_distances_count_from_the_l
         else:
             assert (got["accepted"], got["reason"]) == (str(decision.accepted).lower(), str(decision.reason))
     assert any(got["reason"] == "map_write_failed" for got in rest)
-    saved = run.call(Trigger, "save_map", Trigger.Request())
-    assert not saved.success and "closed" in saved.message
+    saved, message = run.trigger("save_map")
+    assert not saved and "closed" in message
 
 
 def test_compressed_transport_maps_the_same(in_process, tmp_path) -> None:
@@ -446,12 +441,12 @@ def test_require_all_results_gives_distance_keyframes_their_scene_class(in_proce
     ]
 
 
-def test_create_mode_refuses_an_existing_map(context, in_process, tmp_path) -> None:
+def test_create_mode_refuses_an_existing_map(ros, in_process, tmp_path) -> None:
     run = in_process()
     run.play(make_route(3))
     run.close()
     with pytest.raises(MapStoreError, match="refusing"):
-        DmcMapperNode(context=context, parameter_overrides=overrides(tmp_path / "map.db", map_mode="create"))
+        ros.add_node(DmcMapperNode, mapper_parameters(tmp_path / "map.db", map_mode="create"))
 
 
 # --- the node as its own process ----------------------------------------------------------------
@@ -474,54 +469,48 @@ def start_mapper_process(repo_root: Path, map_path: Path, log_path: Path) -> sub
     return subprocess.Popen(command, cwd=repo_root, env=dict(os.environ), stdout=log, stderr=subprocess.STDOUT)
 
 
-def test_console_script_process_maps_the_same(context, repo_root, tmp_path) -> None:
+def test_console_script_process_maps_the_same(ros, repo_root, tmp_path) -> None:
     params = config_params(repo_root)
     route = make_route(30, seed=11)
     want = expected_decisions(route, params)
     assert accepted(want), "the route must produce keyframes under the shipped parameters"
     process = start_mapper_process(repo_root, tmp_path / "map.db", tmp_path / "mapper.log")
-    player = RoutePlayer(context)
-    harness = Harness(context, player)
+    player = RoutePlayer(ros)
     try:
-        harness.wait_connected()
-        got = harness.play(route, odometry_samples(route))
+        player.wait_connected()
+        got = player.play(route, odometry_samples(route))
         assert_matches(route, got, want)
-        harness.spin_until(lambda: len(player.received.keyframes) == len(accepted(want)), "every keyframe message")
+        player.spin_until(lambda: len(player.received.keyframes) == len(accepted(want)), "every keyframe message")
     finally:
         process.send_signal(signal.SIGINT)
         rc = process.wait(timeout=30)
-        harness.close()
-        player.destroy_node()
     assert rc == 0, (tmp_path / "mapper.log").read_text()
     assert [kf.stamp_ns for kf in stored(tmp_path / "map.db")] == [route[i].stamp_ns for i in accepted(want)]
 
 
-def test_sigkill_loses_no_acknowledged_keyframe(context, repo_root, tmp_path) -> None:
+def test_sigkill_loses_no_acknowledged_keyframe(ros, repo_root, tmp_path) -> None:
     params = config_params(repo_root)
     route = make_route(60, seed=5)
     want = expected_decisions(route, params)
     process = start_mapper_process(repo_root, tmp_path / "map.db", tmp_path / "mapper.log")
-    player = RoutePlayer(context)
-    harness = Harness(context, player)
+    player = RoutePlayer(ros)
     try:
-        harness.wait_connected()
+        player.wait_connected()
         odometry = odometry_samples(route)
-        harness.play(route[:40], odometry_for(route[:40], odometry))
+        player.play(route[:40], odometry_for(route[:40], odometry))
         # Mid-run: the next frames are on their way when the process dies.
         for frame, samples in zip(route[40:], per_frame(route[40:], odometry_for(route[40:], odometry)), strict=True):
             player.publish_frame_inputs(frame, samples)
         later = {frame.stamp_ns for frame in route[40:]}
-        harness.spin_until(
+        player.spin_until(
             lambda: any(stamp in later for stamp, _ in player.received.decisions), "a decision beyond the lock-step part"
         )
         process.send_signal(signal.SIGKILL)
         process.wait(timeout=30)
-        harness.spin_for(0.2)
+        player.spin_for(0.2)
     finally:
         if process.poll() is None:
             process.kill()
-        harness.close()
-        player.destroy_node()
     acknowledged = {
         int(values["keyframe_id"]): stamp for stamp, values in player.received.decisions if values["accepted"] == "true"
     }
@@ -571,7 +560,7 @@ def test_config_file_lists_every_parameter_with_its_default(repo_root) -> None:
         assert listed[spec.name] == spec.default, spec.name
 
 
-def test_the_managed_mapper_follows_its_lifecycle(context, tmp_path) -> None:
+def test_the_managed_mapper_follows_its_lifecycle(ros, tmp_path) -> None:
     """configure opens the map and subscribes, inactive frames are answered paused, activate maps,
     cleanup closes the map, and map_path may change before the next configure."""
     from lifecycle_msgs.msg import Transition
@@ -579,48 +568,35 @@ def test_the_managed_mapper_follows_its_lifecycle(context, tmp_path) -> None:
 
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperLifecycleNode
 
-    mapper = DmcMapperLifecycleNode(context=context, parameter_overrides=overrides(tmp_path / "first.db"))
-    player = RoutePlayer(context)
-    harness = Harness(context, player, mapper)
-
-    def call(service_type, name: str, request):
-        client = player.create_client(service_type, f"/dmc_mapper_node/{name}")
-        harness.spin_until(client.service_is_ready, f"service {name}")
-        future = client.call_async(request)
-        harness.spin_until(future.done, f"the {name} answer")
-        player.destroy_client(client)
-        return future.result()
+    mapper = ros.add_node(DmcMapperLifecycleNode, mapper_parameters(tmp_path / "first.db"))
+    player = RoutePlayer(ros)
 
     def transition(transition_id: int) -> bool:
-        return call(ChangeState, "change_state", ChangeState.Request(transition=Transition(id=transition_id))).success
+        request = ChangeState.Request(transition=Transition(id=transition_id))
+        return player.call(ChangeState, "/dmc_mapper_node/change_state", request).success
 
     def state() -> str:
-        return call(GetState, "get_state", GetState.Request()).current_state.label
+        return player.call(GetState, "/dmc_mapper_node/get_state", GetState.Request()).current_state.label
 
-    try:
-        assert state() == "unconfigured" and not (tmp_path / "first.db").exists()
-        assert transition(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
-        harness.wait_connected()
-        route = make_route(12)
-        paused = harness.play(route[:4], odometry_samples(route[:4]))
-        assert {(d["message"], d["reason"]) for d in paused} == {("skipped", "paused")}
-        assert transition(Transition.TRANSITION_ACTIVATE) and state() == "active"
-        mapped = harness.play(route[4:8], odometry_samples(route[4:8]))
-        assert mapped[0]["accepted"] == "true" and all(d["message"] != "skipped" for d in mapped)
-        refused = mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0]
-        assert not refused.successful and "unconfigured" in refused.reason
-        assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
-        first = stored(tmp_path / "first.db")
-        assert [kf.stamp_ns for kf in first] == [route[4 + i].stamp_ns for i, d in enumerate(mapped)
-                                                 if d["accepted"] == "true"]  # fmt: skip
-        assert mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0].successful
-        assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
-        harness.wait_connected()
-        again = harness.play(route[8:], odometry_samples(route[8:]))
-        assert again[0]["accepted"] == "true"  # a new map starts with its first frame
-        assert stored(tmp_path / "second.db")[0].stamp_ns == route[8].stamp_ns
-        assert len(stored(tmp_path / "first.db")) == len(first)
-    finally:
-        harness.close()
-        mapper.destroy_node()
-        player.destroy_node()
+    assert state() == "unconfigured" and not (tmp_path / "first.db").exists()
+    assert transition(Transition.TRANSITION_CONFIGURE) and state() == "inactive"
+    player.wait_connected()
+    route = make_route(12)
+    paused = player.play(route[:4], odometry_samples(route[:4]))
+    assert {(d["message"], d["reason"]) for d in paused} == {("skipped", "paused")}
+    assert transition(Transition.TRANSITION_ACTIVATE) and state() == "active"
+    mapped = player.play(route[4:8], odometry_samples(route[4:8]))
+    assert mapped[0]["accepted"] == "true" and all(d["message"] != "skipped" for d in mapped)
+    refused = mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0]
+    assert not refused.successful and "unconfigured" in refused.reason
+    assert transition(Transition.TRANSITION_DEACTIVATE) and transition(Transition.TRANSITION_CLEANUP)
+    first = stored(tmp_path / "first.db")
+    assert [kf.stamp_ns for kf in first] == [route[4 + i].stamp_ns for i, d in enumerate(mapped)
+                                             if d["accepted"] == "true"]  # fmt: skip
+    assert mapper.set_parameters([Parameter("map_path", value=str(tmp_path / "second.db"))])[0].successful
+    assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
+    player.wait_connected()
+    again = player.play(route[8:], odometry_samples(route[8:]))
+    assert again[0]["accepted"] == "true"  # a new map starts with its first frame
+    assert stored(tmp_path / "second.db")[0].stamp_ns == route[8].stamp_ns
+    assert len(stored(tmp_path / "first.db")) == len(first)
