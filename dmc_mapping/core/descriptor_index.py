@@ -7,7 +7,9 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
+import faiss
 import numpy as np
+from tqdm import tqdm
 
 from dmc_mapping.core.place_descriptors import Describer, Metric, PcaProjection, distances, l2_normalise
 
@@ -176,7 +178,6 @@ class DescriptorIndex:
         faiss proposes the candidates, the float rows re-rank them exactly: ``flat`` is exhaustive
         (inner product on unit vectors, L1 for mad); ``sq8`` scans 8-bit codes, a quarter of the
         memory traffic, and may miss a near-tie that the exact re-ranking would have ordered."""
-        import faiss
 
         if self._faiss is None:
             if self.metric is Metric.MAD:
@@ -237,7 +238,6 @@ def load_map_descriptors(
     when missing (with a progress bar) and written back when ``store`` and the map is writable, so a
     map built with one descriptor can be localized with another. A keyframe whose image cannot be
     decoded is left out and reported in ``skipped``, not fatal."""
-    from tqdm import tqdm
 
     keyframes = list(visual_map.iter_keyframes(with_images=False))
     stored_ids, stored_matrix = visual_map.descriptors(describer.name)

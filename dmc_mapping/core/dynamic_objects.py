@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from dmc_mapping.core.memorability import Box, check_image
@@ -22,7 +23,6 @@ class DetectorUnavailable(RuntimeError):
 
 def hog_available() -> bool:
     """True when the installed OpenCV has the HOG people detector."""
-    import cv2
 
     return hasattr(cv2, "HOGDescriptor") and hasattr(cv2, "HOGDescriptor_getDefaultPeopleDetector")
 
@@ -48,7 +48,6 @@ class HogPeopleDetector:
     def __init__(self, params: HogParams | None = None) -> None:
         self.params = params or HogParams()
         self.params.validate()
-        import cv2
 
         if not hog_available():
             raise DetectorUnavailable(
@@ -60,7 +59,6 @@ class HogPeopleDetector:
         self._hog.setSVMDetector(cv2.HOGDescriptor_getDefaultPeopleDetector())
 
     def __call__(self, image: np.ndarray) -> list[Box]:
-        import cv2
 
         array = check_image(image)
         if array.ndim == 3 and array.shape[2] == 4:

@@ -13,7 +13,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from enum import StrEnum
 
+import cv2
 import numpy as np
+from skimage.filters.rank import entropy as rank_entropy
+from skimage.morphology import disk, footprint_rectangle
 
 from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
 
@@ -117,7 +120,6 @@ def downscale(grey: np.ndarray, longest_side: int) -> np.ndarray:
     factor = longest_side / max(height, width)
     if factor >= 1.0:
         return grey
-    import cv2  # heavy import kept out of module import so pure-core users stay light
 
     size = (max(1, round(width * factor)), max(1, round(height * factor)))
     return cv2.resize(grey, size, interpolation=cv2.INTER_AREA)
@@ -131,8 +133,6 @@ def local_entropy(
     The ceiling for a neighbourhood of n pixels is log2(n) / 8 (0.70 for the default disk of 49
     pixels): the paper's normalisation by 8 bits, kept so scores compare across settings.
     """
-    from skimage.filters.rank import entropy as rank_entropy
-    from skimage.morphology import disk, footprint_rectangle
 
     grey = downscale(to_grey(image), size)
     shape = Footprint(footprint)

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from dmc_mapping.core.parameters import param, validate_fields
@@ -87,7 +88,6 @@ def patch_normalise(grey: np.ndarray, patch: int) -> np.ndarray:
 def equalise(grey: np.ndarray) -> np.ndarray:
     """CLAHE on an 8-bit copy of a grey image: winter and night frames get the local contrast that
     summer frames have, before patch normalisation compares them."""
-    import cv2
 
     eight_bit = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
     return cv2.createCLAHE(CLAHE_CLIP_LIMIT, (CLAHE_TILES, CLAHE_TILES)).apply(eight_bit).astype(np.float32)
@@ -95,7 +95,6 @@ def equalise(grey: np.ndarray) -> np.ndarray:
 
 def patchnorm_descriptor(image: np.ndarray, params: PatchNormParams = PatchNormParams()) -> np.ndarray:
     """SeqSLAM's descriptor: grey thumbnail, patch-normalised, flattened ([height*width] float32)."""
-    import cv2
 
     array = np.asarray(image)
     if array.ndim < 2 or array.shape[0] < 1 or array.shape[1] < 1:

@@ -25,6 +25,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
+import cv2
 import numpy as np
 
 from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
@@ -94,7 +95,6 @@ class SkippedFile:
 
 def read_rgb(path: pathlib.Path) -> np.ndarray | None:
     """HxWx3 uint8 RGB of an image file, or None when OpenCV cannot decode it."""
-    import cv2
 
     # np.fromfile + imdecode also reads paths that cv2.imread mangles (non-ASCII names)
     try:

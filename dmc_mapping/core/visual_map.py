@@ -24,6 +24,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Literal
 
+import cv2
 import numpy as np
 
 SCHEMA_VERSION = 1
@@ -169,7 +170,6 @@ def encode_image(image: np.ndarray, image_format: str) -> tuple[bytes, int, int,
         rows[1:] -= image[:-1]
         data = _zstd().compress(rows.astype(rows.dtype.newbyteorder("<"), copy=False).tobytes(), ZSTD_LEVEL)
         return data, height, width, channels, image.dtype.name
-    import cv2
 
     pixels = cv2.cvtColor(image, cv2.COLOR_RGB2BGR) if channels == 3 else image
     if image_format == "png":
@@ -198,7 +198,6 @@ def decode_image(data: bytes, image_format: str, height: int, width: int, channe
         except (ValueError, TypeError, _zstd().ZstdError) as exc:
             raise ValueError(f"corrupt zstd image ({exc})") from exc
         return np.cumsum(rows, axis=0, dtype=np.dtype(dtype))  # undo the "up" filter (wrapping sum)
-    import cv2
 
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if decoded is None:
