@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets import synth
 from dmc_mapping.datasets.bag_io import BagError, BagWriter, open_reader
 from dmc_mapping.ros.harness import RosHarness
@@ -56,7 +57,7 @@ def test_round_trip_every_message_byte_identical(bag: Path) -> None:
                 received[topic].append(bytes(data))
 
         side.node.create_subscription(message_class(summary_types[topic]), topic, store, qos, raw=True)
-    side.node.create_subscription(Clock, "/clock", lambda m: clocks.append(m.clock.sec * 10**9 + m.clock.nanosec), qos)
+    side.node.create_subscription(Clock, "/clock", lambda m: clocks.append(stamp_to_ns(m.clock)), qos)
     try:
         with BagReplayer(bag, ReplayOptions(rate=0.0, reliable=True, wait_for_subscribers_s=10.0)) as replayer:
             assert replayer.wait_for_subscribers(10.0, topics=[*recorded, "/clock"])
@@ -89,10 +90,10 @@ def test_lockstep_waits_for_one_answer_per_image(bag: Path) -> None:
     decisions = side.node.create_publisher(DiagnosticArray, "/visual_map/decisions", RESULT_QOS)
 
     def on_odom(msg: Odometry) -> None:
-        last_odom.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        last_odom.append(stamp_to_ns(msg.header.stamp))
 
     def on_image(msg: Image) -> None:   # a slow mapper: answers each image after some work
-        stamp = msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+        stamp = stamp_to_ns(msg.header.stamp)
         seen.append(stamp)
         odom_before_image.append(stamp in last_odom)
         threading.Event().wait(0.02)
@@ -208,7 +209,7 @@ def test_lockstep_through_the_real_mapper_gives_one_decision_per_image(bag: Path
     decisions: list[int] = []
 
     def on_decision(msg: DiagnosticArray) -> None:
-        decisions.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+        decisions.append(stamp_to_ns(msg.header.stamp))
 
     side.node.create_subscription(DiagnosticArray, "/visual_map/decisions", on_decision, RESULT_QOS)
     try:

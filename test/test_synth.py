@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dmc_mapping.core.trajectory import stamp_to_ns
+from dmc_mapping.core.trajectory import odometry_to_pose, stamp_to_ns
 from dmc_mapping.datasets import synth
 from dmc_mapping.datasets.bag_io import (
     COMPRESSED_IMAGE_TOPIC,
@@ -59,9 +59,9 @@ def test_bag_has_images_odometry_and_labels_at_equal_stamps(small: Path) -> None
         order.append(topic)
         if topic == ODOM_TOPIC:
             stamps.append(timestamp)
-            p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            positions.append((p.x, p.y))
-            yaws.append(2 * math.atan2(q.z, q.w))
+            pose = odometry_to_pose(msg)
+            positions.append(pose.position[:2])
+            yaws.append(2 * math.atan2(pose.orientation[2], pose.orientation[3]))
             assert msg.header.frame_id == "map" and msg.child_frame_id == "base_link"
     # odometry and label of a frame come before its image
     assert order[:3] == [ODOM_TOPIC, LABEL_TOPIC, COMPRESSED_IMAGE_TOPIC]
