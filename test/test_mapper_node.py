@@ -441,12 +441,12 @@ def test_require_all_results_gives_distance_keyframes_their_scene_class(in_proce
     ]
 
 
-def test_create_mode_refuses_an_existing_map(ros, in_process, tmp_path) -> None:
+def test_create_mode_refuses_an_existing_map(in_process, tmp_path) -> None:
     run = in_process()
     run.play(make_route(3))
     run.close()
-    with pytest.raises(MapStoreError, match="refusing"):
-        ros.add_node(DmcMapperNode, mapper_parameters(tmp_path / "map.db", map_mode="create"))
+    with RosHarness("create_mode_host", spin_in_thread=False) as host, pytest.raises(MapStoreError, match="refusing"):
+        host.add_node(DmcMapperNode, mapper_parameters(tmp_path / "map.db", map_mode="create"))
 
 
 # --- the node as its own process ----------------------------------------------------------------
