@@ -428,19 +428,16 @@ def test_empty_map_gives_an_empty_index(tmp_path):
 
 def map_from_bag(bag, map_path, every: int = 3) -> int:
     """A map store of every ``every``-th frame of a synthetic traversal, posed by its odometry."""
-    from dmc_mapping.core.trajectory import PoseSample, Trajectory
-    from dmc_mapping.datasets.bag_io import decode_image, iter_messages, read_labels_from_bag, stamp_of
+    from dmc_mapping.core.trajectory import stamp_to_ns
+    from dmc_mapping.datasets.bag_io import bag_trajectory, decode_image, iter_messages, read_labels_from_bag
 
-    trajectory = Trajectory(max_samples=100_000)
-    for _, _, msg in iter_messages(bag, ("/odom",)):
-        p, q = msg.pose.pose.position, msg.pose.pose.orientation
-        trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+    trajectory = bag_trajectory(bag)
     labels = read_labels_from_bag(bag)
     topics = ("/camera/image_raw", "/camera/image_raw/compressed")
     count = 0
     with VisualMap.open(map_path, "create") as store:
         for i, (_, _, msg) in enumerate(iter_messages(bag, topics)):
-            stamp = stamp_of(msg)
+            stamp = stamp_to_ns(msg.header.stamp)
             pose = trajectory.pose_at(stamp)
             if i % every or pose is None:
                 continue

@@ -14,6 +14,7 @@ from rosbags.typesys import Stores, get_typestore
 
 from dmc_mapping.cli import main
 from dmc_mapping.core.map_views import GREY, class_colour, marker_view
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import KEYFRAME_INFO_KEYS, Keyframe, VisualMap
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
@@ -69,7 +70,7 @@ def read_bag(bag: Path) -> dict[str, list[tuple[int, object]]]:
 
 
 def stamp_ns(header) -> int:
-    return header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+    return stamp_to_ns(header.stamp)
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])

@@ -58,11 +58,6 @@ def header(stamp_ns: int, frame_id: str) -> Any:
     return _msg("std_msgs/msg/Header")(stamp=stamp, frame_id=frame_id)
 
 
-def stamp_of(msg: Any) -> int:
-    """Header stamp of a deserialised rosbags message, in ns (the core's one stamp reader)."""
-    return stamp_to_ns(msg.header.stamp)
-
-
 def _cdr_byte_order(raw: bytes | memoryview) -> str:
     """CDR starts with a 4-byte encapsulation header whose byte 1 is 1 for little-endian data."""
     return "<" if bytes(raw[1:2]) == b"\x01" else ">"

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets.bag_io import BagError, iter_images, read_labels_from_bag, remove_output
 from dmc_mapping.datasets.labels import LabelError, read_labels
 
@@ -100,10 +101,10 @@ def export_scene_classes(bag: Path, out: Path, labels_csv: Path | None = None, o
 
 def image_stamps(bag: Path) -> list[int]:
     """Image stamps in bag order without decoding pixels (the selection pass)."""
-    from dmc_mapping.datasets.bag_io import iter_messages, stamp_of, summarize
+    from dmc_mapping.datasets.bag_io import iter_messages, summarize
 
     topic = summarize(bag, require_odom=False).image_topic
-    return [stamp_of(msg) for _, _, msg in iter_messages(bag, (topic or "",))]
+    return [stamp_to_ns(msg.header.stamp) for _, _, msg in iter_messages(bag, (topic or "",))]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -41,9 +41,16 @@ from dmc_mapping.core.descriptor_index import (
 )
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
-from dmc_mapping.datasets.bag_io import BagError, decode_image, iter_messages, read_labels_from_bag, stamp_of, summarize
+from dmc_mapping.datasets.bag_io import (
+    BagError,
+    bag_trajectory,
+    decode_image,
+    iter_messages,
+    read_labels_from_bag,
+    summarize,
+)
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
 from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, significant
 from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
@@ -386,10 +393,7 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
     index, pca = _index(rows, describer, settings)
     try:
         summary_bag = summarize(bag, require_odom=True)
-        trajectory = Trajectory(max_samples=summary_bag.topics[summary_bag.odom_topic][1] + 2)
-        for _, _, msg in iter_messages(bag, (summary_bag.odom_topic,)):
-            p, q = msg.pose.pose.position, msg.pose.pose.orientation
-            trajectory.add(PoseSample(stamp_of(msg), (p.x, p.y, p.z), (q.x, q.y, q.z, q.w)))
+        trajectory = bag_trajectory(bag)
         bag_labels = read_labels_from_bag(bag) if summary_bag.label_topic else {}
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
@@ -404,7 +408,7 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
     def frames() -> Iterator[tuple[int, int, np.ndarray]]:
         for frame_index, (_, _, msg) in enumerate(iter_messages(bag, (summary_bag.image_topic,))):
             try:
-                yield frame_index, stamp_of(msg), decode_image(msg)
+                yield frame_index, stamp_to_ns(msg.header.stamp), decode_image(msg)
             except ValueError:
                 skipped["bad_image"] += 1
 

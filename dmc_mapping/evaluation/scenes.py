@@ -35,6 +35,7 @@ from dmc_mapping.core.scene_retrieval import (
     SceneClassifier,
     read_rgb,
 )
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets.bag_io import (
     IMAGE_TOPIC,
     LABEL_TOPIC,
@@ -42,7 +43,6 @@ from dmc_mapping.datasets.bag_io import (
     decode_image,
     iter_messages,
     read_labels_from_bag,
-    stamp_of,
     summarize,
 )
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
@@ -241,7 +241,7 @@ def labelled_frames_from_bag(bag: pathlib.Path, labels: Labels) -> Iterator[tupl
     """(frame index or stamp, label, RGB or None when undecodable) of a bag's labelled images."""
     image_topic = summarize(bag, require_odom=False).image_topic or IMAGE_TOPIC
     for index, (_, _, msg) in enumerate(iter_messages(bag, (image_topic,))):
-        stamp_ns = stamp_of(msg)
+        stamp_ns = stamp_to_ns(msg.header.stamp)
         label = labels.label_for(index, stamp_ns)
         if label is None:
             continue
