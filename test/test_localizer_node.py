@@ -25,7 +25,8 @@ from std_srvs.srv import Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
-from dmc_mapping.nodes.localizer_node import LocalizerLifecycleNode, LocalizerNode
+from dmc_mapping.nodes.localizer_lifecycle_node import LocalizerLifecycleNode
+from dmc_mapping.nodes.localizer_node import LocalizerNode
 from dmc_mapping.ros import localizer_outputs
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values

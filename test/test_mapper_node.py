@@ -39,7 +39,7 @@ from std_srvs.srv import SetBool
 
 from dmc_mapping.core.map_views import class_colour
 from dmc_mapping.core.sampling import KeyframeSampler, Reason, SamplerParams, Strategy
-from dmc_mapping.core.trajectory import PoseSample, Trajectory
+from dmc_mapping.core.trajectory import PoseSample, Trajectory, stamp_to_ns
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
 from dmc_mapping.nodes.dmc_mapper_node import PARAMETERS, SAMPLER, DmcMapperNode
 from dmc_mapping.ros.diagnostics import WARN
@@ -146,7 +146,7 @@ def test_keyframes_are_the_ones_algorithm_1_accepts(in_process, tmp_path) -> Non
         lambda: len(received.keyframes) == len(received.keyframe_info) == len(accepted_frames),
         "every keyframe and keyframe_info message",
     )
-    assert [kf.header.stamp.sec * 10**9 + kf.header.stamp.nanosec for kf in received.keyframes] == [
+    assert [stamp_to_ns(kf.header.stamp) for kf in received.keyframes] == [
         f.stamp_ns for f in accepted_frames
     ]
     for message, frame in zip(received.keyframes, accepted_frames, strict=True):
@@ -566,7 +566,7 @@ def test_the_managed_mapper_follows_its_lifecycle(ros, tmp_path) -> None:
     from lifecycle_msgs.msg import Transition
     from lifecycle_msgs.srv import ChangeState, GetState
 
-    from dmc_mapping.nodes.dmc_mapper_node import DmcMapperLifecycleNode
+    from dmc_mapping.nodes.dmc_mapper_lifecycle_node import DmcMapperLifecycleNode
 
     mapper = ros.add_node(DmcMapperLifecycleNode, mapper_parameters(tmp_path / "first.db"))
     player = RoutePlayer(ros)

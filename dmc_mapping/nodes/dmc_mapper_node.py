@@ -25,10 +25,8 @@ from typing import ClassVar
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
-from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
@@ -63,7 +61,7 @@ from dmc_mapping.ros.diagnostics import (
 from dmc_mapping.ros.frame_worker import OrderedWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
-from dmc_mapping.ros.map_topics import MapTopics, keyframe_pose
+from dmc_mapping.ros.map_topics import MapTopics
 from dmc_mapping.ros.mapper_results import MemorabilityResult, SceneResult, memorability_result, scene_result
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
@@ -78,8 +76,6 @@ BAD_IMAGE = "bad_image"
 PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
-#: visual_map/path and visual_map/markers carry the whole map: republished at most this often
-VIEW_PERIOD_S = 1.0
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
 
@@ -198,15 +194,8 @@ class DmcMapperNode(Node):
         # The sampler and the store belong to the decision worker; services take this lock to use them.
         self._decide_lock = threading.Lock()
         self._decisions = OrderedWorker(self._stats, f"{self.get_name()}_decisions", int(values["map_queue_size"]))
-        self._views_lock = threading.Lock()
-        self._path_poses: list[PoseStamped] = []
-        self._keyframe_classes: list[str] = []
-        self._views_dirty = False
-        self._views_published_at = -math.inf
+        self._map_topics = MapTopics(self, int(values["keyframe_history"]))
         self._load_existing_keyframes()
-
-        history = int(values["keyframe_history"])
-        self._map_topics = MapTopics(self, history)
         self._decision_pub = self.create_publisher(DiagnosticArray, "visual_map/decisions", DECISIONS_QOS)
 
         self._image_input = ImageInput(
@@ -311,12 +300,7 @@ class DmcMapperNode(Node):
         """An appended map shows its earlier keyframes on visual_map/path and markers too."""
         self._odom_frame_id = str(self._map.metadata().get(METADATA_POSE_FRAME, self._odom_frame_id))
         for keyframe in self._map.iter_keyframes(with_images=False):
-            self._remember_keyframe(keyframe)
-
-    def _remember_keyframe(self, keyframe: Keyframe) -> None:
-        with self._views_lock:
-            self._path_poses.append(keyframe_pose(keyframe, self._odom_frame_id))
-            self._keyframe_classes.append(keyframe.scene_class)
+            self._map_topics.remember(keyframe, self._odom_frame_id)
 
     # --- inputs ---------------------------------------------------------------------------
 
@@ -415,7 +399,7 @@ class DmcMapperNode(Node):
         self._stats.set("pending", len(self._join))
         for key, count in self._join.counters.items():  # overtaken, timeout, held_pose, late_result, ...
             self._stats.set(f"join_{key}", count)
-        self._publish_views_if_due()
+        self._map_topics.publish_views_if_due(self._odom_frame_id, float(self._params["marker_scale"]))  # type: ignore[arg-type]
         self._arm_deadline_timer()
 
     def _submit(self, frame: JoinedFrame[CameraFrame]) -> None:
@@ -428,10 +412,7 @@ class DmcMapperNode(Node):
 
     def _arm_deadline_timer(self) -> None:
         """Wake when something falls due without new input, or cancel the timer if nothing will."""
-        deadlines = [self._join.next_deadline_s()]
-        with self._views_lock:
-            if self._views_dirty:
-                deadlines.append(self._views_published_at + VIEW_PERIOD_S)
+        deadlines = [self._join.next_deadline_s(), self._map_topics.views_due_s]
         due = [deadline for deadline in deadlines if deadline is not None]
         if not due:
             self._deadline_timer.cancel()
@@ -491,11 +472,8 @@ class DmcMapperNode(Node):
         )
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
-        self._map_topics.publish_keyframe(frame.image.header, keyframe, self._odom_frame_id)
-        self._remember_keyframe(keyframe)
-        with self._views_lock:
-            self._views_dirty = True
-            self._stats.set("keyframes", len(self._path_poses))
+        self._map_topics.announce(frame.image.header, keyframe, self._odom_frame_id)
+        self._stats.set("keyframes", len(self._map_topics))
         self._views_changed.trigger()  # the executor publishes the views when they are due
 
     def _publish_decision(
@@ -532,19 +510,8 @@ class DmcMapperNode(Node):
 
     # --- map views ------------------------------------------------------------------------
 
-    def _publish_views_if_due(self) -> None:
-        with self._views_lock:
-            due = self._views_dirty and time.monotonic() - self._views_published_at >= VIEW_PERIOD_S
-        if due:
-            self._publish_map_views()
-
     def _publish_map_views(self) -> None:
-        """Path and markers are latched whole-map messages: a late RViz sees the map so far."""
-        with self._views_lock:
-            self._views_dirty = False
-            self._views_published_at = time.monotonic()
-            poses, classes = list(self._path_poses), list(self._keyframe_classes)
-        self._map_topics.publish_views(poses, classes, self._odom_frame_id, float(self._params["marker_scale"]))  # type: ignore[arg-type]
+        self._map_topics.publish_views(self._odom_frame_id, float(self._params["marker_scale"]))  # type: ignore[arg-type]
 
     # --- services -------------------------------------------------------------------------
 
@@ -582,9 +549,7 @@ class DmcMapperNode(Node):
             response.success = False
             response.message = f"could not reset {self._map_path}: {error}"
             return response
-        with self._views_lock:
-            self._path_poses.clear()
-            self._keyframe_classes.clear()
+        self._map_topics.clear()
         self._map_topics.forget_keyframes()
         self._publish_map_views()
         self._stats.count("resets")
@@ -657,41 +622,6 @@ class DmcMapperNode(Node):
         super().destroy_node()
 
 
-class DmcMapperLifecycleNode(DmcMapperNode, LifecycleNode):
-    """The mapper as a managed node (nav2-style bringup): configure opens the map and subscribes,
-    activate starts deciding (inactive, frames are answered ``paused``), deactivate pauses, cleanup
-    closes the map; the inputs, ``map_path`` and the other start-up parameters may change between
-    cleanup and configure."""
-
-    MANAGED = True
-
-    def on_configure(self, state: State) -> TransitionCallbackReturn:
-        try:
-            self._start()
-        except (MapStoreError, ValueError, OSError) as error:
-            self.get_logger().error(f"cannot configure: {error}")
-            return TransitionCallbackReturn.FAILURE
-        self._paused = True
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_activate(self, state: State) -> TransitionCallbackReturn:
-        self._paused = False
-        return super().on_activate(state)
-
-    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
-        self._paused = True
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
-        self._stop()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
-        if self._running:
-            self._stop()
-        return TransitionCallbackReturn.SUCCESS
-
-
 def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
     """A managed node may change its start-up parameters between cleanup and configure."""
     return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
@@ -721,10 +651,6 @@ def mapper_health(period: Period) -> Health | None:
 
 def main(args: list[str] | None = None) -> int:
     return run_node(DmcMapperNode, NODE_NAME, args, refused=(MapStoreError,))
-
-
-def main_managed(args: list[str] | None = None) -> int:
-    return run_node(DmcMapperLifecycleNode, NODE_NAME, args, refused=(MapStoreError,))
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ name is relative (``__ns`` moves them).
 With ``prior: tracking`` (default) a route filter over the map's path follows the robot from its
 odometry and the belief's spread enters the pose's covariance; ``prior: none`` searches globally.
 
-``localizer_lifecycle_node`` is the managed variant (``LocalizerLifecycleNode``): configure loads
+``localizer_lifecycle_node`` is the managed variant (``LocalizerLifecycleNode``, its own module): configure loads
 the descriptor and the map and subscribes, activate starts localizing, deactivate pauses (frames are
 dropped, counted ``skipped_inactive``), cleanup lets the map go; ``map_path`` and the other start-up
 parameters may change between cleanup and configure.
@@ -35,7 +35,6 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
-from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
@@ -564,38 +563,6 @@ class LocalizerNode(Node):
         super().destroy_node()
 
 
-class LocalizerLifecycleNode(LocalizerNode, LifecycleNode):
-    """The localizer as a managed node (nav2-style bringup); see the module docstring."""
-
-    MANAGED = True
-
-    def on_configure(self, state: State) -> TransitionCallbackReturn:
-        try:
-            self._start()
-        except (ValueError, OSError) as error:
-            self.get_logger().error(f"cannot configure: {error}")
-            return TransitionCallbackReturn.FAILURE
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_activate(self, state: State) -> TransitionCallbackReturn:
-        self._active = True
-        return super().on_activate(state)
-
-    def on_deactivate(self, state: State) -> TransitionCallbackReturn:
-        self._active = False
-        return super().on_deactivate(state)
-
-    def on_cleanup(self, state: State) -> TransitionCallbackReturn:
-        self._stop()
-        return TransitionCallbackReturn.SUCCESS
-
-    def on_shutdown(self, state: State) -> TransitionCallbackReturn:
-        self._active = False
-        if self._running:
-            self._stop()
-        return TransitionCallbackReturn.SUCCESS
-
-
 def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
     """A managed node may change its start-up parameters between cleanup and configure."""
     return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
@@ -611,10 +578,6 @@ def _writable(path: Path) -> bool:
 
 def main(args: list[str] | None = None) -> int:
     return run_node(LocalizerNode, NODE_NAME, args)
-
-
-def main_managed(args: list[str] | None = None) -> int:
-    return run_node(LocalizerLifecycleNode, NODE_NAME, args)
 
 
 if __name__ == "__main__":

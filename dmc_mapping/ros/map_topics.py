@@ -10,6 +10,10 @@ so far. ``visual_map/decisions`` (one per frame) is the mapper's own and stays i
 
 from __future__ import annotations
 
+import math
+import threading
+import time
+
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Point, PoseStamped
 from nav_msgs.msg import Path as PathMsg
@@ -25,6 +29,9 @@ from dmc_mapping.ros.conversions import ns_to_stamp, pose_to_msg
 from dmc_mapping.ros.diagnostics import result_array
 from dmc_mapping.ros.image_conversion import rgb_to_image
 from dmc_mapping.ros.qos import latched_qos
+
+#: visual_map/path and visual_map/markers carry the whole map: republished at most this often
+VIEW_PERIOD_S = 1.0
 
 
 def keyframe_pose(keyframe: Keyframe, frame_id: str) -> PoseStamped:
@@ -58,7 +65,9 @@ def marker_array(view: MarkerView, frame_id: str, stamp) -> MarkerArray:
 
 
 class MapTopics:
-    """The mapper's map publishers (the keyframe_info status is named after the node)."""
+    """The mapper's map publishers (the keyframe_info status is named after the node) and the
+    keyframes the views are drawn from. The decision worker announces keyframes, the executor
+    publishes the views when due, so the views' state is locked here."""
 
     def __init__(self, node: Node, history: int) -> None:
         self._node = node
@@ -66,20 +75,63 @@ class MapTopics:
         self._path = node.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
         self._markers = node.create_publisher(MarkerArray, "visual_map/markers", latched_qos(1))
         self._make_keyframe_writers()
+        self._lock = threading.Lock()
+        self._poses: list[PoseStamped] = []
+        self._classes: list[str] = []
+        self._dirty = False
+        self._published_at = -math.inf
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._poses)
+
+    def remember(self, keyframe: Keyframe, pose_frame: str) -> None:
+        """A keyframe the views show (one already in an appended map, or one just announced)."""
+        with self._lock:
+            self._poses.append(keyframe_pose(keyframe, pose_frame))
+            self._classes.append(keyframe.scene_class)
+
+    def announce(self, header: Header, keyframe: Keyframe, pose_frame: str) -> None:
+        """A new keyframe on the keyframe topics; the views are due within ``VIEW_PERIOD_S``."""
+        self.publish_keyframe(header, keyframe, pose_frame)
+        self.remember(keyframe, pose_frame)
+        with self._lock:
+            self._dirty = True
+
+    @property
+    def views_due_s(self) -> float | None:
+        """When the views are next due (monotonic seconds), None while they show every keyframe."""
+        with self._lock:
+            return self._published_at + VIEW_PERIOD_S if self._dirty else None
+
+    def publish_views_if_due(self, frame_id: str, marker_scale: float) -> None:
+        due = self.views_due_s
+        if due is not None and time.monotonic() >= due:
+            self.publish_views(frame_id, marker_scale)
+
+    def clear(self) -> None:
+        with self._lock:
+            self._poses.clear()
+            self._classes.clear()
 
     def _make_keyframe_writers(self) -> None:
-        self._images = self._node.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
-        self._poses = self._node.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
-        self._infos = self._node.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
+        self._image_writer = self._node.create_publisher(Image, "visual_map/keyframes", self._keyframe_qos)
+        self._pose_writer = self._node.create_publisher(PoseStamped, "visual_map/keyframe_poses", self._keyframe_qos)
+        self._info_writer = self._node.create_publisher(DiagnosticArray, "visual_map/keyframe_info", self._keyframe_qos)
 
     def publish_keyframe(self, header: Header, keyframe: Keyframe, pose_frame: str) -> None:
         """Image, pose and info of one keyframe, all with the image's header."""
-        self._images.publish(rgb_to_image(keyframe.image, header))
-        self._poses.publish(keyframe_pose(keyframe, pose_frame))
+        self._image_writer.publish(rgb_to_image(keyframe.image, header))
+        self._pose_writer.publish(keyframe_pose(keyframe, pose_frame))
         # the same values `dmc-mapping map export` writes, so a bag of the map reads like the live topic
-        self._infos.publish(result_array(header, self._node.get_name(), keyframe.scene_class, keyframe_info(keyframe)))
+        self._info_writer.publish(result_array(header, self._node.get_name(), keyframe.scene_class, keyframe_info(keyframe)))
 
-    def publish_views(self, poses: list[PoseStamped], classes: list[str], frame_id: str, marker_scale: float) -> None:
+    def publish_views(self, frame_id: str, marker_scale: float) -> None:
+        """Path and markers are latched whole-map messages: a late RViz sees the map so far."""
+        with self._lock:
+            self._dirty = False
+            self._published_at = time.monotonic()
+            poses, classes = list(self._poses), list(self._classes)
         stamp = self._node.get_clock().now().to_msg()
         self._path.publish(PathMsg(header=Header(stamp=stamp, frame_id=frame_id), poses=poses))
         positions = [(p.pose.position.x, p.pose.position.y, p.pose.position.z) for p in poses]
@@ -88,10 +140,10 @@ class MapTopics:
     def forget_keyframes(self) -> None:
         """New keyframe writers after a reset: a late subscriber must not receive keyframes of the
         map that was just cleared (transient local would still hand them over)."""
-        for publisher in (self._images, self._poses, self._infos):
+        for publisher in (self._image_writer, self._pose_writer, self._info_writer):
             self._node.destroy_publisher(publisher)
         self._make_keyframe_writers()
 
     def destroy(self) -> None:
-        for publisher in (self._images, self._poses, self._infos, self._path, self._markers):
+        for publisher in (self._image_writer, self._pose_writer, self._info_writer, self._path, self._markers):
             self._node.destroy_publisher(publisher)
