@@ -41,6 +41,7 @@ from dmc_mapping.evaluation.demo_figures import (
     write_details,
 )
 from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import BACKBONE_NAMES
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -48,7 +49,6 @@ if TYPE_CHECKING:
     from dmc_mapping.models.engine import InferenceEngine
     from dmc_mapping.ros.harness import DiagnosticsWatcher, RosHarness
 
-BACKBONES = ("resnet152_imagenet", "tiny")
 DESCRIPTORS = ("patchnorm", "cnn")
 DEVICES = ("auto", "cpu", "cuda")
 DECISIONS_TOPIC = "/visual_map/decisions"
@@ -95,8 +95,8 @@ class DemoConfig:
     quiet: bool = False
 
     def validate(self) -> None:
-        if self.model.backbone not in BACKBONES:  # tiny, or the ResNet-152 that ResMem shares
-            raise DemoError(f"backbone {self.model.backbone!r} is not one of {', '.join(BACKBONES)}")
+        if self.model.backbone not in BACKBONE_NAMES:  # tiny, or the ResNet-152 that ResMem shares
+            raise DemoError(f"backbone {self.model.backbone!r} is not one of {', '.join(BACKBONE_NAMES)}")
         if self.descriptor not in DESCRIPTORS:
             raise DemoError(f"descriptor {self.descriptor!r} is not one of {', '.join(DESCRIPTORS)}")
         if self.model.device not in DEVICES and not re.fullmatch(r"cuda:\d+", self.model.device):

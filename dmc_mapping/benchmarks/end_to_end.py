@@ -53,6 +53,7 @@ from tqdm import tqdm
 from dmc_mapping.benchmarks import process_memory_mb
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE
 
 OVERHEAD_GOAL = 0.9
 #: torch first (the reference of every run), two torch threads for the one-process run and the networks alone
@@ -71,7 +72,7 @@ class BenchSettings:
     scene_classes: Path
     frames: int = 20
     warmup: int = 3
-    backbone: str = "resnet152_imagenet"
+    backbone: str = DEFAULT_BACKBONE
     device: str = "auto"
     threads: int = 2
     rounds: int = 5
@@ -172,7 +173,7 @@ def node_parameters(
     """Per node: parameters for a lock-step benchmark (every frame processed, nothing timed out)."""
     common = {"image_transport": transport}
     network = {"device": settings.device, "threads": threads, "inference_backend": backend}
-    resmem = settings.backbone == "resnet152_imagenet"
+    resmem = settings.backbone == DEFAULT_BACKBONE
     return {
         "scene_classifier_node": {**common, **network, "scene_classes_dir": str(settings.scene_classes),
                                   "backbone": settings.backbone},
@@ -396,7 +397,7 @@ class NetworksAlone:
         self.embedder = SceneEmbedder(None, self.engine.device)
         self.classifier = SceneClassifier(ReferenceClasses.from_folder(
             settings.scene_classes, lambda images: self.embedder(self.engine.trunk(images).pooled)))
-        resmem = settings.backbone == "resnet152_imagenet"  # the memorability node's scorer, not a second head
+        resmem = settings.backbone == DEFAULT_BACKBONE  # the memorability node's scorer, not a second head
         self.resmem = get_resmem_scorer(settings.device, settings.threads, backend=backend) if resmem else None
         self.detector = HogPeopleDetector() if hog_available() else None  # the memorability node's default
         defaults = MemorabilityParams()

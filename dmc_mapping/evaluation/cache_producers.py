@@ -18,6 +18,7 @@ import numpy as np
 
 from dmc_mapping.core.trajectory import DEFAULT_MAX_JUMP_M
 from dmc_mapping.evaluation.cache_format import file_digest, folder_digest
+from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE
 
 THUMBNAIL_HEIGHT = 72
 
@@ -35,7 +36,7 @@ class CacheSettings:
     from this one object, so a field added here reaches them all; a field in neither set above
     enters the fingerprint as its value."""
 
-    backbone: str = "resnet152_imagenet"
+    backbone: str = DEFAULT_BACKBONE
     checkpoint_path: str = ""
     head_path: str = ""
     preprocessing: str = "resmem"
@@ -100,7 +101,7 @@ class NetworkProducers:
         if settings.resmem:
             from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer, load_resmem_head
 
-            torch_resnet = settings.backbone == "resnet152_imagenet" and self.engine.backend == "torch"
+            torch_resnet = settings.backbone == DEFAULT_BACKBONE and self.engine.backend == "torch"
             shares_pass = settings.preprocessing == "resmem" and (settings.backbone == "tiny" or torch_resnet)
             if shares_pass:  # the same trunk pass feeds scene embedding and ResMem (tiny: a test-size stand-in)
                 self.resmem = ResMemScorer(self.engine, load_resmem_head())
@@ -133,7 +134,7 @@ class NetworkProducers:
 
     def fingerprint(self, scene_classes: Path | None) -> dict[str, str]:
         s = self.settings
-        checkpoint = s.checkpoint_path or (_resmem_path() if s.backbone == "resnet152_imagenet" else "")
+        checkpoint = s.checkpoint_path or (_resmem_path() if s.backbone == DEFAULT_BACKBONE else "")
         resmem = "off"
         if self.resmem is not None:
             resmem = f"resmem {file_digest(_resmem_path())[:16]}"
