@@ -228,18 +228,14 @@ class RoutePlayer:
 
     def spin_for(self, seconds: float) -> None:
         """Deliver whatever arrives within ``seconds`` (after the peer is gone, say)."""
-        self.ros.spin_until(lambda: False, seconds)
+        self.ros.spin_for(seconds)
 
     def call(self, service_type: Any, service: str, request: Any) -> Any:
-        """One call of ``service`` by a client made for it and destroyed after the answer."""
-        client = self.node.create_client(service_type, service)
-        try:
-            self.spin_until(client.service_is_ready, f"service {service}")
-            future = client.call_async(request)
-            self.spin_until(future.done, f"the {service} answer")
-            return future.result()
-        finally:
-            self.node.destroy_client(client)
+        """One call of ``service``; a service that is absent or does not answer fails the test."""
+        response = self.ros.call(service_type, service, request, WAIT_S)
+        if response is None:
+            raise AssertionError(f"gave up after {WAIT_S:.0f} s waiting for {service}")
+        return response
 
     # --- playing -----------------------------------------------------------------------------
 

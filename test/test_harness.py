@@ -92,6 +92,14 @@ def test_trigger_without_a_spin_thread_and_for_an_absent_service() -> None:
     assert not ok and "not available" in why
 
 
+def test_call_any_service_type_and_none_when_it_is_absent() -> None:
+    with RosHarness("harness_caller") as harness:
+        harness.add_node(_Answering, {"reply": "typed"})
+        response = harness.call(Trigger, "/harness_answering/ask", Trigger.Request(), WAIT_S)
+        assert response is not None and (response.success, response.message) == (True, "typed")
+        assert harness.call(Trigger, "/no_such_node/ask", Trigger.Request(), 0.5) is None
+
+
 def test_diagnostics_watcher_keeps_the_latest_values_per_status_name() -> None:
     name = f"/harness_watched_{uuid.uuid4().hex[:8]}"
     with RosHarness("harness_watcher") as harness:

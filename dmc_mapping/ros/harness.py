@@ -33,6 +33,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile
+from std_srvs.srv import Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.ros.diagnostics import result_values
@@ -264,20 +265,29 @@ class RosHarness:
         return watcher
 
     # --------------------------------------------------------------------------- services
-    def trigger(self, service: str, timeout_s: float = 60.0) -> tuple[bool, str]:
-        """Call a std_srvs/Trigger service; (False, why) when it is absent or does not answer."""
-        from std_srvs.srv import Trigger
-
+    def call(self, service_type: Any, service: str, request: Any, timeout_s: float = 60.0) -> Any | None:
+        """One call of ``service`` (clients are kept per service); None when it is absent or does not
+        answer within ``timeout_s``."""
         client = self._clients.get(service)
         if client is None:
-            client = self._clients[service] = self.node.create_client(Trigger, service)
+            client = self._clients[service] = self.node.create_client(service_type, service)
         if not self.spin_until(client.service_is_ready, timeout_s):
-            return False, f"service {service} is not available"
-        future = client.call_async(Trigger.Request())
+            return None
+        future = client.call_async(request)
         if not self.spin_until(future.done, timeout_s):
-            return False, f"service {service} did not answer within {timeout_s:.0f} s"
-        response = future.result()
+            return None
+        return future.result()
+
+    def trigger(self, service: str, timeout_s: float = 60.0) -> tuple[bool, str]:
+        """Call a std_srvs/Trigger service; (False, why) when it is absent or does not answer."""
+        response = self.call(Trigger, service, Trigger.Request(), timeout_s)
+        if response is None:
+            return False, f"service {service} is not available or did not answer within {timeout_s:.0f} s"
         return bool(response.success), str(response.message)
+
+    def spin_for(self, seconds: float) -> None:
+        """Let messages in flight arrive (e.g. after a peer stopped): spin, or wait while a thread spins."""
+        self.spin_until(lambda: False, seconds)
 
     # ---------------------------------------------------------------------------- closing
     def close(self) -> None:
