@@ -1,4 +1,4 @@
-"""Stamps and poses between ROS messages and the core's plain types.
+"""Stamps and poses of ROS messages built from the core's plain types.
 
 Reading a stamp or an odometry pose needs no message type, so those live in ``core.trajectory``
 (``stamp_to_ns``, ``odometry_to_pose``: bag readers use them too); building a message does.
