@@ -105,8 +105,8 @@ def add_model_arguments(
         parser.add_argument("--device", default=d.device, help=f"{DEVICE_HELP} (default: %(default)s)")
     if ModelOption.THREADS in which:
         parser.add_argument("--threads", type=_non_negative_int, default=d.threads,
-                            help="inference threads of torch / OpenVINO / ONNX Runtime "
-                            "(default %(default)s: the library's own, one per core)")
+                            help="inference threads of torch / OpenVINO / ONNX Runtime; 0: the library's own, "
+                            "one per core (default: %(default)s)")
     if ModelOption.INFERENCE_BACKEND in which:
         parser.add_argument("--inference-backend", default=d.inference_backend, choices=BACKENDS,
                             help="auto: OpenVINO on the CPU, torch on CUDA; torch is the reference "
