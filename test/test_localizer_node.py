@@ -528,7 +528,7 @@ def test_map_to_odom_goes_on_tf_where_tf2_ros_is_installed(tmp_path, harness_fac
     assert stamp_to_ns(last.header.stamp) == stamp + 500_000_000  # ahead by the tolerance, as amcl stamps it
 
 
-def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context):
+def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context, harness_factory):
     """configure loads the map, inactive frames are dropped (counted), activate localizes, cleanup
     lets the map go, and map_path may change before the next configure, not while configured."""
     from lifecycle_msgs.msg import Transition
@@ -536,7 +536,7 @@ def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context):
 
     make_map(tmp_path / "first.db", 8)
     make_map(tmp_path / "second.db", 12)
-    harness = Harness(context, map_path=str(tmp_path / "first.db"), map_retry_s=3600.0)
+    harness = harness_factory(map_path=str(tmp_path / "first.db"), map_retry_s=3600.0)  # closed after the test
     node = LocalizerLifecycleNode(
         context=context, parameter_overrides=[Parameter(n, value=v) for n, v in harness.parameters.items()]
     )

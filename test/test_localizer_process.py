@@ -61,7 +61,10 @@ def odometry(stamp_ns: int, x: float) -> Odometry:
     return msg
 
 
-def test_a_live_stream_gets_poses_carried_to_the_newest_odometry_and_map_to_odom(tmp_path: Path) -> None:
+def test_a_live_stream_gets_poses_carried_to_the_newest_odometry_and_map_to_odom(tmp_path: Path, monkeypatch) -> None:
+    # A domain of its own, as a robot has: a best-effort camera publisher left by another test of
+    # this run would turn the localizer's subscription best effort (ros.sensor_subscription).
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(int(os.environ.get("ROS_DOMAIN_ID", "0")) % 100 + 101))
     make_map(tmp_path / "map.db")
     executable = Path(sys.executable).parent / "localizer_node"
     command = [str(executable), "--ros-args", "-p", f"map_path:={tmp_path / 'map.db'}", "-p", "window:=10.0"]
