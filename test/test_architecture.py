@@ -1,17 +1,25 @@
 """The layer contracts of ``.importlinter`` hold (import-linter, deferred imports included), and
-every subpackage of ``dmc_mapping`` is in a layer, so a new one cannot sit outside the contract."""
+every subpackage of ``dmc_mapping`` is in a layer, so a new one cannot sit outside the contract.
+import-linter is a developer tool of the pip environment (``make setup``); a full ROS install that
+runs the suite without it skips the first check."""
 
 from __future__ import annotations
 
 import configparser
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 
 def test_import_contracts_are_kept(repo_root: Path) -> None:
-    lint_imports = Path(sys.executable).with_name("lint-imports")
-    result = subprocess.run([str(lint_imports), "--no-cache"], cwd=repo_root, capture_output=True, text=True,
+    pytest.importorskip("importlinter", reason="import-linter is not installed (make setup installs it)")
+    beside_python = Path(sys.executable).with_name("lint-imports")
+    lint_imports = str(beside_python) if beside_python.exists() else shutil.which("lint-imports")
+    assert lint_imports, "import-linter is installed but its lint-imports command is not on PATH"
+    result = subprocess.run([lint_imports, "--no-cache"], cwd=repo_root, capture_output=True, text=True,
                             timeout=300)  # fmt: skip
     assert result.returncode == 0, result.stdout[-4000:] + result.stderr[-2000:]
     assert "0 broken" in result.stdout

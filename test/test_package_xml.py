@@ -61,7 +61,7 @@ REQUIREMENT_KEYS = {
     "hypothesis": "python3-hypothesis",
 }
 #: requirements.in entries a ROS install has no use for: ROS itself, and developer tools
-NOT_FOR_ROS = {"ruff", "colcon-common-extensions"}
+NOT_FOR_ROS = {"ruff", "import-linter", "colcon-common-extensions"}
 
 
 def requirement_name(line: str) -> str | None:
