@@ -7,8 +7,6 @@ poses and this run's odometry."""
 from __future__ import annotations
 
 import os
-import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -16,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from helpers_process import interrupt, start_node_process
 from nav_msgs.msg import Odometry
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
@@ -68,8 +67,7 @@ def test_a_live_stream_gets_poses_carried_to_the_newest_odometry_and_map_to_odom
     make_map(tmp_path / "map.db")
     executable = Path(sys.executable).parent / "localizer_node"
     command = [str(executable), "--ros-args", "-p", f"map_path:={tmp_path / 'map.db'}", "-p", "window:=10.0"]
-    process = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    process = start_node_process(command, tmp_path)
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     try:
         with RosHarness("robot") as robot:
@@ -95,8 +93,7 @@ def test_a_live_stream_gets_poses_carried_to_the_newest_odometry_and_map_to_odom
             robot.spin_until(lambda: len(poses) >= PLACES // 2, 20.0)
             received, transforms = poses.snapshot(), corrections.snapshot()
     finally:
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=60)
+        output = interrupt(process)
     assert process.returncode == 0, output[-3000:]
     assert len(received) >= PLACES // 2, f"{len(received)} poses for {PLACES - 2} frames\n{output[-3000:]}"
     # stamped with the newer odometry they were carried to, not with their frame (no odometry stamp)

@@ -5,13 +5,11 @@ process and for ``dmc-mapping run`` in its own process."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers_process import interrupt, start_node_process
 from rclpy.node import NodeNameNonExistentError
 
 from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
@@ -84,15 +82,10 @@ def test_every_name_of_dmc_mapping_run_moves_with_the_namespace(tmp_path: Path) 
                  for key, value in values.items()]  # fmt: skip
     command = [sys.executable, "-m", "dmc_mapping.cli", "run", "--ros-args", "-r", "__ns:=/robot2",
                *(arg for override in overrides for arg in ("-p", override))]  # fmt: skip
-    process = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    process = start_node_process(command, tmp_path)
     try:
         with RosHarness("namespace_probe") as probe:
             assert_all_moved(probe, "/robot2")
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=60)
-        assert process.returncode == 0, output[-3000:]
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.communicate()
+        output = interrupt(process)
+    assert process.returncode == 0, output[-3000:]

@@ -2,13 +2,11 @@
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from helpers_process import interrupt, start_node_process
 
 from dmc_mapping.ros.harness import RosHarness
 
@@ -29,8 +27,7 @@ def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: P
         sys.executable, "-m", "dmc_mapping.cli", "run",
         "--params-file", str(repo_root / "config" / "dmc_mapping.yaml"), "--ros-args", *overrides,
     ]
-    process = subprocess.Popen(command, cwd=tmp_path, env=dict(os.environ), stdout=subprocess.PIPE,
-                               stderr=subprocess.STDOUT, text=True)
+    process = start_node_process(command, tmp_path)
     harness = RosHarness("one_process_probe", spin_in_thread=False)
     diagnostics = harness.watch_diagnostics()
 
@@ -41,11 +38,7 @@ def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: P
     try:
         harness.spin_until(lambda: reporting().issuperset(NODES) or process.poll() is not None, 120.0)
         assert reporting().issuperset(NODES), f"only {sorted(reporting())} reported; process exit {process.poll()}"
-        process.send_signal(signal.SIGINT)
-        output, _ = process.communicate(timeout=60)
-        assert process.returncode == 0, output[-3000:]
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.communicate()
+        output = interrupt(process)
         harness.close()
+    assert process.returncode == 0, output[-3000:]
