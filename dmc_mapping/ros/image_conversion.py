@@ -207,6 +207,8 @@ def rgb_to_image(rgb: np.ndarray, header: Header | None = None, encoding: str = 
 def rgb_to_compressed(
     rgb: np.ndarray, header: Header | None = None, fmt: str = "jpeg", quality: int = 90
 ) -> CompressedImage:
+    """A ``CompressedImage`` (jpeg or png) from HxWx3 RGB, as cv_bridge's ``cv2_to_compressed_imgmsg``
+    makes one: for a client that publishes a compressed camera to the nodes."""
     if fmt not in ("jpeg", "png"):
         raise ImageConversionError(f"unsupported compressed format {fmt!r} (jpeg, png)")
     bgr = cv2.cvtColor(_as_rgb8(np.asarray(rgb)), cv2.COLOR_RGB2BGR)
