@@ -12,9 +12,16 @@ import pytest
 from dmc_mapping.benchmarks.commands import BENCHMARKS
 from dmc_mapping.cli import COMMANDS
 from dmc_mapping.evaluation.commands import EXPERIMENTS
-from dmc_mapping.model_options import PREPROCESSINGS, TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
 from dmc_mapping.models.engine import PREPROCESSINGS as ENGINE_PREPROCESSINGS
+from dmc_mapping.models.model_options import (
+    PREPROCESSINGS,
+    TORCH_REFERENCE,
+    ModelOption,
+    ModelSettings,
+    add_model_arguments,
+    device_refusal,
+)
 
 
 def _parser(which: ModelOption = ModelOption.ALL, defaults: ModelSettings = ModelSettings()) -> argparse.ArgumentParser:  # noqa: B008
@@ -60,9 +67,19 @@ def test_one_spelling_each() -> None:
 def test_choices_and_ranges_are_checked_by_argparse() -> None:
     parser = _parser()
     for argv in (["--inference-backend", "tensorflow"], ["--precision", "fp16"], ["--preprocessing", "clip"],
-                 ["--threads", "-1"]):
+                 ["--threads", "-1"], ["--device", "gpu"], ["--device", "cuda:"], ["--device", "cuda:x"]):
         with pytest.raises(SystemExit):
             parser.parse_args(argv)
+
+
+def test_device_names_are_the_engines() -> None:
+    """Every command and node takes what models.engine.resolve_device takes, cuda:N included."""
+    parser = _parser()
+    for device in ("auto", "cpu", "cuda", "cuda:0", "cuda:12"):
+        assert device_refusal(device) is None
+        assert ModelSettings.from_args(parser.parse_args(["--device", device])).device == device
+    for device in ("gpu", "CUDA", "cuda:", "cuda:-1", " cpu", ""):
+        assert device_refusal(device) is not None, device
 
 
 def test_a_benchmark_of_the_torch_reference_changes_only_the_backend_default() -> None:
@@ -78,7 +95,7 @@ def test_preprocessings_match_the_engine() -> None:
 
 
 def test_importing_the_helper_loads_neither_torch_nor_rclpy() -> None:
-    code = "import sys, dmc_mapping.model_options; print('torch' in sys.modules, 'rclpy' in sys.modules)"
+    code = "import sys, dmc_mapping.models.model_options; print('torch' in sys.modules, 'rclpy' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False False"
 

@@ -8,6 +8,7 @@ from collections.abc import Callable, Iterator
 import cv2
 import numpy as np
 import pytest
+import torch
 from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rclpy.parameter import Parameter
@@ -172,6 +173,11 @@ def test_runtime_parameters_apply_and_invalid_ones_are_refused(start, tmp_path: 
     assert not refused[0].successful and "backbone must be" in refused[0].reason
     refused = peer.set_parameters(backbone="torchvision:resnet18")
     assert not refused[0].successful and "checkpoint_path" in refused[0].reason
+    refused = peer.set_parameters(device="gpu")
+    assert not refused[0].successful and "cuda:N" in refused[0].reason
+    if not torch.cuda.is_available():  # a GPU by index is refused by the same rule as "cuda"
+        refused = peer.set_parameters(device="cuda:1")
+        assert not refused[0].successful and "no CUDA GPU" in refused[0].reason
     assert all(r.successful for r in peer.set_parameters(rejection="none", aggregation="knn", knn_k=1))
     assert peer.classify(_frame(DARK, 3), 3)[0] == "dark"
 
@@ -206,8 +212,6 @@ def test_a_bad_head_leaves_the_node_idle_with_a_reason(start, tmp_path: pathlib.
 
 
 def test_a_trained_head_is_used_for_the_embedding(start, tmp_path: pathlib.Path) -> None:
-    import torch
-
     from dmc_mapping.models.heads import HeadInfo, ProjectionHead, save_head
 
     with torch.random.fork_rng(devices=[]):

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import re
 import sys
 import time
 from collections.abc import Callable, Mapping
@@ -40,8 +39,8 @@ from dmc_mapping.evaluation.demo_figures import (
     summarize_demo,
     write_details,
 )
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments, device_refusal
 
 if TYPE_CHECKING:
     from rclpy.node import Node
@@ -50,7 +49,6 @@ if TYPE_CHECKING:
     from dmc_mapping.ros.harness import DiagnosticsWatcher, RosHarness
 
 DESCRIPTORS = ("patchnorm", "cnn")
-DEVICES = ("auto", "cpu", "cuda")
 DECISIONS_TOPIC = "/visual_map/decisions"
 MATCH_TOPIC = "/localizer/match"
 #: seconds one frame may take through a phase before the replay goes on without its answer (counted)
@@ -99,8 +97,8 @@ class DemoConfig:
             raise DemoError(f"backbone {self.model.backbone!r} is not one of {', '.join(BACKBONE_NAMES)}")
         if self.descriptor not in DESCRIPTORS:
             raise DemoError(f"descriptor {self.descriptor!r} is not one of {', '.join(DESCRIPTORS)}")
-        if self.model.device not in DEVICES and not re.fullmatch(r"cuda:\d+", self.model.device):
-            raise DemoError(f"device {self.model.device!r} is not one of {', '.join(DEVICES)}")
+        if (reason := device_refusal(self.model.device)) is not None:
+            raise DemoError(reason)
         try:  # the mapper's own rule for Algorithm 1's settings, so the demo refuses what the node would
             SamplerParams(**sampler_settings(self)).validate()
         except ValueError as exc:

@@ -18,11 +18,11 @@ import numpy as np
 
 from dmc_mapping.core.scene_retrieval import read_class_folders
 from dmc_mapping.datasets.bag_io import iter_images
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.export_cache import exports_dir
 from dmc_mapping.models.export_models import export_fp32, export_int8, exports_resmem
 from dmc_mapping.models.inference_backends import BACKENDS, EXPORTED_BACKENDS
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
 DEFAULT_SCENE_CLASSES = pathlib.Path("bags/scene_classes")
 #: the options of export-models: it runs on the CPU and names its backends itself (a list)

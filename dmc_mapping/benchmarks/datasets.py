@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from dmc_mapping.model_options import ModelOption, add_model_arguments
+from dmc_mapping.models.model_options import ModelOption, add_model_arguments
 
 WIDTH, HEIGHT = 640, 480
 

@@ -52,8 +52,8 @@ from tqdm import tqdm
 
 from dmc_mapping.benchmarks import process_memory_mb
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE
+from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
 OVERHEAD_GOAL = 0.9
 #: torch first (the reference of every run), two torch threads for the one-process run and the networks alone

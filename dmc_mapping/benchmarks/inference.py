@@ -22,10 +22,10 @@ from tqdm import tqdm
 
 from dmc_mapping.core.scene_retrieval import read_class_folders
 from dmc_mapping.datasets.bag_io import BagError, iter_images
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.engine import resolve_device
 from dmc_mapping.models.inference_backends import resolve_backend
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.quantization import BUDGET, compare, measure
 from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer
 from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads

@@ -26,8 +26,8 @@ from dmc_mapping.core.descriptor_index import DescriptorIndex
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams
 from dmc_mapping.core.place_descriptors import Metric, PatchNormDescriber
 from dmc_mapping.core.route_filter import RouteFilter
-from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.descriptors import CnnDescriber
+from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
 GOAL_WINDOWED_MS = 2.0
 GOAL_GLOBAL_MS = 20.0

@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from dmc_mapping.core.scene_retrieval import Aggregation, ReferenceClasses, Rejection, RetrievalParams, SceneClassifier
-from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.engine import InferenceEngine, get_engine
 from dmc_mapping.models.heads import ProjectionHead, SceneEmbedder
+from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.torch_thread import torch_threads
 
 WIDTH, HEIGHT = 640, 480

@@ -40,7 +40,7 @@ from tqdm import tqdm
 from dmc_mapping.benchmarks import process_memory_mb
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.datasets.convert import size_argument
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
 DEFAULT_CLASSES = Path("bags/scene_classes")

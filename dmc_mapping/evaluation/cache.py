@@ -34,7 +34,7 @@ from dmc_mapping.evaluation.cache_format import (
     folder_digest,
 )
 from dmc_mapping.evaluation.cache_producers import THUMBNAIL_HEIGHT, BatchScores, CacheSettings, NetworkProducers
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
 __all__ = [
     "CACHE_VERSION", "DESCRIPTOR_PREFIX", "FRAME_ARRAYS", "NO_LABEL", "THUMBNAIL_HEIGHT", "BatchScores", "CacheError",

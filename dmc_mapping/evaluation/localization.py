@@ -53,8 +53,8 @@ from dmc_mapping.datasets.bag_io import (
 )
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
 from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, significant
-from dmc_mapping.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.descriptors import DESCRIPTOR_KINDS, CnnDescriptorParams, create_describer
+from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
 UNDEFINED = "undefined"
 #: the paper's window: "a windowed search of approximately 100 nearby frames"

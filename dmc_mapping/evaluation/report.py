@@ -38,8 +38,8 @@ from dmc_mapping.evaluation.localization_sweep import LocalizationSweep, SweepSe
 from dmc_mapping.evaluation.localization_sweep import format_table as sweep_table
 from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings
 from dmc_mapping.evaluation.metrics import confusion_matrix, format_number
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import CheckpointError
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
 THUMBNAILS_PER_CLASS = 8
 STYLE = """

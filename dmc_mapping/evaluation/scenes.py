@@ -46,10 +46,10 @@ from dmc_mapping.datasets.bag_io import (
     summarize,
 )
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.engine import InferenceEngine, get_engine
 from dmc_mapping.models.heads import SceneEmbedder, load_head
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
 #: a function from a batch of RGB frames to their [N, D] embeddings
 Embed = Callable[[list[np.ndarray]], np.ndarray]

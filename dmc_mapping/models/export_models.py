@@ -13,13 +13,13 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from dmc_mapping.model_options import ModelSettings
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE
 from dmc_mapping.models.backbones import resmem_checkpoint_path
 from dmc_mapping.models.engine import PREPROCESSINGS, get_engine
 from dmc_mapping.models.export_cache import checkpoint_sha256
 from dmc_mapping.models.exported_graphs import load_resmem_head_graph, load_trunk
 from dmc_mapping.models.inference_backends import EXPORTED_BACKENDS
+from dmc_mapping.models.model_options import ModelSettings
 from dmc_mapping.models.quantization import BUDGET, quantize_trunk
 from dmc_mapping.models.resmem import RESMEM_INPUT_SIZE, get_resmem_scorer, load_resmem_head
 

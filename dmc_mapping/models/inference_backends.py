@@ -11,7 +11,7 @@ torch for a pass. Graphs are cached by :mod:`dmc_mapping.models.export_cache`.
 Every call of a runner happens on the torch thread (the engine's and scorer's methods carry
 ``@on_torch_thread``): one thread drives all inference of a process, whichever library runs it.
 
-torch, OpenVINO and ONNX Runtime are imported where they are used: ``dmc_mapping.model_options``
+torch, OpenVINO and ONNX Runtime are imported where they are used: ``dmc_mapping.models.model_options``
 reads this module's names (``BACKENDS``, ``PRECISIONS``) for every command's options, and loading a
 runtime there would slow each ``--help``.
 """

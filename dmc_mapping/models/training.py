@@ -26,11 +26,11 @@ import torch
 from tqdm import tqdm
 
 from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassesError, SceneClassifier, read_class_folders
-from dmc_mapping.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, TORCHVISION_PREFIX, CheckpointError
 from dmc_mapping.models.backbones import build_backbone
 from dmc_mapping.models.engine import get_engine
 from dmc_mapping.models.heads import HeadInfo, ProjectionHead, save_head
+from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.torch_thread import on_torch_thread
 
 MINING = ("random", "semihard")

@@ -48,6 +48,7 @@ from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
+from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal
 from dmc_mapping.ros.diagnostics import (
     WARN,
     Health,
@@ -129,7 +130,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("pca_dim", 0, "cnn: reduce descriptors by a PCA fitted on the map (0 = off; file maps only).",
               min=0, max=8192),
     ParamSpec("pca_whiten", False, "cnn: whiten the PCA components."),
-    ParamSpec("device", "auto", "cnn: inference device.", choices=("auto", "cpu", "cuda")),
+    ParamSpec("device", "auto", f"cnn: inference device, {DEVICE_HELP}."),
     ParamSpec("inference_backend", "auto", "cnn: what runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), "
               "torch, openvino, onnxruntime; the same as the other nodes' shares their pass.", choices=BACKENDS),
     ParamSpec("precision", "fp32", "cnn: fp32, or int8 (OpenVINO, only if export-models found it within its "
@@ -296,6 +297,8 @@ class LocalizerNode(Node):
             return str(error)
         if not candidate["cnn_layers"]:
             return "cnn_layers must name at least one layer"
+        if (reason := device_refusal(str(candidate["device"]))) is not None:
+            return reason
         running = getattr(self, "_running", False)
         if running and (fixed := [name for name in FIXED_WHILE_RUNNING if candidate[name] != self._params.values[name]]):
             return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"

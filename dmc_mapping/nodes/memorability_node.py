@@ -27,6 +27,7 @@ from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, Hog
 from dmc_mapping.core.memorability import Detector, MemorabilityParams, score_frame
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
+from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal, is_cuda
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
@@ -40,7 +41,6 @@ from dmc_mapping.ros.sensor_subscription import SensorSubscription
 NODE_NAME = "memorability_node"
 SCORE_TOPIC = "memorability/score"
 DETECTORS = ("hog", "torchvision", "none")
-DEVICES = ("auto", "cpu", "cuda")
 #: ResMem for one frame: (engine frame key, HxWx3 uint8 RGB) -> memorability in [0, 1]
 MemorabilityModel = Callable[[Hashable, np.ndarray], float]
 
@@ -71,8 +71,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.0, max=1.0),
     *HOG.specs(),
     # --- compute ---
-    ParamSpec("device", "auto", "Where ResMem and the torchvision detector run (auto: a GPU when present).",
-              choices=DEVICES),
+    ParamSpec("device", "auto", f"Where ResMem and the torchvision detector run: {DEVICE_HELP}."),
     ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
     ParamSpec("inference_backend", "auto", "What runs ResMem's trunk and head: auto (OpenVINO on a CPU, torch on "
               "CUDA), torch, openvino, onnxruntime (docs/inference.md); process-wide, shared with the scene "
@@ -100,11 +99,13 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
         return str(error)
     if values["detector"] == "torchvision" and not str(values["detector_weights"]):
         return "detector torchvision needs detector_weights (a weights file; nothing is downloaded)"
-    if values["device"] == "cuda":
+    if (reason := device_refusal(str(values["device"]))) is not None:
+        return reason
+    if is_cuda(str(values["device"])):
         import torch
 
         if not torch.cuda.is_available():
-            return "device cuda requested but no CUDA GPU is available"
+            return f"device {values['device']} requested but no CUDA GPU is available"
     return None
 
 

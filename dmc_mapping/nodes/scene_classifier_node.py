@@ -35,6 +35,7 @@ from dmc_mapping.core.scene_retrieval import (
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
+from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal, is_cuda
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
@@ -47,7 +48,6 @@ from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "scene_classifier_node"
 SCENE_TOPIC = "scene_classifier/scene"
-DEVICES = ("auto", "cpu", "cuda")
 PREPROCESSING_CHOICES = ("resmem", "imagenet")
 #: reference images embedded per trunk call
 REFERENCE_BATCH = 8
@@ -82,7 +82,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "backbone features."),
     ParamSpec("preprocessing", "resmem", "resmem: ResMem's own transform (lets the trunk pass be shared); "
               "imagenet: 224 crop with ImageNet normalisation.", choices=PREPROCESSING_CHOICES),
-    ParamSpec("device", "auto", "Where the backbone runs (auto: a GPU when present).", choices=DEVICES),
+    ParamSpec("device", "auto", f"Where the backbone runs: {DEVICE_HELP}."),
     ParamSpec("inference_backend", "auto", "What runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), torch, "
               "openvino, onnxruntime (docs/inference.md); process-wide, so one pass per frame stays one.",
               choices=BACKENDS),
@@ -114,11 +114,13 @@ def parameter_refusal(values: Mapping[str, object]) -> str | None:
         return f"backbone must be one of {', '.join(BACKBONE_NAMES)} or {TORCHVISION_PREFIX}<arch>, not {backbone!r}"
     if torchvision and not str(values["checkpoint_path"]):
         return f"backbone {backbone} needs checkpoint_path (nothing is downloaded)"
-    if values["device"] == "cuda":
+    if (reason := device_refusal(str(values["device"]))) is not None:
+        return reason
+    if is_cuda(str(values["device"])):
         import torch
 
         if not torch.cuda.is_available():
-            return "device cuda requested but no CUDA GPU is available"
+            return f"device {values['device']} requested but no CUDA GPU is available"
     return None
 
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import enum
+import re
 from dataclasses import dataclass, fields, replace
 
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX, BackboneSpec
@@ -18,6 +19,8 @@ from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 #: the engine's input transforms (``models.engine.PREPROCESSINGS``); resmem is what ResMem was trained on
 PREPROCESSINGS = ("resmem", "imagenet")
 DEVICE_HELP = "auto (a GPU when there is one) | cpu | cuda | cuda:N"
+#: the device names ``models.engine.resolve_device`` takes
+_DEVICE = re.compile(r"auto|cpu|cuda(:\d+)?")
 
 
 class ModelOption(enum.Flag):
@@ -64,6 +67,26 @@ class ModelSettings:
         return replace(defaults or cls(), **{f.name: given[f.name] for f in fields(cls) if f.name in given})
 
 
+def device_refusal(device: str) -> str | None:
+    """Why ``device`` is no device name the engine takes, or None. torch is not imported: a node or
+    a command refuses a typo before any model is built (whether the GPU exists is the engine's check)."""
+    if _DEVICE.fullmatch(device):
+        return None
+    return f"device must be auto, cpu, cuda or cuda:N, not {device!r}"
+
+
+def is_cuda(device: str) -> bool:
+    """Whether ``device`` asks for a GPU (``auto`` only takes one that exists)."""
+    return device == "cuda" or device.startswith("cuda:")
+
+
+def _device(text: str) -> str:
+    reason = device_refusal(text)
+    if reason is not None:
+        raise argparse.ArgumentTypeError(reason)
+    return text
+
+
 #: the defaults of the commands whose figures were measured on torch (the stage benchmarks of the
 #: networks, evaluate localization): their figures compare with earlier runs
 TORCH_REFERENCE = replace(ModelSettings(), inference_backend="torch")
@@ -102,7 +125,7 @@ def add_model_arguments(
         parser.add_argument("--preprocessing", default=d.preprocessing, choices=PREPROCESSINGS,
                             help="input transform (default: %(default)s)")
     if ModelOption.DEVICE in which:
-        parser.add_argument("--device", default=d.device, help=f"{DEVICE_HELP} (default: %(default)s)")
+        parser.add_argument("--device", type=_device, default=d.device, help=f"{DEVICE_HELP} (default: %(default)s)")
     if ModelOption.THREADS in which:
         parser.add_argument("--threads", type=_non_negative_int, default=d.threads,
                             help="inference threads of torch / OpenVINO / ONNX Runtime; 0: the library's own, "
