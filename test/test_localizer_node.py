@@ -526,6 +526,19 @@ def test_map_to_odom_goes_on_tf_where_tf2_ros_is_installed(tmp_path, harness_fac
     last = FakeBroadcaster.sent[-1]
     assert (last.header.frame_id, last.child_frame_id) == ("map", "odom")
     assert stamp_to_ns(last.header.stamp) == stamp + 500_000_000  # ahead by the tolerance, as amcl stamps it
+    # between two frames (a CNN frame takes longer than the tolerance) the newest odometry re-sends it
+    later = stamp + 2_000_000_000
+    harness.publish_odometry(later, 36.0)
+    assert harness.wait_for(lambda: stamp_to_ns(FakeBroadcaster.sent[-1].header.stamp) == later + 500_000_000)
+    assert FakeBroadcaster.sent[-1].transform == last.transform
+    # odometry that jumps to a new origin makes the correction meaningless: it is forgotten, not re-sent
+    for step in range(1, 4):
+        harness.publish_odometry(later + step * 100_000_000, 900.0 + step)
+    assert harness.wait_for(lambda: harness.node._stats.get("odom_new_origins") == 1)
+    sent, received = len(FakeBroadcaster.sent), harness.node._stats.get("odom_in")
+    harness.publish_odometry(later + 2_000_000_000, 904.0)
+    assert harness.wait_for(lambda: harness.node._stats.get("odom_in") == received + 1)
+    assert len(FakeBroadcaster.sent) == sent
 
 
 def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context, harness_factory):

@@ -289,6 +289,26 @@ def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node
     assert tracker.admit(10 * second, 1.5) == (True, 0.0)  # the gate forgot the last processed frame
 
 
+def test_odometry_that_jumps_to_a_new_origin_is_not_composed_across_the_jump(node: Node) -> None:
+    from dmc_mapping.ros.odometry_input import OdometryTracker
+
+    stats = NodeStatistics(node)
+    restarts: list[int] = []
+    tracker = OdometryTracker(stats, lambda: 2.0, on_restart=lambda: restarts.append(1))
+    second = 1_000_000_000
+    for i in range(5):
+        tracker.on_odometry(_odometry(100 * second + i * second, float(i)))
+    then, newest, travelled = tracker.motion_since(101 * second)
+    assert (then.position[0], newest.position[0], travelled) == pytest.approx((1.0, 4.0, 3.0))
+    # its publisher reset to a new origin 500 m away: three agreeing samples confirm the jump
+    for i in range(5, 8):
+        tracker.on_odometry(_odometry(100 * second + i * second, 500.0 + i))
+    assert restarts == [1] and stats.get("odom_new_origins") == 1
+    assert tracker.motion_since(101 * second) is None  # a pose before the jump, one after: other frames
+    then, newest, _ = tracker.motion_since(107 * second)
+    assert then.position[0] == newest.position[0] == pytest.approx(507.0)
+
+
 def test_run_node_turns_a_refused_start_up_into_one_line_and_status_1(capsys: pytest.CaptureFixture[str]) -> None:
     from dmc_mapping.ros.node_main import run_node
 

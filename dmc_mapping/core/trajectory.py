@@ -178,6 +178,12 @@ class Trajectory:
         i, j, t = located
         return self._path[i] + t * (self._path[j] - self._path[i])
 
+    def segment_at(self, stamp_ns: int) -> int | None:
+        """Which segment (odometry origin) a stamp is in (same availability as ``pose_at``): poses
+        of two segments are in different frames and must not be composed."""
+        located = self._locate(stamp_ns)
+        return None if located is None else self._segments[located[0]]
+
     def _locate(self, stamp_ns: int) -> tuple[int, int, float] | None:
         """Indices of the samples around a stamp and the interpolation weight between them.
 

@@ -38,7 +38,7 @@ from dmc_mapping.core.sampling import (
     Observation,
     SamplerParams,
 )
-from dmc_mapping.core.trajectory import PoseSample, Trajectory, odometry_to_pose, stamp_to_ns
+from dmc_mapping.core.trajectory import DEFAULT_MAX_JUMP_M, PoseSample, Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import (
     IMAGE_FORMATS,
     METADATA_POSE_FRAME,
@@ -127,7 +127,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "inputs for (distance coverage never depends on the networks)."),
     ParamSpec("max_future_s", 10.0, "Images and results stamped further ahead of the newest odometry (odometry: "
               "of the node's clock) are refused as future_stamp; 0 disables.", min=0.0, max=1.0e9),
-    ParamSpec("max_jump_m", 50.0, "Odometry steps longer than this (m) are skipped as glitches.",
+    ParamSpec("max_jump_m", DEFAULT_MAX_JUMP_M, "Odometry steps longer than this (m) are skipped as glitches.",
               min=0.001, max=1.0e6),
     ParamSpec("time_jump_reset_s", 2.0, "Image or odometry stamps this many seconds older than the newest, "
               "three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; a "

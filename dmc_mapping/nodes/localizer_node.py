@@ -467,6 +467,7 @@ class LocalizerNode(Node):
             return
         self._odom_frames = frames
         self._odometry.on_odometry(msg)
+        self._outputs.resend_tf(stamp_to_ns(msg.header.stamp), float(self._params["transform_tolerance_s"]))  # type: ignore[arg-type]
 
     def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
         """RViz's 2D Pose Estimate (or a GPS fix): tracking restarts around the keyframe nearest it,
@@ -538,11 +539,12 @@ class LocalizerNode(Node):
         if result is None:
             return
         uncertainty = UncertaintyParams(float(self._params["pose_stddev_m"]), float(self._params["odom_drift"]))  # type: ignore[arg-type]
+        epoch = self._outputs.epoch  # before the motion: a restart after it makes the correction stale
         estimate = estimate_pose(result, orientation, stamp_ns, self._odometry.motion_since(stamp_ns),
                                  state.localizer.params.min_margin, uncertainty)  # fmt: skip
         map_frame = str(self._params["map_frame"])
         self._outputs.publish_pose(estimate, map_frame)
-        self._publish_correction(estimate, result.confident, map_frame)
+        self._publish_correction(estimate, result.confident, map_frame, epoch)
         values = match_values(result, estimate, str(state.localizer.params.prior), state.describer.name, path_position)
         self._outputs.publish_match(query.header, result.confident, values)
         self._stats.count("processed")
@@ -552,12 +554,12 @@ class LocalizerNode(Node):
         self._stats.set("tracking", tracking)
         self._stats.record_latency(time.perf_counter() - started)
 
-    def _publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str) -> None:
+    def _publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str, epoch: int) -> None:
         if self._odom_frames[0] == map_frame:  # e.g. converted bags whose "odometry" is GPS in the map frame
             self._stats.warn_throttled("same_frame", f"the odometry is in {map_frame} already: no map->odom", 600.0)
             return
         tolerance_s = float(self._params["transform_tolerance_s"])  # type: ignore[arg-type]
-        if self._outputs.publish_correction(estimate, confident, map_frame, self._odom_frames[0], tolerance_s):
+        if self._outputs.publish_correction(estimate, confident, map_frame, self._odom_frames[0], tolerance_s, epoch):
             self._stats.count("corrections")
 
     def destroy_node(self) -> None:

@@ -79,6 +79,10 @@ def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descri
     }
 
 
+#: /tf gets the last map→odom again at most this often between corrections (odometry may come at 100 Hz)
+TF_RESEND_PERIOD_NS = 50_000_000
+
+
 class LocalizerOutputs:
     """The localizer's publishers, and the last map→odom correction they re-send."""
 
@@ -88,8 +92,10 @@ class LocalizerOutputs:
         self._match = node.create_publisher(DiagnosticArray, "localizer/match", RESULT_QOS)
         self._correction_pub = node.create_publisher(TransformStamped, "localizer/map_to_odom", RESULT_QOS)
         self._broadcaster = self._make_broadcaster() if publish_tf else None
-        self._lock = threading.Lock()  # the worker publishes, the odometry callback forgets
+        self._lock = threading.Lock()  # the worker publishes, the odometry callback re-sends and forgets
         self._correction: TransformStamped | None = None
+        self._epoch = 0  # odometry restarts so far: a correction computed before one is stale
+        self._sent_ns = -TF_RESEND_PERIOD_NS  # the odometry stamp /tf was last sent for
 
     def _make_broadcaster(self) -> Any:
         if not TF2_AVAILABLE:
@@ -108,26 +114,47 @@ class LocalizerOutputs:
         message = "confident" if confident else "unconfident"
         self._match.publish(result_array(match_header, self._node.get_name(), message, values))
 
-    def publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str, odom_frame: str,
-                           tolerance_s: float) -> bool:  # fmt: skip
-        """A confident match with a correction updates map->odom (True); /tf gets the last one again."""
-        updated = confident and estimate.map_to_odom is not None
+    @property
+    def epoch(self) -> int:
+        """Read before the odometry motion a correction is computed from (``publish_correction``)."""
         with self._lock:
-            if updated:
-                self._correction = transform_message(estimate.map_to_odom, estimate.stamp_ns, map_frame, odom_frame)  # type: ignore[arg-type]
-                self._correction_pub.publish(self._correction)
+            return self._epoch
+
+    def publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str, odom_frame: str,
+                           tolerance_s: float, epoch: int) -> bool:  # fmt: skip
+        """A confident match with a correction updates map->odom and /tf (True), unless the odometry
+        restarted after ``epoch`` was read: the correction was then against the odometry before."""
+        if not confident or estimate.map_to_odom is None:
+            return False
+        with self._lock:
+            if epoch != self._epoch:
+                return False
+            self._correction = transform_message(estimate.map_to_odom, estimate.stamp_ns, map_frame, odom_frame)
+            self._correction_pub.publish(self._correction)
+            self._sent_ns = -TF_RESEND_PERIOD_NS
+        self.resend_tf(estimate.stamp_ns, tolerance_s)
+        return True
+
+    def resend_tf(self, odom_stamp_ns: int, tolerance_s: float) -> None:
+        """/tf gets the last correction again, stamped ``tolerance_s`` past the newest odometry, as
+        amcl stamps it: a tf lookup at the odometry's time succeeds between two (slow) CNN frames."""
+        if self._broadcaster is None:
+            return
+        with self._lock:
             last = self._correction
-        if self._broadcaster is not None and last is not None:
-            ahead = Header(stamp=ns_to_stamp(estimate.stamp_ns + int(tolerance_s * 1e9)), frame_id=last.header.frame_id)
-            self._broadcaster.sendTransform(
-                TransformStamped(header=ahead, child_frame_id=last.child_frame_id, transform=last.transform)
-            )
-        return updated
+            if last is None or odom_stamp_ns < self._sent_ns + TF_RESEND_PERIOD_NS:
+                return
+            self._sent_ns = odom_stamp_ns
+        ahead = Header(stamp=ns_to_stamp(odom_stamp_ns + int(tolerance_s * 1e9)), frame_id=last.header.frame_id)
+        self._broadcaster.sendTransform(
+            TransformStamped(header=ahead, child_frame_id=last.child_frame_id, transform=last.transform)
+        )
 
     def forget_correction(self) -> None:
         """Odometry restarted: the correction was against the odometry before."""
         with self._lock:
             self._correction = None
+            self._epoch += 1
 
     def destroy(self) -> None:
         for publisher in (self._pose, self._match, self._correction_pub):

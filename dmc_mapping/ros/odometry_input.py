@@ -44,7 +44,8 @@ class OdometryTracker:
         time_jump_reset_s: Callable[[], float],
         on_restart: Callable[[], None] | None = None,
     ) -> None:
-        """``time_jump_reset_s`` is read at every sample, so a parameter change applies at once."""
+        """``time_jump_reset_s`` is read at every sample, so a parameter change applies at once;
+        ``on_restart`` is called when odometry time restarts or the odometry jumps to a new origin."""
         self._stats = stats
         self._on_restart = on_restart
         self._lock = threading.Lock()
@@ -65,13 +66,19 @@ class OdometryTracker:
             if restarted:
                 self._trajectory.reset()
                 self._last_processed = None
+            segments = self._trajectory.segments_started
             for held in outcome.released if restarted else (sample,):
                 self._add(held)
+            new_origin = self._trajectory.segments_started > segments
         if restarted:
             self._stats.count("time_resets")
             self._stats.logger.info("odometry time jumped back (a restarted bag?): odometry buffer restarted")
-            if self._on_restart is not None:
-                self._on_restart()
+        if new_origin:
+            self._stats.count("odom_new_origins")
+            self._stats.logger.info("odometry jumped to a new origin (its publisher reset): poses before it "
+                                    "are not composed with poses after it")  # fmt: skip
+        if (restarted or new_origin) and self._on_restart is not None:
+            self._on_restart()
 
     def _add(self, sample: PoseSample) -> None:
         before = self._trajectory.skipped.copy()
@@ -86,11 +93,14 @@ class OdometryTracker:
 
     def motion_since(self, stamp_ns: int) -> tuple[PoseSample, PoseSample, float] | None:
         """(pose at ``stamp_ns``, newest pose, metres driven between them), read under one lock;
-        None when the stamp is outside the buffer. The localizer moves a match to "now" with it."""
+        None when the stamp is outside the buffer, or before a jump of the odometry to a new origin
+        (the two poses are then in different frames). The localizer moves a match to "now" with it."""
         with self._lock:
             then = self._trajectory.pose_at(stamp_ns)
             newest = self._trajectory.latest
             if then is None or newest is None:
+                return None
+            if self._trajectory.segment_at(stamp_ns) != self._trajectory.segment_at(newest.stamp_ns):
                 return None
             start = self._trajectory.path_position_at(stamp_ns)
             end = self._trajectory.path_position_at(newest.stamp_ns)
