@@ -138,7 +138,7 @@ localizer_node:
     faiss_threshold: 50000                    # map size from which global single-frame search uses faiss (0 = never)
     faiss_index: sq8                          # faiss candidates: sq8 (8-bit codes) | flat; both re-ranked exactly
     # --- search (runtime-changeable; a change restarts the sequence history) ---
-    prior: tracking                           # tracking: route filter on odometry centres the window, its spread is the pose covariance | none: always global
+    prior: tracking                           # tracking: route filter on odometry centres the window, its spread enters the pose covariance | none: always global
     window: 100.0                             # candidates around the tracked place (0 = always global)
     window_unit: keyframes                    # keyframes | metres (total window width)
     sequence_length: 1                        # query frames matched as a sequence (1 = single frame)

@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass
 
 from dmc_mapping.core.localization import MatchResult
-from dmc_mapping.core.rigid_transform import RigidTransform
+from dmc_mapping.core.rigid_transform import IDENTITY_ROTATION, RigidTransform
 from dmc_mapping.core.trajectory import PoseSample
 
 
@@ -71,7 +71,8 @@ def estimate_pose(
     params: UncertaintyParams,
 ) -> PoseEstimate:
     """The robot's pose now from a match. ``motion``: (odometry pose at the query stamp, newest
-    odometry pose, metres driven between them), None without odometry around the query."""
+    odometry pose, metres driven between them; a Trajectory's, so unit quaternions), None without
+    odometry around the query."""
     if keyframe_orientation is not None:
         try:
             keyframe = RigidTransform(result.position, keyframe_orientation)
@@ -79,14 +80,11 @@ def estimate_pose(
             keyframe_orientation = None
     if keyframe_orientation is None or motion is None:
         stddev = position_stddev(result, min_margin, 0.0, params)
-        keyframe = RigidTransform(result.position, keyframe_orientation or (0.0, 0.0, 0.0, 1.0))
+        keyframe = RigidTransform(result.position, keyframe_orientation or IDENTITY_ROTATION)
         return PoseEstimate(query_stamp_ns, keyframe, None, stddev, keyframe_orientation is not None)
     then, newest, travelled = motion
-    try:
-        odom_then = RigidTransform(then.position, then.orientation)
-        odom_now = RigidTransform(newest.position, newest.orientation)
-    except ValueError:  # odometry that the trajectory accepted but that holds no rotation
-        return estimate_pose(result, keyframe_orientation, query_stamp_ns, None, min_margin, params)
+    odom_then = RigidTransform(then.position, then.orientation)  # a Trajectory's poses: unit quaternions
+    odom_now = RigidTransform(newest.position, newest.orientation)
     map_to_odom = keyframe.compose(odom_then.inverse())
     stddev = position_stddev(result, min_margin, travelled, params)
     stamp_ns = max(newest.stamp_ns, query_stamp_ns)  # odometry that ends before the query holds its last pose

@@ -9,8 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-Vector3 = tuple[float, float, float]
-Quaternion = tuple[float, float, float, float]  # x, y, z, w
+from dmc_mapping.core.trajectory import Quaternion, Vector3, unit_quaternion
 
 IDENTITY_ROTATION: Quaternion = (0.0, 0.0, 0.0, 1.0)
 
@@ -36,14 +35,6 @@ def conjugate(q: Quaternion) -> Quaternion:
     return (-q[0], -q[1], -q[2], q[3])
 
 
-def normalised(q: Quaternion) -> Quaternion:
-    """``q`` scaled to unit length (ValueError for a zero or non-finite quaternion: no rotation at all)."""
-    norm = math.sqrt(sum(c * c for c in q))
-    if not math.isfinite(norm) or norm < 1e-9:
-        raise ValueError(f"not a rotation: quaternion {q}")
-    return (q[0] / norm, q[1] / norm, q[2] / norm, q[3] / norm)
-
-
 @dataclass(frozen=True)
 class RigidTransform:
     """A frame's pose in its parent: the child's origin and orientation, in parent coordinates."""
@@ -54,7 +45,10 @@ class RigidTransform:
     def __post_init__(self) -> None:
         if not all(math.isfinite(v) for v in self.translation):
             raise ValueError(f"not a translation: {self.translation}")
-        object.__setattr__(self, "rotation", normalised(self.rotation))
+        unit = unit_quaternion(self.rotation)
+        if unit is None:
+            raise ValueError(f"not a rotation: quaternion {self.rotation}")
+        object.__setattr__(self, "rotation", unit)
 
     def compose(self, other: RigidTransform) -> RigidTransform:
         """``self ∘ other``: ``other`` (given in this transform's child frame) in its parent frame."""
@@ -66,6 +60,3 @@ class RigidTransform:
         inverse_rotation = conjugate(self.rotation)
         back = rotate(inverse_rotation, self.translation)
         return RigidTransform((-back[0], -back[1], -back[2]), inverse_rotation)
-
-    def distance_to(self, other: RigidTransform) -> float:
-        return math.dist(self.translation, other.translation)

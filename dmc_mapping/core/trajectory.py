@@ -60,7 +60,8 @@ def _distance(a: Vector3, b: Vector3) -> float:
     return math.dist(a, b)
 
 
-def _normalised(q: Quaternion) -> Quaternion | None:
+def unit_quaternion(q: Quaternion) -> Quaternion | None:
+    """``q`` scaled to unit length; None for a zero or non-finite quaternion (no rotation at all)."""
     norm = math.sqrt(sum(c * c for c in q))
     if not math.isfinite(norm) or norm < 1e-9:
         return None
@@ -75,7 +76,7 @@ def slerp(q0: Quaternion, q1: Quaternion, t: float) -> Quaternion:
         dot = -dot
     if dot > _NLERP_DOT:
         mixed = tuple(a + t * (b - a) for a, b in zip(q0, q1, strict=True))
-        return _normalised(mixed) or q0  # type: ignore[arg-type]
+        return unit_quaternion(mixed) or q0  # type: ignore[arg-type]
     theta = math.acos(min(dot, 1.0))
     sin_theta = math.sin(theta)
     w0 = math.sin((1.0 - t) * theta) / sin_theta
@@ -219,7 +220,7 @@ class Trajectory:
             return None
         if not all(math.isfinite(v) for v in position):
             return None
-        unit = _normalised(orientation)  # type: ignore[arg-type]
+        unit = unit_quaternion(orientation)  # type: ignore[arg-type]
         if unit is None:
             return None
         return PoseSample(stamp, position, unit)  # type: ignore[arg-type]

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
-from dmc_mapping.core.trajectory import Trajectory, odometry_to_pose, stamp_to_ns
+from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import Keyframe, MapStoreError, VisualMap
-from dmc_mapping.datasets.bag_io import LABEL_TOPIC, BagError, iter_images, iter_messages, summarize
+from dmc_mapping.datasets.bag_io import LABEL_TOPIC, BagError, bag_trajectory, iter_images, iter_messages, summarize
 from dmc_mapping.datasets.labels import LabelError, read_labels
 from dmc_mapping.datasets.sample_bags import SampleError
 
@@ -46,16 +46,13 @@ def read_truth(bag: Path) -> TraversalTruth:
     """Ground truth of a bag (see the module docstring); a frame without a label counts as undefined."""
     try:
         summary = summarize(bag)
-        odometry_count = summary.topics[str(summary.odom_topic)][1]
-        topics = tuple(t for t in (summary.image_topic, summary.odom_topic, summary.label_topic) if t)
+        trajectory = bag_trajectory(bag, max_jump_m=1.0e9)  # as recorded: no glitch filter
+        topics = tuple(t for t in (summary.image_topic, summary.label_topic) if t)
         stamps: list[int] = []
         bag_labels: dict[int, str] = {}
-        trajectory = Trajectory(max_jump_m=1.0e9, max_samples=max(odometry_count, 2))
         for topic, _, msg in iter_messages(bag, topics):
             if topic == summary.image_topic:
                 stamps.append(stamp_to_ns(msg.header.stamp))
-            elif topic == summary.odom_topic:
-                trajectory.add(odometry_to_pose(msg))
             elif topic == LABEL_TOPIC and msg.status:
                 bag_labels[stamp_to_ns(msg.header.stamp)] = msg.status[0].message
     except BagError as exc:

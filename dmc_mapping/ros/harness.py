@@ -90,17 +90,14 @@ class ResultRecorder:
 
 @dataclass
 class MessageRecorder:
-    """Every message of a topic, in arrival order, with its arrival time (``time.perf_counter``)."""
+    """Every message of a topic, in arrival order."""
 
     messages: list[Any] = field(default_factory=list)
-    arrivals: list[float] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def callback(self, msg: Any) -> None:
-        arrival = time.perf_counter()
         with self.lock:
             self.messages.append(msg)
-            self.arrivals.append(arrival)
 
     def __len__(self) -> int:
         with self.lock:
