@@ -20,27 +20,12 @@ from dataclasses import asdict, fields
 from pathlib import Path
 
 from dmc_mapping.evaluation.cache_build import build_cache
-from dmc_mapping.evaluation.cache_format import (
-    CACHE_VERSION,
-    DESCRIPTOR_PREFIX,
-    FRAME_ARRAYS,
-    NO_LABEL,
-    CacheError,
-    ScoreCache,
-    TraversalFrames,
-    TraversalInfo,
-    file_digest,
-    fingerprint_differences,
-    folder_digest,
-)
-from dmc_mapping.evaluation.cache_producers import THUMBNAIL_HEIGHT, BatchScores, CacheSettings, NetworkProducers
+from dmc_mapping.evaluation.cache_format import CacheError, ScoreCache, TraversalInfo
+from dmc_mapping.evaluation.cache_producers import CacheSettings, NetworkProducers
 from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
-__all__ = [
-    "CACHE_VERSION", "DESCRIPTOR_PREFIX", "FRAME_ARRAYS", "NO_LABEL", "THUMBNAIL_HEIGHT", "BatchScores", "CacheError",
-    "CacheSettings", "NetworkProducers", "ScoreCache", "TraversalFrames", "TraversalInfo", "build_cache", "file_digest",
-    "fingerprint_differences", "folder_digest",
-]
+#: what the experiments import from here (the command's module): the cache, its settings and engine
+__all__ = ["CacheError", "CacheSettings", "NetworkProducers", "ScoreCache", "TraversalInfo", "build_cache"]
 
 
 #: the model options' defaults are the cache's own (two torch threads, where other commands leave the library's)
