@@ -264,14 +264,15 @@ class RosHarness:
     # --------------------------------------------------------------------------- services
     def call(self, service_type: Any, service: str, request: Any, timeout_s: float = 60.0) -> Any | None:
         """One call of ``service`` (clients are kept per service); None when it is absent or does not
-        answer within ``timeout_s``."""
+        answer within ``timeout_s`` (waiting for the service included)."""
         client = self._clients.get(service)
         if client is None:
             client = self._clients[service] = self.node.create_client(service_type, service)
+        deadline = time.monotonic() + timeout_s
         if not self.spin_until(client.service_is_ready, timeout_s):
             return None
         future = client.call_async(request)
-        if not self.spin_until(future.done, timeout_s):
+        if not self.spin_until(future.done, max(0.0, deadline - time.monotonic())):
             return None
         return future.result()
 
