@@ -23,15 +23,26 @@ import math
 from dataclasses import dataclass
 
 from dmc_mapping.core.localization import MatchResult
+from dmc_mapping.core.parameters import param, validate_fields
 from dmc_mapping.core.rigid_transform import IDENTITY_ROTATION, RigidTransform
 from dmc_mapping.core.trajectory import PoseSample
 
 
 @dataclass(frozen=True)
 class UncertaintyParams:
-    keyframe_stddev_m: float = 5.0  # a matched keyframe's distance from the robot (1 sigma)
-    odom_drift: float = 0.05  # odometry position error per metre driven (1 sigma)
-    unconfident_inflation: float = 10.0  # keyframe_stddev_m multiplier for a match with no margin at all
+    """The covariance's terms (``core.parameters`` fields; the localizer exposes the first two)."""
+
+    keyframe_stddev_m: float = param(
+        5.0, "Position standard deviation (m) of a matched keyframe against the robot; tracking adds the "
+        "route filter's spread in quadrature, without tracking it grows up to unconfident_inflation times "
+        "(10) as the margin falls below min_margin.", min=0.0, max=1.0e6)  # fmt: skip
+    odom_drift: float = param(0.05, "Position standard deviation added per metre driven since the query frame "
+                              "(odometry drift), in quadrature.", min=0.0, max=10.0)  # fmt: skip
+    unconfident_inflation: float = param(10.0, "keyframe_stddev_m multiplier for a match with no margin at all.",
+                                         min=1.0, max=1.0e6)  # fmt: skip
+
+    def validate(self) -> None:
+        validate_fields(self)
 
 
 @dataclass(frozen=True)

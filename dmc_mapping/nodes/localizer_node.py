@@ -87,11 +87,13 @@ SEARCH = DataclassParameters(
 )  # fmt: skip
 #: the patchnorm thumbnail, from PatchNormParams's fields
 PATCHNORM = DataclassParameters(PatchNormParams, prefix="patchnorm_")
+#: the pose covariance's terms a user sets (the inflation keeps its default)
+UNCERTAINTY = DataclassParameters(UncertaintyParams, names={"keyframe_stddev_m": "pose_stddev_m"},
+                                  fields=("keyframe_stddev_m", "odom_drift"))  # fmt: skip
 #: parameters that change the stored descriptor or its index: a change re-describes the map
-DESCRIPTOR_FIELDS = ("descriptor", "patchnorm_width", "patchnorm_height", "patchnorm_patch", "patchnorm_clahe",
-                     "cnn_backbone", "cnn_checkpoint", "cnn_layers", "gem_p", "preprocessing", "metric", "pca_dim",
-                     "pca_whiten", "device", "inference_backend", "precision", "faiss_threshold",
-                     "faiss_index")  # fmt: skip
+DESCRIPTOR_FIELDS = ("descriptor", *sorted(PATCHNORM.parameter_names), "cnn_backbone", "cnn_checkpoint", "cnn_layers",
+                     "gem_p", "preprocessing", "metric", "pca_dim", "pca_whiten", "device", "inference_backend",
+                     "precision", "faiss_threshold", "faiss_index")  # fmt: skip
 
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- the map ---
@@ -152,11 +154,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "the header before decoding) are refused as bad_image.", min=1, max=2**31 - 1),
     ParamSpec("odom_topic", "odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
               read_only=True),
-    ParamSpec("pose_stddev_m", 5.0, "Position standard deviation (m) of a matched keyframe against the robot; "
-              "tracking adds the route filter's spread in quadrature, without tracking it grows up to 10x as "
-              "the margin falls below min_margin.", min=0.0, max=1.0e6),
-    ParamSpec("odom_drift", 0.05, "Position standard deviation added per metre driven since the query frame "
-              "(odometry drift), in quadrature.", min=0.0, max=10.0),
+    *UNCERTAINTY.specs(),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
               "(a looped bag): trajectory and tracking restart.", min=0.1, max=1.0e6),
 )  # fmt: skip
@@ -538,7 +536,7 @@ class LocalizerNode(Node):
             tracking = state.localizer.tracking  # read under the lock: a live map may grow meanwhile
         if result is None:
             return
-        uncertainty = UncertaintyParams(float(self._params["pose_stddev_m"]), float(self._params["odom_drift"]))  # type: ignore[arg-type]
+        uncertainty = UNCERTAINTY.build(self._params.values)
         epoch = self._outputs.epoch  # before the motion: a restart after it makes the correction stale
         estimate = estimate_pose(result, orientation, stamp_ns, self._odometry.motion_since(stamp_ns),
                                  state.localizer.params.min_margin, uncertainty)  # fmt: skip
