@@ -4,7 +4,6 @@ later, a live map from the mapper's latched topics, bad input and parameter chan
 from __future__ import annotations
 
 import sys
-import time
 import types
 from collections.abc import Callable
 from pathlib import Path
@@ -12,16 +11,13 @@ from typing import ClassVar
 
 import numpy as np
 import pytest
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
-from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
-from std_srvs.srv import Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, VisualMap, keyframe_info
@@ -30,6 +26,7 @@ from dmc_mapping.nodes.localizer_node import LocalizerNode
 from dmc_mapping.ros import localizer_outputs
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array, result_values
+from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_image
 from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
 
@@ -63,35 +60,23 @@ def make_map(path: Path, count: int = N_KEYFRAMES) -> None:
             store.append(kf)
 
 
-@pytest.fixture
-def context():
-    ctx = Context()
-    rclpy.init(context=ctx)
-    yield ctx
-    rclpy.try_shutdown(context=ctx)
-
-
 class Harness:
-    """The localizer and a test node (camera, odometry, result sinks) on one executor."""
+    """The localizer and a test node (camera, odometry, result sinks) on a RosHarness of their own."""
 
-    def __init__(self, context: Context, **parameters: object) -> None:
-        self.context = context
-        self.executor = SingleThreadedExecutor(context=context)
-        self.probe = rclpy.create_node("localizer_probe", context=context)
+    def __init__(self, **parameters: object) -> None:
+        self.ros = RosHarness("localizer_probe", spin_in_thread=False)
+        self.probe = self.ros.node
         self.matches: list[DiagnosticArray] = []
         self.poses: list[PoseWithCovarianceStamped] = []
         self.probe.create_subscription(DiagnosticArray, "localizer/match", self.matches.append, RESULT_QOS)
         self.probe.create_subscription(PoseWithCovarianceStamped, "localizer/pose", self.poses.append, RESULT_QOS)
         self.camera = self.probe.create_publisher(Image, "camera/image_raw", SENSOR_QOS)
         self.odom = self.probe.create_publisher(Odometry, "odom", SENSOR_QOS)
-        self.executor.add_node(self.probe)
         self.node: LocalizerNode | None = None
         self.parameters = parameters
 
     def start(self) -> LocalizerNode:
-        overrides = [Parameter(name, value=value) for name, value in self.parameters.items()]
-        self.node = LocalizerNode(context=self.context, parameter_overrides=overrides)
-        self.executor.add_node(self.node)
+        self.node = self.ros.add_node(LocalizerNode, self.parameters)  # type: ignore[assignment]
         raw = self.parameters.get("image_transport", "raw") == "raw"
         self.wait_for(lambda: (not raw or self.camera.get_subscription_count() > 0) and self.matches_connected())
         return self.node
@@ -100,12 +85,7 @@ class Harness:
         return self.probe.count_publishers("localizer/match") > 0
 
     def wait_for(self, condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if condition():
-                return True
-            self.executor.spin_once(timeout_sec=0.05)
-        return condition()
+        return self.ros.spin_until(condition, timeout_s)
 
     def publish_odometry(self, stamp_ns: int, x: float, frame_id: str = "odom") -> None:
         odom = Odometry()
@@ -115,7 +95,7 @@ class Harness:
         odom.pose.pose.position.x = x
         odom.pose.pose.orientation.w = 1.0
         self.odom.publish(odom)
-        self.executor.spin_once(timeout_sec=0.01)
+        self.ros.spin_for(0.01)
 
     def query(self, image: np.ndarray, stamp_ns: int, x: float | None = None) -> dict[str, str] | None:
         """Publish one frame (and odometry at its stamp) and wait for its match."""
@@ -129,19 +109,15 @@ class Harness:
         return result_values(match)[1]
 
     def close(self) -> None:
-        if self.node is not None:
-            self.executor.remove_node(self.node)
-            self.node.destroy_node()
-        self.probe.destroy_node()
-        self.executor.shutdown()
+        self.ros.close()
 
 
 @pytest.fixture
-def harness_factory(context):
+def harness_factory():
     made: list[Harness] = []
 
     def make(**parameters: object) -> Harness:
-        harness = Harness(context, **parameters)
+        harness = Harness(**parameters)
         made.append(harness)
         return harness
 
@@ -228,11 +204,8 @@ def test_missing_map_is_survived_and_picked_up_on_reload(tmp_path, harness_facto
     assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)  # counted, no output, no crash
     assert harness.matches == []
     make_map(path, 8)
-    client = harness.probe.create_client(Trigger, "/localizer_node/reload_map")
-    assert client.wait_for_service(timeout_sec=WAIT_S)
-    future = client.call_async(Trigger.Request())
-    assert harness.wait_for(future.done)
-    assert future.result().success and "8 keyframes" in future.result().message
+    succeeded, message = harness.ros.trigger("/localizer_node/reload_map", WAIT_S)
+    assert succeeded and "8 keyframes" in message, message
     values = harness.query(place_image(3), 2_000)
     assert values is not None and int(values["keyframe_id"]) == 4
 
@@ -255,8 +228,7 @@ def test_empty_map_then_retry_timer_recovers(tmp_path, harness_factory):
 def test_follows_the_live_map_from_latched_topics(harness_factory):
     harness = harness_factory(follow_live_map=True, window=0.0)
     # The "mapper" published its keyframes before the localizer existed: transient local delivers them.
-    mapper = rclpy.create_node("fake_mapper", context=harness.context)
-    harness.executor.add_node(mapper)
+    mapper = harness.ros.add_node(Node, node_name="fake_mapper")
     images = mapper.create_publisher(Image, "visual_map/keyframes", latched_qos(100))
     infos = mapper.create_publisher(DiagnosticArray, "visual_map/keyframe_info", latched_qos(100))
     for i, kf in enumerate(keyframes(12)):
@@ -340,7 +312,7 @@ def test_unusable_backbone_is_logged_and_the_node_stays_up(tmp_path, harness_fac
     assert values is not None and int(values["keyframe_id"]) == 3
 
 
-def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path, context):
+def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path):
     import yaml
 
     from dmc_mapping.nodes.localizer_node import PARAMETERS
@@ -350,21 +322,17 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
     # publish_tf is left to the node: its default is whether tf2_ros is installed
     assert values == {spec.name: spec.default for spec in PARAMETERS if spec.name != "publish_tf"}
     values["map_path"] = str(tmp_path / "none.db")
-    node = LocalizerNode(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in values.items()])
-    try:
+    with RosHarness("config_probe", spin_in_thread=False) as host:
+        node = host.add_node(LocalizerNode, values)
         assert node.get_parameter("cnn_layers").value == ["layer4"]
-    finally:
-        node.destroy_node()
 
 
 def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
 
     harness = harness_factory(follow_live_map=True, prior="none")  # one query: the search, not the track
-    mapper_overrides = [Parameter("map_path", value=str(tmp_path / "live.db")),
-                        Parameter("strategy", value="distance"), Parameter("distance_interval", value=1.0)]
-    mapper = DmcMapperNode(context=harness.context, parameter_overrides=mapper_overrides)
-    harness.executor.add_node(mapper)
+    harness.ros.add_node(DmcMapperNode, {"map_path": str(tmp_path / "live.db"), "strategy": "distance",
+                                         "distance_interval": 1.0})  # fmt: skip
     node = harness.start()
     for i in range(10):  # a 2 m step per frame: every frame is a keyframe
         stamp = 1_000_000_000 * (i + 1)
@@ -376,22 +344,18 @@ def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
         odom.header.stamp = ns_to_stamp(stamp + 500_000_000)
         odom.pose.pose.position.x = 2.0 * i + 1.0
         harness.odom.publish(odom)
-        harness.executor.spin_once(timeout_sec=0.01)
+        harness.ros.spin_for(0.01)
         harness.camera.publish(rgb_to_image(place_image(i), Header(stamp=ns_to_stamp(stamp), frame_id="camera")))
-        harness.wait_for(lambda: False, 0.1)
-    try:
-        assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes", 0) >= 8)
-        with node._state_lock:
-            index = node._state.localizer.index
-            indexed = dict(zip(index.ids.tolist(), index.positions[:, 0].tolist(), strict=True))
-        place = next(i for i in range(10) if 2.0 * i in indexed.values())
-        harness.matches.clear()
-        values = harness.query(noisy(place_image(place), 3), 99_000_000_000)
-        assert values is not None
-        assert indexed[int(values["keyframe_id"])] == pytest.approx(2.0 * place)
-    finally:
-        harness.executor.remove_node(mapper)
-        mapper.destroy_node()
+        harness.ros.spin_for(0.1)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes", 0) >= 8)
+    with node._state_lock:
+        index = node._state.localizer.index
+        indexed = dict(zip(index.ids.tolist(), index.positions[:, 0].tolist(), strict=True))
+    place = next(i for i in range(10) if 2.0 * i in indexed.values())
+    harness.matches.clear()
+    values = harness.query(noisy(place_image(place), 3), 99_000_000_000)
+    assert values is not None
+    assert indexed[int(values["keyframe_id"])] == pytest.approx(2.0 * place)
 
 
 def test_compressed_transport(tmp_path, harness_factory):
@@ -541,7 +505,7 @@ def test_map_to_odom_goes_on_tf_where_tf2_ros_is_installed(tmp_path, harness_fac
     assert len(FakeBroadcaster.sent) == sent
 
 
-def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context, harness_factory):
+def test_the_managed_localizer_follows_its_lifecycle(tmp_path, harness_factory):
     """configure loads the map, inactive frames are dropped (counted), activate localizes, cleanup
     lets the map go, and map_path may change before the next configure, not while configured."""
     from lifecycle_msgs.msg import Transition
@@ -550,19 +514,12 @@ def test_the_managed_localizer_follows_its_lifecycle(tmp_path, context, harness_
     make_map(tmp_path / "first.db", 8)
     make_map(tmp_path / "second.db", 12)
     harness = harness_factory(map_path=str(tmp_path / "first.db"), map_retry_s=3600.0)  # closed after the test
-    node = LocalizerLifecycleNode(
-        context=context, parameter_overrides=[Parameter(n, value=v) for n, v in harness.parameters.items()]
-    )
-    harness.node = node
-    harness.executor.add_node(node)
+    node = harness.node = harness.ros.add_node(LocalizerLifecycleNode, harness.parameters)  # unconfigured: no topics
 
     def call(service_type, name: str, request):
-        client = harness.probe.create_client(service_type, f"/localizer_node/{name}")
-        assert harness.wait_for(client.service_is_ready)
-        future = client.call_async(request)
-        assert harness.wait_for(future.done)
-        harness.probe.destroy_client(client)
-        return future.result()
+        response = harness.ros.call(service_type, f"/localizer_node/{name}", request, WAIT_S)
+        assert response is not None, f"no answer from {name}"
+        return response
 
     def transition(transition_id: int) -> bool:
         return call(ChangeState, "change_state", ChangeState.Request(transition=Transition(id=transition_id))).success
