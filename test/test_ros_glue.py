@@ -22,6 +22,7 @@ from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.image_input import DecodedFrames, create_image_subscription, image_topic_for
+from dmc_mapping.ros.odometry_input import OdometryTracker
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
 from dmc_mapping.ros.qos import RESULT_QOS
 
@@ -259,15 +260,19 @@ def _odometry(stamp_ns: int, x: float):
     return msg
 
 
-def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node) -> None:
-    from dmc_mapping.ros.odometry_input import OdometryTracker
-
+def _tracker_on_a_line(node: Node) -> tuple[OdometryTracker, NodeStatistics, list[int]]:
+    """A tracker (time jumps at 2 s) fed 5 s of odometry along x, 1 m/s from 100 s; its restarts."""
     stats = NodeStatistics(node)
     restarts: list[int] = []
     tracker = OdometryTracker(stats, lambda: 2.0, on_restart=lambda: restarts.append(1))
-    second = 1_000_000_000
     for i in range(5):
-        tracker.on_odometry(_odometry(100 * second + i * second, float(i)))
+        tracker.on_odometry(_odometry((100 + i) * 1_000_000_000, float(i)))
+    return tracker, stats, restarts
+
+
+def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node) -> None:
+    tracker, stats, restarts = _tracker_on_a_line(node)
+    second = 1_000_000_000
     tracker.on_odometry(_odometry(104 * second + 1, float("nan")))
     assert stats.get("odom_skipped_non_finite") == 1
     assert tracker.path_position_at(int(101.5 * second)) == pytest.approx(1.5)
@@ -290,14 +295,8 @@ def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node
 
 
 def test_odometry_that_jumps_to_a_new_origin_is_not_composed_across_the_jump(node: Node) -> None:
-    from dmc_mapping.ros.odometry_input import OdometryTracker
-
-    stats = NodeStatistics(node)
-    restarts: list[int] = []
-    tracker = OdometryTracker(stats, lambda: 2.0, on_restart=lambda: restarts.append(1))
+    tracker, stats, restarts = _tracker_on_a_line(node)
     second = 1_000_000_000
-    for i in range(5):
-        tracker.on_odometry(_odometry(100 * second + i * second, float(i)))
     then, newest, travelled = tracker.motion_since(101 * second)
     assert (then.position[0], newest.position[0], travelled) == pytest.approx((1.0, 4.0, 3.0))
     # its publisher reset to a new origin 500 m away: three agreeing samples confirm the jump
