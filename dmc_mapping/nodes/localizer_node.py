@@ -48,7 +48,7 @@ from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal
+from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal
 from dmc_mapping.ros.diagnostics import (
     WARN,
     Health,
@@ -126,7 +126,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("cnn_layers", ["layer4"], "cnn: backbone stages pooled and concatenated (layer3, layer4)."),
     ParamSpec("gem_p", 3.0, "cnn: GeM pooling exponent (1 = average pooling).", min=1.0, max=100.0),
     ParamSpec("preprocessing", "resmem", "cnn: input preprocessing; resmem shares the memorability node's pass.",
-              choices=("resmem", "imagenet")),
+              choices=PREPROCESSINGS),
     ParamSpec("metric", "cosine", "cnn: descriptor distance (patchnorm always uses mean absolute difference).",
               choices=("cosine", "euclidean")),
     ParamSpec("pca_dim", 0, "cnn: reduce descriptors by a PCA fitted on the map (0 = off; file maps only).",

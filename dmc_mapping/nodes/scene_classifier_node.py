@@ -35,7 +35,7 @@ from dmc_mapping.core.scene_retrieval import (
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
-from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal, is_cuda
+from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal, is_cuda
 from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
@@ -48,7 +48,6 @@ from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "scene_classifier_node"
 SCENE_TOPIC = "scene_classifier/scene"
-PREPROCESSING_CHOICES = ("resmem", "imagenet")
 #: reference images embedded per trunk call
 REFERENCE_BATCH = 8
 
@@ -81,7 +80,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("head_path", "", "Projection head from dmc-mapping train-scene; empty: L2-normalised pooled "
               "backbone features."),
     ParamSpec("preprocessing", "resmem", "resmem: ResMem's own transform (lets the trunk pass be shared); "
-              "imagenet: 224 crop with ImageNet normalisation.", choices=PREPROCESSING_CHOICES),
+              "imagenet: 224 crop with ImageNet normalisation.", choices=PREPROCESSINGS),
     ParamSpec("device", "auto", f"Where the backbone runs: {DEVICE_HELP}."),
     ParamSpec("inference_backend", "auto", "What runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), torch, "
               "openvino, onnxruntime (docs/inference.md); process-wide, so one pass per frame stays one.",
