@@ -23,7 +23,7 @@ from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
 from dmc_mapping.ros.image_input import DecodedFrames, create_image_subscription, image_topic_for
 from dmc_mapping.ros.odometry_input import OdometryTracker
-from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
 from dmc_mapping.ros.qos import RESULT_QOS
 
 pytestmark = pytest.mark.ros
@@ -358,3 +358,15 @@ def test_health_levels_say_what_the_node_lacks(node: Node) -> None:
     stats.publish()  # a new period: the error is in the past
     stats.count("frames_in")
     assert stats.health().level == OK
+
+
+def test_start_up_parameters_are_writable_only_for_a_managed_node_and_refused_while_it_runs() -> None:
+    specs = (ParamSpec("image_topic", "camera/image_raw", "t", read_only=True), ParamSpec("rate", 1.0, "r"))
+    start_up = StartUpParameters(specs)
+    assert start_up.names == ("image_topic",)
+    assert start_up.specs(managed=False) == specs
+    assert [spec.read_only for spec in start_up.specs(managed=True)] == [False, False]
+    current = {"image_topic": "camera/image_raw", "rate": 1.0}
+    assert start_up.refusal({**current, "rate": 2.0}, current) is None
+    reason = start_up.refusal({**current, "image_topic": "other"}, current)
+    assert reason is not None and reason.startswith("image_topic can change only while the node is unconfigured")

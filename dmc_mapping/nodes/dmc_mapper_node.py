@@ -19,7 +19,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -64,7 +64,7 @@ from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
 from dmc_mapping.ros.map_topics import MapTopics
 from dmc_mapping.ros.mapper_results import MemorabilityResult, SceneResult, memorability_result, scene_result
 from dmc_mapping.ros.node_main import run_node
-from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
 from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
@@ -137,7 +137,7 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.001, max=1000.0),
 )  # fmt: skip
 #: what the map and the subscriptions are made from: fixed while the node maps
-FIXED_WHILE_MAPPING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
+START_UP = StartUpParameters(PARAMETERS)
 
 
 @dataclass(frozen=True)
@@ -165,7 +165,7 @@ class DmcMapperNode(Node):
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self, rules=(transport_health, mapper_health))
         self._running = False
-        self._params = ParameterSet(self, parameter_specs(self.MANAGED), on_change=self._apply_parameters,
+        self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
                                     validate=self._refusal)  # fmt: skip
         if not self.MANAGED:
             self._start()
@@ -248,9 +248,7 @@ class DmcMapperNode(Node):
         except ValueError as error:
             return str(error)
         if getattr(self, "_running", False):  # a managed node between cleanup and configure may change these
-            fixed = [name for name in FIXED_WHILE_MAPPING if candidate[name] != self._params.values[name]]
-            if fixed:
-                return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"
+            return START_UP.refusal(candidate, self._params.values)
         return None
 
     def _apply_parameters(self, changed: dict[str, object]) -> None:
@@ -620,11 +618,6 @@ class DmcMapperNode(Node):
         if self._running:
             self._stop()
         super().destroy_node()
-
-
-def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
-    """A managed node may change its start-up parameters between cleanup and configure."""
-    return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
 
 
 def reset_backup_path(map_path: Path) -> Path:

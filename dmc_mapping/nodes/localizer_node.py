@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
@@ -65,7 +65,7 @@ from dmc_mapping.ros.live_keyframes import LiveKeyframes
 from dmc_mapping.ros.localizer_outputs import TF2_AVAILABLE, LocalizerOutputs, match_values
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
-from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
+from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
 from dmc_mapping.ros.qos import INITIAL_POSE_QOS
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
@@ -161,7 +161,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 
 
 #: start-up parameters: read-only on the plain node, changeable between cleanup and configure on the managed one
-FIXED_WHILE_RUNNING = tuple(spec.name for spec in PARAMETERS if spec.read_only)
+#: what the map and the subscriptions are made from: fixed while the node runs
+START_UP = StartUpParameters(PARAMETERS)
 
 
 def map_health(period: Period) -> Health | None:
@@ -215,7 +216,7 @@ class LocalizerNode(Node):
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self, rules=(transport_health, map_health))
-        self._params = ParameterSet(self, parameter_specs(self.MANAGED), on_change=self._apply_parameters,
+        self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
                                     validate=self._refusal)  # fmt: skip
         self._state_lock = threading.Lock()  # guards _state, _describer
         self._load_lock = threading.Lock()  # one map load at a time
@@ -297,9 +298,9 @@ class LocalizerNode(Node):
             return "cnn_layers must name at least one layer"
         if (reason := device_refusal(str(candidate["device"]))) is not None:
             return reason
-        running = getattr(self, "_running", False)
-        if running and (fixed := [name for name in FIXED_WHILE_RUNNING if candidate[name] != self._params.values[name]]):
-            return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"
+        running = getattr(self, "_running", False)  # a managed node between cleanup and configure may change them
+        if running and (reason := START_UP.refusal(candidate, self._params.values)) is not None:
+            return reason
         if running and self._live and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
             return "a live map's descriptors cannot be changed at run time (its images are not kept): restart the node"
         if not candidate["map_frame"]:
@@ -564,11 +565,6 @@ class LocalizerNode(Node):
         if self._running:
             self._stop()
         super().destroy_node()
-
-
-def parameter_specs(managed: bool) -> tuple[ParamSpec, ...]:
-    """A managed node may change its start-up parameters between cleanup and configure."""
-    return tuple(replace(spec, read_only=False) for spec in PARAMETERS) if managed else PARAMETERS
 
 
 def _writable(path: Path) -> bool:

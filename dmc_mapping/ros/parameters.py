@@ -159,6 +159,27 @@ class DataclassParameters(Generic[P]):
         return params
 
 
+class StartUpParameters:
+    """The read-only parameters of a node's table (topics, the map path, ...): what its subscriptions
+    and stores are made from. A managed node declares them writable, so they may change between
+    cleanup and configure, and refuses a change while it is configured, as a plain node refuses it
+    always (rclpy's read-only)."""
+
+    def __init__(self, specs: Sequence[ParamSpec]) -> None:
+        self._specs = tuple(specs)
+        self.names = tuple(spec.name for spec in specs if spec.read_only)
+
+    def specs(self, managed: bool) -> tuple[ParamSpec, ...]:
+        return tuple(dataclasses.replace(spec, read_only=False) for spec in self._specs) if managed else self._specs
+
+    def refusal(self, candidate: Mapping[str, object], current: Mapping[str, object]) -> str | None:
+        """Why a running node refuses to change ``current`` to ``candidate``, or None."""
+        fixed = [name for name in self.names if candidate[name] != current[name]]
+        if fixed:
+            return f"{', '.join(fixed)} can change only while the node is unconfigured (cleanup, set, configure)"
+        return None
+
+
 def _bound(value: float | int | None, fallback: float | int) -> float | int:
     return fallback if value is None else value
 
