@@ -18,7 +18,7 @@ scene_classifier_node:
     checkpoint_path: ""                   # weights of a torchvision:<arch> backbone (never downloaded)
     head_path: ""                         # head from dmc-mapping train-scene; empty: L2-normalised pooled features
     preprocessing: resmem                 # resmem (shares the trunk pass with memorability_node) | imagenet
-    device: auto                          # auto | cpu | cuda
+    device: auto                          # auto | cpu | cuda | cuda:N
     inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
     precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
@@ -52,7 +52,7 @@ memorability_node:
     hog_scale: 1.05                       # HOG pyramid step
     hog_hit_threshold: 0.0                # HOG SVM margin a window must exceed
     hog_max_side: 640                     # px; frames are downscaled to this longest side for HOG
-    device: auto                          # auto | cpu | cuda for ResMem and the torchvision detector
+    device: auto                          # auto | cpu | cuda | cuda:N for ResMem and the torchvision detector
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
     inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
     precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
@@ -131,7 +131,7 @@ localizer_node:
     metric: cosine                            # cnn: cosine | euclidean (patchnorm: mean absolute difference)
     pca_dim: 0                                # cnn: PCA fitted on the map (0 = off; file maps only)
     pca_whiten: false                         # cnn: whiten the PCA components
-    device: auto                              # cnn: auto | cpu | cuda
+    device: auto                              # cnn: auto | cpu | cuda | cuda:N
     inference_backend: auto                   # cnn: auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
     precision: fp32                           # cnn: fp32 | int8 (OpenVINO, only if export-models found it within budget)
     threads: 0                                # read-only; cnn: torch threads (0 = torch default)
