@@ -61,6 +61,7 @@ def test_round_trip_every_message_byte_identical(bag: Path) -> None:
     try:
         with BagReplayer(bag, ReplayOptions(rate=0.0, reliable=True, wait_for_subscribers_s=10.0)) as replayer:
             assert replayer.wait_for_subscribers(10.0, topics=[*recorded, "/clock"])
+            assert not replayer.wait_for_subscribers(0.2, count=2)  # one listener is not two
             counts = replayer.run()
             deadline = threading.Event()
             for _ in range(100):
@@ -289,3 +290,5 @@ def test_lockstep_into_a_namespace_reaches_a_mapper_there(bag: Path, tmp_path: P
     assert counts.images == 20 and counts.answered == 20 and counts.timeouts == 0
     with pytest.raises(ValueError, match="namespace"):
         ReplayOptions(namespace="robot 1").validate()
+    with pytest.raises(ValueError, match="image subscribers"):
+        ReplayOptions(image_subscribers=0).validate()

@@ -259,7 +259,7 @@ def measure(copy: BagCopy, image_topic: str, warmup: int, probe: Probe, timeout_
     if not probe.wait_for_nodes(image_topic, timeout_s):
         raise RuntimeError(f"the nodes did not come up within {timeout_s:.0f} s (see their logs)")
     options = ReplayOptions(rate=0.0, lockstep=True, lockstep_timeout_s=timeout_s, wait_for_subscribers_s=timeout_s,
-                            publish_clock=False)
+                            image_subscribers=len(NODE_MODULES), publish_clock=False)
     published: list[float] = []
     replayer = BagReplayer(copy.path, options, node=probe.node,
                            on_progress=lambda done, total: published.append(time.perf_counter()))

@@ -54,6 +54,9 @@ class ReplayOptions:
     namespace: str = ""  # replay into this namespace: /camera/image_raw becomes /<namespace>/camera/image_raw
     skip_corrupt: bool = False  # go on past unreadable messages (counted) instead of failing
     wait_for_subscribers_s: float = 5.0  # before the first message, wait this long for an image subscriber
+    #: ... for this many: a lock-step replay into several nodes waits until each has matched the
+    #: new image publisher, or a node that matches late misses the first frame and never answers
+    image_subscribers: int = 1
     #: once they are seen, wait this long more: a subscriber's side of a match can lag the
     #: publisher's, and a message sent in that gap is lost on a best-effort subscription
     settle_s: float = 0.5
@@ -65,6 +68,8 @@ class ReplayOptions:
             raise ValueError(f"lock-step timeout {self.lockstep_timeout_s!r} must be > 0 s")
         if not self.wait_for_subscribers_s >= 0.0:
             raise ValueError(f"subscriber wait {self.wait_for_subscribers_s!r} must be >= 0 s")
+        if self.image_subscribers < 1:
+            raise ValueError(f"image subscribers {self.image_subscribers!r} must be >= 1")
         if not self.settle_s >= 0.0:
             raise ValueError(f"settle time {self.settle_s!r} must be >= 0 s")
         if not _NAMESPACE.fullmatch(self.namespace):
@@ -178,14 +183,15 @@ class BagReplayer:
             self._answered.add(stamp_to_ns(msg.header.stamp))
             self._condition.notify_all()
 
-    def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None) -> bool:
-        """Wait until the given bag topics (default: the image topic) have a subscriber each, and,
-        in lock-step, our decisions subscription a matched publisher; False after ``timeout_s``."""
+    def wait_for_subscribers(self, timeout_s: float, topics: Sequence[str] | None = None, count: int = 1) -> bool:
+        """Wait until the given bag topics (default: the image topic) have ``count`` matched
+        subscribers each, and, in lock-step, our decisions subscription a matched publisher; False
+        after ``timeout_s``."""
         wanted = [self.summary.image_topic or ""] if topics is None else list(topics)
         publishers = [self._publishers.get(t) or (self._clock if t == CLOCK_TOPIC else None) for t in wanted]
         deadline = time.monotonic() + timeout_s
         while True:
-            ready = all(p is not None and p.get_subscription_count() > 0 for p in publishers)
+            ready = all(p is not None and p.get_subscription_count() >= count for p in publishers)
             if self._decisions is not None:
                 ready = ready and self._decisions.get_publisher_count() > 0
             if ready:
@@ -201,7 +207,7 @@ class BagReplayer:
 
         options = self.options
         if options.wait_for_subscribers_s > 0:
-            if self.wait_for_subscribers(options.wait_for_subscribers_s):
+            if self.wait_for_subscribers(options.wait_for_subscribers_s, count=options.image_subscribers):
                 time.sleep(options.settle_s)
             else:
                 self.node.get_logger().warning(f"no subscriber for {self.summary.image_topic} after "
@@ -316,6 +322,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="go on past messages that cannot be read, and report them (default: fail)")
     parser.add_argument("--wait-subscribers", type=float, default=d.wait_for_subscribers_s,
                         help="seconds to wait for an image subscriber before starting (default %(default)s)")
+    parser.add_argument("--image-subscribers", type=int, default=d.image_subscribers, metavar="N",
+                        help="wait for N image subscribers (lock-step into the four nodes: 4; default %(default)s)")
     parser.add_argument("--settle", type=float, default=d.settle_s,
                         help="seconds to wait once subscribers are seen, for their side of the match (default %(default)s)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -329,7 +337,7 @@ def run(args: argparse.Namespace) -> int:
                                 decisions_topic=args.decisions_topic, remaps=dict(parse_remap(r) for r in args.remap),
                                 publish_clock=args.clock, reliable=args.reliable, namespace=args.namespace,
                                 skip_corrupt=args.skip_corrupt, wait_for_subscribers_s=args.wait_subscribers,
-                                settle_s=args.settle)
+                                image_subscribers=args.image_subscribers, settle_s=args.settle)
         options.validate()
         summarize(args.bag)
     except (ValueError, BagError) as exc:
