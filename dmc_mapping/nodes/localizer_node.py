@@ -161,7 +161,6 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 
 
 #: start-up parameters: read-only on the plain node, changeable between cleanup and configure on the managed one
-#: what the map and the subscriptions are made from: fixed while the node runs
 START_UP = StartUpParameters(PARAMETERS)
 
 
