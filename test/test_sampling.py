@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from dmc_mapping.core.sampling import (
@@ -266,7 +267,16 @@ params_strategy = st.builds(
     dist_min=st.floats(min_value=0.0, max_value=10.0),
     dist_max=st.one_of(st.just(0.0), st.floats(min_value=0.5, max_value=30.0)),
     distance_interval=st.floats(min_value=0.1, max_value=20.0),
-)
+).filter(lambda params: valid(params))
+
+
+def valid(params: SamplerParams) -> bool:
+    """Whether the sampler takes ``params`` (the rules between fields, e.g. dist_min <= dist_max)."""
+    try:
+        params.validate()
+    except ValueError:
+        return False
+    return True
 
 
 def run_route(params: SamplerParams, frames: list[tuple]) -> tuple[list[float], list[Decision]]:
@@ -282,7 +292,8 @@ def run_route(params: SamplerParams, frames: list[tuple]) -> tuple[list[float], 
 @settings(max_examples=150, deadline=None)
 @given(params=params_strategy, frames=st.lists(frame, min_size=1, max_size=120))
 def test_distance_strategy_never_places_keyframes_closer_than_the_interval(params, frames) -> None:
-    params = params.replace(strategy=Strategy.DISTANCE)
+    params = dataclasses.replace(params, strategy=Strategy.DISTANCE)
+    assume(valid(params))
     positions, decisions = run_route(params, frames)
     keyframes = [p for p, d in zip(positions, decisions, strict=True) if d.accepted]
     spacing = min(params.distance_interval, params.dist_max) if params.coverage_enabled else params.distance_interval
@@ -293,7 +304,8 @@ def test_distance_strategy_never_places_keyframes_closer_than_the_interval(param
 @settings(max_examples=150, deadline=None)
 @given(params=params_strategy, frames=st.lists(frame, min_size=1, max_size=120))
 def test_dist_max_leaves_no_stretch_uncovered_unless_discarding(params, frames) -> None:
-    params = params.replace(undefined_policy=UndefinedPolicy.FALLTHROUGH, dist_max=max(params.dist_max, 0.5))
+    params = dataclasses.replace(params, undefined_policy=UndefinedPolicy.FALLTHROUGH, dist_max=max(params.dist_max, 0.5))
+    assume(valid(params))
     positions, decisions = run_route(params, frames)
     assert decisions[0].accepted, "the start of the route must be covered"
     last_keyframe = positions[0]

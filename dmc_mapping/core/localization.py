@@ -17,11 +17,12 @@ from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
+from typing import ClassVar
 
 import numpy as np
 
 from dmc_mapping.core.descriptor_index import DescriptorIndex
-from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
+from dmc_mapping.core.parameters import Rule, coerce_choices, param, validate_fields
 from dmc_mapping.core.route_filter import FilterParams, RouteFilter
 
 #: Keyframe rows inside +-this many rows of the best match are "the same place" when the margin
@@ -96,10 +97,12 @@ class SearchParams:
     def __post_init__(self) -> None:
         coerce_choices(self)  # "none", "metres" (ROS parameters, command lines) become the enums
 
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("velocity_min <= velocity_max", ("velocity_min", "velocity_max"), lambda low, high: low <= high),
+    )
+
     def validate(self) -> None:
         validate_fields(self)
-        if self.velocity_min > self.velocity_max:
-            raise ValueError(f"velocity range must satisfy 0 < min <= max, got {self.velocity_min}..{self.velocity_max}")
         self.route_filter.validate()
 
     def replace(self, **changes) -> SearchParams:

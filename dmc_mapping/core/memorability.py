@@ -12,13 +12,14 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import ClassVar
 
 import cv2
 import numpy as np
 from skimage.filters.rank import entropy as rank_entropy
 from skimage.morphology import disk, footprint_rectangle
 
-from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
+from dmc_mapping.core.parameters import Rule, coerce_choices, param, validate_fields
 
 #: An axis-aligned box in pixel coordinates of the image given to the detector: (x0, y0, x1, y1).
 Box = tuple[float, float, float, float]
@@ -66,10 +67,15 @@ class MemorabilityParams:
     def __post_init__(self) -> None:
         coerce_choices(self)
 
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("at least one of w_memorability, w_entropy, w_staticity > 0 (else nothing is scored)",
+             ("w_memorability", "w_entropy", "w_staticity"), lambda *weights: sum(weights) > 0.0),
+        Rule("2 * entropy_radius + 1 <= entropy_size (the neighbourhood fits the downscaled image)",
+             ("entropy_radius", "entropy_size"), lambda radius, size: 2 * radius + 1 <= size),
+    )  # fmt: skip
+
     def validate(self) -> None:
         validate_fields(self)
-        if self.w_memorability + self.w_entropy + self.w_staticity <= 0.0:
-            raise ValueError("at least one of w_memorability, w_entropy, w_staticity must be > 0")
 
     def replace(self, **changes: object) -> MemorabilityParams:
         """A validated copy with ``changes`` applied."""

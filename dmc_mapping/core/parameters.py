@@ -16,12 +16,21 @@ instance. Pure Python, so the core stays free of rclpy::
         def __post_init__(self) -> None:
             coerce_choices(self)                                    # "slow" (ROS, YAML) becomes Mode.SLOW
 
+        RULES: ClassVar[tuple[Rule, ...]] = (
+            Rule("gain <= 1 / spacing", ("gain", "spacing"), lambda gain, spacing: gain <= 1.0 / spacing),
+        )
+
         def validate(self) -> None:
-            validate_fields(self)                                   # then any cross-field rule of its own
+            validate_fields(self)                                   # the fields' rules, then RULES
 
 Bounds are inclusive unless ``min_exclusive``; a float must be finite, an int integral, a bool a
 bool, and a field with choices one of them. Fields declared without ``param()`` are no parameters
 (a nested dataclass, say) and are left alone.
+
+A rule between parameters (``dist_min <= dist_max``) is a ``Rule``: the same object refuses a
+dataclass that breaks it (``RULES``, checked by ``validate_fields``) and, in a node, a parameter
+change that would (``ros.parameters.ParameterSet(rules=...)`` for rules between node parameters
+that no dataclass holds), and its text is what ``ros2 param describe`` shows as the constraint.
 """
 
 from __future__ import annotations
@@ -29,7 +38,8 @@ from __future__ import annotations
 import dataclasses
 import math
 import numbers
-from collections.abc import Sequence
+import re
+from collections.abc import Callable, Mapping, Sequence
 from enum import Enum
 from typing import Any
 
@@ -87,12 +97,63 @@ def coerce_choices(instance: Any) -> None:
                 raise ValueError(f"{field.name}: {value!r} is not one of {', '.join(info.choices)}") from None
 
 
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """A rule between parameters: ``holds`` takes the values of ``names`` in that order; ``text`` is
+    the rule as a user reads it (the constraint ``ros2 param describe`` shows), and a refusal adds
+    the values that broke it."""
+
+    text: str
+    names: tuple[str, ...]
+    holds: Callable[..., bool]
+
+    def refusal(self, values: Mapping[str, Any]) -> str | None:
+        """Why ``values`` break the rule, or None (also when one of its names is absent: not this rule's table)."""
+        if any(name not in values for name in self.names):
+            return None
+        if self.holds(*(values[name] for name in self.names)):
+            return None
+        got = ", ".join(f"{name} {_shown(values[name])}" for name in self.names)
+        return f"{self.text} (got {got})"
+
+    def renamed(self, names: Mapping[str, str]) -> Rule:
+        """The same rule over parameters named differently (a node's ``hog_stride`` for ``win_stride``)."""
+        text = re.sub(r"\b\w+\b", lambda word: names.get(word.group(), word.group()), self.text)
+        return Rule(text, tuple(names.get(name, name) for name in self.names), self.holds)
+
+
+def rules_refusal(rules: Sequence[Rule], values: Mapping[str, Any]) -> str | None:
+    """The first of ``rules`` that ``values`` break, as its refusal, or None."""
+    for rule in rules:
+        reason = rule.refusal(values)
+        if reason is not None:
+            return reason
+    return None
+
+
+def rules_of(params: Any) -> tuple[Rule, ...]:
+    """The ``RULES`` a parameter dataclass (type or instance) declares between its fields."""
+    return tuple(getattr(params, "RULES", ()))
+
+
 def validate_fields(instance: Any) -> None:
-    """Raise ValueError naming the first ``param()`` field whose value breaks its declared rule."""
+    """Raise ValueError naming the first ``param()`` field whose value breaks its declared rule, then
+    the first of the dataclass's ``RULES`` its values break."""
     for field, info in param_fields(instance):
         reason = field_refusal(field.name, getattr(instance, field.name), field.default, info)
         if reason is not None:
             raise ValueError(reason)
+    values = {field.name: getattr(instance, field.name) for field in dataclasses.fields(instance)}
+    reason = rules_refusal(rules_of(instance), values)
+    if reason is not None:
+        raise ValueError(reason)
+
+
+def _shown(value: Any) -> str:
+    """A value as a user typed it: an enum by its value, a string quoted."""
+    if isinstance(value, Enum):
+        value = value.value
+    return repr(value) if isinstance(value, str) else str(value)
 
 
 def field_refusal(name: str, value: Any, default: Any, info: ParamInfo) -> str | None:

@@ -9,12 +9,12 @@ from __future__ import annotations
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import cv2
 import numpy as np
 
-from dmc_mapping.core.parameters import param, validate_fields
+from dmc_mapping.core.parameters import Rule, param, validate_fields
 
 
 class Metric(StrEnum):
@@ -48,12 +48,13 @@ class PatchNormParams:
     patch: int = param(8, "patchnorm normalisation patch (px); divides width and height.", min=2, max=128)
     clahe: bool = param(False, "patchnorm: contrast-limited histogram equalisation before the thumbnail.")
 
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("patch divides width and height (the thumbnail is a whole number of patches)", ("width", "height", "patch"),
+             lambda width, height, patch: width % patch == 0 and height % patch == 0),
+    )
+
     def validate(self) -> None:
         validate_fields(self)
-        if self.width % self.patch or self.height % self.patch:
-            raise ValueError(
-                f"patchnorm thumbnail {self.width}x{self.height} is not a whole number of {self.patch}x{self.patch} patches"
-            )
 
     @property
     def name(self) -> str:

@@ -21,8 +21,9 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from enum import StrEnum
+from typing import ClassVar
 
-from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
+from dmc_mapping.core.parameters import Rule, coerce_choices, param, validate_fields
 
 UNDEFINED_CLASS = "undefined"
 
@@ -90,6 +91,14 @@ class SamplerParams:
     dist_max: float = param(20.0, "dist_max (m): take any frame after this much path without a keyframe "
                             "(coverage); 0 disables.", min=0.0)
     distance_interval: float = param(5.0, "Keyframe spacing (m) of strategy distance.", min=0.0, min_exclusive=True)
+
+    RULES: ClassVar[tuple[Rule, ...]] = (
+        Rule("dist_min <= dist_max (a memorable frame could never be taken before the coverage one), or dist_max "
+             "0 (off)", ("dist_min", "dist_max"), lambda dist_min, dist_max: dist_max == 0.0 or dist_min <= dist_max),
+        Rule("distance_interval <= dist_max with strategy distance (dist_max would space the keyframes instead), "
+             "or dist_max 0 (off)", ("strategy", "distance_interval", "dist_max"),
+             lambda strategy, interval, dist_max: strategy != Strategy.DISTANCE or dist_max == 0.0 or interval <= dist_max),
+    )  # fmt: skip
 
     def __post_init__(self) -> None:
         # Plain strings (ROS parameters, YAML) become the enums, kept in the frozen instance.
