@@ -42,6 +42,7 @@ from std_srvs.srv import Trigger
 
 from dmc_mapping.core.descriptor_index import FAISS_INDEXES, DescriptorIndex, build_index, load_map_descriptors
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams
+from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
@@ -162,6 +163,18 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 
 #: start-up parameters: read-only on the plain node, changeable between cleanup and configure on the managed one
 START_UP = StartUpParameters(PARAMETERS)
+#: the rules between the node's own parameters (the search's and the thumbnail's come with SEARCH and PATCHNORM)
+RULES: tuple[Rule, ...] = (
+    Rule("map_frame names a frame", ("map_frame",), bool),
+    Rule(f"map_frame differs from odom_frame ({DEFAULT_ODOM_FRAME} when empty): map->odom connects two frames",
+         ("map_frame", "odom_frame"), lambda map_frame, odom_frame: map_frame != (odom_frame or DEFAULT_ODOM_FRAME)),
+    Rule(f"base_frame ({DEFAULT_BASE_FRAME} when empty) differs from map_frame and odom_frame",
+         ("base_frame", "map_frame", "odom_frame"), lambda base_frame, map_frame, odom_frame:
+         (base_frame or DEFAULT_BASE_FRAME) not in (map_frame, odom_frame or DEFAULT_ODOM_FRAME)),
+    Rule("window > 2 * exclusion + 1 keyframes, or 0 (global): a confident match needs a runner-up outside its "
+         "exclusion zone", ("window", "window_unit", "exclusion"),
+         lambda window, unit, exclusion: window == 0 or unit != "keyframes" or window > 2 * exclusion + 1),
+)  # fmt: skip
 
 
 def map_health(period: Period) -> Health | None:
@@ -216,7 +229,7 @@ class LocalizerNode(Node):
         super().__init__(node_name, **node_kwargs)
         self._stats = NodeStatistics(self, rules=(transport_health, map_health))
         self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
-                                    validate=self._refusal)  # fmt: skip
+                                    validate=self._refusal, rules=RULES)  # fmt: skip
         self._state_lock = threading.Lock()  # guards _state, _describer
         self._load_lock = threading.Lock()  # one map load at a time
         self._running = False
@@ -302,10 +315,6 @@ class LocalizerNode(Node):
             return reason
         if running and self._live and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
             return "a live map's descriptors cannot be changed at run time (its images are not kept): restart the node"
-        if not candidate["map_frame"]:
-            return "map_frame must name a frame"
-        if candidate["map_frame"] == candidate["odom_frame"]:
-            return "map_frame and odom_frame must differ: map->odom connects two frames"
         return None
 
     def _apply_parameters(self, changed: dict[str, object]) -> None:
