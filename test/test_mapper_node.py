@@ -25,6 +25,7 @@ from helpers_mapper import (
     expected_decisions,
     make_route,
     malformed_image,
+    memorability_msg,
     observation,
     odometry_for,
     odometry_msg,
@@ -454,7 +455,7 @@ def test_create_mode_refuses_an_existing_map(in_process, tmp_path) -> None:
 
 def config_params(repo_root: Path) -> SamplerParams:
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
-    return SAMPLER.build(config["dmc_mapper_node"]["ros__parameters"])
+    return SAMPLER.build(config["/**/dmc_mapper_node"]["ros__parameters"])
 
 
 def start_mapper_process(repo_root: Path, map_path: Path, log_path: Path) -> subprocess.Popen:
@@ -554,7 +555,7 @@ def stored_keyframe() -> Keyframe:
 
 def test_config_file_lists_every_parameter_with_its_default(repo_root) -> None:
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
-    listed = config["dmc_mapper_node"]["ros__parameters"]
+    listed = config["/**/dmc_mapper_node"]["ros__parameters"]
     assert set(listed) == {spec.name for spec in PARAMETERS}
     for spec in PARAMETERS:
         assert listed[spec.name] == spec.default, spec.name
@@ -600,3 +601,96 @@ def test_the_managed_mapper_follows_its_lifecycle(ros, tmp_path) -> None:
     assert again[0]["accepted"] == "true"  # a new map starts with its first frame
     assert stored(tmp_path / "second.db")[0].stamp_ns == route[8].stamp_ns
     assert len(stored(tmp_path / "first.db")) == len(first)
+
+
+# --- what /diagnostics says -----------------------------------------------------------------------
+
+
+def _classifier_state(run: InProcess, state: str) -> None:
+    """Play the scene classifier's latched ``scene_classifier/classes`` (its state as the message)."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+    from std_msgs.msg import Header
+
+    from dmc_mapping.ros.qos import latched_qos
+
+    publisher = run.player.node.create_publisher(DiagnosticArray, "/scene_classifier/classes", latched_qos())
+    status = DiagnosticStatus(name="/scene_classifier_node", message=state, values=[KeyValue(key="state", value=state)])
+    publisher.publish(DiagnosticArray(header=Header(), status=[status]))
+
+
+def test_context_off_by_design_is_ok_and_frames_do_not_wait_for_scene_results(in_process) -> None:
+    """The classifier says "context off" (no scene classes configured): frames go without a scene result and
+    without waiting for one, /diagnostics says so at OK; classes configured again make a missing result count."""
+    from dmc_mapping.ros.diagnostics import OK
+
+    run = in_process(join_timeout_s=30.0)  # a frame that waited for its scene result would time out the test
+    _classifier_state(run, "context off")
+    run.player.spin_until(lambda: run.mapper._context_off, "the classifier's state")
+    route = make_route(6)
+    odometry = odometry_samples(route)
+    decisions = []
+    for frame, samples in zip(route, per_frame(route, odometry), strict=True):
+        seen = len(run.player.received.decisions)
+        for sample in samples:
+            run.player.odom_pub.publish(odometry_msg(sample))
+        run.player.mem_pub.publish(memorability_msg(frame))
+        run.player.image_pub.publish(run.player.camera_msg(frame))
+        decisions.append(run.player.wait_decision(frame.stamp_ns, seen))
+    assert {d["missing"] for d in decisions} == {""} and all(d["message"] != "skipped" for d in decisions)
+    stats = run.mapper._stats
+    assert stats.get("decided_without_scene") == 0
+    assert (stats.health().level, stats.health().message) == (OK, "context off: no scene classes configured")
+    _classifier_state(run, "classifying")
+    run.player.spin_until(lambda: not run.mapper._context_off, "the classifier's classes")
+    assert "context off" not in stats.health().message
+
+
+def test_a_mapper_without_result_publishers_says_which_branch_is_off_at_ok(in_process) -> None:
+    """``dmc_mapper_node`` run alone (the README's first command): no scene classifier and no memorability
+    node publish, so the frames go by distance and /diagnostics says why at OK, not WARN all run."""
+    from dmc_mapping.ros.diagnostics import OK
+
+    run = in_process(join_timeout_s=0.5)
+    run.player.node.destroy_publisher(run.player.scene_pub)
+    run.player.node.destroy_publisher(run.player.mem_pub)
+    run.player.spin_until(lambda: run.mapper.count_publishers("/scene_classifier/scene") == 0
+                          and run.mapper.count_publishers("/memorability/score") == 0, "the publishers to go")
+    route = make_route(5)
+    odometry = odometry_samples(route)
+    for frame, samples in zip(route, per_frame(route, odometry), strict=True):
+        seen = len(run.player.received.decisions)
+        for sample in samples:
+            run.player.odom_pub.publish(odometry_msg(sample))
+        run.player.image_pub.publish(run.player.camera_msg(frame))
+        run.player.wait_decision(frame.stamp_ns, seen)
+    health = run.mapper._stats.health()
+    assert health.level == OK, health.message
+    assert health.message == ("context off: nothing publishes /scene_classifier/scene; memorability off: nothing "
+                              "publishes /memorability/score")  # fmt: skip
+
+
+def test_a_paused_mapper_says_it_is_paused(in_process) -> None:
+    from dmc_mapping.ros.diagnostics import OK, PAUSED
+
+    run = in_process()
+    assert run.call(SetBool, "pause", SetBool.Request(data=True)).success
+    health = run.mapper._stats.health()
+    assert health.level == OK and PAUSED.message in health.message
+    assert run.call(SetBool, "pause", SetBool.Request(data=False)).success
+    assert PAUSED.message not in run.mapper._stats.health().message
+
+
+def test_the_managed_mapper_says_its_lifecycle_state(ros, tmp_path) -> None:
+    from dmc_mapping.nodes.dmc_mapper_lifecycle_node import DmcMapperLifecycleNode
+    from dmc_mapping.ros.diagnostics import INACTIVE, UNCONFIGURED
+
+    mapper = ros.add_node(DmcMapperLifecycleNode, mapper_parameters(tmp_path / "managed.db"))
+    assert mapper._stats.health() == UNCONFIGURED  # not "no camera frame received yet": it has no subscription
+    mapper.trigger_configure()
+    assert mapper._stats.health() == INACTIVE
+    mapper.trigger_activate()
+    assert mapper._stats.health().message == "no camera frame received yet"
+    mapper.trigger_deactivate()
+    assert mapper._stats.health() == INACTIVE
+    mapper.trigger_cleanup()
+    assert mapper._stats.health() == UNCONFIGURED

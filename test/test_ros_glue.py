@@ -17,7 +17,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from dmc_mapping.core.sampling import SamplerParams, Strategy
-from dmc_mapping.ros.diagnostics import NodeStatistics, parse_float, result_array, result_values
+from dmc_mapping.ros.diagnostics import Health, NodeStatistics, parse_float, result_array, result_values
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import ImageConversionError, rgb_to_compressed, rgb_to_image
@@ -110,7 +110,7 @@ def test_dataclass_parameters_are_the_fields_declarations(node: Node) -> None:
     assert node.set_parameters([Parameter("sampler_strategy", value="distance")])[0].successful
     built = sampler.build(params.values)
     assert built == SamplerParams(strategy=Strategy.DISTANCE) and built.strategy is Strategy.DISTANCE
-    with pytest.raises(ValueError, match="b_mem"):
+    with pytest.raises(ValueError, match=r"bias: 2\.0 must lie in"):  # the node's name for the field
         sampler.build({**params.values, "bias": 2.0})
     with pytest.raises(TypeError, match="no param\\(\\) field speed"):
         DataclassParameters(SamplerParams, fields=("speed",))
@@ -342,22 +342,95 @@ def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(ro
 
 
 def test_health_levels_say_what_the_node_lacks(node: Node) -> None:
-    """STALE before any frame, an idle gauge is WARN, errors are ERROR, OK only when all is well."""
-    from dmc_mapping.ros.diagnostics import ERROR, OK, STALE, WARN, gauge_health, transport_health
+    """STALE before any frame, errors are ERROR, OK "working" only when all is well."""
+    from dmc_mapping.ros.diagnostics import ERROR, OK, STALE, transport_health
 
-    stats = NodeStatistics(node, rules=(transport_health, gauge_health("state", lambda v: v == "classifying")))
+    stats = NodeStatistics(node, rules=(transport_health,))
     assert stats.health().level == STALE
     stats.count("frames_in")
-    stats.set("state", "idle: scene_classes_dir is not set")
-    health = stats.health()
-    assert health.level == WARN and "scene_classes_dir is not set" in health.message
-    stats.set("state", "classifying")
-    assert stats.health().level == OK and stats.health().message == "working"
+    assert stats.health() == Health(OK, "working")
     stats.count("errors")
     assert stats.health().level == ERROR
     stats.publish()  # a new period: the error is in the past
     stats.count("frames_in")
     assert stats.health().level == OK
+
+
+def test_states_say_what_is_going_on_with_their_level(node: Node) -> None:
+    """A note replaces "working" at OK, a worse finding leads the message, a lifecycle state stands alone."""
+    from dmc_mapping.ros.diagnostics import (
+        CONTEXT_OFF,
+        INACTIVE,
+        OK,
+        PAUSED,
+        STALE,
+        UNCONFIGURED,
+        WARN,
+        map_too_small,
+        transport_health,
+        waiting_for_map,
+    )
+
+    stats = NodeStatistics(node, rules=(transport_health,))
+    stats.count("frames_in")
+    stats.set_state("context", CONTEXT_OFF)
+    assert stats.health() == Health(OK, "context off: no scene classes configured")
+    stats.set_state("pause", PAUSED)
+    assert stats.health().level == OK and stats.health().message == f"{CONTEXT_OFF.message}; {PAUSED.message}"
+    stats.set_state("map", map_too_small(2, 201, "a window of 100 keyframes each side"))
+    health = stats.health()
+    assert health.level == WARN and health.message.startswith("map too small for a window of 100 keyframes each side: "
+                                                              "2 keyframes, 201 needed; context off")  # fmt: skip
+    stats.set_state("lifecycle", INACTIVE)
+    assert stats.health() == INACTIVE  # requested: nothing else is said
+    stats.set_state("lifecycle", UNCONFIGURED)
+    assert stats.health().message == "unconfigured (lifecycle): waiting for configure"
+    for key in ("lifecycle", "map", "pause", "context"):
+        stats.set_state(key, None)
+    assert stats.health() == Health(OK, "working")
+    stats.set_state("map", waiting_for_map("maps/visual_map.db", "no such file"))
+    assert stats.health() == Health(WARN, "waiting for a map: maps/visual_map.db (no such file)")
+    fresh = NodeStatistics(node, rules=(transport_health,))
+    fresh.set_state("context", CONTEXT_OFF)
+    assert fresh.health().level == STALE and fresh.health().message == f"no camera frame received yet; {CONTEXT_OFF.message}"
+
+
+def test_rules_between_parameters_are_refused_with_the_reason_and_described(node: Node) -> None:
+    from dmc_mapping.core.parameters import Rule
+
+    rule = Rule("low < high", ("low", "high"), lambda low, high: low < high)
+    params = ParameterSet(node, SPECS, rules=(rule,))
+    assert node.describe_parameter("low").additional_constraints == "low < high"
+    assert "low < high" in node.describe_parameter("high").additional_constraints
+    refused = node.set_parameters([Parameter("low", value=0.95)])[0]
+    assert not refused.successful and refused.reason == "low < high (got low 0.95, high 0.9)"
+    assert node.set_parameters_atomically([Parameter("low", value=0.95), Parameter("high", value=1.5)]).successful
+    assert (params["low"], params["high"]) == (0.95, 1.5)
+    with pytest.raises(TypeError, match="does not declare: speed"):
+        ParameterSet(node, SPECS[:1], rules=(Rule("speed > 0", ("speed",), lambda speed: speed > 0),))
+
+
+def test_a_dataclass_rule_speaks_the_node_names_of_its_fields(node: Node) -> None:
+    from dmc_mapping.core.place_descriptors import PatchNormParams
+
+    patchnorm = DataclassParameters(PatchNormParams, prefix="patchnorm_")
+    assert [rule.names for rule in patchnorm.rules] == [("patchnorm_width", "patchnorm_height", "patchnorm_patch")]
+    ParameterSet(node, patchnorm.specs(), validate=_refusal_of(patchnorm))
+    assert node.describe_parameter("patchnorm_patch").additional_constraints == (
+        "patchnorm_patch divides patchnorm_width and patchnorm_height (the thumbnail is a whole number of patches)"
+    )
+    refused = node.set_parameters([Parameter("patchnorm_width", value=60)])[0]
+    assert not refused.successful
+    assert refused.reason.endswith("(got patchnorm_width 60, patchnorm_height 32, patchnorm_patch 8)")
+
+
+def test_overrides_a_node_does_not_declare_are_named(ros: RosHarness) -> None:
+    from dmc_mapping.ros.parameters import unknown_overrides
+
+    node = ros.add_node(Node, {"threshold": 0.25, "no_such_param": 3, "thresold": 0.3}, node_name="typo")
+    ParameterSet(node, SPECS)
+    assert unknown_overrides(node) == ["no_such_param", "thresold"]
+    assert node.get_parameter("threshold").value == 0.25
 
 
 def test_start_up_parameters_are_writable_only_for_a_managed_node_and_refused_while_it_runs() -> None:
@@ -370,3 +443,21 @@ def test_start_up_parameters_are_writable_only_for_a_managed_node_and_refused_wh
     assert start_up.refusal({**current, "rate": 2.0}, current) is None
     reason = start_up.refusal({**current, "image_topic": "other"}, current)
     assert reason is not None and reason.startswith("image_topic can change only while the node is unconfigured")
+
+
+def test_the_reliability_gauge_follows_a_best_effort_camera_whatever_the_transport(ros: RosHarness) -> None:
+    """Most camera drivers publish sensor-data QoS: the subscription turns best effort, and says so."""
+    from rclpy.qos import qos_profile_sensor_data
+
+    from dmc_mapping.ros.image_input import ImageInput
+
+    node = ros.node
+    stats = NodeStatistics(node)
+    frames: list[Header] = []
+    ImageInput(node, "/best_effort_cam", "raw", lambda header, rgb: frames.append(header), stats)
+    assert stats.snapshot()["image_reliability"] == "reliable"  # while no publisher is found
+    publisher = node.create_publisher(Image, "/best_effort_cam", qos_profile_sensor_data)
+    assert ros.spin_until(lambda: stats.snapshot()["image_reliability"] == "best effort", SPIN_S)
+    assert ros.spin_until(lambda: publisher.get_subscription_count() == 1, SPIN_S)
+    rgb = np.zeros((4, 4, 3), np.uint8)
+    assert ros.spin_until(lambda: publisher.publish(rgb_to_image(rgb, Header(frame_id="cam"))) or frames, SPIN_S)

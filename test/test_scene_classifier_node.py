@@ -16,11 +16,12 @@ from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
 
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.nodes.scene_classifier_node import PARAMETERS, SCENE_TOPIC, SceneClassifierNode
+from dmc_mapping.nodes.scene_classifier_node import CLASSES_TOPIC, PARAMETERS, SCENE_TOPIC, SceneClassifierNode
 from dmc_mapping.ros.conversions import ns_to_stamp
-from dmc_mapping.ros.diagnostics import result_values
+from dmc_mapping.ros.diagnostics import ERROR, OK, result_values
 from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.image_conversion import rgb_to_compressed, rgb_to_image
+from dmc_mapping.ros.qos import latched_qos
 
 pytestmark = pytest.mark.ros
 
@@ -127,6 +128,40 @@ def test_frames_are_classified_with_the_topic_contract(start, tmp_path: pathlib.
     msg = next(m for m in peer.received() if stamp_to_ns(m.header.stamp) == stamp_ns)
     assert msg.header.frame_id == "camera"
     assert peer.node._stats.get("processed") == 2
+
+
+def test_without_scene_classes_context_is_off_by_design_and_says_so_once(start, tmp_path: pathlib.Path) -> None:
+    """The default (scene_classes_dir empty): OK "context off" on /diagnostics and on the latched classes
+    topic (which a late subscriber gets, as the mapper does), frames counted and nothing published or
+    warned per frame; classes set at run time switch it on, a folder that cannot be read is an ERROR."""
+    peer = start("")
+    peer.publish(_frame(BRIGHT, 1), 1)
+    peer.wait_for(lambda: peer.node._stats.get("skipped_no_classes") >= 1, "the frame to be counted")
+    assert peer.received() == []
+    health = peer.node._stats.health()
+    assert (health.level, health.message) == (OK, "context off: no scene classes configured")
+    late = peer.ros.record_messages(DiagnosticArray, f"/{CLASSES_TOPIC}", latched_qos())
+    peer.wait_for(lambda: len(late) >= 1, "the latched classes state")
+    message, values = result_values(late.snapshot()[-1])
+    assert message == "context off" and values == {"state": "context off", "scene_classes_dir": ""}
+    assert "no_classes" not in peer.node._stats._last_warned  # said once at start-up, not per frame
+    classes_dir = _classes(tmp_path / "classes")
+    assert peer.set_parameters(scene_classes_dir=str(classes_dir))[0].successful
+    peer.wait_for(lambda: result_values(late.snapshot()[-1])[0] == "classifying", "the classes to be announced")
+    assert result_values(late.snapshot()[-1])[1] == {"state": "classifying", "scene_classes_dir": str(classes_dir),
+                                                     "class/bright": "3", "class/dark": "3"}  # fmt: skip
+    assert peer.node._stats.health().message == "working"
+    assert peer.classify(_frame(DARK, 2), 2)[0] == "dark"
+
+
+def test_configured_classes_that_cannot_be_read_are_an_error(start, tmp_path: pathlib.Path) -> None:
+    peer = start(tmp_path / "absent")
+    health = peer.node._stats.health()
+    assert health.level == ERROR and health.message.startswith("no scene classes: no usable scene classes")
+    late = peer.ros.record_messages(DiagnosticArray, f"/{CLASSES_TOPIC}", latched_qos())
+    peer.wait_for(lambda: len(late) >= 1, "the latched classes state")
+    assert late.snapshot()[-1].status[0].level == ERROR
+    assert result_values(late.snapshot()[-1])[0].startswith("idle: no usable scene classes")
 
 
 def test_compressed_transport(start, tmp_path: pathlib.Path) -> None:
@@ -245,7 +280,7 @@ def test_parameter_table_matches_the_config_file(repo_root: pathlib.Path) -> Non
     import yaml
 
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
-    section = config["scene_classifier_node"]["ros__parameters"]
+    section = config["/**/scene_classifier_node"]["ros__parameters"]
     assert section == {spec.name: spec.default for spec in PARAMETERS}
 
 

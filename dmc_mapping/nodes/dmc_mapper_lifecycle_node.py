@@ -11,6 +11,7 @@ from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
 from dmc_mapping.core.visual_map import MapStoreError
 from dmc_mapping.nodes.dmc_mapper_node import NODE_NAME, DmcMapperNode
+from dmc_mapping.ros.diagnostics import INACTIVE, UNCONFIGURED
 from dmc_mapping.ros.node_main import run_node
 
 
@@ -29,18 +30,22 @@ class DmcMapperLifecycleNode(DmcMapperNode, LifecycleNode):
             self.get_logger().error(f"cannot configure: {error}")
             return TransitionCallbackReturn.FAILURE
         self._paused = True
+        self._stats.set_state("lifecycle", INACTIVE)
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
         self._paused = False
+        self._stats.set_state("lifecycle", None)
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
         self._paused = True
+        self._stats.set_state("lifecycle", INACTIVE)
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: State) -> TransitionCallbackReturn:
         self._stop()
+        self._stats.set_state("lifecycle", UNCONFIGURED)
         return TransitionCallbackReturn.SUCCESS
 
     def on_shutdown(self, state: State) -> TransitionCallbackReturn:

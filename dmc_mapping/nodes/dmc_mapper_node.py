@@ -10,6 +10,11 @@ An accepted keyframe is written to the map store first and announced afterwards,
 this node publishes as accepted is already durable on disk. Every frame that comes in gets exactly
 one message on ``visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
 what lets a bag replay run in lock-step with the mapper. Every name is relative (``__ns`` moves them).
+
+Context is off by design when the scene classifier says so on its latched ``scene_classifier/classes``
+(no ``scene_classes_dir``: the default): frames then do not wait for scene results, and /diagnostics
+says "context off" at OK. A result channel nobody publishes is off too (the mapper run alone); only
+results that should come and do not are a warning.
 """
 
 from __future__ import annotations
@@ -32,6 +37,7 @@ from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
 from dmc_mapping.core.map_views import UNCLASSIFIED
+from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.sampling import (
     Decision,
     KeyframeSampler,
@@ -49,15 +55,20 @@ from dmc_mapping.core.visual_map import (
 )
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
+    CONTEXT_OFF,
     ERROR,
+    OK,
+    UNCONFIGURED,
     WARN,
     Health,
     NodeStatistics,
     Period,
+    combined,
     result_array,
     result_values,
     transport_health,
 )
+from dmc_mapping.ros.diagnostics import PAUSED as PAUSED_STATE
 from dmc_mapping.ros.frame_worker import OrderedWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
@@ -65,7 +76,7 @@ from dmc_mapping.ros.map_topics import MapTopics
 from dmc_mapping.ros.mapper_results import MemorabilityResult, SceneResult, memorability_result, scene_result
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
-from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS
+from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
 from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
@@ -94,6 +105,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("scene_topic", "scene_classifier/scene", "Per-frame scene results (DiagnosticArray).", read_only=True),
     ParamSpec("memorability_topic", "memorability/score", "Per-frame memorability results (DiagnosticArray).",
               read_only=True),
+    ParamSpec("scene_classes_topic", "scene_classifier/classes", "The scene classifier's latched state: 'context "
+              "off' (no scene classes configured) means frames do not wait for scene results.", read_only=True),
     # --- map store ---
     ParamSpec("map_path", "maps/visual_map.db", "SQLite map store written keyframe by keyframe.", read_only=True),
     ParamSpec("save_path", "", "Where ~/save_map writes a consistent copy of the map (SQLite backup, while "
@@ -138,6 +151,11 @@ PARAMETERS: tuple[ParamSpec, ...] = (
 )  # fmt: skip
 #: what the map and the subscriptions are made from: fixed while the node maps
 START_UP = StartUpParameters(PARAMETERS)
+#: the rules between the node's own parameters (Algorithm 1's come with SAMPLER)
+RULES: tuple[Rule, ...] = (
+    Rule("join_pose_wait_s <= join_timeout_s (a frame waits for odometry within its timeout)",
+         ("join_pose_wait_s", "join_timeout_s"), lambda pose_wait, timeout: pose_wait <= timeout),
+)
 
 
 @dataclass(frozen=True)
@@ -163,12 +181,15 @@ class DmcMapperNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self, rules=(transport_health, mapper_health))
+        self._stats = NodeStatistics(self, rules=(transport_health, mapper_health, self._inputs_health))
         self._running = False
+        self._context_off = False  # the scene classifier has no scene classes configured
         self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
-                                    validate=self._refusal)  # fmt: skip
+                                    validate=self._refusal, rules=RULES)  # fmt: skip
         if not self.MANAGED:
             self._start()
+        else:
+            self._stats.set_state("lifecycle", UNCONFIGURED)
 
     def _start(self) -> None:
         """Open the map and make the node's entities (at construction, or on configure)."""
@@ -177,7 +198,7 @@ class DmcMapperNode(Node):
         self._trajectory = Trajectory(max_jump_m=float(values["max_jump_m"]))
         self._join: StampJoin[CameraFrame] = StampJoin(
             self._trajectory,
-            self._required_channels(values),
+            self._required_channels(values, self._context_off),
             max_frames=int(values["join_max_frames"]),
             timeout_s=float(values["join_timeout_s"]),
             pose_wait_s=float(values["join_pose_wait_s"]),
@@ -210,6 +231,8 @@ class DmcMapperNode(Node):
             self.create_subscription(DiagnosticArray, str(values["scene_topic"]), self._on_scene, RESULT_QOS),
             self.create_subscription(DiagnosticArray, str(values["memorability_topic"]), self._on_memorability,
                                      RESULT_QOS),
+            self.create_subscription(DiagnosticArray, str(values["scene_classes_topic"]), self._on_scene_classes,
+                                     latched_qos()),
         ]  # fmt: skip
         self._map_services = [
             self.create_service(Trigger, "~/save_map", self._on_save_map),
@@ -237,10 +260,13 @@ class DmcMapperNode(Node):
     # --- parameters -----------------------------------------------------------------------
 
     @staticmethod
-    def _required_channels(values: dict[str, object]) -> frozenset[Channel]:
+    def _required_channels(values: dict[str, object], context_off: bool) -> frozenset[Channel]:
+        """The results a frame waits for: the strategy's, less the scene when context is off by design
+        (all of them under ``require_all_results``)."""
         if values["require_all_results"]:
             return frozenset(Channel)
-        return required_channels(str(values["strategy"]))
+        required = required_channels(str(values["strategy"]))
+        return required - {Channel.SCENE} if context_off else required
 
     def _refusal(self, candidate: dict[str, object]) -> str | None:
         try:
@@ -257,7 +283,7 @@ class DmcMapperNode(Node):
         values = self._params.values
         if changed.keys() & SAMPLER.parameter_names:
             self._sampler.params = SAMPLER.build(values)
-        self._join.required = self._required_channels(values)
+        self._join.required = self._required_channels(values, self._context_off)
         self._join.timeout_s = float(values["join_timeout_s"])
         self._join.pose_wait_s = float(values["join_pose_wait_s"])
         self._join.max_frames = int(values["join_max_frames"])
@@ -342,6 +368,43 @@ class DmcMapperNode(Node):
 
     def _on_memorability(self, msg: DiagnosticArray) -> None:
         self._on_result(Channel.MEMORABILITY, msg, memorability_result)
+
+    def _on_scene_classes(self, msg: DiagnosticArray) -> None:
+        """The scene classifier's latched state: context off by design stops frames waiting for scene results."""
+        try:
+            state, _ = result_values(msg)
+        except ValueError:
+            return
+        context_off = state == "context off"
+        if context_off == self._context_off:
+            return
+        self._context_off = context_off
+        source = msg.status[0].name
+        if context_off:
+            self.get_logger().info(f"{CONTEXT_OFF.message} ({source}): keyframes are chosen without context")
+        else:
+            self.get_logger().info(f"context on: {source} {state}")
+        self._join.required = self._required_channels(self._params.values, context_off)
+        self._drain()  # frames waiting for a scene result that will not come go now
+
+    def _inputs_health(self, period: Period) -> Health | None:
+        """What the inputs say: paused, context off by design, a result channel nobody publishes (off,
+        OK: the mapper was started without that node) or one whose results do not come (WARN)."""
+        if not self._running:
+            return None
+        findings = [PAUSED_STATE] if self._paused else []
+        topics = {Channel.SCENE: str(self._params["scene_topic"]),
+                  Channel.MEMORABILITY: str(self._params["memorability_topic"])}  # fmt: skip
+        for channel in Channel:
+            if channel is Channel.SCENE and self._context_off:
+                findings.append(CONTEXT_OFF)
+            elif count := period.deltas.get(f"decided_without_{channel}", 0):
+                if self.count_publishers(topics[channel]):
+                    findings.append(Health(WARN, f"{count} frames decided without a {channel} result"))
+                else:
+                    findings.append(Health(OK, f"{'context' if channel is Channel.SCENE else channel} off: nothing "
+                                               f"publishes {self.resolve_topic_name(topics[channel])}"))  # fmt: skip
+        return combined(findings) if findings else None
 
     def _on_result(self, channel: Channel, msg: DiagnosticArray, parse) -> None:
         """A result checked at the boundary (``bad_<channel>_result``, logged at most every few seconds)."""
@@ -626,17 +689,14 @@ def reset_backup_path(map_path: Path) -> Path:
 
 
 def mapper_health(period: Period) -> Health | None:
-    """The mapper's own findings: write failures are errors; a busy map, degraded decisions and
-    join timeouts are warnings."""
+    """The mapper's findings about its map and poses: write failures are errors; a busy map and frames
+    without odometry are warnings (the result channels are the node's ``_inputs_health``)."""
     deltas = period.deltas
     if deltas.get(f"skipped_{MAP_WRITE_FAILED}", 0):
         return Health(ERROR, f"{deltas[f'skipped_{MAP_WRITE_FAILED}']} keyframes could not be written")
     findings = []
     if deltas.get(f"skipped_{MAP_BUSY}", 0):
         findings.append(f"map file busy: {deltas[f'skipped_{MAP_BUSY}']} frames answered {MAP_BUSY}")
-    for channel in Channel:
-        if count := deltas.get(f"decided_without_{channel}", 0):
-            findings.append(f"{count} frames decided without a {channel} result")
     if count := deltas.get(f"skipped_{SkipReason.NO_POSE}", 0):
         findings.append(f"{count} frames without odometry")
     return Health(WARN, "; ".join(findings)) if findings else None

@@ -25,10 +25,20 @@ from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
 from dmc_mapping.core.memorability import Detector, MemorabilityParams, score_frame
+from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, device_refusal, is_cuda
-from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
+from dmc_mapping.ros.diagnostics import (
+    OK,
+    WARN,
+    Health,
+    NodeStatistics,
+    Period,
+    combined,
+    result_array,
+    transport_health,
+)
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
@@ -84,6 +94,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "(a looped bag): the odometry buffer restarts.", min=0.1, max=1.0e6),
 )  # fmt: skip
 
+#: the rules between the node's own parameters (the scoring's and HOG's come with MEMORABILITY and HOG)
+RULES: tuple[Rule, ...] = (
+    Rule("detector torchvision needs detector_weights (a weights file; nothing is downloaded)",
+         ("detector", "detector_weights"), lambda detector, weights: detector != "torchvision" or bool(weights)),
+)
+
 #: parameters whose change means the ResMem model or the detector must be rebuilt
 _RESMEM_KEYS = ("device", "threads", "resmem_checkpoint", "inference_backend", "precision")
 _DETECTOR_KEYS = ("detector", "detector_weights", "detector_arch", "detector_score_threshold", "device",
@@ -91,14 +107,12 @@ _DETECTOR_KEYS = ("detector", "detector_weights", "detector_arch", "detector_sco
 
 
 def parameter_refusal(values: Mapping[str, object]) -> str | None:
-    """Cross-field rules: a reason to refuse the candidate values, or None."""
+    """What ``RULES`` cannot say: a reason to refuse the candidate values, or None."""
     try:
         MEMORABILITY.build(values)
         HOG.build(values)
     except ValueError as error:
         return str(error)
-    if values["detector"] == "torchvision" and not str(values["detector_weights"]):
-        return "detector torchvision needs detector_weights (a weights file; nothing is downloaded)"
     if (reason := device_refusal(str(values["device"]))) is not None:
         return reason
     if is_cuda(str(values["device"])):
@@ -113,6 +127,18 @@ def _staging_key(component: str, values: Mapping[str, object]) -> tuple:
     """A staged model is used only for the very values it was built from."""
     keys = _RESMEM_KEYS if component == "resmem" else _DETECTOR_KEYS
     return (component, *(str(values[key]) for key in keys))
+
+
+def component_health(period: Period) -> Health | None:
+    """A component off by its weight (or ``detector: none``) is a choice, said at OK; off because its
+    model could not be built is degraded (WARN)."""
+    findings = []
+    for key, name in (("memorability_component", "ResMem"), ("staticity_component", "staticity")):
+        value = str(period.values.get(key, "on"))
+        if value != "on":
+            chosen = value.endswith((" is 0", "detector is none"))
+            findings.append(Health(OK if chosen else WARN, f"{name} {value}"))
+    return combined(findings) if findings else None
 
 
 class ComponentError(RuntimeError):
@@ -151,16 +177,14 @@ class MemorabilityNode(Node):
         """``memorability_model`` / ``detector`` replace the ones the parameters would build (for
         tests and for applications that bring their own); the parameters then do not rebuild them."""
         super().__init__(node_name, **node_kwargs)
-        # a component off by its weight is a choice; off because its model failed is degraded
-        wanted = lambda v: v == "on" or v.endswith((" is 0", "detector is none"))  # noqa: E731
-        self._stats = NodeStatistics(self, rules=(transport_health, gauge_health("memorability_component", wanted),
-                                                  gauge_health("staticity_component", wanted)))  # fmt: skip
+        self._stats = NodeStatistics(self, rules=(transport_health, component_health))
         self._injected_resmem = memorability_model
         self._injected_detector = detector
         self._lock = threading.Lock()
         self._changed: set[str] = {"*"}  # parameters changed since the worker last built its components
         self._staged: dict[tuple, object] = {}  # models built while a parameter change was checked, by their values
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters)
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters,
+                                    rules=RULES)  # fmt: skip
         values = self._params.values
         self._odometry = OdometryTracker(self._stats, lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._components = Components(None, None, None)

@@ -7,8 +7,14 @@ classes are read from ``scene_classes_dir/<class>/*`` at start-up and by ``~/rel
 (std_srvs/Trigger). The trunk pass comes from the shared inference engine keyed by (stamp, frame
 id), so in one process with the memorability node a frame's ResNet-152 runs once. Frames wait in a
 latest-only queue (drops counted on /diagnostics); with ``min_process_distance`` > 0, frames taken
-closer than that to the last processed one are skipped. Without usable classes the node stays up,
-logs why, and publishes nothing until a reload succeeds.
+closer than that to the last processed one are skipped.
+
+``scene_classifier/classes`` (latched) says what the node classifies into, so the mapper knows
+whether to wait for scene results: ``context off`` when ``scene_classes_dir`` is empty (the
+default: the package ships no real example images, so there is no class to classify into; said
+once at start-up and on /diagnostics as OK), the classes when they are loaded, ``idle`` with the
+reason when configured classes cannot be used (ERROR). Without usable classes the node stays up and
+publishes no scene result until a reload succeeds.
 """
 
 from __future__ import annotations
@@ -26,6 +32,7 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
+from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.scene_retrieval import (
     ReferenceClasses,
     RetrievalParams,
@@ -36,18 +43,32 @@ from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal, is_cuda
-from dmc_mapping.ros.diagnostics import NodeStatistics, gauge_health, result_array, transport_health
+from dmc_mapping.ros.diagnostics import (
+    CONTEXT_OFF,
+    ERROR,
+    OK,
+    Health,
+    NodeStatistics,
+    result_array,
+    transport_health,
+)
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS
+from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "scene_classifier_node"
 SCENE_TOPIC = "scene_classifier/scene"
+#: the classes the node classifies into, latched: one message per change (``class_state_array``)
+CLASSES_TOPIC = "scene_classifier/classes"
+#: the ``state`` value of a classifier without classes because none are configured
+CONTEXT_OFF_STATE = "context off"
+#: ... with classes
+CLASSIFYING_STATE = "classifying"
 #: reference images embedded per trunk call
 REFERENCE_BATCH = 8
 
@@ -92,6 +113,13 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     *RETRIEVAL.specs(),
 )  # fmt: skip
 
+#: the rules between the node's own parameters (the classification rule's come with RETRIEVAL)
+RULES: tuple[Rule, ...] = (
+    Rule(f"a {TORCHVISION_PREFIX}<arch> backbone needs checkpoint_path (nothing is downloaded)",
+         ("backbone", "checkpoint_path"), lambda backbone, checkpoint: not backbone.startswith(TORCHVISION_PREFIX)
+         or bool(checkpoint)),
+)  # fmt: skip
+
 #: parameters whose change means the backbone/head must be rebuilt and the references re-embedded
 _MODEL_KEYS = frozenset({"backbone", "checkpoint_path", "head_path", "preprocessing", "device", "threads",
                          "inference_backend", "precision"})
@@ -102,17 +130,14 @@ _RULE_KEYS = RETRIEVAL.parameter_names
 
 
 def parameter_refusal(values: Mapping[str, object]) -> str | None:
-    """Cross-field rules: a reason to refuse the candidate values, or None."""
+    """What ``RULES`` cannot say: a reason to refuse the candidate values, or None."""
     try:
         RETRIEVAL.build(values)
     except ValueError as error:
         return str(error)
     backbone = str(values["backbone"])
-    torchvision = backbone.startswith(TORCHVISION_PREFIX)
-    if backbone not in BACKBONE_NAMES and not torchvision:
+    if backbone not in BACKBONE_NAMES and not backbone.startswith(TORCHVISION_PREFIX):
         return f"backbone must be one of {', '.join(BACKBONE_NAMES)} or {TORCHVISION_PREFIX}<arch>, not {backbone!r}"
-    if torchvision and not str(values["checkpoint_path"]):
-        return f"backbone {backbone} needs checkpoint_path (nothing is downloaded)"
     if (reason := device_refusal(str(values["device"]))) is not None:
         return reason
     if is_cuda(str(values["device"])):
@@ -147,10 +172,12 @@ class SceneClassifierNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
         super().__init__(node_name, **node_kwargs)
-        self._stats = NodeStatistics(self, rules=(transport_health, gauge_health("state", lambda v: v == "classifying")))
+        self._stats = NodeStatistics(self, rules=(transport_health,))
+        self._classes_pub = self.create_publisher(DiagnosticArray, CLASSES_TOPIC, latched_qos())
         self._lock = threading.Lock()  # guards the state below, shared by executor and worker threads
         self._staged: tuple[dict[str, object], _Staged] | None = None  # built by a checked parameter change
-        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters)
+        self._params = ParameterSet(self, PARAMETERS, on_change=self._on_parameters, validate=self._check_parameters,
+                                    rules=RULES)  # fmt: skip
         values = self._params.values
         self._odometry = OdometryTracker(self._stats, lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
         self._model: Model | None = None
@@ -168,11 +195,17 @@ class SceneClassifierNode(Node):
         SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         # Its own group: with a multi-threaded executor a reload does not hold up image callbacks.
         self.create_service(Trigger, "~/reload_classes", self._on_reload, callback_group=MutuallyExclusiveCallbackGroup())
-        classes = self._classifier.classes if self._classifier is not None else ()
-        self.get_logger().info(
-            f"classifying {values['image_topic']} ({values['image_transport']}) onto {SCENE_TOPIC} with "
-            f"{values['backbone']}: {len(classes)} classes {list(classes)}"
-        )
+        if self._classifier is not None:
+            self.get_logger().info(
+                f"classifying {values['image_topic']} ({values['image_transport']}) onto {SCENE_TOPIC} with "
+                f"{values['backbone']}: {len(self._classifier.classes)} classes {list(self._classifier.classes)}"
+            )
+        elif not str(values["scene_classes_dir"]):
+            self.get_logger().info(
+                f"{CONTEXT_OFF.message}: frames are not classified and the mapper decides without context. To "
+                "classify, make a class folder (from a labelled bag: dmc-mapping scene-classes BAG --out DIR), "
+                "then set scene_classes_dir and call ~/reload_classes"
+            )
 
     # --- parameters, model, references ------------------------------------------------------
 
@@ -226,9 +259,17 @@ class SceneClassifierNode(Node):
         with self._lock:
             self._model, self._references, self._classifier = model, references, classifier
         self._stats.set("classes", len(classifier.classes) if classifier else 0)
-        if classifier is None and not error:
-            error = "scene_classes_dir is not set: set it and call ~/reload_classes"
-        self._stats.set("state", "classifying" if classifier else f"idle: {error}")
+        if classifier is not None:
+            state, health = CLASSIFYING_STATE, None
+        elif not error and not str(self._params["scene_classes_dir"]):
+            state, health = CONTEXT_OFF_STATE, CONTEXT_OFF
+        else:
+            state, health = f"idle: {error}", Health(ERROR, f"no scene classes: {error}")
+        self._stats.set("state", state)
+        self._stats.set_state("classes", health)
+        header = Header(stamp=self.get_clock().now().to_msg())
+        self._classes_pub.publish(class_state_array(header, self.get_fully_qualified_name(), state, references,
+                                                    str(self._params["scene_classes_dir"])))  # fmt: skip
 
     def _start(self) -> None:
         """Build what the start-up parameters name; a failure leaves the node idle, with the reason."""
@@ -307,7 +348,8 @@ class SceneClassifierNode(Node):
             model, classifier = self._model, self._classifier
         if model is None or classifier is None:
             self._stats.count("skipped_no_classes")
-            self._stats.warn_throttled("no_classes", "no scene classes loaded: frames are not classified")
+            if str(self._params["scene_classes_dir"]):  # configured classes that failed; off by design is said once
+                self._stats.warn_throttled("no_classes", "no scene classes loaded: frames are not classified")
             return
         try:
             result = classifier.classify(model.embed_frame(frame.header, frame.rgb))
@@ -325,6 +367,16 @@ class SceneClassifierNode(Node):
     def destroy_node(self) -> None:
         self._worker.stop()
         super().destroy_node()
+
+
+def class_state_array(header: Header, name: str, state: str, references: ReferenceClasses | None,
+                      scene_classes_dir: str) -> DiagnosticArray:  # fmt: skip
+    """``scene_classifier/classes``: the state (``classifying``, ``context off``, ``idle: <why>``, ERROR)
+    as the message, ``class/<name>`` = its reference count for every class, and the folder they came from."""
+    values: dict[str, object] = {"state": state, "scene_classes_dir": scene_classes_dir}
+    if state == CLASSIFYING_STATE and references is not None:
+        values.update({f"class/{label}": count for label, count in references.counts().items()})
+    return result_array(header, name, state, values, ERROR if state.startswith("idle") else OK)
 
 
 def main(args: list[str] | None = None) -> int:

@@ -2,6 +2,13 @@
 
 Per-frame results (scene class, memorability, decisions, matches) travel as one
 ``DiagnosticStatus`` of key/value strings, so any ROS tool can read them without custom messages.
+
+A node's status says what is going on in one vocabulary (docs/design.md, "/diagnostics"): OK
+"working"; OK with a note when the node works as configured but not in full (``CONTEXT_OFF``, a
+component switched off); a state it was asked for (``PAUSED``, and the lifecycle's ``INACTIVE`` and
+``UNCONFIGURED``, which stand alone: the node does not work by request); WARN degraded or losing
+frames; ERROR failing; STALE no input. ``waiting_for_map`` and ``map_too_small`` are the
+localizer's.
 """
 
 from __future__ import annotations
@@ -32,10 +39,30 @@ DROP_SHARE_WARN = 0.5
 
 @dataclass(frozen=True)
 class Health:
-    """One finding about a node's state for /diagnostics: its level and a short human line."""
+    """One finding about a node's state for /diagnostics: its level and a short human line. An OK
+    finding is a note (the message says it instead of "working"); an ``alone`` one is a state the node
+    is in by request, and while it holds it is the whole status (no rule's finding is added)."""
 
     level: bytes
     message: str
+    alone: bool = False
+
+
+#: the states every node names alike (levels: a requested state is OK, being unable to work is not)
+PAUSED = Health(OK, "paused (~/pause): frames are counted, not decided")
+INACTIVE = Health(OK, "inactive (lifecycle): waiting for activate; frames are not processed", alone=True)
+UNCONFIGURED = Health(OK, "unconfigured (lifecycle): waiting for configure", alone=True)
+CONTEXT_OFF = Health(OK, "context off: no scene classes configured")
+
+
+def waiting_for_map(source: str, why: str = "", level: bytes = WARN) -> Health:
+    """A node that needs a map and has none yet (missing, empty, unreadable): it retries."""
+    return Health(level, f"waiting for a map: {source}" + (f" ({why})" if why else ""))
+
+
+def map_too_small(keyframes: int, needed: int, what: str, level: bytes = WARN) -> Health:
+    """A map with fewer keyframes than the search needs (``what``: "a window of 100 keyframes")."""
+    return Health(level, f"map too small for {what}: {keyframes} keyframes, {needed} needed")
 
 
 @dataclass(frozen=True)
@@ -51,19 +78,6 @@ class Period:
 
 #: a node's own rule: None when it has nothing to say
 HealthRule = Callable[[Period], Health | None]
-
-
-def gauge_health(key: str, ok: Callable[[str], bool], level: bytes = WARN) -> HealthRule:
-    """A rule on a text gauge the node sets (``state``, ``memorability_component``, ...): the gauge's
-    own text at ``level`` whenever ``ok`` refuses it, e.g. ``idle: scene_classes_dir is not set``."""
-
-    def rule(period: Period) -> Health | None:
-        value = period.values.get(key)
-        if value is None or ok(str(value)):
-            return None
-        return Health(level, f"{key} {value}")
-
-    return rule
 
 
 def transport_health(period: Period) -> Health | None:
@@ -84,6 +98,21 @@ def transport_health(period: Period) -> Health | None:
     if deltas.get("skipped_bad_image", 0):
         return Health(WARN, f"{deltas['skipped_bad_image']} bad images skipped")
     return None
+
+
+def combined(findings: list[Health]) -> Health:
+    """One status from a period's findings: a state that stands alone if there is one, else the most
+    severe level with every message, the most severe first; OK "working" when there are none."""
+    alone = [finding for finding in findings if finding.alone]
+    if alone:
+        return alone[0]
+    if not findings:
+        return Health(OK, "working")
+    worst = max(_SEVERITY[f.level] for f in findings)
+    return Health(
+        next(f.level for f in findings if _SEVERITY[f.level] == worst),
+        "; ".join(dict.fromkeys(f.message for f in sorted(findings, key=lambda f: -_SEVERITY[f.level]))),
+    )
 
 
 def format_value(value: object) -> str:
@@ -132,10 +161,11 @@ class NodeStatistics:
     """
 
     def __init__(self, node: Node, period_s: float = 1.0, rules: tuple[HealthRule, ...] = (transport_health,)) -> None:
-        """``rules`` judge each period; the most severe finding is the status's level and message
-        (OK "working" when none has anything to say)."""
+        """``rules`` judge each period; the most severe finding is the status's level and its message
+        leads (OK "working" when none has anything to say); ``set_state`` adds the node's own states."""
         self._node = node
         self._rules = list(rules)
+        self._states: dict[str, Health] = {}
         self._lock = threading.Lock()
         self._counters: Counter[str] = Counter()
         self._counters_at_period_start: Counter[str] = Counter()
@@ -166,6 +196,14 @@ class NodeStatistics:
         with self._lock:
             return self._counters[key]
 
+    def set_state(self, key: str, state: Health | None) -> None:
+        """A state of the node under ``key`` ("lifecycle", "context", ...) until replaced or cleared (None)."""
+        with self._lock:
+            if state is None:
+                self._states.pop(key, None)
+            else:
+                self._states[key] = state
+
     def snapshot(self) -> dict[str, object]:
         """Counters, gauges and the latency/rate of the current period, without resetting anything."""
         with self._lock:
@@ -186,15 +224,10 @@ class NodeStatistics:
             deltas = {key: count - self._counters_at_period_start[key] for key, count in self._counters.items()}
             seconds = max(now - self._period_start, 1e-9)
             since_input = None if self._last_input_s is None else now - self._last_input_s
+            states = list(self._states.values())
         period = Period(values, deltas, seconds, since_input)
-        findings = [finding for rule in self._rules if (finding := rule(period)) is not None]
-        if not findings:
-            return Health(OK, "working")
-        worst = max(_SEVERITY[f.level] for f in findings)
-        return Health(
-            next(f.level for f in findings if _SEVERITY[f.level] == worst),
-            "; ".join(f.message for f in sorted(findings, key=lambda f: -_SEVERITY[f.level])),
-        )
+        findings = [finding for rule in self._rules if (finding := rule(period)) is not None] + states
+        return combined(findings)
 
     def publish(self) -> None:
         health = self.health()

@@ -155,7 +155,7 @@ class ImageInput:
             lambda msg, info: self._on_message(transport, msg, info),
             IMAGE_DEPTH,
             on_change=self._node.get_logger().info,
-            on_publishers=self._choose_transport if self.transport == "auto" else None,
+            on_publishers=self._choose_transport,  # the gauges follow reliability changes for every transport
         )
 
     def _choose_transport(self) -> None:
