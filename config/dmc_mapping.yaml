@@ -1,8 +1,11 @@
 # Parameters of every dmc_mapping node, in the form `ros2 run ... --ros-args --params-file` and
 # `dmc-mapping run --params-file` read. Each value is the node's default unless noted.
+# A section keyed `/**/<node>` applies to that node in any namespace (`-r __ns:=/robot1`, the launch
+# file's namespace); a plain `<node>:` key applies only to a node without one (rcl matches the fully
+# qualified name). `/robot1/<node>:` applies in /robot1 only.
 
 # scene_classifier_node: BEGIN
-scene_classifier_node:
+/**/scene_classifier_node:
   ros__parameters:
     # --- inputs (read only: subscribed once at start-up) ---
     image_topic: camera/image_raw         # camera input (relative: follows the namespace)
@@ -12,7 +15,8 @@ scene_classifier_node:
     min_process_distance: 0.0             # m; skip frames closer than this to the last processed one (0: all)
     time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
     # --- reference classes (re-read by ~/reload_classes) ---
-    scene_classes_dir: ""                 # folder of <class>/*.png|jpg; empty: idle until set and reloaded
+    scene_classes_dir: ""                 # folder of <class>/*.png|jpg (dmc-mapping scene-classes BAG --out DIR makes one);
+                                          # empty: context off (no example images ship with the package); ~/reload_classes re-reads
     # --- embedding (a change rebuilds the model and re-embeds the references) ---
     backbone: resnet152_imagenet          # resnet152_imagenet (resmem's weights) | torchvision:<arch> | tiny (tests)
     checkpoint_path: ""                   # weights of a torchvision:<arch> backbone (never downloaded)
@@ -31,7 +35,7 @@ scene_classifier_node:
 # scene_classifier_node: END
 
 # memorability_node: BEGIN
-memorability_node:
+/**/memorability_node:
   ros__parameters:
     image_topic: camera/image_raw         # camera input (relative: follows the namespace) (read only)
     image_transport: auto                 # auto (whichever has publishers) | raw | compressed
@@ -61,7 +65,7 @@ memorability_node:
 # memorability_node: END
 
 # dmc_mapper_node: BEGIN
-dmc_mapper_node:
+/**/dmc_mapper_node:
   ros__parameters:
     # --- inputs (read-only: subscribed once at start-up; names are relative to the node's namespace) ---
     image_topic: camera/image_raw             # camera topic; compressed transport reads <topic>/compressed
@@ -70,6 +74,7 @@ dmc_mapper_node:
     odom_topic: odom                          # nav_msgs/Odometry, interpolated at each image stamp
     scene_topic: scene_classifier/scene       # per-frame scene results (DiagnosticArray, image stamp)
     memorability_topic: memorability/score    # per-frame memorability results (DiagnosticArray, image stamp)
+    scene_classes_topic: scene_classifier/classes  # the classifier's latched state: "context off" = frames do not wait for scene results
     # --- map store (read-only) ---
     map_path: maps/visual_map.db              # SQLite map store; each keyframe is committed before it is announced
     save_path: ""                             # ~/save_map writes a consistent copy here; "": checkpoint map_path
@@ -103,7 +108,7 @@ dmc_mapper_node:
 # dmc_mapper_node: END
 
 # localizer_node: BEGIN
-localizer_node:
+/**/localizer_node:
   ros__parameters:
     # --- the map ---
     map_path: maps/visual_map.db              # map store to localize against; ~/reload_map re-reads it

@@ -6,13 +6,16 @@
 
 Every topic of the nodes is relative, so ``namespace`` moves all of them (``/robot1/camera/image_raw``,
 ``/robot1/visual_map/keyframes``, ...). ``map_path`` is the one map of the mapper and the localizer.
-An argument left empty keeps the params file's value. With ``managed:=true`` the mapper is a
-and the localizer are lifecycle nodes that wait, unconfigured, for a lifecycle manager (nav2's
+Every argument but ``managed`` defaults to empty, and an empty argument keeps the params file's
+value (the node's own default where the file has none). With ``managed:=true`` the mapper and the
+localizer are lifecycle nodes that wait, unconfigured, for a lifecycle manager (nav2's
 ``lifecycle_manager`` with ``node_names: [dmc_mapper_node, localizer_node]``, or ``ros2 lifecycle
 set``) to configure and activate them; the scene classifier and memorability nodes start as usual.
 
-The params file's node sections are read here and handed to each node as its own parameters, so a
-file keyed by plain node names (``dmc_mapper_node:``) also applies inside a namespace.
+The params file's node sections are read here as rcl reads them (``/**/dmc_mapper_node:`` in any
+namespace, ``/robot1/dmc_mapper_node:`` in /robot1, later sections winning) and handed to each node as
+its own parameters; a plain ``dmc_mapper_node:`` key is read as ``/**/dmc_mapper_node:``, so a file
+keyed by node names also applies inside a namespace.
 
 Each node runs in its own process, so each computes its own backbone pass; ``dmc-mapping run``
 puts them in one process with one shared inference engine instead.
@@ -23,7 +26,6 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 
-import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch.actions import DeclareLaunchArgument, GroupAction, OpaqueFunction
 from launch.launch_context import LaunchContext
@@ -31,6 +33,8 @@ from launch.launch_description import LaunchDescription
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node, PushRosNamespace
 from launch_ros.parameter_descriptions import ParameterValue
+
+from dmc_mapping.ros.parameters import file_parameters, for_any_namespace, read_params_file
 
 PACKAGE = "dmc_mapping"
 NODES = ("scene_classifier_node", "memorability_node", "dmc_mapper_node", "localizer_node")
@@ -51,8 +55,9 @@ ARGUMENTS = {
     "scene_classes_dir": ("", "folder of <class>/*.png|jpg reference images; empty: the params file's"),
     "image_topic": ("", "camera topic, relative to the namespace (e.g. camera/image_raw); empty: the params file's"),
     "odom_topic": ("", "odometry topic (e.g. odom); empty: the params file's"),
-    "image_transport": ("auto", "auto (whichever of raw or compressed has publishers) | raw | compressed"),
-    "use_sim_time": ("false", "follow /clock (bag replay)"),
+    "image_transport": ("", "auto (whichever of raw or compressed has publishers) | raw | compressed; empty: the "
+                        "params file's (auto by default)"),
+    "use_sim_time": ("", "true: follow /clock (bag replay); empty: the params file's (false by default)"),
     "managed": ("false", "true: the mapper and the localizer as lifecycle nodes"),
 }
 #: parameters set from the launch argument of the same name, when it is not empty, per node
@@ -72,30 +77,22 @@ def is_true(value: str) -> bool:
     return lowered in ("true", "1", "yes")
 
 
-def file_parameters(params: Mapping[str, object], node: str, namespace: str) -> dict[str, object]:
-    """The ``ros__parameters`` a params file gives ``node`` in ``namespace``, as rcl would match them:
-    ``/**`` first, then ``/**/node``, ``node`` / ``/node``, and the fully qualified name last (wins)."""
+def fully_qualified_name(node: str, namespace: str) -> str:
     relative_namespace = namespace.strip("/")
-    full_name = f"/{relative_namespace}/{node}" if relative_namespace else f"/{node}"
-    keys = ("/**", f"/**/{node}", node, f"/{node}", full_name)
-    merged: dict[str, object] = {}
-    for key in dict.fromkeys(keys):
-        section = params.get(key)
-        if isinstance(section, Mapping):
-            merged.update(section.get("ros__parameters") or {})
-    return merged
+    return f"/{relative_namespace}/{node}" if relative_namespace else f"/{node}"
 
 
 def node_parameters(node: str, values: Mapping[str, str], params: Mapping[str, object]) -> dict[str, object]:
-    """One node's parameters: its params-file section with the launch arguments laid over it."""
-    namespace = values["namespace"]
-    parameters = file_parameters(params, node, namespace)
+    """One node's parameters: what the params file gives it in the namespace, the non-empty launch
+    arguments laid over it."""
+    parameters = file_parameters(params, fully_qualified_name(node, values["namespace"]))
     for name, nodes in NODE_ARGUMENTS.items():
         if node in nodes and values[name]:
             parameters[name] = values[name]
     if node in MAP_NODES:
         parameters["map_path"] = shared_map_path(values, params)
-    parameters["use_sim_time"] = is_true(values["use_sim_time"])
+    if values["use_sim_time"]:
+        parameters["use_sim_time"] = is_true(values["use_sim_time"])
     return parameters
 
 
@@ -103,7 +100,7 @@ def shared_map_path(values: Mapping[str, str], params: Mapping[str, object]) -> 
     """The launch argument, else the mapper's map_path in the params file, else the nodes' default."""
     if values["map_path"]:
         return values["map_path"]
-    mapper = file_parameters(params, "dmc_mapper_node", values["namespace"])
+    mapper = file_parameters(params, fully_qualified_name("dmc_mapper_node", values["namespace"]))
     return str(mapper.get("map_path") or DEFAULT_MAP_PATH)
 
 
@@ -112,10 +109,7 @@ def _launch_setup(context: LaunchContext) -> list:
     params_file = values["params_file"] or os.path.join(
         get_package_share_directory(PACKAGE), "config", "dmc_mapping.yaml"
     )
-    with open(params_file, encoding="utf-8") as stream:
-        params = yaml.safe_load(stream) or {}
-    if not isinstance(params, Mapping):
-        raise ValueError(f"{params_file}: not a ROS 2 parameters file (its top level is not a mapping)")
+    params = for_any_namespace(read_params_file(params_file))
     managed = is_true(values["managed"])
     nodes = []
     for name in NODES:

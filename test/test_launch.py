@@ -217,10 +217,31 @@ def _load_arguments() -> dict[str, tuple[str, str]]:
     return ast.literal_eval(value)
 
 
-def test_declares_the_arguments_a_robot_stack_sets() -> None:
-    declared = set(_load_arguments())
-    assert declared >= ISSUE_ARGUMENTS
-    assert _load_arguments()["image_transport"][0] == "auto"
+def test_declares_the_arguments_a_robot_stack_sets_and_empty_defaults_keep_the_params_file() -> None:
+    arguments = _load_arguments()
+    assert set(arguments) >= ISSUE_ARGUMENTS
+    assert {name: default for name, (default, _) in arguments.items() if default} == {"managed": "false"}
+    assert all(description for _, description in arguments.values())
+
+
+def test_empty_arguments_keep_every_value_of_the_params_file(expand: Callable[..., list[Started]], tmp_path: Path) -> None:
+    params = tmp_path / "params.yaml"
+    chosen = {"image_topic": "front/image_raw", "odom_topic": "wheel/odom", "image_transport": "compressed",
+              "use_sim_time": True}  # fmt: skip
+    params.write_text(yaml.safe_dump({
+        "/**": {"ros__parameters": chosen},
+        "/**/scene_classifier_node": {"ros__parameters": {"scene_classes_dir": "/data/classes"}},
+        "/**/dmc_mapper_node": {"ros__parameters": {"map_path": "maps/mine.db"}},
+    }))  # fmt: skip
+    for namespace in ("", "robot1"):
+        nodes = by_name(expand(params_file=str(params), namespace=namespace))
+        for node in nodes.values():
+            assert {key: node.parameters[key] for key in chosen} == chosen, (namespace, node.name)
+        assert nodes["scene_classifier_node"].parameters["scene_classes_dir"] == "/data/classes"
+        assert {nodes[name].parameters["map_path"] for name in MAP_NODES} == {"maps/mine.db"}
+    overridden = by_name(expand(params_file=str(params), image_transport="raw", use_sim_time="false"))
+    assert {node.parameters["image_transport"] for node in overridden.values()} == {"raw"}
+    assert {node.parameters["use_sim_time"] for node in overridden.values()} == {False}
 
 
 def test_starts_the_four_nodes_with_one_map_path(expand: Callable[..., list[Started]], params_file: str) -> None:
@@ -228,7 +249,7 @@ def test_starts_the_four_nodes_with_one_map_path(expand: Callable[..., list[Star
     assert set(nodes) == set(NODES)
     assert {node.executable for node in nodes.values()} == set(NODES)
     with open(params_file) as stream:
-        mapper_default = yaml.safe_load(stream)["dmc_mapper_node"]["ros__parameters"]["map_path"]
+        mapper_default = yaml.safe_load(stream)["/**/dmc_mapper_node"]["ros__parameters"]["map_path"]
     assert {nodes[name].parameters["map_path"] for name in MAP_NODES} == {mapper_default}
     explicit = by_name(expand(params_file=params_file, map_path="/data/run2.db"))
     assert {explicit[name].parameters["map_path"] for name in MAP_NODES} == {"/data/run2.db"}
@@ -259,7 +280,7 @@ def test_namespace_moves_every_node_and_keeps_plain_params_file_keys(
     }))
     nodes = by_name(expand(params_file=str(params), namespace="robot1"))
     assert {node.namespace for node in nodes.values()} == {"/robot1"}
-    assert nodes["dmc_mapper_node"].parameters["keyframe_history"] == 7  # the fully qualified key wins
+    assert nodes["dmc_mapper_node"].parameters["keyframe_history"] == 7  # the namespace's own key wins
     assert {node.parameters["threads"] for node in nodes.values()} == {2}
     plain = by_name(expand(params_file=str(params)))
     assert {node.namespace for node in plain.values()} == {""}
@@ -277,11 +298,41 @@ def test_arguments_reach_the_nodes_that_have_the_parameter(
     assert nodes["scene_classifier_node"].parameters["scene_classes_dir"] == "/data/classes"
     assert "scene_classes_dir" not in nodes["dmc_mapper_node"].parameters
     defaults = by_name(expand(params_file=params_file))
-    assert {node.parameters["image_transport"] for node in defaults.values()} == {"auto"}
-    assert {node.parameters["use_sim_time"] for node in defaults.values()} == {False}
+    assert {node.parameters["image_transport"] for node in defaults.values()} == {"auto"}  # the file's
+    assert not any("use_sim_time" in node.parameters for node in defaults.values())  # the nodes' own (false)
     with open(params_file) as stream:
-        file_topic = yaml.safe_load(stream)["memorability_node"]["ros__parameters"]["image_topic"]
+        file_topic = yaml.safe_load(stream)["/**/memorability_node"]["ros__parameters"]["image_topic"]
     assert defaults["memorability_node"].parameters["image_topic"] == file_topic  # empty argument: the file's
+
+
+def test_the_shipped_params_file_applies_in_any_namespace_as_rcl_reads_it(
+    expand: Callable[..., list[Started]], params_file: str, tmp_path: Path
+) -> None:
+    with open(params_file) as stream:
+        shipped = yaml.safe_load(stream)
+    assert set(shipped) == {f"/**/{node}" for node in NODES}  # rcl matches these in any namespace
+    for namespace in ("", "robot1", "fleet/robot2"):
+        nodes = by_name(expand(params_file=params_file, namespace=namespace))
+        for name, node in nodes.items():
+            assert node.parameters == shipped[f"/**/{name}"]["ros__parameters"], (namespace, name)
+    params = tmp_path / "params.yaml"  # rcl's precedence: file order, whatever the key's form
+    params.write_text(yaml.safe_dump({
+        "/robot1/dmc_mapper_node": {"ros__parameters": {"keyframe_history": 7, "dist_max": 9.0}},
+        "/*/dmc_mapper_node": {"ros__parameters": {"keyframe_history": 8}},
+        "/other/dmc_mapper_node": {"ros__parameters": {"keyframe_history": 9}},
+    }, sort_keys=False))  # fmt: skip
+    mapper = by_name(expand(params_file=str(params), namespace="robot1"))["dmc_mapper_node"]
+    assert (mapper.parameters["keyframe_history"], mapper.parameters["dist_max"]) == (8, 9.0)
+    assert "keyframe_history" not in by_name(expand(params_file=str(params)))["dmc_mapper_node"].parameters
+
+
+def test_an_unreadable_params_file_is_refused_in_one_line(expand: Callable[..., list[Started]], tmp_path: Path) -> None:
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("dmc_mapper_node:\n  ros__parameters:\n    dist_max: [1\n")
+    with pytest.raises(ValueError, match=r"broken.yaml is not valid YAML: .* at line 4"):
+        expand(params_file=str(broken))
+    with pytest.raises(ValueError, match="cannot read params file"):
+        expand(params_file=str(tmp_path / "absent.yaml"))
 
 
 def test_managed_starts_the_lifecycle_mapper_and_localizer(

@@ -318,7 +318,7 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
     from dmc_mapping.nodes.localizer_node import PARAMETERS
 
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
-    values = config["localizer_node"]["ros__parameters"]
+    values = config["/**/localizer_node"]["ros__parameters"]
     # publish_tf is left to the node: its default is whether tf2_ros is installed
     assert values == {spec.name: spec.default for spec in PARAMETERS if spec.name != "publish_tf"}
     values["map_path"] = str(tmp_path / "none.db")

@@ -7,15 +7,27 @@ localizer in this process share one engine, and a frame's backbone pass runs onc
 The executor is single-threaded on purpose: the networks run in each node's own worker thread, so
 executor callbacks are short, and rclpy's MultiThreadedExecutor measured about 0.9 s of dispatch
 latency per frame in a lock-step replay against 24 ms for the single-threaded one (same nodes).
+
+Parameters reach every node in any namespace, as the launch file gives them: the params file is
+read here first (an unreadable one is refused in one line) and its plain ``node:`` keys are read
+as ``/**/node:``; a ``-p node:name:=value`` rule goes to that node as its own ``-p name:=value``
+(rcl would match the prefix only outside a namespace). A start-up the nodes refuse (a wrong-type
+parameter, a directory as ``map_path``) is one line and exit status 1, as for the console scripts.
 """
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Callable, Sequence
+import os
+import sys
+import tempfile
+from collections.abc import Callable, Mapping, Sequence
 from importlib import import_module
 
+import yaml
+
 from dmc_mapping.models.inference_backends import BACKENDS
+from dmc_mapping.ros.parameters import for_any_namespace, read_params_file, route_parameter_rules
 
 #: node name -> "module:class"; imported only when chosen, so a subset does not pay for torch
 NODE_CLASSES: dict[str, str] = {
@@ -31,10 +43,24 @@ def node_class(name: str) -> Callable[..., object]:
     return getattr(import_module(module_name), class_name)
 
 
+def declares(name: str, parameter: str) -> bool:
+    """Whether node ``name`` has ``parameter`` (its module's ``PARAMETERS`` table)."""
+    module_name = NODE_CLASSES[name].partition(":")[0]
+    return any(spec.name == parameter for spec in import_module(module_name).PARAMETERS)
+
+
 def ros_arguments(params_file: str | None, ros_args: Sequence[str]) -> list[str]:
-    """rclpy init arguments: a params file applies to every node by its name, as with ``ros2 run``."""
+    """rclpy init arguments: the params file, then the ROS arguments (rcl lets the later ones win)."""
     arguments = (["--params-file", params_file] if params_file else []) + list(ros_args)
     return ["--ros-args", *arguments] if arguments else []
+
+
+def any_namespace_copy(params_file: str, folder: str) -> str:
+    """``params_file`` checked and written to ``folder`` with plain node keys as ``/**/node`` (one-line ValueError)."""
+    path = os.path.join(folder, "params.yaml")
+    with open(path, "w", encoding="utf-8") as stream:
+        yaml.safe_dump(for_any_namespace(read_params_file(params_file)), stream, sort_keys=False)
+    return path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,26 +80,49 @@ def run(args: argparse.Namespace) -> int:
     if unknown or not names:
         print(f"dmc-mapping run: unknown nodes {unknown}; choose from {', '.join(NODE_CLASSES)}")
         return 2
-    extra = [a for a in args.ros_args if a != "--ros-args"]
-    if args.inference_backend:  # a global override: the nodes that run a network declare it
-        extra = ["-p", f"inference_backend:={args.inference_backend}", *extra]
-    return spin_nodes(names, ros_arguments(args.params_file, extra))
+    extra, own = route_parameter_rules([a for a in args.ros_args if a != "--ros-args"], names)
+    if args.inference_backend:  # each node that runs a network declares it
+        for name in names:
+            if declares(name, "inference_backend"):
+                own[name] = ["-p", f"inference_backend:={args.inference_backend}", *own[name]]
+    with tempfile.TemporaryDirectory(prefix="dmc_mapping_run_") as folder:
+        try:
+            params_file = any_namespace_copy(args.params_file, folder) if args.params_file else None
+        except ValueError as error:
+            print(f"dmc-mapping run: {error}", file=sys.stderr)
+            return 1
+        return spin_nodes(names, ros_arguments(params_file, extra), own)
 
 
-def spin_nodes(names: Sequence[str], init_args: list[str]) -> int:
+def spin_nodes(names: Sequence[str], init_args: list[str], node_args: Mapping[str, Sequence[str]] | None = None) -> int:
+    """``node_args``: a node's own ROS arguments (``-p name:=value``), which win over ``init_args``."""
     import rclpy
+    from rclpy.exceptions import ParameterException
     from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.impl.implementation_singleton import rclpy_implementation
 
-    rclpy.init(args=init_args or None)
+    from dmc_mapping.core.visual_map import MapStoreError
+
+    try:
+        rclpy.init(args=init_args)  # not sys.argv: its -p node:name:=value rules went to their nodes
+    except rclpy_implementation.RCLError as error:  # a -p rule or params file rcl cannot parse
+        print(f"dmc-mapping run: cannot start: {error}", file=sys.stderr)
+        return 1
     nodes = []
     try:
-        nodes = [node_class(name)() for name in names]
+        for name in names:
+            own = list((node_args or {}).get(name, ()))
+            nodes.append(node_class(name)(cli_args=["--ros-args", *own] if own else None))
         executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except (ValueError, ParameterException, MapStoreError, rclpy_implementation.RCLInvalidROSArgsError) as error:
+        # a start-up a node refuses, or a -p rule of its own that rcl cannot parse
+        print(f"dmc-mapping run: cannot start: {error}", file=sys.stderr, flush=True)
+        return 1
     finally:
         for node in nodes:
             node.destroy_node()
