@@ -694,3 +694,23 @@ def test_the_managed_mapper_says_its_lifecycle_state(ros, tmp_path) -> None:
     assert mapper._stats.health() == INACTIVE
     mapper.trigger_cleanup()
     assert mapper._stats.health() == UNCONFIGURED
+
+
+def test_results_that_come_for_some_frames_are_a_note_and_results_that_never_come_a_warning(in_process) -> None:
+    """A network slower than the camera answers the frames it has time for (its node reports its queue):
+    the mapper says how many frames went without at OK; a node that publishes nothing is a WARN."""
+    from dmc_mapping.ros.diagnostics import OK, Period
+
+    run = in_process()
+    route = make_route(2)
+    run.play(route)  # the player publishes a scene and a memorability result for each frame
+    assert run.mapper._stats.get("memorability_results") >= 2 and run.mapper._stats.get("scene_results") >= 2
+
+    def health(**deltas: int):
+        return run.mapper._inputs_health(Period({}, deltas, 1.0, 0.0))
+
+    partial = health(decided_without_memorability=3, memorability_results=7)
+    assert partial.level == OK and partial.message.startswith("3 frames decided without a memorability result")
+    silent = health(decided_without_memorability=3)
+    assert silent.level == WARN and silent.message == "3 frames decided without a memorability result: none came"
+    assert health() is None

@@ -389,7 +389,9 @@ class DmcMapperNode(Node):
 
     def _inputs_health(self, period: Period) -> Health | None:
         """What the inputs say: paused, context off by design, a result channel nobody publishes (off,
-        OK: the mapper was started without that node) or one whose results do not come (WARN)."""
+        OK: the mapper was started without that node), one whose node answers only the frames it has
+        time for (OK: a network slower than the camera; its node reports its queue) or one whose
+        results do not come (WARN)."""
         if not self._running:
             return None
         findings = [PAUSED_STATE] if self._paused else []
@@ -399,8 +401,11 @@ class DmcMapperNode(Node):
             if channel is Channel.SCENE and self._context_off:
                 findings.append(CONTEXT_OFF)
             elif count := period.deltas.get(f"decided_without_{channel}", 0):
-                if self.count_publishers(topics[channel]):
-                    findings.append(Health(WARN, f"{count} frames decided without a {channel} result"))
+                if period.deltas.get(f"{channel}_results", 0):
+                    findings.append(Health(OK, f"{count} frames decided without a {channel} result (its node "
+                                               "answers the frames it has time for)"))  # fmt: skip
+                elif self.count_publishers(topics[channel]):
+                    findings.append(Health(WARN, f"{count} frames decided without a {channel} result: none came"))
                 else:
                     findings.append(Health(OK, f"{'context' if channel is Channel.SCENE else channel} off: nothing "
                                                f"publishes {self.resolve_topic_name(topics[channel])}"))  # fmt: skip
@@ -414,6 +419,7 @@ class DmcMapperNode(Node):
             self._stats.count(f"bad_{channel}_result")
             self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {error}")
             return
+        self._stats.count(f"{channel}_results")
         stamp_ns = stamp_to_ns(msg.header.stamp)
         apply = lambda: self._join.add_result(channel, stamp_ns, result)  # noqa: E731
         if self._time.pending:  # a bag played again: its results go back with its images and odometry
