@@ -206,8 +206,9 @@ def test_every_node_refuses_a_change_that_breaks_a_rule_and_says_why(tmp_path) -
         (lambda tmp: (tmp / "p.yaml").write_text("dmc_mapper_node:\n  ros__parameters:\n    dist_min: 30.0\n"), [],
          "dist_min <= dist_max"),
         (None, ["-p", "dmc_mapper_node:dist_max:=[1, b]"], "cannot start"),  # a value rcl cannot parse
+        (lambda tmp: (tmp / "q.yaml").write_text("a: [1\n"), ["--params-file", "q.yaml"], "q.yaml is not valid YAML"),
     ],
-    ids=["wrong_type", "directory_map_path", "yaml_syntax", "broken_rule", "unparsable_value"],
+    ids=["wrong_type", "directory_map_path", "yaml_syntax", "broken_rule", "unparsable_value", "ros_args_params_file"],
 )
 def test_dmc_mapping_run_refuses_bad_parameters_in_one_line(make, ros_args: list[str], words: str, tmp_path) -> None:
     import subprocess
@@ -223,3 +224,82 @@ def test_dmc_mapping_run_refuses_bad_parameters_in_one_line(make, ros_args: list
     lines = [line for line in result.stderr.splitlines() if line.startswith("dmc-mapping run: ")]
     assert len(lines) == 1 and words in lines[0], result.stderr
     assert "Traceback" not in result.stderr + result.stdout
+
+
+# --- params files and -p rules as rcl matches them ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("key", "matches"),
+    [
+        ("dmc_mapper_node", {"/dmc_mapper_node"}),
+        ("/dmc_mapper_node", {"/dmc_mapper_node"}),
+        ("/**/dmc_mapper_node", {"/dmc_mapper_node", "/robot1/dmc_mapper_node", "/fleet/robot2/dmc_mapper_node"}),
+        ("/**", {"/dmc_mapper_node", "/robot1/dmc_mapper_node", "/fleet/robot2/dmc_mapper_node", "/robot1/localizer_node"}),
+        ("/*/dmc_mapper_node", {"/robot1/dmc_mapper_node"}),
+        ("/robot1/dmc_mapper_node", {"/robot1/dmc_mapper_node"}),
+        ("/robot1/*", {"/robot1/dmc_mapper_node", "/robot1/localizer_node"}),
+    ],
+)
+def test_params_file_keys_match_nodes_as_rcl_does(key: str, matches: set[str]) -> None:
+    """rcl's rule (rclpy's node.cpp): a leading / implied, /* one level, /** any number of levels."""
+    from dmc_mapping.ros.parameters import node_key_matches
+
+    names = {"/dmc_mapper_node", "/robot1/dmc_mapper_node", "/fleet/robot2/dmc_mapper_node", "/robot1/localizer_node"}
+    assert {name for name in names if node_key_matches(key, name)} == matches
+
+
+def test_plain_node_keys_are_read_for_any_namespace_and_a_namespace_s_own_section_wins() -> None:
+    from dmc_mapping.ros.parameters import file_parameters, for_any_namespace
+
+    document = {
+        "/robot1/dmc_mapper_node": {"ros__parameters": {"dist_max": 7.0}},
+        "/**": {"ros__parameters": {"use_sim_time": True, "dist_max": 1.0}},
+        "dmc_mapper_node": {"ros__parameters": {"dist_max": 9.0, "keyframe_history": 42}},
+        "/**/dmc_mapper_node": {"ros__parameters": {"keyframe_history": 43}},
+    }
+    read = for_any_namespace(document)
+    assert list(read) == ["/**", "/**/dmc_mapper_node", "/robot1/dmc_mapper_node"]
+    assert file_parameters(read, "/robot1/dmc_mapper_node") == {"use_sim_time": True, "dist_max": 7.0,
+                                                                 "keyframe_history": 43}  # fmt: skip
+    assert file_parameters(read, "/robot2/dmc_mapper_node") == {"use_sim_time": True, "dist_max": 9.0,
+                                                                 "keyframe_history": 43}  # fmt: skip
+    assert file_parameters(document, "/robot2/dmc_mapper_node") == {"use_sim_time": True, "dist_max": 1.0,
+                                                                     "keyframe_history": 43}  # rcl alone  # fmt: skip
+
+
+def test_node_prefixed_rules_go_to_their_node_and_the_others_stay_for_every_node() -> None:
+    from dmc_mapping.ros.parameters import route_parameter_rules
+
+    shared, own = route_parameter_rules(
+        ["-r", "__ns:=/robot9", "-p", "dmc_mapper_node:map_path:=x1.db", "-p", "threads:=2", "--param",
+         "localizer_node:map_path:=/maps/a:b.db", "-p", "other_node:x:=1", "--params-file", "p.yaml"],
+        ["dmc_mapper_node", "localizer_node"],
+    )  # fmt: skip
+    assert shared == ["-r", "__ns:=/robot9", "-p", "threads:=2", "-p", "other_node:x:=1", "--params-file", "p.yaml"]
+    assert own == {"dmc_mapper_node": ["-p", "map_path:=x1.db"], "localizer_node": ["--param", "map_path:=/maps/a:b.db"]}
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("dmc_mapper_node:\n  ros__parameters:\n    dist_max: [1\n", "is not valid YAML: expected ',' or ']'"),
+        ("- 1\n- 2\n", "the top level must map node names to sections"),
+        ("dmc_mapper_node: 3\n", "section 'dmc_mapper_node' must hold a ros__parameters mapping"),
+        ("dmc_mapper_node:\n  ros__parameters: [1]\n", "must hold a ros__parameters mapping"),
+    ],
+)
+def test_an_unreadable_params_file_is_refused_in_one_line(text: str, words: str, tmp_path) -> None:
+    from dmc_mapping.ros.parameters import read_params_file
+
+    path = tmp_path / "p.yaml"
+    path.write_text(text)
+    with pytest.raises(ValueError) as refused:
+        read_params_file(path)
+    assert words in str(refused.value) and "\n" not in str(refused.value)
+    assert read_params_file(_written(tmp_path / "empty.yaml", "")) == {}
+
+
+def _written(path, text: str):
+    path.write_text(text)
+    return path

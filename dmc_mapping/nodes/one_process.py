@@ -57,10 +57,19 @@ def ros_arguments(params_file: str | None, ros_args: Sequence[str]) -> list[str]
 
 def any_namespace_copy(params_file: str, folder: str) -> str:
     """``params_file`` checked and written to ``folder`` with plain node keys as ``/**/node`` (one-line ValueError)."""
-    path = os.path.join(folder, "params.yaml")
+    path = os.path.join(folder, f"params_{len(os.listdir(folder))}.yaml")
     with open(path, "w", encoding="utf-8") as stream:
         yaml.safe_dump(for_any_namespace(read_params_file(params_file)), stream, sort_keys=False)
     return path
+
+
+def with_params_files_read(ros_args: Sequence[str], folder: str) -> list[str]:
+    """``ros_args`` with each ``--params-file PATH`` replaced by its checked ``/**/node`` copy."""
+    arguments = list(ros_args)
+    for index, argument in enumerate(arguments[:-1]):
+        if argument == "--params-file":
+            arguments[index + 1] = any_namespace_copy(arguments[index + 1], folder)
+    return arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -88,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     with tempfile.TemporaryDirectory(prefix="dmc_mapping_run_") as folder:
         try:
             params_file = any_namespace_copy(args.params_file, folder) if args.params_file else None
+            extra = with_params_files_read(extra, folder)  # one given after --ros-args reads the same
         except ValueError as error:
             print(f"dmc-mapping run: {error}", file=sys.stderr)
             return 1
