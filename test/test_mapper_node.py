@@ -709,8 +709,9 @@ def test_results_that_come_for_some_frames_are_a_note_and_results_that_never_com
     def health(**deltas: int):
         return run.mapper._inputs_health(Period({}, deltas, 1.0, 0.0))
 
-    partial = health(decided_without_memorability=3, memorability_results=7)
+    partial = health(decided_without_memorability=3)  # results came a moment ago
     assert partial.level == OK and partial.message.startswith("3 frames decided without a memorability result")
+    run.mapper._last_result_s.clear()  # none for longer than RESULTS_COME_S
     silent = health(decided_without_memorability=3)
     assert silent.level == WARN and silent.message == "3 frames decided without a memorability result: none came"
     assert health() is None

@@ -343,7 +343,7 @@ def test_frames_lost_before_the_node_are_counted_from_the_publishers_sequence(ro
 
 def test_health_levels_say_what_the_node_lacks(node: Node) -> None:
     """STALE before any frame, errors are ERROR, OK "working" only when all is well."""
-    from dmc_mapping.ros.diagnostics import ERROR, OK, STALE, transport_health
+    from dmc_mapping.ros.diagnostics import ERROR, OK, STALE, WARN, transport_health
 
     stats = NodeStatistics(node, rules=(transport_health,))
     assert stats.health().level == STALE
@@ -352,8 +352,14 @@ def test_health_levels_say_what_the_node_lacks(node: Node) -> None:
     stats.count("errors")
     assert stats.health().level == ERROR
     stats.publish()  # a new period: the error is in the past
-    stats.count("frames_in")
+    stats.count("frames_in", 10)
     assert stats.health().level == OK
+    stats.count("dropped_by_queue", 7)  # a network slower than the camera: expected, said at OK
+    assert stats.health() == Health(OK, "processing 3 of 10 frames (latest-only queue: the newest frame while the "
+                                        "network is busy)")  # fmt: skip
+    stats.count("skipped_bad_image")
+    health = stats.health()
+    assert health.level == WARN and health.message.startswith("1 bad images skipped; processing 3 of 10 frames")
 
 
 def test_states_say_what_is_going_on_with_their_level(node: Node) -> None:

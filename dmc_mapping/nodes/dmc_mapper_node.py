@@ -89,6 +89,9 @@ MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
+#: a result channel whose last result is older than this does not come (WARN); one newer answers the
+#: frames its node has time for (a network slower than the camera: a note)
+RESULTS_COME_S = 10.0
 
 #: Algorithm 1's thresholds: parameters named, described and ranged by SamplerParams's fields
 SAMPLER = DataclassParameters(SamplerParams)
@@ -184,6 +187,7 @@ class DmcMapperNode(Node):
         self._stats = NodeStatistics(self, rules=(transport_health, mapper_health, self._inputs_health))
         self._running = False
         self._context_off = False  # the scene classifier has no scene classes configured
+        self._last_result_s: dict[Channel, float] = {}  # monotonic time of each channel's last result
         self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
                                     validate=self._refusal, rules=RULES)  # fmt: skip
         if not self.MANAGED:
@@ -401,7 +405,7 @@ class DmcMapperNode(Node):
             if channel is Channel.SCENE and self._context_off:
                 findings.append(CONTEXT_OFF)
             elif count := period.deltas.get(f"decided_without_{channel}", 0):
-                if period.deltas.get(f"{channel}_results", 0):
+                if time.monotonic() - self._last_result_s.get(channel, -math.inf) < RESULTS_COME_S:
                     findings.append(Health(OK, f"{count} frames decided without a {channel} result (its node "
                                                "answers the frames it has time for)"))  # fmt: skip
                 elif self.count_publishers(topics[channel]):
@@ -420,6 +424,7 @@ class DmcMapperNode(Node):
             self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {error}")
             return
         self._stats.count(f"{channel}_results")
+        self._last_result_s[channel] = time.monotonic()
         stamp_ns = stamp_to_ns(msg.header.stamp)
         apply = lambda: self._join.add_result(channel, stamp_ns, result)  # noqa: E731
         if self._time.pending:  # a bag played again: its results go back with its images and odometry

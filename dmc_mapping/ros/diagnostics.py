@@ -33,8 +33,6 @@ ERROR = DiagnosticStatus.ERROR
 STALE = DiagnosticStatus.STALE
 #: severity order of the levels (STALE's byte value, 3, is not a severity)
 _SEVERITY = {OK: 0, STALE: 1, WARN: 2, ERROR: 3}
-#: share of a period's frames the latest-only queue may drop before the node says it cannot keep up
-DROP_SHARE_WARN = 0.5
 
 
 @dataclass(frozen=True)
@@ -81,7 +79,9 @@ HealthRule = Callable[[Period], Health | None]
 
 
 def transport_health(period: Period) -> Health | None:
-    """The rules every per-frame node shares: inputs stopped, frames lost, drops, errors."""
+    """The rules every per-frame node shares: inputs stopped, frames lost, bad images, errors (WARN and
+    worse), and the latest-only queue's drops: a note, since a network slower than the camera is
+    expected to work on the newest frame only."""
     deltas = period.deltas
     if deltas.get("errors", 0):
         return Health(ERROR, f"{deltas['errors']} frames failed with an error")
@@ -89,15 +89,16 @@ def transport_health(period: Period) -> Health | None:
         return Health(STALE, "no camera frame received yet")
     if period.since_input_s > max(2.0 * period.seconds, 3.0):
         return Health(STALE, f"no camera frame for {period.since_input_s:.0f} s")
+    findings = []
     if deltas.get("lost_in_transport", 0):
-        return Health(WARN, f"{deltas['lost_in_transport']} camera frames lost before this node")
-    frames = deltas.get("frames_in", 0)
-    dropped = deltas.get("dropped_by_queue", 0)
-    if frames and dropped > DROP_SHARE_WARN * frames:
-        return Health(WARN, f"processing {frames - dropped} of {frames} frames (latest-only queue)")
+        findings.append(Health(WARN, f"{deltas['lost_in_transport']} camera frames lost before this node"))
     if deltas.get("skipped_bad_image", 0):
-        return Health(WARN, f"{deltas['skipped_bad_image']} bad images skipped")
-    return None
+        findings.append(Health(WARN, f"{deltas['skipped_bad_image']} bad images skipped"))
+    frames, dropped = deltas.get("frames_in", 0), deltas.get("dropped_by_queue", 0)
+    if frames and dropped:
+        findings.append(Health(OK, f"processing {max(frames - dropped, 0)} of {frames} frames (latest-only queue: "
+                                   "the newest frame while the network is busy)"))  # fmt: skip
+    return combined(findings) if findings else None
 
 
 def combined(findings: list[Health]) -> Health:
