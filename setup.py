@@ -13,7 +13,7 @@ setup(
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE_NAME}"]),
         (f"share/{PACKAGE_NAME}", ["package.xml"]),
-        (f"share/{PACKAGE_NAME}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE_NAME}/config", glob("config/*.yaml") + glob("config/*.xml")),  # params, Fast DDS profile
         (f"share/{PACKAGE_NAME}/launch", glob("launch/*.launch.py")),
     ],
     # rclpy and the ROS message packages come from the ROS distribution (package.xml) or,

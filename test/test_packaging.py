@@ -87,7 +87,8 @@ def test_ament_index_marker_and_share_files(install_prefix: Path) -> None:
     share = install_prefix / "share" / PACKAGE
     assert (share / "package.xml").is_file()
     source = install_prefix.parents[1] / "src" / PACKAGE  # the copy that was built
-    assert (share / "config" / "dmc_mapping.yaml").read_text() == (source / "config" / "dmc_mapping.yaml").read_text()
+    for name in ("dmc_mapping.yaml", "fastdds_large_frames.xml"):  # the params file and the Fast DDS profile
+        assert (share / "config" / name).read_text() == (source / "config" / name).read_text()
     assert (share / "launch" / "dmc_mapping.launch.py").is_file()
 
 

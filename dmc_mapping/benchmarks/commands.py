@@ -22,9 +22,10 @@ BENCHMARKS = {
     "inference": ("dmc_mapping.benchmarks.inference", "torch, OpenVINO, ONNX Runtime (FP32, INT8): speed and accuracy"),
     "pipeline": ("dmc_mapping.benchmarks.end_to_end", "all stages and the four nodes as a whole"),
     "soak": ("dmc_mapping.benchmarks.soak", "a live raw stream into the four nodes for minutes: loss, RSS, latency"),
+    "transport": ("dmc_mapping.benchmarks.transport", "best-effort camera frames between processes, per Fast DDS profile"),
 }
 #: run only when named: they take minutes
-ON_REQUEST = frozenset({"soak"})
+ON_REQUEST = frozenset({"soak", "transport"})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
