@@ -305,3 +305,18 @@ def test_one_trunk_pass_per_frame_with_the_scene_classifier_in_one_process(start
     alone = scorer.score_trunk(engine.trunk(frames))
     published = [float(result_values(a)[1]["memorability"]) for a in results]
     np.testing.assert_allclose(published, alone, atol=1e-6, rtol=0)
+
+
+def test_a_component_off_by_choice_is_a_note_and_one_that_failed_a_warning(start, tmp_path) -> None:
+    from dmc_mapping.ros.diagnostics import OK, WARN
+
+    h = start({"w_memorability": 0.0, "detector": "none"})
+    h.score(FRAME, 1 * S)
+    health = h.node.statistics.health()
+    assert health.level == OK
+    assert health.message == "ResMem off: w_memorability is 0; staticity off: detector is none"
+    failed = start({"w_memorability": 0.0, "detector": "torchvision", "detector_weights": str(tmp_path / "absent.pt")})
+    failed.score(FRAME, 2 * S)
+    health = failed.node.statistics.health()
+    assert health.level == WARN and health.message.startswith("staticity off: detector torchvision cannot be built")
+    assert health.message.endswith("; ResMem off: w_memorability is 0")  # the warning leads, the note follows

@@ -56,6 +56,7 @@ from dmc_mapping.core.visual_map import (
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
     CONTEXT_OFF,
+    CONTEXT_OFF_STATE,
     ERROR,
     OK,
     UNCONFIGURED,
@@ -379,7 +380,7 @@ class DmcMapperNode(Node):
             state, _ = result_values(msg)
         except ValueError:
             return
-        context_off = state == "context off"
+        context_off = state == CONTEXT_OFF_STATE
         if context_off == self._context_off:
             return
         self._context_off = context_off

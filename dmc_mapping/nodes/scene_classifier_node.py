@@ -45,6 +45,7 @@ from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal, is_cuda
 from dmc_mapping.ros.diagnostics import (
     CONTEXT_OFF,
+    CONTEXT_OFF_STATE,
     ERROR,
     OK,
     Health,
@@ -65,9 +66,7 @@ NODE_NAME = "scene_classifier_node"
 SCENE_TOPIC = "scene_classifier/scene"
 #: the classes the node classifies into, latched: one message per change (``class_state_array``)
 CLASSES_TOPIC = "scene_classifier/classes"
-#: the ``state`` value of a classifier without classes because none are configured
-CONTEXT_OFF_STATE = "context off"
-#: ... with classes
+#: the ``state`` value of a classifier with classes (without them by design: ``CONTEXT_OFF_STATE``)
 CLASSIFYING_STATE = "classifying"
 #: reference images embedded per trunk call
 REFERENCE_BATCH = 8

@@ -51,6 +51,8 @@ PAUSED = Health(OK, "paused (~/pause): frames are counted, not decided")
 INACTIVE = Health(OK, "inactive (lifecycle): waiting for activate; frames are not processed", alone=True)
 UNCONFIGURED = Health(OK, "unconfigured (lifecycle): waiting for configure", alone=True)
 CONTEXT_OFF = Health(OK, "context off: no scene classes configured")
+#: the scene classifier's state on ``scene_classifier/classes`` when it has no classes by design
+CONTEXT_OFF_STATE = "context off"
 
 
 def waiting_for_map(source: str, why: str = "", level: bytes = WARN) -> Health:

@@ -262,8 +262,8 @@ class ParameterSet:
         unknown = unknown_overrides(node)
         if unknown:
             node.get_logger().warning(
-                f"ignoring parameters this node does not have: {', '.join(unknown)} (a params file section or -p "
-                f"rule that names {node.get_fully_qualified_name()}; ros2 param list shows its parameters)"
+                f"ignoring parameters this node does not have: {', '.join(unknown)} (given by a params file or -p; "
+                f"ros2 param list {node.get_fully_qualified_name()} shows the node's own)"
             )
         node.add_on_set_parameters_callback(self._check_change)
         node.add_post_set_parameters_callback(self._apply_change)
@@ -307,8 +307,8 @@ class ParameterSet:
 
 def unknown_overrides(node: Node) -> list[str]:
     """The names of the parameter overrides rcl matched to ``node`` (params files, ``-p``, launch) that
-    it has not declared, sorted. rclpy keeps the overrides privately (``Node._parameter_overrides``,
-    from Foxy to Jazzy); without it nothing is reported."""
+    it has not declared, sorted. rclpy keeps the overrides privately (``Node._parameter_overrides``);
+    without it nothing is reported."""
     overrides = getattr(node, "_parameter_overrides", {})
     return sorted(name for name in overrides if not node.has_parameter(name))
 
