@@ -14,13 +14,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dmc_mapping.core import visual_map
 from dmc_mapping.core.visual_map import (
     KEYFRAME_INFO_KEYS,
     SCHEMA_VERSION,
     Keyframe,
+    MapFileChangedError,
+    MapLockedError,
     MapStoreError,
     VisualMap,
+    copy_map,
     keyframe_info,
+    open_map,
 )
 
 
@@ -372,3 +377,198 @@ def test_keyframes_acknowledged_before_sigkill_survive(map_path: Path, repo_root
     for kid in acknowledged:
         assert_same(stored[kid], make_keyframe(kid - 1))
         np.testing.assert_array_equal(stored[kid].image, make_keyframe(kid - 1).image)
+
+
+# --- file identity, one writer, copies that cannot destroy anything (issue 21) ---------------------
+
+
+@pytest.mark.parametrize("change", ["delete", "replace", "move"])
+def test_a_map_file_changed_underneath_fails_every_later_write(map_path: Path, change: str) -> None:
+    store = VisualMap.open(map_path, "create")
+    store.append(make_keyframe(0))
+    if change == "delete":
+        map_path.unlink()
+    elif change == "replace":
+        other = map_path.with_name("other.db")
+        VisualMap.open(other, "create").close()
+        other.replace(map_path)
+    else:
+        map_path.rename(map_path.with_name("moved.db"))
+    assert store.identity_changed()
+    with pytest.raises(MapFileChangedError, match="deleted, replaced or moved"):
+        store.append(make_keyframe(1))
+    with pytest.raises(MapFileChangedError):
+        store.set_metadata("k", 1)
+    # what was committed before stays readable through the open handle, and a backup rescues it
+    rescued = map_path.with_name("rescued.db")
+    store.backup_to(rescued)
+    store.close()
+    with VisualMap.open(rescued) as copy:
+        assert [kf.stamp_ns for kf in copy] == [make_keyframe(0).stamp_ns]
+
+
+def test_a_deleted_write_ahead_log_fails_the_next_write(map_path: Path) -> None:
+    with VisualMap.open(map_path, "create") as store:
+        store.append(make_keyframe(0))
+        Path(f"{map_path}-wal").unlink()
+        with pytest.raises(MapFileChangedError):
+            store.append(make_keyframe(1))
+
+
+def test_a_commit_that_lands_in_a_vanished_file_is_not_acknowledged(map_path: Path) -> None:
+    """The file disappears between the check before the commit and the commit itself."""
+    store = VisualMap.open(map_path, "create")
+    real_check = store._check_identity
+    calls = []
+
+    def delete_after_first_check(action: str) -> None:
+        real_check(action)
+        if not calls:
+            map_path.unlink()
+        calls.append(action)
+
+    store._check_identity = delete_after_first_check  # type: ignore[method-assign]
+    with pytest.raises(MapFileChangedError):
+        store.append(make_keyframe(0))
+    store.close()
+
+
+def test_reading_maps_are_not_watched_and_new_files_start_a_new_identity(map_path: Path) -> None:
+    VisualMap.open(map_path, "create").close()
+    with VisualMap.open(map_path) as reader:
+        assert not reader.identity_changed()
+    map_path.unlink()
+    with VisualMap.open(map_path, "append") as store:  # re-created: continues in the new file
+        store.append(make_keyframe(0))
+        assert not store.identity_changed()
+
+
+def test_one_mapper_per_map_file(map_path: Path, repo_root: Path) -> None:
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time\n"
+         "from dmc_mapping.core.visual_map import VisualMap\n"
+         "VisualMap.open(sys.argv[1], 'append', writer_lock=True); print('locked', flush=True); time.sleep(600)",
+         str(map_path)],
+        stdout=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONPATH=str(repo_root)),
+    )  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(MapLockedError, match=f"another mapper writes this map \\(process {holder.pid} holds"):
+            VisualMap.open(map_path, "append", writer_lock=True)
+        with VisualMap.open(map_path) as reader:  # readers and writers without the lock still open it
+            assert len(reader) == 0
+    finally:
+        holder.kill()
+        holder.wait()
+        holder.stdout.close()
+    with VisualMap.open(map_path, "append", writer_lock=True) as store:  # a killed holder's lock is gone
+        store.append(make_keyframe(0))
+    with VisualMap.open(map_path, "append", writer_lock=True) as store:  # and a closed one's
+        assert len(store) == 1
+
+
+def test_the_writer_lock_applies_within_one_process_too(map_path: Path) -> None:
+    with VisualMap.open(map_path, "append", writer_lock=True), pytest.raises(MapLockedError):
+        open_map(map_path, "append", writer_lock=True)
+
+
+@pytest.mark.parametrize("own", ["", "-wal", "-shm", ".lock"])
+def test_a_backup_refuses_the_live_maps_own_files(map_path: Path, own: str) -> None:
+    with VisualMap.open(map_path, "create", writer_lock=True) as store:
+        store.append(make_keyframe(0))
+        with pytest.raises(MapStoreError, match="live map's own files"):
+            store.backup_to(Path(f"{map_path}{own}"))
+        assert len(store) == 1
+    with VisualMap.open(map_path) as store:
+        assert len(store) == 1
+
+
+def test_a_backup_refuses_devices_directories_and_files_that_are_not_maps(map_path: Path, tmp_path: Path) -> None:
+    not_a_map = tmp_path / "notes.txt"
+    not_a_map.write_text("precious")
+    with VisualMap.open(map_path, "create") as store:
+        store.append(make_keyframe(0))
+        with pytest.raises(MapStoreError, match="not a regular file"):
+            store.backup_to(Path("/dev/full"))
+        with pytest.raises(MapStoreError, match="is a directory"):
+            store.backup_to(tmp_path)
+        with pytest.raises(MapStoreError, match="not a map; refusing"):
+            store.backup_to(not_a_map)
+        assert not_a_map.read_text() == "precious"
+        store.backup_to(not_a_map, overwrite=True)  # the explicit flag
+        copy = tmp_path / "copy.db"
+        store.backup_to(copy)
+        store.backup_to(copy)  # a map is replaced by a newer copy
+        with pytest.raises(MapStoreError, match="exists already"):
+            store.backup_to(copy, replace=False)
+    for target in (not_a_map, copy):
+        with VisualMap.open(target) as saved:
+            assert len(saved) == 1
+
+
+# --- schema versions, robots and sessions, copies -----------------------------------------------
+
+
+def test_a_version_1_map_is_read_as_it_is_and_migrated_when_written(map_path: Path) -> None:
+    version_1 = (  # what dmc_mapping wrote before keyframes had robots
+        visual_map._SCHEMA.replace("    robot TEXT NOT NULL DEFAULT '',\n    session TEXT NOT NULL DEFAULT '',\n", "")
+        .replace(f"user_version = {SCHEMA_VERSION}", "user_version = 1")
+    )
+    assert "robot" not in version_1
+    kf = make_keyframe(3)
+    data, h, w, c, dtype = visual_map.encode_image(kf.image, "png")
+    map_path.parent.mkdir()
+    with sqlite3.connect(map_path) as conn:
+        conn.executescript(version_1)
+        conn.execute(
+            "INSERT INTO keyframes VALUES (7, ?, 'camera', 1, 2, 3, 0, 0, 0, 1, 'tunnel', 0.5, 0.25, 'context', 1.0, "
+            "2.0, 'png', ?, ?, ?, ?, ?)", (kf.stamp_ns, h, w, c, dtype, data))
+    with VisualMap.open(map_path) as store:
+        (old,) = list(store)
+        assert (old.id, old.robot, old.session, old.scene_class) == (7, "", "", "tunnel")
+    with VisualMap.open(map_path, "append") as store:
+        store.append(make_keyframe(4, robot="/robot1", session="s1"))
+    with sqlite3.connect(map_path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == SCHEMA_VERSION == 2
+    with VisualMap.open(map_path) as store:
+        assert [(kf.id, kf.robot, kf.session) for kf in store] == [(7, "", ""), (8, "/robot1", "s1")]
+
+
+def test_robot_and_session_round_trip_and_must_be_strings(map_path: Path) -> None:
+    with VisualMap.open(map_path, "create") as store:
+        store.append(make_keyframe(0, robot="/robot2", session="20261218-abc"))
+        with pytest.raises(ValueError, match="robot must be a string"):
+            store.append(make_keyframe(1, robot=3))
+        (kf,) = list(store)
+        assert (kf.robot, kf.session) == ("/robot2", "20261218-abc")
+        assert store.get(kf.id).robot == "/robot2"
+
+
+def test_keyframes_after_an_id_and_the_id_list(map_path: Path) -> None:
+    with VisualMap.open(map_path, "create") as store:
+        ids = [store.append(make_keyframe(i)) for i in range(5)]
+        assert [kf.id for kf in store.iter_keyframes(with_images=False, after_id=ids[2])] == ids[3:]
+        assert store.keyframe_ids().tolist() == ids
+
+
+def test_a_copy_keeps_every_field_bit_for_bit(map_path: Path, tmp_path: Path) -> None:
+    with VisualMap.open(map_path, "create", image_format="zstd") as store:
+        for i in range(3):
+            kf = make_keyframe(i, robot=f"/robot{i}", score=math.nan if i == 1 else 0.1 * i)
+            kf.descriptors = {"patchnorm": np.random.default_rng(i).random(8, dtype=np.float32)}
+            store.append(kf)
+        store.clear()  # ids are not reused: the copy starts at 4
+        for i in range(3, 6):
+            store.append(make_keyframe(i))
+        store.set_metadata("parameters", {"a": 1})
+        with VisualMap.open(tmp_path / "copy.db", "create") as target:
+            assert copy_map(store, target) == 3
+            with pytest.raises(MapStoreError, match="already holds 3 keyframes"):
+                copy_map(store, target)
+            with pytest.raises(MapStoreError, match="taken"):
+                target.insert_stored(list(store.iter_stored())[:1])
+        originals = list(store.iter_stored())
+    with VisualMap.open(tmp_path / "copy.db") as copy:
+        assert list(copy.iter_stored()) == originals
+        assert copy.metadata() == {"parameters": {"a": 1}}
+        assert copy.keyframe_ids().tolist() == [4, 5, 6]
