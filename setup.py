@@ -21,7 +21,8 @@ setup(
     install_requires=["setuptools", "numpy", "pyyaml", "tqdm"],
     # evaluate cache --engine ray (docs/ray.md); ray[default] adds grpcio (ray:// client addresses)
     # and the dashboard a cluster wants; the pinned environment holds the bare ray the tests need
-    extras_require={"ray": ["ray[default]==2.61.0"]},
+    # map_path as a postgresql:// URL: one map that a fleet shares (docs/fleet.md)
+    extras_require={"ray": ["ray[default]==2.61.0"], "fleet": ["psycopg[binary]==3.3.6"]},
     zip_safe=True,
     maintainer="dmc_mapping developers",
     maintainer_email="dmc-mapping@example.org",
