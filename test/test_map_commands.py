@@ -1,10 +1,12 @@
-"""``dmc-mapping map info|export``: the summary, and a bag that rosbags reads back identically."""
+"""``dmc-mapping map info|export|push|pull``: the summary, a bag that rosbags reads back identically,
+and maps moved between a file and a real (throwaway) PostgreSQL server bit for bit."""
 
 from __future__ import annotations
 
 import json
 import math
 import sqlite3
+import struct
 from pathlib import Path
 
 import numpy as np
@@ -15,7 +17,16 @@ from rosbags.typesys import Stores, get_typestore
 from dmc_mapping.cli import main
 from dmc_mapping.core.map_views import GREY, class_colour, marker_view
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.core.visual_map import KEYFRAME_INFO_KEYS, Keyframe, VisualMap
+from dmc_mapping.client.records import read_map
+from dmc_mapping.core.visual_map import (
+    KEYFRAME_INFO_KEYS,
+    ROW_COLUMNS,
+    Keyframe,
+    StoredKeyframe,
+    VisualMap,
+    encode_image,
+    open_map,
+)
 
 TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
 
@@ -278,3 +289,98 @@ def test_marker_view_colours_classes_and_labels_where_the_class_changes() -> Non
         marker_view([(0, 0, 0), (1, 0, 0)], ["a"])
     with pytest.raises(ValueError, match="positive"):
         marker_view([], [], scale=0.0)
+
+
+# --- push, pull, and every command on a server map ------------------------------------------------
+
+EXTREMES = (5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, -1e-300, 1 / 3, math.pi * 1e17)
+
+
+def stored_map(path: Path, count: int) -> list[StoredKeyframe]:
+    """A map of ``count`` keyframes written as stored records (fast), with awkward floats, missing
+    scores, several robots, three image formats and descriptors; returns what the file holds."""
+    rng = np.random.default_rng(3)
+    formats = ("png", "zstd", "jpeg")
+    records = []
+    for i in range(count):
+        image_format = formats[i % 3]
+        image = rng.integers(0, 256, (6, 8, 3) if i % 2 else (6, 8), dtype=np.uint8)
+        data, height, width, channels, dtype = encode_image(image, image_format)
+        floats = [float(v) for v in rng.normal(0, 1e3, 7)]
+        floats[i % 7] = EXTREMES[i % len(EXTREMES)]
+        values = dict(zip(ROW_COLUMNS, (
+            i + 1, 1_700_000_000_000_000_000 + 66_666_667 * i + (i % 3), f"camera_{i % 2}", *floats,
+            f"/robot{i % 4}", f"session{i % 5}", ("tunnel", "station", "undefined")[i % 3],
+            None if i % 11 == 0 else float(rng.random()), None if i % 13 == 0 else float(rng.random()),
+            ("context", "distance", "memorability")[i % 3], float(rng.random() * 5), 2.5 * i + 1e-9,
+            image_format, height, width, channels, dtype,
+        ), strict=True))  # fmt: skip
+        vector = rng.random(32, dtype=np.float32).astype("<f4").tobytes()
+        records.append(StoredKeyframe(tuple(values.values()), data, {"patchnorm": vector}))
+    with VisualMap.open(path, "create") as store:
+        for start in range(0, count, 1000):
+            store.insert_stored(records[start:start + 1000])
+        store.set_metadata("pose_frame_id", "map")
+        store.set_metadata("parameters", {"strategy": "dmc", "nested": [1, 2.5, None]})
+    with VisualMap.open(path) as store:
+        return list(store.iter_stored())
+
+
+def exact(record: StoredKeyframe) -> tuple:
+    """A record with every float as its 8 bytes: equal only if bit for bit equal."""
+    values = tuple(struct.pack("<d", v) if isinstance(v, float) else v for v in record.values)
+    return values, record.image, record.descriptors
+
+
+@pytest.mark.slow
+def test_push_then_pull_of_a_10k_keyframe_map_round_trips_every_field_bit_for_bit(
+    tmp_path: Path, map_url: str, capsys
+) -> None:
+    originals = stored_map(tmp_path / "robot.db", 10_000)
+    assert main(["map", "push", str(tmp_path / "robot.db"), map_url]) == 0
+    assert "pushed 10000 keyframes" in capsys.readouterr().out
+    pulled = tmp_path / "pulled.db"
+    assert main(["map", "pull", map_url, str(pulled)]) == 0
+    with VisualMap.open(pulled) as copy:
+        copied = list(copy.iter_stored())
+        metadata = copy.metadata()
+    assert len(copied) == 10_000
+    assert [exact(r) for r in copied] == [exact(r) for r in originals]
+    assert metadata == {"pose_frame_id": "map", "parameters": {"strategy": "dmc", "nested": [1, 2.5, None]}}
+
+
+def test_push_refuses_a_map_with_keyframes_and_pull_an_existing_file(tmp_path: Path, map_url: str, capsys) -> None:
+    stored_map(tmp_path / "a.db", 3)
+    assert main(["map", "push", str(tmp_path / "a.db"), map_url]) == 0
+    assert main(["map", "push", str(tmp_path / "a.db"), map_url]) == 1
+    assert "already holds 3 keyframes" in capsys.readouterr().err
+    assert main(["map", "pull", map_url, str(tmp_path / "a.db")]) == 1
+    assert "exists already" in capsys.readouterr().err
+    assert main(["map", "pull", map_url, str(tmp_path / "a.db"), "--overwrite"]) == 0
+    assert main(["map", "push", str(tmp_path / "a.db"), str(tmp_path / "b.db")]) == 1
+    assert "postgresql://" in capsys.readouterr().err
+    missing = map_url.replace("?map=", "?map=nothing_")
+    assert main(["map", "pull", missing, str(tmp_path / "c.db")]) == 1
+    assert "no such map" in capsys.readouterr().err and not (tmp_path / "c.db").exists()
+
+
+def test_info_export_and_read_map_take_a_store_url(map_file: Path, tmp_path: Path, map_url: str, capsys) -> None:
+    assert main(["map", "push", str(map_file), map_url]) == 0
+    capsys.readouterr()
+    assert main(["map", "info", map_url, "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["keyframes"] == 4 and summary["metadata"]["pose_frame_id"] == "map"
+    assert summary["map"] == map_url
+    from_file, from_server = tmp_path / "file_bag", tmp_path / "server_bag"
+    assert main(["map", "export", str(map_file), str(from_file)]) == 0
+    assert main(["map", "export", map_url, str(from_server)]) == 0
+    file_messages, server_messages = read_bag(from_file), read_bag(from_server)
+    assert file_messages.keys() == server_messages.keys()
+    for topic in file_messages:
+        assert [(t, TYPESTORE.serialize_cdr(m, type(m).__msgtype__)) for t, m in server_messages[topic]] == [
+            (t, TYPESTORE.serialize_cdr(m, type(m).__msgtype__)) for t, m in file_messages[topic]], topic
+    records = list(read_map(map_url))
+    assert [r.id for r in records] == [r.id for r in read_map(map_file)]
+    assert all(r.pose_frame_id == "map" for r in records)
+    with open_map(map_url) as store:
+        assert len(store) == 4

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, VisualMap
+from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, MapStoreError, open_map
 
 #: the frame of a map's poses when its metadata does not name one (the mapper's default)
 DEFAULT_POSE_FRAME = "odom"
@@ -176,13 +176,14 @@ def rgb_of_stored(image: np.ndarray) -> np.ndarray:
 
 
 def read_map(path: str | Path, errors: list[str] | None = None) -> Iterator[Keyframe]:
-    """Every keyframe of a map store, in id order, as the records a live listener yields.
+    """Every keyframe of a map store (a file, or a ``postgresql://...?map=NAME`` URL), in id order, as
+    the records a live listener yields.
 
-    Raises ``dmc_mapping.core.visual_map.MapStoreError`` when the file is not a readable map, or a
+    Raises ``dmc_mapping.core.visual_map.MapStoreError`` when the store is not a readable map, or a
     keyframe's image does not decode; with ``errors`` given, such a keyframe is skipped instead and
     its error appended there.
     """
-    with VisualMap.open(Path(path), "read") as store:
+    with open_map(path, "read") as store:
         pose_frame = str(store.metadata().get(METADATA_POSE_FRAME) or DEFAULT_POSE_FRAME)
         for header in store.iter_keyframes(with_images=False):
             try:

@@ -185,6 +185,7 @@ class PostgresMap(MapStore):
         self.map_name = url.map_name
         self.writable = writable
         self.image_format = image_format
+        self.schema_version = POSTGRES_SCHEMA_VERSION
         self.busy_timeout_s = float(busy_timeout_s)
         self._conn = conn
         self._closed = False
@@ -426,14 +427,14 @@ class PostgresMap(MapStore):
 
         def write(conn: Any) -> int:
             try:
-                with conn.transaction():
-                    for stored in batch:
-                        conn.execute(_INSERT, (self.map_name, *stored.values, stored.image))
-                        for name, blob in stored.descriptors.items():
-                            self._check_dim(conn, name, len(blob) // 4)
-                            conn.execute("INSERT INTO dmc_descriptors (map, keyframe_id, name, dim, vector) "
-                                         "VALUES (%s, %s, %s, %s, %s)",
-                                         (self.map_name, stored.id, name, len(blob) // 4, blob))  # fmt: skip
+                with conn.transaction(), conn.cursor() as cursor:
+                    cursor.executemany(_INSERT, [(self.map_name, *stored.values, stored.image) for stored in batch])
+                    vectors = [(self.map_name, stored.id, name, len(blob) // 4, blob)
+                               for stored in batch for name, blob in stored.descriptors.items()]  # fmt: skip
+                    for name, dim in {(row[2], row[3]) for row in vectors}:
+                        self._check_dim(conn, name, dim)
+                    cursor.executemany("INSERT INTO dmc_descriptors (map, keyframe_id, name, dim, vector) "
+                                       "VALUES (%s, %s, %s, %s, %s)", vectors)  # fmt: skip
                     if batch:  # the sequence moves past every copied id: later appends never take one
                         conn.execute("SELECT setval('dmc_keyframe_ids', GREATEST(%s, (SELECT last_value FROM "
                                      "dmc_keyframe_ids)))", (max(s.id for s in batch),))  # fmt: skip

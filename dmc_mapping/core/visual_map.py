@@ -369,6 +369,11 @@ def is_store_url(location: str | Path) -> bool:
     return isinstance(location, str) and location.startswith(STORE_URL_SCHEMES)
 
 
+def map_location(text: str) -> str | Path:
+    """A command line's map argument: a store URL as it is (``Path`` would fold its ``//``), else a path."""
+    return text if is_store_url(text) else Path(text).expanduser()
+
+
 # --- the interface -----------------------------------------------------------------------------
 
 
@@ -381,6 +386,7 @@ class MapStore(ABC):
     location: str
     writable: bool
     image_format: str
+    schema_version: int
 
     @abstractmethod
     def close(self) -> None: ...
@@ -477,6 +483,7 @@ class VisualMap(MapStore):
         self.location = str(path)
         self.writable = writable
         self.image_format = image_format
+        self.schema_version = version
         self._columns = _COLUMNS if version >= 2 else _COLUMNS_V1
         self._lock_fd = lock_fd
         self._identity = _file_identities(path) if writable else None

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from dmc_mapping.core.map_views import MarkerView, marker_view
-from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, MapStoreError, VisualMap, keyframe_info
+from dmc_mapping.core.visual_map import METADATA_POSE_FRAME, Keyframe, MapStoreError, keyframe_info, open_map
 from dmc_mapping.datasets.bag_io import (
     COMPRESSED_TYPE,
     DIAGNOSTIC_ARRAY_TYPE,
@@ -168,7 +168,7 @@ def marker_array_message(view: MarkerView, stamp_ns: int, frame: str) -> Any:
 
 
 def export_map(
-    map_path: Path,
+    map_path: str | Path,
     out: Path,
     storage: str = "mcap",
     pose_frame: str | None = None,
@@ -178,7 +178,8 @@ def export_map(
     overwrite: bool = False,
     progress: bool = True,
 ) -> ExportResult:
-    """Write every readable keyframe of ``map_path`` to the bag folder ``out`` (see the module docstring).
+    """Write every readable keyframe of ``map_path`` (a map file or a store URL) to the bag folder ``out``
+    (see the module docstring).
 
     An unreadable keyframe is skipped (its error in ``ExportResult.skipped``, and on stderr); the map's
     metadata goes into the bag's custom data ``dmc_mapping.metadata``.
@@ -194,7 +195,7 @@ def export_map(
     if not marker_scale > 0:
         raise ExportError(f"marker scale must be positive, got {marker_scale}")
     result = ExportResult()
-    with VisualMap.open(map_path) as store:
+    with open_map(map_path) as store:
         metadata = store.metadata()
         frame = pose_frame or str(metadata.get(METADATA_POSE_FRAME) or DEFAULT_POSE_FRAME)
         headers = list(store.iter_keyframes(with_images=False))

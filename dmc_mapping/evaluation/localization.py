@@ -42,7 +42,7 @@ from dmc_mapping.core.descriptor_index import (
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.core.visual_map import MapStoreError, is_store_url, map_location, open_map
 from dmc_mapping.datasets.bag_io import (
     BagError,
     bag_trajectory,
@@ -378,12 +378,12 @@ def _read_labels(path: str) -> Labels:
         raise EvaluationError(str(exc)) from exc
 
 
-def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path: Path, bag: Path,
+def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path: str | Path, bag: Path,
                  records: list[dict[str, object]] | None = None) -> MapEvaluation:  # fmt: skip
     """A map store against a query bag; truth from the bag's odometry (and labels)."""
     try:
-        mode = "append" if settings.store and _writable(map_path) else "read"
-        with VisualMap.open(map_path, mode) as store:
+        mode = "append" if settings.store and (is_store_url(map_path) or _writable(map_path)) else "read"
+        with open_map(map_path, mode) as store:
             rows = load_map_descriptors(store, describer, settings.batch_size, progress=settings.progress,
                                         store=settings.store)  # fmt: skip
     except MapStoreError as exc:
@@ -476,9 +476,9 @@ def _writable(path: Path) -> bool:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     source = parser.add_argument_group("inputs (a map and a query bag, or two index-aligned image folders)")
-    source.add_argument("--map", type=Path, help="map store (SQLite) to localize against")
+    source.add_argument("--map", type=map_location, help="map store to localize against (file or postgresql:// URL)")
     source.add_argument("--queries", type=Path, help="rosbag2 traversal whose frames are localized")
-    source.add_argument("--baseline", type=Path, help="second map: also evaluated, %% change printed")
+    source.add_argument("--baseline", type=map_location, help="second map: also evaluated, %% change printed")
     source.add_argument("--frames", type=Path, help="reference image folder (index-aligned with --query-frames)")
     source.add_argument("--query-frames", type=Path, help="query image folder")
     source.add_argument("--ground-truth", type=Path, help="VPR-Bench ground_truth_new.npy for --frames")

@@ -30,7 +30,7 @@ import numpy as np
 from dmc_mapping.core.localization import Prior, SearchParams
 from dmc_mapping.core.sampling import Strategy
 from dmc_mapping.core.scene_retrieval import SceneClassesError
-from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.core.visual_map import MapStoreError, open_map
 from dmc_mapping.datasets.bag_io import BagError
 from dmc_mapping.evaluation import plots
 from dmc_mapping.evaluation.cache import CacheError, CacheSettings, NetworkProducers, ScoreCache, build_cache
@@ -112,7 +112,7 @@ def _settings_rows(prefix: str, values: dict[str, Any]) -> list[list[str]]:
 
 
 def map_view_from_store(path: Path) -> MapView:
-    with VisualMap.open(path, "read") as visual_map:
+    with open_map(path, "read") as visual_map:
         keyframes = list(visual_map.iter_keyframes(with_images=True))
         metadata = visual_map.metadata()
     if not keyframes:
