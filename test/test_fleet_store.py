@@ -213,3 +213,19 @@ def test_push_and_pull_round_trip_every_field_bit_for_bit(map_url: str, tmp_path
     with VisualMap.open(pulled) as copy:
         assert list(copy.iter_stored())[:130] == originals
         assert copy.metadata() == {"pose_frame_id": "odom"}
+
+
+def test_the_first_writer_claims_the_map_frame(map_url: str) -> None:
+    """Two mappers starting on one empty map at once: one claim holds, the other joins its frame."""
+    claims: list[object] = []
+
+    def claim(session: str) -> None:
+        with open_map(map_url, "append") as store:
+            claims.append(store.set_metadata_once("map_frame_session", session))
+
+    threads = [threading.Thread(target=claim, args=(f"s{n}",)) for n in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(WAIT_S)
+    assert len(claims) == 4 and len(set(claims)) == 1

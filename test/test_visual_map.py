@@ -572,3 +572,10 @@ def test_a_copy_keeps_every_field_bit_for_bit(map_path: Path, tmp_path: Path) ->
         assert list(copy.iter_stored()) == originals
         assert copy.metadata() == {"parameters": {"a": 1}}
         assert copy.keyframe_ids().tolist() == [4, 5, 6]
+
+
+def test_metadata_set_once_keeps_the_first_writers_value(map_path: Path) -> None:
+    with VisualMap.open(map_path, "create") as store:
+        assert store.set_metadata_once("map_frame_session", "a") == "a"
+        assert store.set_metadata_once("map_frame_session", "b") == "a"
+        assert store.metadata()["map_frame_session"] == "a"

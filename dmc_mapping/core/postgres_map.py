@@ -516,7 +516,6 @@ class PostgresMap(MapStore):
         self._run(f"set metadata {key!r}", write, write=True)
 
     def set_metadata_once(self, key: str, value: object) -> object:
-        """Store ``value`` unless the map has one for ``key`` already; the value that holds (first writer wins)."""
         text = metadata_text(key, value)
 
         def write(conn: Any) -> str:

@@ -453,6 +453,10 @@ class MapStore(ABC):
     def set_metadata(self, key: str, value: object) -> None: ...
 
     @abstractmethod
+    def set_metadata_once(self, key: str, value: object) -> object:
+        """Store ``value`` unless ``key`` has one already; the value that holds (the first writer's)."""
+
+    @abstractmethod
     def metadata(self) -> dict[str, object]: ...
 
     @abstractmethod
@@ -826,6 +830,13 @@ class VisualMap(MapStore):
         text = metadata_text(key, value)
         with self._transaction(f"set metadata {key!r}") as conn:
             conn.execute("INSERT OR REPLACE INTO metadata (key, value) VALUES (?, ?)", (str(key), text))
+
+    def set_metadata_once(self, key: str, value: object) -> object:
+        text = metadata_text(key, value)
+        with self._transaction(f"set metadata {key!r}") as conn:
+            conn.execute("INSERT OR IGNORE INTO metadata (key, value) VALUES (?, ?)", (str(key), text))
+            (held,) = conn.execute("SELECT value FROM metadata WHERE key = ?", (str(key),)).fetchone()
+        return json.loads(held)
 
     def metadata(self) -> dict[str, object]:
         with self._reading() as conn:
