@@ -76,14 +76,20 @@
     memorability_topic: memorability/score    # per-frame memorability results (DiagnosticArray, image stamp)
     scene_classes_topic: scene_classifier/classes  # the classifier's latched state: "context off" = frames do not wait for scene results
     # --- map store (read-only) ---
-    map_path: maps/visual_map.db              # SQLite map store; each keyframe is committed before it is announced
+    map_path: maps/visual_map.db              # SQLite map file, or postgresql://user@host:port/db?map=NAME (docs/fleet.md); committed before announced
     save_path: ""                             # ~/save_map writes a consistent copy here; "": checkpoint map_path
+    save_overwrite: false                     # ~/save_map may replace a file at save_path that is not a map
     reset_discards: false                     # ~/reset keeps the old map as <name>.<time>.db unless true
     map_mode: append                          # append: open (or create) and add | create: refuse a non-empty map
     image_format: zstd                        # keyframe image encoding: zstd | png (both lossless) | jpeg
     keyframe_history: 100                     # keyframes a late visual_map/keyframes subscriber receives
     map_queue_size: 100                       # frames waiting for their decision while the map file is busy
     map_busy_timeout_s: 2.0                   # s a keyframe write waits for another process's lock (then map_busy)
+    map_frame_policy: auto                    # auto | localize | odometry: a robot joining a map holds keyframes until localized
+    map_frame_topic: localizer/map_to_odom    # the localizer's confident corrections that place a joining robot
+    map_frame_confirmations: 3                # corrections in a row that must agree before it writes
+    map_frame_agreement_m: 2.0                # m within which they agree
+    map_frame_max_held: 200                   # keyframes held meanwhile (the oldest dropped beyond this, counted)
     # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)
     undefined_policy: fallthrough             # fallthrough: undefined frames may still be taken | discard: never

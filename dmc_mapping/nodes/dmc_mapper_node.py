@@ -7,7 +7,11 @@ inputs for (distance coverage never depends on the networks), unless ``require_a
 Decisions and map writes run in stamp order on one worker thread (``ros.frame_worker.OrderedWorker``),
 so a map file locked by another process holds up neither the executor nor the other frames' answers.
 An accepted keyframe is written to the map store first and announced afterwards, so everything
-this node publishes as accepted is already durable on disk. Every frame that comes in gets exactly
+this node publishes as accepted is already durable (committed to the file, or on the server of a
+``postgresql://`` map store, docs/fleet.md). A map file takes one mapper (its writer lock), and a
+file deleted or replaced underneath fails every later write (ERROR on /diagnostics) until
+``~/reset`` re-creates it. A mapper that joins a map other robots built holds its keyframes until
+its localizer's ``localizer/map_to_odom`` says where it is (``core.map_frame``). Every frame that comes in gets exactly
 one message on ``visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
 what lets a bag replay run in lock-step with the mapper. Every name is relative (``__ns`` moves them).
 
@@ -23,6 +27,7 @@ import copy
 import math
 import threading
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,14 +35,23 @@ from typing import ClassVar
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import TransformStamped
 from nav_msgs.msg import Odometry
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from std_msgs.msg import Header
 from std_srvs.srv import SetBool, Trigger
 
+from dmc_mapping.core.map_frame import (
+    DEFAULT_AGREEMENT_M,
+    DEFAULT_CONFIRMATIONS,
+    DEFAULT_MAX_HELD,
+    FrameState,
+    MapFrameAlignment,
+)
 from dmc_mapping.core.map_views import UNCLASSIFIED
 from dmc_mapping.core.parameters import Rule
+from dmc_mapping.core.rigid_transform import RigidTransform
 from dmc_mapping.core.sampling import (
     Decision,
     KeyframeSampler,
@@ -50,8 +64,12 @@ from dmc_mapping.core.visual_map import (
     METADATA_POSE_FRAME,
     Keyframe,
     MapBusyError,
+    MapFileChangedError,
+    MapStore,
     MapStoreError,
-    VisualMap,
+    is_store_url,
+    map_location,
+    open_map,
 )
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import (
@@ -88,6 +106,10 @@ BAD_IMAGE = "bad_image"
 PAUSED = "paused"
 MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
+#: a keyframe kept until the localizer places this robot in the shared map frame (core.map_frame)
+HELD_FOR_MAP_FRAME = "held_for_map_frame"
+#: metadata key of the session whose odometry frame is the map's frame (the first mapper on it)
+METADATA_FRAME_SESSION = "map_frame_session"
 #: the deadline timer fires this long after a deadline, so the deadline has passed on the join's clock
 DEADLINE_MARGIN_S = 0.002
 #: a result channel whose last result is older than this does not come (WARN); one newer answers the
@@ -112,9 +134,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("scene_classes_topic", "scene_classifier/classes", "The scene classifier's latched state: 'context "
               "off' (no scene classes configured) means frames do not wait for scene results.", read_only=True),
     # --- map store ---
-    ParamSpec("map_path", "maps/visual_map.db", "SQLite map store written keyframe by keyframe.", read_only=True),
-    ParamSpec("save_path", "", "Where ~/save_map writes a consistent copy of the map (SQLite backup, while "
+    ParamSpec("map_path", "maps/visual_map.db", "Map store written keyframe by keyframe: an SQLite file (one "
+              "mapper each), or postgresql://user@host:port/db?map=NAME, one map shared by a fleet.", read_only=True),
+    ParamSpec("save_path", "", "Where ~/save_map writes a consistent copy of the map (an SQLite map file, while "
               "mapping goes on); empty: fold the write-ahead log into map_path itself."),
+    ParamSpec("save_overwrite", False, "~/save_map may replace an existing file at save_path that is not a map "
+              "(a map there is always replaced; devices and the live map's own files never are)."),
     ParamSpec("reset_discards", False, "~/reset deletes the map's keyframes for good; false keeps the old map "
               "beside map_path as <name>.<time>.db."),
     ParamSpec("map_mode", "append", "append: open or create the map and add to it; create: refuse an existing "
@@ -127,7 +152,21 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("map_queue_size", 100, "Frames that may wait for their decision while the map file is busy; "
               "beyond this a frame is answered map_busy at once.", min=1, max=100000, read_only=True),
     ParamSpec("map_busy_timeout_s", 2.0, "Seconds a keyframe write waits for another process's lock on the map "
-              "file before the frame is answered map_busy.", min=0.01, max=600.0, read_only=True),
+              "file (or for a map store server to come back, reconnecting) before the frame is answered map_busy.",
+              min=0.01, max=600.0, read_only=True),
+    ParamSpec("map_frame_policy", "auto", "Where keyframe poses go. odometry: as they come (this robot's odometry "
+              "is the map frame); localize: when the map already holds another session's keyframes, hold new "
+              "ones until localizer/map_to_odom agrees with itself, then write them in the map frame; auto: "
+              "localize for a postgresql:// map, odometry for a file.", choices=("auto", "localize", "odometry"),
+              read_only=True),
+    ParamSpec("map_frame_topic", "localizer/map_to_odom", "The localizer's confident map->odom corrections "
+              "(geometry_msgs/TransformStamped) that place a joining robot in the map frame.", read_only=True),
+    ParamSpec("map_frame_confirmations", DEFAULT_CONFIRMATIONS, "Corrections in a row that must agree (within "
+              "map_frame_agreement_m) before a joining robot writes keyframes.", min=1, max=1000, read_only=True),
+    ParamSpec("map_frame_agreement_m", DEFAULT_AGREEMENT_M, "Metres within which corrections agree.",
+              min=0.01, max=1000.0, read_only=True),
+    ParamSpec("map_frame_max_held", DEFAULT_MAX_HELD, "Keyframes held while waiting for the map frame; beyond "
+              "this the oldest is dropped (counted held_dropped).", min=1, max=100000, read_only=True),
     # --- Algorithm 1 ---
     *SAMPLER.specs(),
     # --- joining and robustness ---
@@ -215,8 +254,10 @@ class DmcMapperNode(Node):
         self._odom_frame_id = "odom"
         # One clock for every input: a bag played again sends its odometry, images and results back together.
         self._time: TimeJumpDetector[_Held] = TimeJumpDetector(lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
-        self._map_path = Path(str(values["map_path"])).expanduser()
+        self._map_path = map_location(str(values["map_path"]))
+        self._session = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
         self._map = self._open_map(values)
+        self._alignment = self._map_frame_alignment(values)
         # The sampler and the store belong to the decision worker; services take this lock to use them.
         self._decide_lock = threading.Lock()
         self._decisions = OrderedWorker(self._stats, f"{self.get_name()}_decisions", int(values["map_queue_size"]))
@@ -239,6 +280,9 @@ class DmcMapperNode(Node):
             self.create_subscription(DiagnosticArray, str(values["scene_classes_topic"]), self._on_scene_classes,
                                      latched_qos()),
         ]  # fmt: skip
+        if self._alignment.state is not FrameState.OWN:
+            self._result_subscriptions.append(self.create_subscription(
+                TransformStamped, str(values["map_frame_topic"]), self._on_map_to_odom, RESULT_QOS))  # fmt: skip
         self._map_services = [
             self.create_service(Trigger, "~/save_map", self._on_save_map),
             self.create_service(Trigger, "~/reset", self._on_reset),
@@ -257,9 +301,12 @@ class DmcMapperNode(Node):
         self._running = True
         self._publish_map_views()
         self._stats.set("keyframes", len(self._map))
+        self._stats.set("map_frame", str(self._alignment.state))
+        joining = (f"; holding keyframes until {values['map_frame_topic']} places this robot in the map's frame"
+                   if self._alignment.state is FrameState.WAITING else "")  # fmt: skip
         self.get_logger().info(
-            f"mapping {', '.join(self._image_input.topics)} + {self._odom_input.topic} into {self._map_path} "
-            f"({len(self._map)} keyframes already there), strategy {self._sampler.params.strategy}"
+            f"mapping {', '.join(self._image_input.topics)} + {self._odom_input.topic} into {self._map.location} "
+            f"({len(self._map)} keyframes already there), strategy {self._sampler.params.strategy}{joining}"
         )
 
     # --- parameters -----------------------------------------------------------------------
@@ -307,7 +354,7 @@ class DmcMapperNode(Node):
             self._map.set_metadata(key, value)
         except MapStoreError as error:
             self._stats.count("metadata_errors")
-            self._stats.warn_throttled("metadata", f"could not record {key} in {self._map_path}: {error}")
+            self._stats.warn_throttled("metadata", f"could not record {key} in {self._map.location}: {error}")
 
     def _clock_ns(self) -> int:
         """The node's clock (sim time under use_sim_time): 0 until a sim clock has ticked."""
@@ -315,15 +362,39 @@ class DmcMapperNode(Node):
 
     # --- map store ------------------------------------------------------------------------
 
-    def _open_map(self, values: dict[str, object]) -> VisualMap:
-        store = VisualMap.open(
+    def _open_map(self, values: dict[str, object], mode: str | None = None) -> MapStore:
+        """The map store (this node its file's one writer); refused in one line (MapStoreError)."""
+        store = open_map(
             self._map_path,
-            mode=str(values["map_mode"]),
+            mode=mode or str(values["map_mode"]),  # type: ignore[arg-type]
             image_format=str(values["image_format"]),
             busy_timeout_s=float(values["map_busy_timeout_s"]),  # type: ignore[arg-type]
+            writer_lock=True,
         )
-        store.set_metadata("parameters", dict(values))
+        try:
+            store.set_metadata("parameters", dict(values))
+        except BaseException:
+            store.close()
+            raise
         return store
+
+    def _map_frame_alignment(self, values: dict[str, object]) -> MapFrameAlignment:
+        """Whether this robot's odometry is the map's frame: it is on an empty map (the first mapper
+        to claim the frame) or with map_frame_policy odometry; otherwise it waits for the localizer."""
+        policy = str(values["map_frame_policy"])
+        if policy == "auto":
+            policy = "localize" if is_store_url(self._map_path) else "odometry"
+        if policy == "odometry":
+            join = False
+        elif len(self._map) == 0:  # of two mappers starting on one empty map at once, one claims the frame
+            join = self._map.set_metadata_once(METADATA_FRAME_SESSION, self._session) != self._session
+        else:
+            join = True
+        return MapFrameAlignment(
+            join_existing=join, confirmations=int(values["map_frame_confirmations"]),  # type: ignore[call-overload]
+            agreement_m=float(values["map_frame_agreement_m"]),  # type: ignore[arg-type]
+            max_held=int(values["map_frame_max_held"]),  # type: ignore[call-overload]
+        )
 
     def _load_existing_keyframes(self) -> None:
         """An appended map shows its earlier keyframes on visual_map/path and markers too."""
@@ -359,7 +430,7 @@ class DmcMapperNode(Node):
 
     def _add_odometry(self, frame_id: str, sample: PoseSample) -> None:
         if self._join.add_pose(sample):
-            if frame_id and frame_id != self._odom_frame_id:
+            if frame_id and frame_id != self._odom_frame_id and self._alignment.state is FrameState.OWN:
                 self._odom_frame_id = frame_id
                 self._decisions.submit(lambda: self._record_metadata(METADATA_POSE_FRAME, frame_id), always=True)
         else:
@@ -511,13 +582,15 @@ class DmcMapperNode(Node):
             keyframe_id: int | None = None
             if decision.accepted:
                 keyframe = self._keyframe(frame, observation, decision)
+                if self._alignment.state is FrameState.WAITING:
+                    self._hold_keyframe(frame, keyframe)
+                    self._publish_skip(header, HELD_FOR_MAP_FRAME, frame.missing)
+                    return
                 try:
-                    keyframe_id = self._map.append(keyframe)
+                    keyframe_id = self._store_keyframe(keyframe)
                 except (MapStoreError, ValueError) as error:
                     self._sampler = before  # the frame never became a keyframe: distances count from the last one
-                    reason = MAP_BUSY if isinstance(error, MapBusyError) else MAP_WRITE_FAILED
-                    self._stats.warn_throttled(reason, f"could not write a keyframe to {self._map_path}: {error}")
-                    self._publish_skip(header, reason)
+                    self._publish_skip(header, self._write_failure(error))
                     return
         self._stats.count("processed")
         for name in frame.missing:  # decided by the branches that had their inputs
@@ -542,7 +615,70 @@ class DmcMapperNode(Node):
             distance_since_last=decision.distance_since_last,
             path_position=observation.path_position,
             image=frame.image.rgb,
+            robot=self.get_namespace(),
+            session=self._session,
         )
+
+    def _store_keyframe(self, keyframe: Keyframe) -> int:
+        """Write a keyframe in the map frame (decision worker, under the decide lock); store counters to /diagnostics."""
+        keyframe.position, keyframe.orientation = self._alignment.to_map(keyframe.position, keyframe.orientation)
+        try:
+            return self._map.append(keyframe)
+        finally:
+            for key, count in self._map.counters().items():  # a server store's reconnects, as counters
+                self._stats.count(f"store_{key}", count - self._stats.get(f"store_{key}"))
+
+    def _write_failure(self, error: Exception) -> str:
+        """The skip reason of a keyframe that was not written, logged (a changed file as an error, once per change)."""
+        if isinstance(error, MapFileChangedError):
+            if not self._stats.get("map_file_changed"):
+                self.get_logger().error(str(error))
+            self._stats.count("map_file_changed")
+            return MAP_WRITE_FAILED
+        reason = MAP_BUSY if isinstance(error, MapBusyError) else MAP_WRITE_FAILED
+        self._stats.warn_throttled(reason, f"could not write a keyframe to {self._map.location}: {error}")
+        return reason
+
+    # --- one map frame for the fleet ------------------------------------------------------
+
+    def _hold_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe) -> None:
+        """Keep a keyframe until the localizer places this robot in the map frame (decision worker)."""
+        if self._alignment.hold((frame, keyframe)) is not None:
+            self._stats.count("held_dropped")
+            self._stats.warn_throttled("held_dropped", f"no map frame yet: dropping the oldest held keyframe "
+                                       f"(map_frame_max_held {self._alignment.max_held})")  # fmt: skip
+        self._stats.set("held", self._alignment.held)
+
+    def _on_map_to_odom(self, msg: TransformStamped) -> None:
+        t, q = msg.transform.translation, msg.transform.rotation
+        try:
+            correction = RigidTransform((t.x, t.y, t.z), (q.x, q.y, q.z, q.w))
+        except ValueError as error:
+            self._stats.count("bad_map_to_odom")
+            self._stats.warn_throttled("bad_map_to_odom", f"ignoring a map->odom correction: {error}")
+            return
+        self._decisions.submit(lambda: self._observe_correction(correction), always=True)
+
+    def _observe_correction(self, correction: RigidTransform) -> None:
+        """A confident correction (decision worker): once they agree, the held keyframes are written."""
+        with self._decide_lock:
+            aligned = self._alignment.observe(correction)
+            self._stats.set("map_frame", str(self._alignment.state))
+            self._stats.set("map_frame_corrections", self._alignment.counts["corrections"])
+            if not aligned:
+                return
+            held = self._alignment.release()
+            self.get_logger().info(f"localized in the map's frame: writing the {len(held)} held keyframes")
+            written = []
+            for frame, keyframe in held:
+                try:
+                    written.append((frame, keyframe, self._store_keyframe(keyframe)))
+                except (MapStoreError, ValueError) as error:
+                    self._stats.count("held_write_failed")
+                    self._write_failure(error)
+            self._stats.set("held", 0)
+        for frame, keyframe, keyframe_id in written:
+            self._announce_keyframe(frame, keyframe, keyframe_id)
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
         self._map_topics.announce(frame.image.header, keyframe, self._odom_frame_id)
@@ -597,7 +733,7 @@ class DmcMapperNode(Node):
             with self._decide_lock:
                 self._map.set_metadata("parameters", dict(self._params.values))
                 if save_path:
-                    self._map.backup_to(Path(save_path).expanduser())
+                    self._map.backup_to(Path(save_path).expanduser(), overwrite=bool(self._params["save_overwrite"]))
                 else:
                     self._map.checkpoint()
                 count = len(self._map)
@@ -606,17 +742,29 @@ class DmcMapperNode(Node):
             response.message = str(error)
             return response
         response.success = True
-        response.message = f"{count} keyframes in {save_path or self._map_path}"
+        response.message = f"{count} keyframes in {save_path or self._map.location}"
         return response
 
     def _on_reset(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        """Start the map again; the old one is kept as a timestamped backup unless ``reset_discards``."""
-        backup = None if self._params["reset_discards"] else reset_backup_path(self._map_path)
+        """Start the map again; the old one is kept as a timestamped backup unless ``reset_discards``. A map
+        file deleted or replaced underneath is re-created at ``map_path`` (the backup keeps what had been
+        committed to it). A fleet's map on a server is not one robot's to clear: refused."""
+        if is_store_url(self._map_path):
+            response.success = False
+            response.message = f"{self._map.location} is a fleet's shared map: one robot does not reset it"
+            return response
+        backup = None if self._params["reset_discards"] else reset_backup_path(self._map_path)  # type: ignore[arg-type]
         try:
             with self._decide_lock:
                 if backup is not None:
-                    self._map.backup_to(backup)
-                self._map.clear()
+                    self._map.backup_to(backup, replace=False)
+                if self._map.identity_changed():
+                    self._map.close()
+                    self._map = self._open_map(self._params.values, mode="append")
+                    self._stats.count("map_recreated")
+                else:
+                    self._map.clear()
+                self._map.set_metadata(METADATA_FRAME_SESSION, self._session)  # this run's odometry defines the frame
                 self._sampler.reset()
         except (MapStoreError, OSError) as error:
             response.success = False
@@ -676,6 +824,9 @@ class DmcMapperNode(Node):
                 self.get_logger().info(f"shutting down: {dropped} frames were still waiting for their decision")
         with self._decide_lock:
             self._map.close()
+            if self._alignment.held:
+                self.get_logger().warning(f"stopping before the localizer placed this robot in the map's frame: "
+                                          f"{self._alignment.held} held keyframes were never written")  # fmt: skip
         if not self.context.ok():
             return  # the node goes with its context
         self._image_input.destroy()
@@ -696,17 +847,32 @@ class DmcMapperNode(Node):
 
 
 def reset_backup_path(map_path: Path) -> Path:
-    """Where ``~/reset`` keeps the map it clears: beside it, named by the time of the reset."""
-    return map_path.with_name(f"{map_path.stem}.{time.strftime('%Y%m%d-%H%M%S')}{map_path.suffix or '.db'}")
+    """Where ``~/reset`` keeps the map it clears: beside it, named by the time of the reset, with a
+    number added when that name is taken (two resets in one second keep both maps)."""
+    stem = f"{map_path.stem}.{time.strftime('%Y%m%d-%H%M%S')}"
+    suffix = map_path.suffix or ".db"
+    candidate, number = map_path.with_name(stem + suffix), 1
+    while candidate.exists():
+        number += 1
+        candidate = map_path.with_name(f"{stem}-{number}{suffix}")
+    return candidate
 
 
 def mapper_health(period: Period) -> Health | None:
     """The mapper's findings about its map and poses: write failures are errors; a busy map and frames
     without odometry are warnings (the result channels are the node's ``_inputs_health``)."""
     deltas = period.deltas
+    if deltas.get("map_file_changed", 0):
+        return Health(ERROR, "the map file was deleted or replaced: nothing is written (~/reset re-creates it)")
     if deltas.get(f"skipped_{MAP_WRITE_FAILED}", 0):
         return Health(ERROR, f"{deltas[f'skipped_{MAP_WRITE_FAILED}']} keyframes could not be written")
     findings = []
+    if count := deltas.get("store_reconnects", 0):
+        findings.append(f"reconnected to the map store {count} times")
+    if count := deltas.get("held_dropped", 0):
+        findings.append(f"not localized in the map's frame: {count} held keyframes dropped")
+    if count := deltas.get(f"skipped_{HELD_FOR_MAP_FRAME}", 0):
+        findings.append(f"{count} keyframes held until the localizer places this robot in the map's frame")
     if deltas.get(f"skipped_{MAP_BUSY}", 0):
         findings.append(f"map file busy: {deltas[f'skipped_{MAP_BUSY}']} frames answered {MAP_BUSY}")
     if count := deltas.get(f"skipped_{SkipReason.NO_POSE}", 0):
