@@ -23,15 +23,17 @@ BENCHMARKS = {
     "pipeline": ("dmc_mapping.benchmarks.end_to_end", "all stages and the four nodes as a whole"),
     "soak": ("dmc_mapping.benchmarks.soak", "a live raw stream into the four nodes for minutes: loss, RSS, latency"),
     "transport": ("dmc_mapping.benchmarks.transport", "best-effort camera frames between processes, per Fast DDS profile"),
+    "fleet": ("dmc_mapping.benchmarks.fleet", "N mappers into one PostgreSQL map, followers, a SIGKILL and a crash"),
 }
 #: run only when named: they take minutes
-ON_REQUEST = frozenset({"soak", "transport"})
+ON_REQUEST = frozenset({"soak", "transport", "fleet"})
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "stage", nargs="?", choices=list(BENCHMARKS),
-        help="; ".join(f"{n}: {h}" for n, (_, h) in BENCHMARKS.items()) + " (default: all but soak, pipeline last)",
+        help="; ".join(f"{n}: {h}" for n, (_, h) in BENCHMARKS.items())
+        + f" (default: all but {', '.join(sorted(ON_REQUEST))}, pipeline last)",
     )
     parser.add_argument("--json", type=Path, help="with no stage: write every stage's figures to this JSON file")
     parser.add_argument("rest", nargs=argparse.REMAINDER, help="options of the chosen stage (see bench STAGE --help)")
