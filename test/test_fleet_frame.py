@@ -21,39 +21,56 @@ OFFSET = RigidTransform((20.0, -5.0, 0.0), yaw(math.pi / 2))  # map -> odom of t
 def test_the_first_robot_defines_the_frame_and_writes_at_once() -> None:
     own = MapFrameAlignment(join_existing=False)
     assert own.state is FrameState.OWN
-    assert not own.observe(OFFSET)
+    assert not own.observe(OFFSET, 0.0)
     assert own.to_map((1.0, 2.0, 0.0), yaw(0.3)) == ((1.0, 2.0, 0.0), yaw(0.3))
 
 
-def test_a_joining_robot_waits_for_agreeing_corrections_then_writes_in_the_map_frame() -> None:
-    join = MapFrameAlignment(join_existing=True, confirmations=3)
+def test_a_joining_robot_waits_for_corrections_that_agree_over_its_driving() -> None:
+    join = MapFrameAlignment(join_existing=True, confirmations=3, travel_m=5.0)
     assert join.state is FrameState.WAITING
     for i in range(5):
         assert join.hold(i) is None
-    assert not join.observe(OFFSET)
-    assert not join.observe(RigidTransform((60.0, 0.0, 0.0)))  # a wrong match breaks the run
-    assert not join.observe(OFFSET)
-    assert not join.observe(OFFSET)
+    assert not join.observe(RigidTransform((60.0, 0.0, 0.0)), 0.0)  # wrong matches
+    assert not join.observe(RigidTransform((90.0, 0.0, 0.0)), 1.0)
+    assert not join.observe(OFFSET, 2.0)
+    assert not join.observe(OFFSET, 4.0)  # 4 m driven: not yet
+    assert not join.observe(OFFSET, 5.0)  # 0 .. 5 m: 3 of 5 agree, less than two thirds
     assert join.state is FrameState.WAITING
-    assert join.observe(RigidTransform((20.5, -5.0, 0.0), yaw(math.pi / 2 + 0.05)))  # three agreeing in a row
+    assert join.observe(RigidTransform((20.5, -5.0, 0.0), yaw(math.pi / 2 + 0.05)), 6.0)  # 1 .. 6 m: 4 of 5
     assert join.state is FrameState.ALIGNED and join.release() == [0, 1, 2, 3, 4] and join.held == 0
+    # the mean of the agreeing corrections (three of OFFSET, one 0.5 m and 0.05 rad off)
     position, orientation = join.to_map((1.0, 0.0, 0.0), yaw(0.0))
-    assert position == pytest.approx((20.5, -4.0, 0.0), abs=0.06)
-    assert orientation == pytest.approx(yaw(math.pi / 2 + 0.05))
+    assert position == pytest.approx((20.125, -4.0, 0.0), abs=0.02)
+    assert orientation == pytest.approx(yaw(math.pi / 2 + 0.0125), abs=1e-4)
 
 
-def test_corrections_follow_drift_but_one_outlier_does_not_move_the_frame() -> None:
-    join = MapFrameAlignment(join_existing=True, confirmations=2)
-    join.observe(OFFSET)
-    assert join.observe(OFFSET)
-    drifted = RigidTransform((21.0, -5.0, 0.0), OFFSET.rotation)
-    join.observe(drifted)
-    assert join.correction == drifted
-    join.observe(RigidTransform((80.0, 0.0, 0.0)))  # a wrong confident match
+def test_a_localizer_stuck_on_one_keyframe_never_aligns_a_driving_robot() -> None:
+    """Matching the map's last keyframe while driving on: each correction moves with the robot, by
+    less than the agreement per frame, so any few in a row agree, but not two thirds over 10 m."""
+    join = MapFrameAlignment(join_existing=True, confirmations=3, travel_m=10.0)
+    for step in range(100):
+        assert not join.observe(RigidTransform((20.0 + 0.5 * step, -5.0, 0.0), OFFSET.rotation), 0.5 * step)
+    assert join.state is FrameState.WAITING
+
+
+def test_corrections_follow_drift_but_disagreeing_ones_do_not_move_the_frame() -> None:
+    join = MapFrameAlignment(join_existing=True, confirmations=2, travel_m=2.0)
+    join.observe(OFFSET, 0.0)
+    assert join.observe(OFFSET, 2.0)
+    join.observe(RigidTransform((21.0, -5.0, 0.0), OFFSET.rotation), 4.0)
+    drifted = join.correction  # the window 2 .. 4 m agrees within 2 m: its mean
+    assert drifted.translation == pytest.approx((20.5, -5.0, 0.0))
+    join.observe(RigidTransform((80.0, 0.0, 0.0)), 6.0)  # a wrong confident match: 1 of 2 agree
     assert join.correction == drifted and join.counts["corrections_disagreeing"] == 1
-    turned = RigidTransform(OFFSET.translation, yaw(math.pi / 2 + 0.5))  # agrees in position, not heading
-    join.observe(turned)
+    join.observe(RigidTransform((80.0, 0.0, 0.0), yaw(math.pi / 2 + 0.5)), 8.0)  # in place, heading off
     assert join.correction == drifted
+
+
+def test_a_restarted_odometry_starts_the_window_again() -> None:
+    join = MapFrameAlignment(join_existing=True, confirmations=2, travel_m=5.0)
+    join.observe(RigidTransform((99.0, 0.0, 0.0)), 100.0)
+    assert not join.observe(OFFSET, 0.0)  # path length went back: the old correction is forgotten
+    assert join.observe(OFFSET, 5.0)
 
 
 def test_a_robot_that_never_localizes_keeps_only_the_newest_keyframes_counted() -> None:

@@ -15,9 +15,9 @@ from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
 from dmc_mapping.cli import main
+from dmc_mapping.client.records import read_map
 from dmc_mapping.core.map_views import GREY, class_colour, marker_view
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.client.records import read_map
 from dmc_mapping.core.visual_map import (
     KEYFRAME_INFO_KEYS,
     ROW_COLUMNS,

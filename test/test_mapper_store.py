@@ -153,7 +153,8 @@ def test_a_robot_joining_a_map_holds_its_keyframes_until_localized_then_writes_t
     first = InProcess(harnesses(), map_url, DMC_PARAMS)  # type: ignore[arg-type]
     first_ids = accepted_ids(first.play(make_route(20)))
     first.close()
-    second = InProcess(harnesses(), map_url, DMC_PARAMS, map_frame_confirmations=2)  # type: ignore[arg-type]
+    second = InProcess(harnesses(), map_url, DMC_PARAMS, map_frame_confirmations=2,  # type: ignore[arg-type]
+                       map_frame_travel_m=0.0)  # the two corrections come while the robot stands
     route = make_route(40, seed=11, start_index=100)
     waiting = second.play(route[:20])
     held = [d for d in waiting if d["reason"] == "held_for_map_frame"]

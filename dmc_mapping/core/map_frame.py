@@ -4,11 +4,20 @@ The first robot on an empty map defines the frame: its odometry frame is the map
 keyframes are written as they come (``FrameState.OWN``). A robot that starts in a map that already
 holds keyframes has odometry with an origin of its own, so its poses mean nothing in the map until
 its localizer has matched it against the map: the mapper holds its keyframes (``WAITING``, at most
-``max_held``, the oldest dropped and counted) until ``confirmations`` confident ``map->odom``
-corrections in a row agree within ``agreement_m`` and ``agreement_rad``; then it is ``ALIGNED``: the held keyframes and
-every later one are written through the newest agreeing correction (odometry drift is corrected as
-the localizer keeps matching). A correction that disagrees is counted and only replaces the one in
-use once ``confirmations`` agreeing ones follow it.
+``max_held``, the oldest dropped and counted) until the confident ``map->odom`` corrections of the
+last ``travel_m`` metres it drove agree: at least ``confirmations`` of them, and at least
+``INLIER_SHARE`` of them, within ``agreement_m`` and ``agreement_rad`` of one another (the one with
+most such neighbours, and those). Then it is ``ALIGNED``: the held keyframes and every later one are
+written through the mean of those agreeing corrections (one match's error, a neighbouring keyframe,
+averages out), renewed with every window that agrees, so odometry drift is corrected as the
+localizer keeps matching; a window that does not agree changes nothing.
+
+Why over distance driven, not a number of corrections in a row: a localizer that keeps matching one
+keyframe while the robot drives on (past the end of the map, say) gives corrections that move with
+the robot, a little each frame, and a few in a row agree; spread over ``travel_m`` of driving, only
+the share within ``2 * agreement_m`` of driving can agree, less than ``INLIER_SHARE`` when
+``travel_m`` is more than 3 ``agreement_m``. A robot that does not drive ``travel_m`` in the map
+therefore never aligns.
 
 A robot that never localizes never writes: its keyframes stay held (the newest ``max_held``), are
 counted, and are dropped when it stops; nothing in another frame enters the shared map.
@@ -28,8 +37,13 @@ from dmc_mapping.core.rigid_transform import RigidTransform
 Held = TypeVar("Held")
 
 DEFAULT_CONFIRMATIONS = 3
-DEFAULT_AGREEMENT_M = 2.0
+DEFAULT_AGREEMENT_M = 1.0
 DEFAULT_AGREEMENT_RAD = 0.2
+DEFAULT_TRAVEL_M = 10.0
+#: the share of a window's corrections that must agree
+INLIER_SHARE = 2.0 / 3.0
+#: corrections kept at most (a robot standing still while its localizer reports)
+_MAX_RECENT = 1000
 DEFAULT_MAX_HELD = 200
 
 
@@ -47,14 +61,17 @@ class MapFrameAlignment(Generic[Held]):
     confirmations: int = DEFAULT_CONFIRMATIONS
     agreement_m: float = DEFAULT_AGREEMENT_M
     agreement_rad: float = DEFAULT_AGREEMENT_RAD
+    travel_m: float = DEFAULT_TRAVEL_M
     max_held: int = DEFAULT_MAX_HELD
     counts: Counter[str] = field(default_factory=Counter)
 
     def __post_init__(self) -> None:
         if self.confirmations < 1 or self.max_held < 1 or not (self.agreement_m > 0 and self.agreement_rad > 0):
             raise ValueError("confirmations and max_held must be at least 1, agreement_m and agreement_rad positive")
+        if not self.travel_m >= 0:
+            raise ValueError("travel_m must not be negative")
         self.correction: RigidTransform | None = None
-        self._recent: deque[RigidTransform] = deque(maxlen=self.confirmations)
+        self._recent: deque[tuple[RigidTransform, float]] = deque(maxlen=_MAX_RECENT)
         self._held: deque[Held] = deque()
 
     @property
@@ -67,25 +84,41 @@ class MapFrameAlignment(Generic[Held]):
     def held(self) -> int:
         return len(self._held)
 
-    def observe(self, map_to_odom: RigidTransform) -> bool:
-        """A confident correction from the localizer; True when it made a waiting mapper aligned."""
+    def observe(self, map_to_odom: RigidTransform, travelled_m: float) -> bool:
+        """A confident correction from the localizer, with the robot's odometry path length at its stamp;
+        True when it made a waiting mapper aligned."""
         if not self.join_existing:
             return False
         self.counts["corrections"] += 1
         if self.correction is not None and not self._agree(map_to_odom, self.correction):
             self.counts["corrections_disagreeing"] += 1
-        self._recent.append(map_to_odom)
-        recent = list(self._recent)
-        consistent = all(self._agree(a, b) for i, a in enumerate(recent) for b in recent[i + 1 :])
-        if len(recent) < self.confirmations or not consistent:
-            if self.correction is not None and self._agree(map_to_odom, self.correction):
-                self.correction = map_to_odom  # agrees with the one in use: follow the drift
+        if self._recent and travelled_m < self._recent[-1][1]:
+            self._recent.clear()  # the odometry restarted: its path length with it
+        self._recent.append((map_to_odom, float(travelled_m)))
+        window = self._window()
+        if window is None:
             return False
         newly = self.correction is None
-        self.correction = map_to_odom
+        self.correction = _mean(window)  # one match's error (a neighbouring keyframe) averages out
         if newly:
             self.counts["aligned"] += 1
         return newly
+
+    def _window(self) -> list[RigidTransform] | None:
+        """The agreeing corrections of the newest ones spanning ``travel_m`` of driving, if enough agree
+        (older ones are let go)."""
+        newest = self._recent[-1][1]
+        while len(self._recent) > self.confirmations and newest - self._recent[1][1] >= self.travel_m:
+            self._recent.popleft()  # the window without it still spans travel_m
+        span = newest - self._recent[0][1]
+        corrections = [c for c, _ in self._recent]
+        if span < self.travel_m or len(corrections) < self.confirmations:
+            return None
+        centre = max(corrections, key=lambda c: sum(self._agree(c, other) for other in corrections))
+        inliers = [c for c in corrections if self._agree(c, centre)]
+        if len(inliers) >= max(self.confirmations, math.ceil(INLIER_SHARE * len(corrections))):
+            return inliers
+        return None
 
     def _agree(self, a: RigidTransform, b: RigidTransform) -> bool:
         return math.dist(a.translation, b.translation) <= self.agreement_m and rotation_angle(a, b) <= self.agreement_rad
@@ -111,6 +144,16 @@ class MapFrameAlignment(Generic[Held]):
         items = list(self._held)
         self._held.clear()
         return items
+
+
+def _mean(transforms: Sequence[RigidTransform]) -> RigidTransform:
+    """The mean of transforms that agree: mean translation, normalised mean quaternion (same hemisphere)."""
+    first = transforms[0].rotation
+    rotations = [t.rotation if sum(a * b for a, b in zip(t.rotation, first, strict=True)) >= 0
+                 else tuple(-v for v in t.rotation) for t in transforms]  # fmt: skip
+    translation = tuple(sum(t.translation[k] for t in transforms) / len(transforms) for k in range(3))
+    rotation = tuple(sum(q[k] for q in rotations) / len(rotations) for k in range(4))
+    return RigidTransform(translation, rotation)  # type: ignore[arg-type]
 
 
 def rotation_angle(a: RigidTransform, b: RigidTransform) -> float:

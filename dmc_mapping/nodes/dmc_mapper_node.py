@@ -46,6 +46,7 @@ from dmc_mapping.core.map_frame import (
     DEFAULT_AGREEMENT_M,
     DEFAULT_CONFIRMATIONS,
     DEFAULT_MAX_HELD,
+    DEFAULT_TRAVEL_M,
     FrameState,
     MapFrameAlignment,
 )
@@ -161,10 +162,14 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               read_only=True),
     ParamSpec("map_frame_topic", "localizer/map_to_odom", "The localizer's confident map->odom corrections "
               "(geometry_msgs/TransformStamped) that place a joining robot in the map frame.", read_only=True),
-    ParamSpec("map_frame_confirmations", DEFAULT_CONFIRMATIONS, "Corrections in a row that must agree (within "
-              "map_frame_agreement_m) before a joining robot writes keyframes.", min=1, max=1000, read_only=True),
+    ParamSpec("map_frame_confirmations", DEFAULT_CONFIRMATIONS, "Corrections at least that must agree (within "
+              "map_frame_agreement_m) over map_frame_travel_m of driving before a joining robot writes keyframes.",
+              min=1, max=1000, read_only=True),
     ParamSpec("map_frame_agreement_m", DEFAULT_AGREEMENT_M, "Metres within which corrections agree.",
               min=0.01, max=1000.0, read_only=True),
+    ParamSpec("map_frame_travel_m", DEFAULT_TRAVEL_M, "Metres of driving over which the corrections must agree "
+              "(a localizer stuck on one keyframe gives corrections that move with the robot).",
+              min=0.0, max=10000.0, read_only=True),
     ParamSpec("map_frame_max_held", DEFAULT_MAX_HELD, "Keyframes held while waiting for the map frame; beyond "
               "this the oldest is dropped (counted held_dropped).", min=1, max=100000, read_only=True),
     # --- Algorithm 1 ---
@@ -393,6 +398,7 @@ class DmcMapperNode(Node):
         return MapFrameAlignment(
             join_existing=join, confirmations=int(values["map_frame_confirmations"]),  # type: ignore[call-overload]
             agreement_m=float(values["map_frame_agreement_m"]),  # type: ignore[arg-type]
+            travel_m=float(values["map_frame_travel_m"]),  # type: ignore[arg-type]
             max_held=int(values["map_frame_max_held"]),  # type: ignore[call-overload]
         )
 
@@ -657,12 +663,18 @@ class DmcMapperNode(Node):
             self._stats.count("bad_map_to_odom")
             self._stats.warn_throttled("bad_map_to_odom", f"ignoring a map->odom correction: {error}")
             return
-        self._decisions.submit(lambda: self._observe_correction(correction), always=True)
+        latest = self._trajectory.latest
+        travelled = self._trajectory.path_position_at(stamp_to_ns(msg.header.stamp))
+        if travelled is None and latest is not None:
+            travelled = self._trajectory.path_position_at(latest.stamp_ns)
+        if travelled is None:
+            return  # no odometry yet: the correction cannot be placed on this robot's path
+        self._decisions.submit(lambda: self._observe_correction(correction, travelled), always=True)
 
-    def _observe_correction(self, correction: RigidTransform) -> None:
+    def _observe_correction(self, correction: RigidTransform, travelled_m: float) -> None:
         """A confident correction (decision worker): once they agree, the held keyframes are written."""
         with self._decide_lock:
-            aligned = self._alignment.observe(correction)
+            aligned = self._alignment.observe(correction, travelled_m)
             self._stats.set("map_frame", str(self._alignment.state))
             self._stats.set("map_frame_corrections", self._alignment.counts["corrections"])
             if not aligned:
