@@ -39,7 +39,7 @@ IMPORT_KEYS = {
 }
 #: third-party imports a pip requirement of requirements-ros.txt provides
 IMPORT_PIP = {"backports": "backports.zstd", "resmem": "resmem", "onnx": "onnx", "openvino": "openvino",
-              "nncf": "nncf", "mcap": "mcap", "ray": "ray"}
+              "nncf": "nncf", "mcap": "mcap", "ray": "ray", "psycopg": "psycopg"}
 #: imports that are optional by design (guarded, with a fallback)
 OPTIONAL_IMPORTS = {"compression"}  # Python >= 3.14's zstd; backports.zstd before
 #: requirements.in entries -> package.xml key (the rest must be in requirements-ros.txt)

@@ -262,7 +262,11 @@ class DmcMapperNode(Node):
         self._map_path = map_location(str(values["map_path"]))
         self._session = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
         self._map = self._open_map(values)
-        self._alignment = self._map_frame_alignment(values)
+        try:
+            self._alignment = self._map_frame_alignment(values)
+        except BaseException:
+            self._map.close()  # its writer lock with it: the node did not start
+            raise
         # The sampler and the store belong to the decision worker; services take this lock to use them.
         self._decide_lock = threading.Lock()
         self._decisions = OrderedWorker(self._stats, f"{self.get_name()}_decisions", int(values["map_queue_size"]))
