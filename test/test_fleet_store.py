@@ -53,6 +53,9 @@ def test_round_trip_of_every_field(map_url: str) -> None:
         assert store.metadata() == {"parameters": {"strategy": "dmc"}}
         assert [kf.id for kf in store.iter_keyframes(with_images=False, after_id=ids[2])] == ids[3:]
         assert store.last_keyframe().id == ids[-1]
+        assert store.descriptors("patchnorm", after_id=ids[1])[0].size == 0
+        _, created, first = store.identity()
+        assert first == ids[0] and created > 0
         with pytest.raises(MapStoreError, match="read-only"):
             store.append(make_keyframe(9))
         with pytest.raises(KeyError):

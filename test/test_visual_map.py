@@ -549,6 +549,9 @@ def test_keyframes_after_an_id_and_the_id_list(map_path: Path) -> None:
         ids = [store.append(make_keyframe(i)) for i in range(5)]
         assert [kf.id for kf in store.iter_keyframes(with_images=False, after_id=ids[2])] == ids[3:]
         assert store.keyframe_ids().tolist() == ids
+        assert store.identity()[2] == ids[0]
+        store.put_descriptor(ids[4], "d", np.ones(3))
+        assert store.descriptors("d", after_id=ids[4])[0].size == 0 and store.descriptors("d", ids[3])[0].size == 1
 
 
 def test_a_copy_keeps_every_field_bit_for_bit(map_path: Path, tmp_path: Path) -> None:

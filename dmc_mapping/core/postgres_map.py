@@ -405,6 +405,14 @@ class PostgresMap(MapStore):
         rows = self._fetch("SELECT id FROM dmc_keyframes WHERE map = %s ORDER BY id", (self.map_name,))
         return np.array([r[0] for r in rows], np.int64)
 
+    def identity(self) -> tuple[int, int, int | None]:
+        """(0, the map's creation in microseconds since the epoch, the first keyframe id)."""
+        row = self._fetch(
+            "SELECT (EXTRACT(EPOCH FROM created_at) * 1000000)::BIGINT, (SELECT MIN(id) FROM dmc_keyframes "
+            "WHERE map = %s) FROM dmc_maps WHERE name = %s", (self.map_name, self.map_name), one=True)
+        created, first_id = row if row is not None else (0, None)  # the map was dropped
+        return 0, int(created), None if first_id is None else int(first_id)
+
     def get(self, keyframe_id: int) -> Keyframe:
         found = self.get_many([keyframe_id])
         if not found:
@@ -494,9 +502,9 @@ class PostgresMap(MapStore):
 
         self._run(f"store descriptor {name!r}", write, write=True)
 
-    def descriptors(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def descriptors(self, name: str, after_id: int = 0) -> tuple[np.ndarray, np.ndarray]:
         rows = self._fetch("SELECT keyframe_id, dim, vector FROM dmc_descriptors WHERE map = %s AND name = %s "
-                           "ORDER BY keyframe_id", (self.map_name, name))
+                           "AND keyframe_id > %s ORDER BY keyframe_id", (self.map_name, name, int(after_id)))
         return descriptor_matrix(rows, name, self.location)
 
     def descriptor_names(self) -> list[str]:

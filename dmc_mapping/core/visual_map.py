@@ -415,6 +415,12 @@ class MapStore(ABC):
         a time. Without images, ``image`` is an empty (0, 0) array."""
 
     @abstractmethod
+    def identity(self) -> tuple[int, int, int | None]:
+        """What changes when the map a follower reads is no longer the one it indexed: which map is at
+        the location (a file's device and inode; a server map's creation) and the first keyframe id
+        (``clear`` removes every keyframe and ids are never reused). OSError when a file is gone."""
+
+    @abstractmethod
     def keyframe_ids(self) -> np.ndarray:
         """Every keyframe id (int64, ascending): what a follower compares with what it holds."""
 
@@ -443,8 +449,9 @@ class MapStore(ABC):
     def put_descriptor(self, keyframe_id: int, name: str, vector: np.ndarray) -> None: ...
 
     @abstractmethod
-    def descriptors(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """(ids int64 [N], matrix float32 [N, D]) of every keyframe that has descriptor ``name``, id order."""
+    def descriptors(self, name: str, after_id: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """(ids int64 [N], matrix float32 [N, D]) of every keyframe (with an id above ``after_id``)
+        that has descriptor ``name``, id order."""
 
     @abstractmethod
     def descriptor_names(self) -> list[str]: ...
@@ -717,6 +724,12 @@ class VisualMap(MapStore):
         with self._reading() as conn:
             return np.array([row[0] for row in conn.execute("SELECT id FROM keyframes ORDER BY id")], np.int64)
 
+    def identity(self) -> tuple[int, int, int | None]:
+        status = os.stat(self.path)
+        with self._reading() as conn:
+            (first_id,) = conn.execute("SELECT MIN(id) FROM keyframes").fetchone()
+        return status.st_dev, status.st_ino, None if first_id is None else int(first_id)
+
     def get(self, keyframe_id: int) -> Keyframe:
         with self._reading() as conn:
             row = conn.execute(f"SELECT {self._columns}, image FROM keyframes WHERE id = ?",
@@ -798,10 +811,11 @@ class VisualMap(MapStore):
                 (int(keyframe_id), name, array.size, array.tobytes()),
             )
 
-    def descriptors(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+    def descriptors(self, name: str, after_id: int = 0) -> tuple[np.ndarray, np.ndarray]:
         with self._reading() as conn:
             rows = conn.execute(
-                "SELECT keyframe_id, dim, vector FROM descriptors WHERE name = ? ORDER BY keyframe_id", (name,)
+                "SELECT keyframe_id, dim, vector FROM descriptors WHERE name = ? AND keyframe_id > ? "
+                "ORDER BY keyframe_id", (name, int(after_id))
             ).fetchall()
         return descriptor_matrix(rows, name, str(self.path))
 
