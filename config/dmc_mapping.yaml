@@ -89,7 +89,7 @@
     map_frame_topic: localizer/map_to_odom    # the localizer's confident corrections that place a joining robot
     map_frame_confirmations: 3                # corrections (at least) that must agree before it writes
     map_frame_agreement_m: 1.0                # m within which they agree
-    map_frame_travel_m: 5.0                   # m of driving over which they must agree
+    map_frame_travel_m: 10.0                  # m of driving over which they must agree
     map_frame_max_held: 200                   # keyframes held meanwhile (the oldest dropped beyond this, counted)
     # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)
