@@ -95,7 +95,8 @@ def wait_for(condition, what: str) -> None:
 def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_url: str, tmp_path: Path) -> None:
     first = traversal(repo_root / "bags" / "traversal_0")
     second = traversal(repo_root / "bags" / "traversal_1")
-    mapping = {"map_path": map_url, "strategy": "distance", "dist_max": 1.0, "max_jump_m": 50.0}
+    mapping = {"map_path": map_url, "strategy": "distance", "distance_interval": 1.0, "dist_max": 0.0,
+               "max_jump_m": 50.0}
     with RosHarness("fleet_two_robots") as ros:
         robot1 = Robot(ros, "/robot1")
         ros.add_node(DmcMapperNode, mapping, namespace="/robot1")

@@ -105,7 +105,8 @@ def sample_frames(settings: FleetSettings, count: int = 30) -> list[bytes]:
 
 def mapper_command(robot: str, url: str) -> list[str]:
     parameters = {
-        "map_path": url, "strategy": "distance", "dist_max": STEP_M / 2, "map_frame_policy": "odometry",
+        "map_path": url, "strategy": "distance", "distance_interval": STEP_M / 2, "dist_max": 0.0,
+        "map_frame_policy": "odometry",
         "image_format": "zstd", "map_busy_timeout_s": 30.0, "map_queue_size": 1000, "max_jump_m": 100.0,
     }  # fmt: skip
     arguments = [f"{key}:={value}" for key, value in parameters.items()]
