@@ -118,11 +118,11 @@
 /**/localizer_node:
   ros__parameters:
     # --- the map ---
-    map_path: maps/visual_map.db              # map store to localize against; ~/reload_map re-reads it
-    follow_live_map: false                    # read-only; true: index visual_map/keyframes + keyframe_info as they arrive
-    keyframe_history: 1000                    # read-only; live map: transient-local depth asked of the keyframe topics
-    store_descriptors: true                   # write descriptors computed on load back into the map file
-    map_retry_s: 5.0                          # seconds between loads of a missing, empty or unreadable map
+    map_path: maps/visual_map.db              # map store to localize against and follow; ~/reload_map re-reads it at once
+    map_source: auto                          # read-only; file (map_path) | topics (visual_map/keyframes) | auto: file if map_path exists at start-up
+    map_poll_s: 0.5                           # file: seconds between looks for new keyframes, a replaced or reset map
+    keyframe_history: 1000                    # read-only; topics: transient-local depth asked of the keyframe topics
+    store_descriptors: true                   # write descriptors computed when a map file is loaded whole back into it
     # --- frames (REP 105) and the navigation outputs ---
     map_frame: map                            # frame_id of localizer/pose, parent of map_to_odom (the frame the map's poses were recorded in)
     odom_frame: ""                            # child of map_to_odom; "": the odometry's header frame_id (else odom)
@@ -166,5 +166,6 @@
     odom_topic: odom                          # nav_msgs/Odometry: distance travelled moves the window
     pose_stddev_m: 5.0                        # position std dev (m) of the matched keyframe; tracking adds the filter's spread in quadrature, without it grows up to x10 as the margin falls
     odom_drift: 0.05                          # position std dev added per metre driven since the query frame
+    odom_wait_s: 0.5                          # wall seconds a frame waits for odometry at or past its stamp
     time_jump_reset_s: 2.0                    # odometry this much older than the newest: a restart (looped bag)
 # localizer_node: END

@@ -3,6 +3,7 @@ later, a live map from the mapper's latched topics, bad input and parameter chan
 
 from __future__ import annotations
 
+import math
 import sys
 import types
 from collections.abc import Callable
@@ -179,7 +180,7 @@ def test_a_map_of_another_descriptor_length_is_refused_at_load_in_one_line(tmp_p
     with VisualMap.open(path, "append") as store:  # stored under the name this node asks for, but 16 values long
         for keyframe_id in range(1, 7):
             store.put_descriptor(keyframe_id, "patchnorm-64x32-8", np.ones(16, dtype=np.float32))
-    harness = harness_factory(map_path=str(path), map_retry_s=3600.0)
+    harness = harness_factory(map_path=str(path), map_poll_s=3600.0)
     node = harness.start()
     ok, message = node._load_map()
     assert not ok and "\n" not in message
@@ -190,7 +191,7 @@ def test_a_map_of_another_descriptor_length_is_refused_at_load_in_one_line(tmp_p
 
 
 def test_the_known_prior_of_evaluations_is_refused_live(tmp_path, harness_factory):
-    harness = harness_factory(map_path=str(tmp_path / "none.db"), map_retry_s=3600.0)
+    harness = harness_factory(map_path=str(tmp_path / "none.db"), map_poll_s=3600.0)
     node = harness.start()
     assert not node.set_parameters([Parameter("prior", value="known")])[0].successful
     assert node.set_parameters([Parameter("prior", value="none")])[0].successful
@@ -198,7 +199,7 @@ def test_the_known_prior_of_evaluations_is_refused_live(tmp_path, harness_factor
 
 def test_missing_map_is_survived_and_picked_up_on_reload(tmp_path, harness_factory):
     path = tmp_path / "later.db"
-    harness = harness_factory(map_path=str(path), map_retry_s=3600.0)
+    harness = harness_factory(map_path=str(path), map_source="file", map_poll_s=3600.0)
     node = harness.start()
     harness.camera.publish(rgb_to_image(place_image(3), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
     assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)  # counted, no output, no crash
@@ -213,7 +214,7 @@ def test_missing_map_is_survived_and_picked_up_on_reload(tmp_path, harness_facto
 def test_empty_map_then_retry_timer_recovers(tmp_path, harness_factory):
     path = tmp_path / "empty.db"
     VisualMap.open(path, "create").close()
-    harness = harness_factory(map_path=str(path), map_retry_s=0.2)
+    harness = harness_factory(map_path=str(path), map_poll_s=0.2)
     node = harness.start()
     harness.camera.publish(rgb_to_image(place_image(1), Header(stamp=ns_to_stamp(1_000), frame_id="camera")))
     assert harness.wait_for(lambda: node._stats.get("skipped_no_map") >= 1)
@@ -226,7 +227,7 @@ def test_empty_map_then_retry_timer_recovers(tmp_path, harness_factory):
 
 
 def test_follows_the_live_map_from_latched_topics(harness_factory):
-    harness = harness_factory(follow_live_map=True, window=0.0)
+    harness = harness_factory(map_source="topics", window=0.0)
     # The "mapper" published its keyframes before the localizer existed: transient local delivers them.
     mapper = harness.ros.add_node(Node, node_name="fake_mapper")
     images = mapper.create_publisher(Image, "visual_map/keyframes", latched_qos(100))
@@ -315,12 +316,15 @@ def test_unusable_backbone_is_logged_and_the_node_stays_up(tmp_path, harness_fac
 def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path):
     import yaml
 
-    from dmc_mapping.nodes.localizer_node import PARAMETERS
+    from dmc_mapping.nodes.localizer_node import DEPRECATED, PARAMETERS
 
     config = yaml.safe_load((repo_root / "config" / "dmc_mapping.yaml").read_text())
     values = config["/**/localizer_node"]["ros__parameters"]
     # publish_tf is left to the node: its default is whether tf2_ros is installed
-    assert values == {spec.name: spec.default for spec in PARAMETERS if spec.name != "publish_tf"}
+    # deprecated names are declared (old files keep working) but not shipped
+    deprecated = {old.spec.name for old in DEPRECATED}
+    shipped = [spec for spec in PARAMETERS if spec.name != "publish_tf" and spec.name not in deprecated]
+    assert values == {spec.name: spec.default for spec in shipped}
     values["map_path"] = str(tmp_path / "none.db")
     with RosHarness("config_probe", spin_in_thread=False) as host:
         node = host.add_node(LocalizerNode, values)
@@ -330,7 +334,7 @@ def test_config_file_section_matches_the_declared_parameters(repo_root, tmp_path
 def test_follows_the_real_mapper_in_one_process(tmp_path, harness_factory):
     from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
 
-    harness = harness_factory(follow_live_map=True, prior="none")  # one query: the search, not the track
+    harness = harness_factory(map_source="topics", prior="none")  # one query: the search, not the track
     harness.ros.add_node(DmcMapperNode, {"map_path": str(tmp_path / "live.db"), "strategy": "distance",
                                          "distance_interval": 1.0})  # fmt: skip
     node = harness.start()
@@ -427,7 +431,9 @@ def test_the_covariance_grows_when_the_match_is_ambiguous(tmp_path, harness_fact
     ambiguous = harness.query(unknown, 2_000_000_000)
     assert clear is not None and ambiguous is not None
     assert float(ambiguous["margin"]) < float(clear["margin"])
-    assert float(ambiguous["position_stddev_m"]) > float(clear["position_stddev_m"]) == pytest.approx(1.0)
+    # the keyframe term, and the matched keyframe's stretch of route (2 m spacing: a uniform error of std 2 / sqrt 12)
+    expected = math.hypot(1.0, 2.0 / math.sqrt(12.0))
+    assert float(ambiguous["position_stddev_m"]) > float(clear["position_stddev_m"]) == pytest.approx(expected)
     assert pose_at(harness, 2_000_000_000).pose.covariance[0] > pose_at(harness, 1_000_000_000).pose.covariance[0]
 
 
@@ -513,7 +519,7 @@ def test_the_managed_localizer_follows_its_lifecycle(tmp_path, harness_factory):
 
     make_map(tmp_path / "first.db", 8)
     make_map(tmp_path / "second.db", 12)
-    harness = harness_factory(map_path=str(tmp_path / "first.db"), map_retry_s=3600.0)  # closed after the test
+    harness = harness_factory(map_path=str(tmp_path / "first.db"), map_poll_s=3600.0)  # closed after the test
     node = harness.node = harness.ros.add_node(LocalizerLifecycleNode, harness.parameters)  # unconfigured: no topics
 
     def call(service_type, name: str, request):

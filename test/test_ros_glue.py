@@ -297,14 +297,14 @@ def test_odometry_tracker_gates_by_distance_counts_skips_and_restarts(node: Node
 def test_odometry_that_jumps_to_a_new_origin_is_not_composed_across_the_jump(node: Node) -> None:
     tracker, stats, restarts = _tracker_on_a_line(node)
     second = 1_000_000_000
-    then, newest, travelled = tracker.motion_since(101 * second)
+    then, newest, travelled = tracker.motion_at(101 * second, 0.0).composable
     assert (then.position[0], newest.position[0], travelled) == pytest.approx((1.0, 4.0, 3.0))
     # its publisher reset to a new origin 500 m away: three agreeing samples confirm the jump
     for i in range(5, 8):
         tracker.on_odometry(_odometry(100 * second + i * second, 500.0 + i))
     assert restarts == [1] and stats.get("odom_new_origins") == 1
-    assert tracker.motion_since(101 * second) is None  # a pose before the jump, one after: other frames
-    then, newest, _ = tracker.motion_since(107 * second)
+    assert tracker.motion_at(101 * second, 0.0).composable is None  # a pose before the jump, one after: other frames
+    then, newest, _ = tracker.motion_at(107 * second, 0.0).composable
     assert then.position[0] == newest.position[0] == pytest.approx(507.0)
 
 

@@ -16,12 +16,26 @@ def peaked(path: np.ndarray, at: float, params: FilterParams | None = None) -> R
 
 
 def test_grid_is_the_median_keyframe_spacing_and_maps_cells_to_nearest_rows():
-    route = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]))
+    route = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]), FilterParams(off_map_cells=0))
     assert route.resolution == 2.0 and len(route.centres) == 6
     assert route.cell_row.tolist() == [0, 1, 2, 2, 3, 3]
-    finer = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]), FilterParams(resolution_m=1.0))
+    finer = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]), FilterParams(resolution_m=1.0, off_map_cells=0))
     assert finer.cell_row.tolist() == [0, 0, 1, 1, 2, 2, 2, 2, 3, 3, 3, 3]
     assert route.belief.sum() == pytest.approx(1.0)
+
+
+def test_the_grid_goes_past_both_ends_of_the_map_with_cells_that_hold_no_keyframe():
+    route = RouteFilter(np.array([0.0, 2.0, 4.0, 11.0]), FilterParams(off_map_cells=2))
+    assert route.centres.tolist() == [-4.0, -2.0, 0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 14.0]
+    assert route.off_map_share == pytest.approx(0.4 / 6.4)  # a tenth of an on-map cell's prior: 4 x 0.1 of 6 + 0.4
+    scores = np.array([0.0, 1.0, 1.0, 1.0])
+    route.update(None, scores)  # a measurement favours row 0, and leaves the cells past the ends alone
+    assert route.estimate()[0] == 0 and route.off_map_share < 0.4
+
+
+def test_an_absurd_extent_gets_coarser_cells_instead_of_an_unallocatable_grid():
+    route = RouteFilter(np.array([0.0, 1.0, 2.0, 1.0e7]))
+    assert len(route.centres) <= 1_000_000 and route.resolution > 1.0
 
 
 def test_predict_moves_the_belief_by_the_distance_travelled_and_widens_it():
@@ -35,10 +49,14 @@ def test_predict_moves_the_belief_by_the_distance_travelled_and_widens_it():
     assert route.estimate()[1] == pytest.approx(32.0, abs=1.0)
 
 
-def test_moving_past_the_end_of_the_route_restarts_uniform():
-    route = peaked(np.arange(0.0, 100.0), 90.0, FilterParams(kidnap_probability=0.0))
-    route.predict(500.0)
-    np.testing.assert_allclose(route.belief, 1.0 / route.belief.size)
+def test_driving_past_the_end_of_the_map_moves_the_belief_off_it_not_onto_the_last_keyframe():
+    route = peaked(np.arange(0.0, 100.0), 95.0, FilterParams(kidnap_probability=0.0))
+    assert route.off_map_share < 0.01
+    route.predict(8.0)  # 3 m past the last keyframe (at 99 m)
+    assert route.off_map_share > 0.9 and route.estimate()[1] == pytest.approx(103.0, abs=1.0)
+    assert route.mass_of_rows(np.array([98, 99])) < 0.1  # the last keyframes do not hold it
+    route.predict(500.0)  # far past the grid: it stays at the grid's end, off the map
+    assert route.off_map_share == pytest.approx(1.0) and route.peak_cell() == route.belief.size - 1
 
 
 def test_measurement_pulls_the_belief_to_the_best_scoring_rows():
@@ -86,7 +104,7 @@ def test_a_growing_map_keeps_the_belief_where_it_was():
     route = peaked(np.arange(0.0, 100.0), 40.0)
     route.resize(np.arange(0.0, 150.0), keep_belief=True)
     assert route.estimate()[1] == pytest.approx(40.0, abs=0.5)
-    assert route.belief[route.centres > 100.0].sum() < 1e-3
+    assert route.belief[route.centres > 110.0].sum() < 1e-3
 
 
 def test_measurements_that_stop_fitting_spread_the_belief_again():
@@ -117,7 +135,7 @@ def test_standardised_is_a_z_score_and_zero_for_constant_scores():
 @pytest.mark.parametrize(
     "change",
     [{"motion_noise": -1.0}, {"kidnap_probability": 1.0}, {"min_window_mass": 2.0}, {"global_interval": -1},
-     {"recovery_slow": 0.5, "recovery_fast": 0.1}, {"measurement_gain": float("nan")}],
+     {"recovery_slow": 0.5, "recovery_fast": 0.1}, {"measurement_gain": float("nan")}, {"off_map_cells": -1}],
 )
 def test_invalid_filter_params_are_refused(change):
     with pytest.raises(ValueError):

@@ -4,6 +4,7 @@ growable for a live map)."""
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -214,15 +215,41 @@ class MapDescriptors:
     computed: int = 0  # descriptors computed now (missing from the map)
     stored: int = 0  # of those, written back to the map
     skipped: list[str] = field(default_factory=list)  # keyframes left out, with the reason
+    last_id: int = 0  # the newest keyframe id looked at, indexed or left out (where a follower goes on)
 
     def __len__(self) -> int:
         return len(self.ids)
 
 
-def path_positions_from(positions: np.ndarray) -> np.ndarray:
-    """Cumulative distance along the keyframe positions: the fallback for a map without path positions."""
+#: keyframe coordinates (positions, path positions) beyond this many metres (10 000 km) belong to no
+#: map: such a keyframe is refused where it enters (one at 1e308 m made the route filter's grid unallocatable)
+MAX_COORDINATE_M = 1.0e7
+
+
+def keyframe_refusal(position: Sequence[float], orientation: Sequence[float] | None,
+                     path_position: float | None) -> str | None:  # fmt: skip
+    """Why a keyframe's pose cannot enter the index (non-finite or absurd values), None when it can.
+    ``orientation`` None (an older mapper) and ``path_position`` None (chained from the distances)
+    are allowed; a path position that is given must be finite."""
+    checks = [("position", v) for v in position] + [("path_position", path_position)] * (path_position is not None)
+    for name, value in checks:
+        if not math.isfinite(value):
+            return f"non-finite {name} {value}"
+        if abs(value) > MAX_COORDINATE_M:
+            return f"{name} {value:g} m lies beyond {MAX_COORDINATE_M:g} m"
+    if orientation is not None and not all(math.isfinite(v) for v in orientation):
+        return f"non-finite orientation {tuple(orientation)}"
+    return None
+
+
+def path_positions_from(positions: np.ndarray, start: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """Cumulative distance along the keyframe positions: the fallback for a map without path
+    positions; ``start`` (position, path position) continues the keyframes already indexed."""
     if len(positions) == 0:
         return np.zeros(0)
+    if start is not None:
+        chained = np.vstack([np.asarray(start[0], dtype=np.float64).reshape(1, 3), positions])
+        return start[1] + path_positions_from(chained)[1:]
     steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     return np.concatenate([[0.0], np.cumsum(steps)])
 
@@ -233,19 +260,33 @@ def load_map_descriptors(
     batch_size: int = 16,
     progress: bool = True,
     store: bool = True,
+    after_id: int = 0,
+    start: tuple[np.ndarray, float] | None = None,
 ) -> MapDescriptors:
     """Every keyframe's ``describer.name`` descriptor: read from the map, or computed from its image
     when missing (with a progress bar) and written back when ``store`` and the map is writable, so a
     map built with one descriptor can be localized with another. A keyframe whose image cannot be
-    decoded is left out and reported in ``skipped``, not fatal."""
+    decoded, or whose pose is non-finite or absurd (:func:`keyframe_refusal`), is left out and
+    reported in ``skipped``, not fatal. ``after_id``: only the keyframes a follower has not indexed
+    yet; ``start``: the last indexed keyframe's (position, path position), which a map without path
+    positions chains on from."""
 
-    keyframes = list(visual_map.iter_keyframes(with_images=False))
-    stored_ids, stored_matrix = visual_map.descriptors(describer.name)
+    keyframes = []
+    skipped: list[str] = []
+    last_id = int(after_id)
+    for kf in visual_map.iter_keyframes(with_images=False, after_id=after_id):
+        last_id = max(last_id, int(kf.id))
+        path = kf.path_position if math.isfinite(kf.path_position) else None
+        if (reason := keyframe_refusal(kf.position, kf.orientation, path)) is not None:
+            skipped.append(f"keyframe {kf.id}: {reason}")
+        else:
+            keyframes.append(kf)
+    stored_ids, stored_matrix = visual_map.descriptors(describer.name, after_id=after_id)
     vectors: dict[int, np.ndarray] = dict(zip(stored_ids.tolist(), stored_matrix, strict=True))
     missing = [kf.id for kf in keyframes if kf.id not in vectors]
     writable = store and bool(getattr(visual_map, "writable", False))
     result = MapDescriptors(describer.name, np.zeros(0, np.int64), np.zeros((0, 0), np.float32), np.zeros(0),
-                            np.zeros((0, 3)), [])
+                            np.zeros((0, 3)), [], skipped=skipped, last_id=last_id)
     quiet = not progress or not missing
     with tqdm(total=len(missing), desc=f"descriptors {describer.name}", unit="kf", disable=quiet) as bar:
         for start in range(0, len(missing), batch_size):
@@ -272,7 +313,7 @@ def load_map_descriptors(
     result.matrix = np.stack([vectors[kf.id] for kf in kept]).astype(np.float32) if kept else np.zeros((0, 0), np.float32)
     result.positions = np.array([kf.position for kf in kept], dtype=np.float64).reshape(-1, 3)
     path = np.array([kf.path_position for kf in kept], dtype=np.float64)
-    result.path_positions = path if np.all(np.isfinite(path)) else path_positions_from(result.positions)
+    result.path_positions = path if np.all(np.isfinite(path)) else path_positions_from(result.positions, start)
     result.scene_classes = [kf.scene_class for kf in kept]
     result.orientations = np.array([kf.orientation for kf in kept], dtype=np.float64).reshape(-1, 4)
     return result

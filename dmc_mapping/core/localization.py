@@ -65,6 +65,14 @@ class Prior(StrEnum):
 
 #: tracking is "confident" when this share of the belief lies within the exclusion zone of its peak
 CONFIDENT_BELIEF = 0.5
+#: a map must hold this many exclusion zones (2 x exclusion + 1 keyframes each) before any match on
+#: it is confident: on a smaller one a zone is most of the map, and being "in it" says nothing
+MIN_MAP_ZONES = 2
+
+
+def min_confident_keyframes(exclusion: int) -> int:
+    """The smallest map on which a match can be confident (:data:`MIN_MAP_ZONES`)."""
+    return MIN_MAP_ZONES * (2 * exclusion + 1)
 
 
 @dataclass(frozen=True)
@@ -127,6 +135,12 @@ class MatchResult:
     scene_class: str
     position: tuple[float, float, float]
     spread_m: float = math.nan  # tracking: the belief's spread around its peak (metres of path); nan otherwise
+    reason: str = ""  # why the match is, or is not, confident (localizer/match's ``reason``)
+    off_map_m: float = 0.0  # tracking: how far past the map's end (or before its start) the belief's peak lies
+    #: tracking: the map's route at the belief's peak, between the keyframes around it (the peak is
+    #: finer than the keyframe spacing), clamped to the map's ends; None for other priors
+    route_position: tuple[float, float, float] | None = None
+    keyframe_spacing_m: float = 0.0  # mean path gap between the matched keyframe and its neighbours
 
     @property
     def window_label(self) -> str:
@@ -253,11 +267,15 @@ class Localizer:
         if route is None:
             return self._pick(rows, scores, velocities, raw, global_search, int(np.argmin(scores)))
         route.update(None if global_search and rows.size == len(index) else rows, scores, 1.0 / params.sequence_length)
-        peak_row, _, spread = route.estimate()
+        peak_row, peak_path, spread = route.estimate()
         hits = np.flatnonzero(rows == peak_row)
         chosen = int(hits[0]) if hits.size else None
         result = self._pick(rows, scores, velocities, raw, global_search, chosen, peak_row)
-        return replace(result, confident=self._belief_confident(), spread_m=spread)
+        path = index.path_positions
+        off_map = max(float(path.min()) - peak_path, peak_path - float(path.max()), 0.0)
+        confident, reason = self._belief_verdict(route, peak_row, off_map)
+        return replace(result, confident=confident, reason=reason, spread_m=spread, off_map_m=off_map,
+                       route_position=self._route_position(peak_path))  # fmt: skip
 
     def _route_filter(self) -> RouteFilter:
         """The filter over the current map, rebuilt (belief carried over) when the map has grown."""
@@ -281,16 +299,47 @@ class Localizer:
         due = filter_params.global_interval > 0 and self._queries % filter_params.global_interval == 0
         _, peak_path, _ = route.estimate()
         rows = self.window_rows(peak_path)
-        if rows is None or due or route.lost_share > 0.0 or route.mass_of_rows(rows) < filter_params.min_window_mass:
+        if rows is None or due or route.lost_share > 0.0 or (
+            route.mass_of_rows(rows, with_ends=True) < filter_params.min_window_mass
+        ):
             return None
         return rows
 
     def _belief_confident(self) -> bool:
         assert self._filter is not None
-        peak_row, _, _ = self._filter.estimate()
+        peak_row, peak_path, _ = self._filter.estimate()
+        path = self.index.path_positions
+        return self._belief_verdict(self._filter, peak_row, max(path[0] - peak_path, peak_path - path[-1], 0.0))[0]
+
+    def _belief_verdict(self, route: RouteFilter, peak_row: int, off_map_m: float) -> tuple[bool, str]:
+        """(confident, why) of the route filter's belief: enough of it near its peak, on a map
+        large enough to tell places apart, and not past the map's ends."""
         exclusion = self._params.exclusion
-        zone = np.arange(max(peak_row - exclusion, 0), min(peak_row + exclusion, len(self._filter) - 1) + 1)
-        return self._filter.mass_of_rows(zone) >= CONFIDENT_BELIEF
+        if (refusal := self._map_size_refusal()) is not None:
+            return False, refusal
+        off = route.off_map_share
+        if off >= CONFIDENT_BELIEF:
+            return False, f"beyond the map: {100 * off:.0f} % of the belief lies past its ends ({off_map_m:.1f} m)"
+        zone = np.arange(max(peak_row - exclusion, 0), min(peak_row + exclusion, len(route) - 1) + 1)
+        held = route.mass_of_rows(zone)
+        verdict = held >= CONFIDENT_BELIEF
+        comparison = ">=" if verdict else "<"
+        return verdict, (f"belief {100 * held:.0f} % within {exclusion} keyframes of its peak "
+                         f"({comparison} {100 * CONFIDENT_BELIEF:.0f} %)")  # fmt: skip
+
+    def _map_size_refusal(self) -> str | None:
+        needed = min_confident_keyframes(self._params.exclusion)
+        size = len(self.index)
+        return None if size >= needed else f"map too small: {size} keyframes, a confident match needs {needed}"
+
+    def _route_position(self, peak_path: float) -> tuple[float, float, float]:
+        """The map's route at a path position: interpolated between the keyframes around it on a map
+        in path order (the nearest keyframe otherwise), held at the map's ends."""
+        index = self.index
+        path, positions = index.path_positions, index.positions
+        if not index.monotonic or len(index) < 2:
+            return tuple(float(v) for v in positions[index.nearest_row_by_path(peak_path)])  # type: ignore[return-value]
+        return tuple(float(np.interp(peak_path, path, positions[:, axis])) for axis in range(3))  # type: ignore[return-value]
 
     def _sequence_scores(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SeqSLAM: each candidate row scored by the mean (contrast-enhanced) distance along the
@@ -362,6 +411,12 @@ class Localizer:
         else:
             margin = float("nan")
         confident = math.isfinite(margin) and margin >= params.min_margin
+        if not math.isfinite(margin):
+            reason = f"no runner-up more than {params.exclusion} keyframes away to measure a margin against"
+        else:
+            reason = f"margin {margin:.2f} {'>=' if confident else '<'} min_margin {params.min_margin:g}"
+        if confident and (refusal := self._map_size_refusal()) is not None:
+            confident, reason = False, refusal
         if raw is None or chosen is None:
             distance = float(self.index.distances(self._history[0].descriptor, slice(best_row, best_row + 1))[0])
         else:
@@ -382,4 +437,14 @@ class Localizer:
             velocity=float(velocities[chosen]) if chosen is not None else 1.0,
             scene_class=self.index.scene_classes[best_row],
             position=tuple(float(v) for v in self.index.positions[best_row]),
+            reason=reason,
+            keyframe_spacing_m=self.spacing_at(best_row),
         )
+
+    def spacing_at(self, row: int) -> float:
+        """Mean path gap from a keyframe to its neighbours (0 on a one-keyframe map)."""
+        path = self.index.path_positions
+        if len(path) < 2:
+            return 0.0
+        low, high = max(row - 1, 0), min(row + 1, len(path) - 1)
+        return abs(float(path[high] - path[low])) / (high - low)

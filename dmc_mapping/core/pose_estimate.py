@@ -9,18 +9,28 @@ every odometry pose, which is what lets tf2 chain it with odom→base. Without o
 keyframe whose orientation is unknown (an older live map), the pose is K at the query stamp and no
 correction exists.
 
-The position standard deviation combines, in quadrature: the keyframe's own offset from the robot
-(``keyframe_stddev_m``: the mapper keeps a keyframe every few metres, so a match is only that
-close); with tracking, the route filter's spread (its belief already weighs ambiguous matches);
-without tracking, that offset inflated as the match grows ambiguous (its margin below
-``min_margin``, up to ``unconfident_inflation`` times with no runner-up to compare); and odometry
-drift over the distance driven since the query.
+The position standard deviation combines, in quadrature, what the node knows about the error:
+
+- ``keyframe_stddev_m``: how far a keyframe's recorded pose lies from the robot at the same place
+  on another drive (another lane, another line through a corridor): the floor of every match;
+- with tracking, the route filter's spread along the route (its belief already weighs ambiguous
+  matches; the pose is the route between the keyframes at the belief's peak, so the keyframe
+  spacing enters through the belief's grid), and how far the peak lies past the map's end (the
+  pose is held at the end keyframe: a live map that has not reached the robot yet);
+- without tracking, the matched keyframe's spacing to its neighbours (the robot is anywhere in
+  that keyframe's stretch: a uniform error of std ``spacing / sqrt(12)``) and the keyframe term
+  inflated as the match grows ambiguous (its margin below ``min_margin``, up to
+  ``unconfident_inflation`` times with no runner-up to compare);
+- odometry drift over the distance driven since the query (``odom_drift`` per metre).
+
+Each term is reported (:attr:`PoseEstimate.terms`), so ``localizer/match`` says what the
+covariance is made of.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from dmc_mapping.core.localization import MatchResult
 from dmc_mapping.core.parameters import param, validate_fields
@@ -52,6 +62,8 @@ class PoseEstimate:
     map_to_odom: RigidTransform | None  # None without odometry or without the keyframe's orientation
     position_stddev_m: float
     orientation_known: bool
+    terms: dict[str, float] = field(default_factory=dict)  # the standard deviations combined (metres)
+    carried: bool = False  # composed with odometry from the query stamp to the newest sample
 
 
 def ambiguity(margin: float, min_margin: float) -> float:
@@ -64,13 +76,21 @@ def ambiguity(margin: float, min_margin: float) -> float:
     return min(max(1.0 - margin / min_margin, 0.0), 1.0)
 
 
-def position_stddev(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams) -> float:
-    """The estimate's position standard deviation (metres), as the module docstring explains."""
-    drift = params.odom_drift * abs(travelled_m)
+def stddev_terms(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams
+                 ) -> dict[str, float]:  # fmt: skip
+    """The standard deviations (metres) the position's combines, as the module docstring explains."""
+    terms = {"drift": params.odom_drift * abs(travelled_m)}
     if math.isfinite(result.spread_m):
-        return math.hypot(params.keyframe_stddev_m, result.spread_m, drift)
-    inflation = 1.0 + (params.unconfident_inflation - 1.0) * ambiguity(result.margin, min_margin)
-    return math.hypot(params.keyframe_stddev_m * inflation, drift)
+        terms.update(keyframe=params.keyframe_stddev_m, spread=result.spread_m, off_map=result.off_map_m)
+    else:
+        inflation = 1.0 + (params.unconfident_inflation - 1.0) * ambiguity(result.margin, min_margin)
+        terms.update(keyframe=params.keyframe_stddev_m * inflation, spacing=result.keyframe_spacing_m / math.sqrt(12.0))
+    return terms
+
+
+def position_stddev(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams) -> float:
+    """The estimate's position standard deviation (metres): :func:`stddev_terms` in quadrature."""
+    return math.hypot(*stddev_terms(result, min_margin, travelled_m, params).values())
 
 
 def estimate_pose(
@@ -83,20 +103,24 @@ def estimate_pose(
 ) -> PoseEstimate:
     """The robot's pose now from a match. ``motion``: (odometry pose at the query stamp, newest
     odometry pose, metres driven between them; a Trajectory's, so unit quaternions), None without
-    odometry around the query."""
+    odometry around the query. With tracking the place is the route at the belief's peak
+    (``result.route_position``), with the matched keyframe's heading."""
+    position = result.route_position if result.route_position is not None else result.position
     if keyframe_orientation is not None:
         try:
-            keyframe = RigidTransform(result.position, keyframe_orientation)
+            keyframe = RigidTransform(position, keyframe_orientation)
         except ValueError:  # a zero quaternion in an old map: the orientation is unknown after all
             keyframe_orientation = None
     if keyframe_orientation is None or motion is None:
-        stddev = position_stddev(result, min_margin, 0.0, params)
-        keyframe = RigidTransform(result.position, keyframe_orientation or IDENTITY_ROTATION)
-        return PoseEstimate(query_stamp_ns, keyframe, None, stddev, keyframe_orientation is not None)
+        terms = stddev_terms(result, min_margin, 0.0, params)
+        keyframe = RigidTransform(position, keyframe_orientation or IDENTITY_ROTATION)
+        return PoseEstimate(query_stamp_ns, keyframe, None, math.hypot(*terms.values()),
+                            keyframe_orientation is not None, terms)  # fmt: skip
     then, newest, travelled = motion
     odom_then = RigidTransform(then.position, then.orientation)  # a Trajectory's poses: unit quaternions
     odom_now = RigidTransform(newest.position, newest.orientation)
     map_to_odom = keyframe.compose(odom_then.inverse())
-    stddev = position_stddev(result, min_margin, travelled, params)
+    terms = stddev_terms(result, min_margin, travelled, params)
     stamp_ns = max(newest.stamp_ns, query_stamp_ns)  # odometry that ends before the query holds its last pose
-    return PoseEstimate(stamp_ns, map_to_odom.compose(odom_now), map_to_odom, stddev, True)
+    return PoseEstimate(stamp_ns, map_to_odom.compose(odom_now), map_to_odom, math.hypot(*terms.values()), True,
+                        terms, carried=newest.stamp_ns >= query_stamp_ns)  # fmt: skip

@@ -27,6 +27,12 @@ TRACK_SPREAD_CELLS = 5
 ROW_TYPICAL_RATE = 0.2
 #: share of a Gaussian within one standard deviation of its mean: what the reported spread holds
 ONE_SIGMA_MASS = 0.6827
+#: ... within two: the spread is also at least half the half-width that holds this much
+TWO_SIGMA_MASS = 0.9545
+#: prior weight of a cell past the map's ends against one on it, when the belief starts over
+OFF_MAP_PRIOR = 0.1
+#: the grid never has more cells than this: a map whose extent would need more gets coarser cells
+MAX_CELLS = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -42,6 +48,7 @@ class FilterParams:
     global_interval: int = 20  # also measure globally every this many queries (0 = only when lost)
     recovery_fast: float = 0.5  # augmented MCL: short-term average rate of the global measurements' fit (0 = off)
     recovery_slow: float = 0.05  # long-term rate; the belief is reset in part when short falls below long
+    off_map_cells: int = 10  # grid cells of route modelled past each end of the map (no keyframe there)
 
     def validate(self) -> None:
         for name in ("resolution_m", "motion_noise", "motion_noise_min_m", "measurement_gain"):
@@ -52,6 +59,8 @@ class FilterParams:
             raise ValueError(f"kidnap_probability must lie in [0, 1), got {self.kidnap_probability}")
         if not 0.0 <= self.min_window_mass <= 1.0:
             raise ValueError(f"min_window_mass must lie in [0, 1], got {self.min_window_mass}")
+        if self.off_map_cells < 0:
+            raise ValueError(f"off_map_cells must be >= 0, got {self.off_map_cells}")
         if self.global_interval < 0:
             raise ValueError(f"global_interval must be >= 0, got {self.global_interval}")
         if not (0.0 <= self.recovery_fast <= 1.0 and 0.0 <= self.recovery_slow <= max(self.recovery_fast, 0.0)) and (
@@ -74,7 +83,13 @@ class RouteFilter:
     """Belief over path position along a map whose keyframes lie at ``path_positions`` (metres).
 
     Rows are the map's keyframe rows; the grid maps each cell to its nearest keyframe row, so
-    unevenly spaced keyframes (DMC maps) are handled. Call :meth:`resize` when the map grows."""
+    unevenly spaced keyframes (DMC maps) are handled. Call :meth:`resize` when the map grows.
+
+    The grid goes ``off_map_cells`` past each end of the map: cells with no keyframe, whose
+    likelihood is that of a typical candidate. A robot driving past the map's end (a live map that
+    has not reached it yet) moves its belief there instead of piling it on the last keyframe, so
+    it is reported as off the map (:attr:`off_map_share`), never as confidently at the end; the
+    grid's own ends hold what moves past them."""
 
     def __init__(self, path_positions: np.ndarray, params: FilterParams = FilterParams()) -> None:
         params.validate()
@@ -94,10 +109,16 @@ class RouteFilter:
         spacing = np.diff(sorted_path)
         positive = spacing[spacing > 0]
         step = self.params.resolution_m or (float(np.median(positive)) if positive.size else 1.0)
+        margin = self.params.off_map_cells
+        extent = float(sorted_path[-1] - sorted_path[0])
+        step = max(step, extent / max(MAX_CELLS - 2 * margin - 1, 1))
         self.resolution = step
         self.origin = float(sorted_path[0])
-        cells = math.floor((sorted_path[-1] - self.origin) / step) + 1
-        self.centres = self.origin + step * np.arange(cells)
+        on_map = math.floor(extent / step) + 1
+        cells = on_map + 2 * margin
+        self.centres = self.origin + step * (np.arange(cells) - margin)
+        self._off = np.ones(cells, dtype=bool)  # [cells] True past the map's ends
+        self._off[margin : margin + on_map] = False
         right = np.clip(np.searchsorted(sorted_path, self.centres), 1, max(path.size - 1, 1))
         left = right - 1
         if path.size == 1:
@@ -124,12 +145,20 @@ class RouteFilter:
         return self._belief
 
     def reset(self) -> None:
-        """No idea where we are: uniform over the route."""
-        self._set(np.ones(self.centres.size))
+        """No idea where we are: uniform over the route, a tenth of that past its ends (a robot that
+        starts localizing is on the map more likely than not; a tenth still lets it be found there)."""
+        prior = np.ones(self.centres.size)
+        prior[self._off] = OFF_MAP_PRIOR
+        self._set(prior)
         self._fit_fast = self._fit_slow = 0.0
         self._lost_share = 0.0
         self._background: tuple[float, float] | None = None  # map-wide (median, std) of scores
         self._row_typical: np.ndarray | None = None  # each row's average score in global measurements
+
+    @property
+    def off_map_share(self) -> float:
+        """Share of the belief past the map's ends (the robot has driven beyond what is mapped)."""
+        return float(self._belief[self._off].sum())
 
     @property
     def lost_share(self) -> float:
@@ -163,6 +192,8 @@ class RouteFilter:
         start, stop = max(low, 0), min(size, full.size + low)  # cell j receives full[j - low]
         if start < stop:
             moved[start:stop] = full[start - low : stop - low]
+        moved[0] += float(full[: max(-low, 0)].sum())  # what moved past the grid's ends stays at them
+        moved[-1] += float(full[max(size - low, 0) :].sum())
         total = float(moved.sum())
         if total <= 1e-300:  # everything moved off the route's end: start over
             self.reset()
@@ -196,11 +227,15 @@ class RouteFilter:
         cells = self._cells_of(rows)
         if isinstance(cells, slice):  # a window on a map in path order: touch its cells only
             posterior = self._belief
-            posterior[cells] *= likelihood[self.cell_row[cells] - int(rows[0])]  # type: ignore[index]
+            factor = likelihood[self.cell_row[cells] - int(rows[0])]  # type: ignore[index]
+            factor[self._off[cells]] = 1.0  # no keyframe there: a typical candidate's likelihood
+            posterior[cells] *= factor
         else:
             likelihood_rows = np.ones(self._rows)
             likelihood_rows[slice(None) if rows is None else np.asarray(rows, dtype=np.int64)] = likelihood
-            posterior = self._belief * likelihood_rows[self.cell_row]
+            factor = likelihood_rows[self.cell_row]
+            factor[self._off] = 1.0
+            posterior = self._belief * factor
         fit = float(posterior.sum())  # the measurement's expected likelihood under the belief
         self._set(posterior)
         if rows is None:  # only fits over the same candidates (every row) are comparable
@@ -250,8 +285,10 @@ class RouteFilter:
     def estimate(self) -> tuple[int, float, float]:
         """(keyframe row, path position, spread in metres) of the belief's peak. The spread is the
         half-width around the peak that holds 68 % of the belief (one standard deviation of a
-        Gaussian): a second mode with a third of the belief widens it to that mode, while the
-        uniform kidnap share spread thinly over the whole route does not."""
+        Gaussian), and at least half the one that holds 95 % (two), so a heavy tail widens it as
+        a Gaussian's would: a second mode with a third of the belief widens it to that mode, while
+        the uniform kidnap share spread thinly over the whole route does not. A peak past the
+        map's ends reports the keyframe at that end."""
         if self._estimate is None:
             cell = self.peak_cell()
             cumulative = np.cumsum(self._belief)
@@ -261,23 +298,32 @@ class RouteFilter:
                 hi = cumulative[min(cell + half_width, size - 1)]
                 return float(hi - (cumulative[cell - half_width - 1] if cell - half_width > 0 else 0.0))
 
-            low, high = 0, size  # binary search: the belief held grows with the half-width
-            target = ONE_SIGMA_MASS * float(cumulative[-1])
-            while low < high:
-                middle = (low + high) // 2
-                if held(middle) >= target:
-                    high = middle
-                else:
-                    low = middle + 1
-            self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
+            def half_width_holding(share: float) -> int:
+                low, high = 0, size  # binary search: the belief held grows with the half-width
+                target = share * float(cumulative[-1])
+                while low < high:
+                    middle = (low + high) // 2
+                    if held(middle) >= target:
+                        high = middle
+                    else:
+                        low = middle + 1
+                return low
+
+            cells = max(half_width_holding(ONE_SIGMA_MASS), 0.5 * half_width_holding(TWO_SIGMA_MASS), 0.5)
+            self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), cells * self.resolution)
         return self._estimate
 
-    def mass_of_rows(self, rows: np.ndarray) -> float:
-        """Belief on the grid cells whose nearest keyframe is one of ``rows``."""
-        cells = self._cells_of(np.asarray(rows, dtype=np.int64))
+    def mass_of_rows(self, rows: np.ndarray, with_ends: bool = False) -> float:
+        """Belief on the on-map grid cells whose nearest keyframe is one of ``rows``; ``with_ends``
+        adds the cells past the map's ends beside those of the end keyframes among ``rows`` (a
+        window at the map's end is where a robot just past it is searched for)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        cells = self._cells_of(rows)
         if cells is not None:
-            return float(self._belief[cells].sum())
+            inside = self._belief[cells] if with_ends else self._belief[cells][~self._off[cells]]
+            return float(inside.sum())
         wanted = np.zeros(self._rows, dtype=bool)
-        wanted[np.asarray(rows, dtype=np.int64)] = True
-        return float(self._belief[wanted[self.cell_row]].sum())
+        wanted[rows] = True
+        chosen = wanted[self.cell_row] if with_ends else wanted[self.cell_row] & ~self._off
+        return float(self._belief[chosen].sum())
 

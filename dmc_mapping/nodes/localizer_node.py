@@ -1,17 +1,27 @@
-"""localizer_node: matches live camera frames against the visual map.
+"""localizer_node: matches live camera frames against the visual map, which it follows as it grows.
 
-The map comes from a map store file (``map_path``, reloaded with ``~/reload_map``) or, with
-``follow_live_map``, from the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info``
-as they arrive. Each processed frame gives ``localizer/match`` (id, distance, margin, class, window,
-stamped with the query image) and what a navigation stack reads (``core.pose_estimate``):
-``localizer/pose``, the robot's pose in ``map_frame`` (the matched keyframe's pose carried to the
-newest odometry, stamped with it) with a covariance that grows with ambiguity and distance driven;
-``localizer/map_to_odom``, the correction of a confident match; and, where ``tf2_ros`` is importable
-(a full ROS install), the same map→odom broadcast on /tf (``publish_tf``), re-sent with every frame.
-``initialpose`` (RViz's 2D Pose Estimate) restarts tracking around the keyframe nearest it. Every
-name is relative (``__ns`` moves them).
-With ``prior: tracking`` (default) a route filter over the map's path follows the robot from its
-odometry and the belief's spread enters the pose's covariance; ``prior: none`` searches globally.
+The map comes from the mapper (``map_source``): ``file`` follows the map store at ``map_path``
+(the mapper writes it; new keyframes are indexed within ``map_poll_s``, a replaced file or a
+``~/reset`` is noticed and the map reloaded; ``~/reload_map`` reloads at once); ``topics`` follows
+the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info`` (and
+``visual_map/path``, which tells a reset); ``auto`` (default) takes the file when ``map_path``
+exists at start-up (``dmc-mapping run``, the launch file: one map for both nodes) and the topics
+otherwise (a mapper on another machine). ``follow_live_map`` is the deprecated name of
+``map_source: topics``. Keyframes with non-finite or absurd poses are refused where they enter.
+
+Each processed frame gives ``localizer/match`` (id, distance, margin, class, window, why the match
+is or is not confident, the covariance's terms; stamped with the query image) and what a
+navigation stack reads (``core.pose_estimate``): ``localizer/pose``, the robot's pose in
+``map_frame`` carried by odometry to the newest odometry sample (the node waits up to
+``odom_wait_s`` for odometry at or past the image stamp; a pose that cannot be carried is counted
+with the reason), with a covariance that accounts for the keyframe offset, the tracking belief's
+spread, the distance past the map's end and the distance driven; ``localizer/map_to_odom``, the
+correction of a confident match; and, where ``tf2_ros`` is importable (a full ROS install), the
+same map→odom broadcast on /tf (``publish_tf``), re-sent with every frame.
+``initialpose`` (RViz's 2D Pose Estimate) restarts tracking around the keyframe nearest it, when
+it lies on the map (within its own σ plus the keyframe spacing of a keyframe). Every name is
+relative (``__ns`` moves them). With ``prior: tracking`` (default) a route filter over the map's
+path follows the robot from its odometry; ``prior: none`` searches globally.
 
 ``localizer_lifecycle_node`` is the managed variant (``LocalizerLifecycleNode``, its own module): configure loads
 the descriptor and the map and subscribes, activate starts localizing, deactivate pauses (frames are
@@ -19,7 +29,7 @@ dropped, counted ``skipped_inactive``), cleanup lets the map go; ``map_path`` an
 parameters may change between cleanup and configure.
 
 Frames go through a latest-only queue: the node always works on the newest frame, drops counted.
-A missing, empty or unreadable map never stops the node: it says so once, retries, and recovers.
+A missing, empty or unreadable map never stops the node: /diagnostics says it is waiting for a map.
 """
 
 from __future__ import annotations
@@ -27,6 +37,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -35,42 +46,51 @@ import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseWithCovarianceStamped
 from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 from std_srvs.srv import Trigger
 
-from dmc_mapping.core.descriptor_index import FAISS_INDEXES, DescriptorIndex, build_index, load_map_descriptors
-from dmc_mapping.core.localization import Localizer, Prior, SearchParams
+from dmc_mapping.core.descriptor_index import (
+    FAISS_INDEXES,
+    DescriptorIndex,
+    MapDescriptors,
+    build_index,
+    keyframe_refusal,
+)
+from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit, min_confident_keyframes
+from dmc_mapping.core.map_follow import Change, MapStoreFollower
 from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
-from dmc_mapping.core.visual_map import MapStoreError, VisualMap
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal
 from dmc_mapping.ros.diagnostics import (
+    OK,
     WARN,
     Health,
     NodeStatistics,
     Period,
-    parse_float,
     result_values,
     transport_health,
 )
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConversionError, image_to_rgb
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_subscription
-from dmc_mapping.ros.live_keyframes import LiveKeyframes
-from dmc_mapping.ros.localizer_outputs import TF2_AVAILABLE, LocalizerOutputs, match_values
+from dmc_mapping.ros.live_keyframes import KeyframeRefused, LiveKeyframes, keyframe_pose_values
+from dmc_mapping.ros.localizer_outputs import TF2_AVAILABLE, LocalizerOutputs, match_values, not_carried_reason
 from dmc_mapping.ros.node_main import run_node
-from dmc_mapping.ros.odometry_input import OdometryTracker, frame_key
+from dmc_mapping.ros.odometry_input import Motion, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
-from dmc_mapping.ros.qos import INITIAL_POSE_QOS
+from dmc_mapping.ros.qos import INITIAL_POSE_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "localizer_node"
+#: map_source: where the map comes from
+MAP_SOURCES = ("auto", "file", "topics")
 #: REP 105 frame names, used when the odometry does not name its own frames
 DEFAULT_ODOM_FRAME = "odom"
 DEFAULT_BASE_FRAME = "base_link"
@@ -96,17 +116,58 @@ DESCRIPTOR_FIELDS = ("descriptor", *sorted(PATCHNORM.parameter_names), "cnn_back
                      "gem_p", "preprocessing", "metric", "pca_dim", "pca_whiten", "device", "inference_backend",
                      "precision", "faiss_threshold", "faiss_index")  # fmt: skip
 
+
+
+@dataclass(frozen=True)
+class Deprecated:
+    """An old parameter name, still declared (a params file or launch file that sets it keeps working)."""
+
+    spec: ParamSpec
+    replacement: str
+    translate: Callable[[object], object | None]  # its value as the replacement's (None: nothing to apply)
+
+
+#: old parameter names: accepted with a warning naming what replaced them
+DEPRECATED = (
+    Deprecated(ParamSpec("follow_live_map", False, "Deprecated: map_source topics.", read_only=True),
+               "map_source", lambda value: "topics" if value else None),
+    Deprecated(ParamSpec("map_retry_s", 5.0, "Deprecated: map_poll_s (the map file is followed).", min=0.1,
+                         max=3600.0), "map_poll_s", float),
+)  # fmt: skip
+
+
+def effective_values(values: dict[str, object], defaults: dict[str, object]) -> tuple[dict[str, object], list[str]]:
+    """The values with each deprecated parameter that was set (differs from its default) applied to
+    its replacement, unless that was set too; and one warning per deprecated parameter set."""
+    effective, warnings = dict(values), []
+    for old in DEPRECATED:
+        value = values[old.spec.name]
+        if value == old.spec.default:
+            continue
+        translated = old.translate(value)
+        if values[old.replacement] != defaults[old.replacement]:
+            warnings.append(f"{old.spec.name} is deprecated and ignored: {old.replacement} is set "
+                            f"({values[old.replacement]!r})")  # fmt: skip
+        elif translated is not None:
+            effective[old.replacement] = translated
+            warnings.append(f"{old.spec.name} is deprecated: use {old.replacement}: {translated!r} instead")
+    return effective, warnings
+
+
 PARAMETERS: tuple[ParamSpec, ...] = (
     # --- the map ---
-    ParamSpec("map_path", "maps/visual_map.db", "Map store to localize against (reload with ~/reload_map)."),
-    ParamSpec("follow_live_map", False, "Build the index from the mapper's /visual_map/keyframes and "
-              "visual_map/keyframe_info as they arrive instead of reading map_path.", read_only=True),
-    ParamSpec("keyframe_history", 1000, "Live map: transient-local depth asked of the keyframe topics (the "
-              "mapper keeps keyframe_history of them for late joiners).", min=1, max=100000, read_only=True),
-    ParamSpec("store_descriptors", True, "Write descriptors computed on load back into the map file, so the "
-              "next load is instant."),
-    ParamSpec("map_retry_s", 5.0, "Seconds between attempts to load a missing, empty or unreadable map.",
-              min=0.1, max=3600.0),
+    ParamSpec("map_path", "maps/visual_map.db", "Map store to localize against and follow (map_source file; "
+              "reload at once with ~/reload_map)."),
+    ParamSpec("map_source", "auto", "Where the map comes from, followed as the mapper grows it: file (map_path, "
+              "looked at every map_poll_s), topics (the mapper's visual_map/keyframes + keyframe_info), auto (file "
+              "when map_path exists at start-up, else topics).", choices=MAP_SOURCES, read_only=True),
+    ParamSpec("map_poll_s", 0.5, "map_source file: seconds between looks at map_path for new keyframes, a "
+              "replaced or reset map, or a missing map appearing.", min=0.05, max=3600.0),
+    ParamSpec("keyframe_history", 1000, "map_source topics: transient-local depth asked of the keyframe topics "
+              "(the mapper keeps keyframe_history of them for late joiners).", min=1, max=100000, read_only=True),
+    ParamSpec("store_descriptors", True, "Write descriptors computed when a map file is loaded whole back into "
+              "it, so the next load is instant (keyframes followed later are only read)."),
+    *(old.spec for old in DEPRECATED),
     ParamSpec("map_frame", "map", "REP 105 map frame: frame_id of localizer/pose and parent of map_to_odom (the "
               "frame the map's keyframe poses were recorded in, whatever it was called while mapping)."),
     ParamSpec("odom_frame", "", "Child frame of map_to_odom; empty: the odometry's header frame_id (else odom). "
@@ -156,6 +217,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("odom_topic", "odom", "nav_msgs/Odometry: distance travelled predicts the search window.",
               read_only=True),
     *UNCERTAINTY.specs(),
+    ParamSpec("odom_wait_s", 0.5, "Wall seconds a frame waits for odometry at or past its stamp before its pose "
+              "is carried from the last odometry held (odometry and camera are separate streams; no wait while "
+              "odometry is silent).", min=0.0, max=10.0),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
               "(a looped bag): trajectory and tracking restart.", min=0.1, max=1.0e6),
 )  # fmt: skip
@@ -178,8 +242,20 @@ RULES: tuple[Rule, ...] = (
 
 
 def map_health(period: Period) -> Health | None:
-    """Idle without a map to localize against (missing, empty or unreadable: the node retries)."""
-    return None if period.values.get("map_keyframes") else Health(WARN, "idle: no map loaded yet")
+    """What the map lets the node do: wait for one (WARN, with what it waits for), localize on one
+    too small to tell places apart (WARN), or search it all every frame (OK, said)."""
+    values = period.values
+    size = int(values.get("map_keyframes", 0) or 0)
+    if size == 0:
+        return Health(WARN, f"waiting for a map: {values.get('map_status', 'none loaded yet')}")
+    needed = int(values.get("map_min_keyframes", 0) or 0)
+    if size < needed:
+        return Health(WARN, f"map too small: {size} keyframes, a confident match needs {needed}")
+    window = int(values.get("map_window_keyframes", 0) or 0)
+    if 0 < size <= window:
+        return Health(OK, f"localizing: the map's {size} keyframes are within the search window ({window}): "
+                          "every search is global")  # fmt: skip
+    return None
 
 
 def create_describer_for(values: dict[str, object]) -> Describer:
@@ -209,8 +285,9 @@ class _MapState:
     describer: Describer
     localizer: Localizer
     orientations: list[tuple[float, float, float, float] | None]  # per index row
+    stamps: list[int]  # per index row: the keyframe's image stamp (visual_map/path names keyframes by it)
     pca: PcaProjection | None
-    source: str  # the map file, or "live"
+    source: str  # the map file, or "topics"
 
 
 @dataclass(frozen=True)
@@ -237,10 +314,12 @@ class LocalizerNode(Node):
         if not self.MANAGED:
             self._start()
 
+    # --- lifetime ---------------------------------------------------------------------------
+
     def _start(self) -> None:
-        """Load the descriptor and the map and make the node's entities (at construction, or on configure)."""
-        values = self._params.values
-        self._live = bool(values["follow_live_map"])
+        """Load the descriptor, choose the map source and make the node's entities (at construction, or on configure)."""
+        values = self._effective_values()
+        self._source = self._choose_source(values)
         self._state: _MapState | None = None
         self._describer: Describer | None = None
         self._odom_frames = (DEFAULT_ODOM_FRAME, DEFAULT_BASE_FRAME)  # as the odometry names them
@@ -250,22 +329,30 @@ class LocalizerNode(Node):
         self._outputs = LocalizerOutputs(self, bool(values["publish_tf"]))
         self._worker: LatestFrameWorker[_Query] = LatestFrameWorker(self._process, self._stats, "localizer")
         self._build_describer()
+        self._update_search_gauges()
         self._initial_pose_input = self.create_subscription(
             PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, INITIAL_POSE_QOS
         )
-        self._reload_service = self._retry_timer = None
-        if self._live:
+        self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map)
+        self._follower: MapStoreFollower | None = None
+        self._follow_thread: threading.Thread | None = None
+        self._live_keyframes: LiveKeyframes | None = None
+        self._path_input = None
+        self._stopping = threading.Event()
+        self._look_now = threading.Event()
+        if self._source == "topics":
             self._seen_ids: set[int] = set()
+            self._stats.set("map_status", "no keyframes on visual_map/keyframes yet")
             self._live_keyframes = LiveKeyframes(self, self._stats, int(values["keyframe_history"]), self._index_keyframe)
-            source = "the live map on /visual_map/keyframes"
+            self._path_input = self.create_subscription(PathMsg, "visual_map/path", self._on_map_path, latched_qos(1))
+            source = "the mapper's visual_map/keyframes"
             if int(values["pca_dim"]) > 0:
-                self.get_logger().warning("pca_dim is ignored for a live map (PCA is fitted on a whole map file)")
+                self.get_logger().warning("pca_dim is ignored for map_source topics (PCA is fitted on a whole map file)")
         else:
-            self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map)
-            self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
-            self._load_map()
-            source = str(values["map_path"])
-
+            self._follow_thread = threading.Thread(target=self._follow, name=f"{self.get_name()}-map", daemon=True)
+            self._follow_file_once()  # the map is there when the constructor returns, if it exists
+            self._follow_thread.start()
+            source = f"the map file {values['map_path']}"
         self._odom_input = SensorSubscription(self, Odometry, str(values["odom_topic"]), self._on_odometry, IMAGE_DEPTH)
         self._image_input = create_image_subscription(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
@@ -274,16 +361,39 @@ class LocalizerNode(Node):
         self._running = True
         self.get_logger().info(
             f"localizing {values['image_topic']} ({values['image_transport']}) against {source} "
-            f"with {values['descriptor']} descriptors, prior {values['prior']}, "
-            f"window {values['window']:g} {values['window_unit']}, "
-            f"sequence {values['sequence_length']}"
+            f"(map_source {values['map_source']}) with {values['descriptor']} descriptors, prior {values['prior']}, "
+            f"window {values['window']:g} {values['window_unit']}, sequence {values['sequence_length']}"
         )
 
+    def _effective_values(self) -> dict[str, object]:
+        """The parameters with the deprecated names applied (each one set is warned about once)."""
+        defaults = {spec.name: spec.default for spec in PARAMETERS}
+        values, warnings = effective_values(self._params.values, defaults)
+        for warning in warnings:
+            self.get_logger().warning(warning)
+        return values
+
+    def _choose_source(self, values: dict[str, object]) -> str:
+        """file or topics; auto takes the file when map_path exists (one map shared with a mapper on this machine)."""
+        source = str(values["map_source"])
+        if source != "auto":
+            return source
+        path = Path(str(values["map_path"])).expanduser()
+        chosen = "file" if path.exists() else "topics"
+        why = f"{path} exists" if chosen == "file" else f"{path} does not exist: following the mapper's topics"
+        self.get_logger().info(f"map_source auto: {chosen} ({why})")
+        return chosen
+
     def _stop(self) -> None:
-        """Stop the worker and remove the node's entities (destroy, or cleanup); the map is let go."""
+        """Stop the workers and remove the node's entities (destroy, or cleanup); the map is let go."""
         self._running = False
+        self._stopping.set()
+        self._look_now.set()
+        self._odometry.close()
         self._worker.stop()
-        if self._live:
+        if self._follow_thread is not None:
+            self._follow_thread.join(10.0)
+        if self._live_keyframes is not None:
             self._live_keyframes.destroy()
         with self._state_lock:
             self._state = None
@@ -292,10 +402,10 @@ class LocalizerNode(Node):
         self._image_input.destroy()
         self._odom_input.destroy()
         self.destroy_subscription(self._initial_pose_input)
+        if self._path_input is not None:
+            self.destroy_subscription(self._path_input)
         self._outputs.destroy()
-        if self._reload_service is not None:
-            self.destroy_service(self._reload_service)
-            self.destroy_timer(self._retry_timer)
+        self.destroy_service(self._reload_service)
         self._stats.set("map_keyframes", 0)
 
     # --- parameters -----------------------------------------------------------------------
@@ -313,8 +423,8 @@ class LocalizerNode(Node):
         running = getattr(self, "_running", False)  # a managed node between cleanup and configure may change them
         if running and (reason := START_UP.refusal(candidate, self._params.values)) is not None:
             return reason
-        if running and self._live and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
-            return "a live map's descriptors cannot be changed at run time (its images are not kept): restart the node"
+        if running and self._source == "topics" and any(candidate[f] != self._params.values[f] for f in DESCRIPTOR_FIELDS):
+            return "a map from the topics cannot be re-described at run time (its images are not kept): restart the node"
         return None
 
     def _apply_parameters(self, changed: dict[str, object]) -> None:
@@ -326,13 +436,20 @@ class LocalizerNode(Node):
             with self._state_lock:
                 if self._state is not None:
                     self._state.localizer.params = SEARCH.build(values)
-        if "map_retry_s" in changed and not self._live:
-            self._retry_timer.cancel()
-            self._retry_timer = self.create_timer(float(values["map_retry_s"]), self._retry_load)
+            self._update_search_gauges()
         if changed.keys() & set(DESCRIPTOR_FIELDS):
             self._build_describer()
-        if changed.keys() & {*DESCRIPTOR_FIELDS, "map_path"} and not self._live:
+        if changed.keys() & {*DESCRIPTOR_FIELDS, "map_path", "store_descriptors"} and self._source == "file":
             self._load_map(wait=True)
+        if "map_poll_s" in changed:
+            self._look_now.set()
+
+    def _update_search_gauges(self) -> None:
+        """What map_health compares the map with: the keyframes a confident match needs, and the window."""
+        search = SEARCH.build(self._params.values)
+        self._stats.set("map_min_keyframes", min_confident_keyframes(search.exclusion))
+        keyframes = search.window_unit is WindowUnit.KEYFRAMES and search.window > 0
+        self._stats.set("map_window_keyframes", round(search.window) if keyframes else 0)
 
     def _build_describer(self) -> None:
         """A describer that cannot be built (e.g. a missing checkpoint) is logged; the node stays up."""
@@ -347,66 +464,122 @@ class LocalizerNode(Node):
 
     # --- the map from a file ----------------------------------------------------------------
 
-    def _retry_load(self) -> None:
-        with self._state_lock:
-            loaded = self._state is not None and len(self._state.localizer.index) > 0
-        if not loaded:
-            self._load_map()
+    def _follow(self) -> None:
+        """The follower thread: look at the map file every map_poll_s (at once when asked to)."""
+        while not self._stopping.is_set():
+            self._look_now.wait(float(self._params["map_poll_s"]))  # type: ignore[arg-type]
+            self._look_now.clear()
+            if not self._stopping.is_set():
+                self._follow_file_once()
+
+    def _follow_file_once(self) -> None:
+        if self._load_lock.acquire(blocking=False):  # a reload already running looks at the file itself
+            try:
+                self._follow_locked()
+            finally:
+                self._load_lock.release()
 
     def _load_map(self, wait: bool = False) -> tuple[bool, str]:
-        """(success, message) of loading ``map_path``; the previous map stays in use on failure.
+        """(success, message) of loading ``map_path`` whole; the previous map stays in use on failure.
         ``wait``: queue behind a load already running (new parameters must be applied) instead of skipping."""
+        if self._source != "file":
+            return False, ("map_source topics: the index follows visual_map/keyframes; the mapper's "
+                           "~/republish_keyframes sends the whole map again")  # fmt: skip
         if not self._load_lock.acquire(blocking=wait):
             return False, "a map load is already running"
         try:
-            ok, message = self._load_map_locked()
+            if self._follower is not None:
+                self._follower.forget()
+            return self._follow_locked()
         finally:
             self._load_lock.release()
-        if ok:
-            self.get_logger().info(message)
-        else:
-            self._stats.warn_throttled("map", f"{message}; retrying every {self._params['map_retry_s']:g} s", 60.0)
-        return ok, message
 
-    def _load_map_locked(self) -> tuple[bool, str]:
+    def _follow_locked(self) -> tuple[bool, str]:
+        """One look at the map file: load it whole, append what is new, or say why not."""
         values = self._params.values
         with self._state_lock:
             describer = self._describer
         if describer is None:
-            return False, f"no {values['descriptor']} descriptor (see the error above)"
+            return self._map_unavailable(f"no {values['descriptor']} descriptor (see the error above)")
         path = Path(str(values["map_path"])).expanduser()
-        if not path.is_file():
-            return False, f"map {path} does not exist yet"
-        try:
-            mode = "append" if values["store_descriptors"] and _writable(path) else "read"
-            with VisualMap.open(path, mode) as store:
-                rows = load_map_descriptors(store, describer, store=bool(values["store_descriptors"]))
-        except (MapStoreError, ValueError, OSError) as error:
-            return False, f"cannot load map {path}: {error}"
+        follower = self._follower
+        if follower is None or follower.path != path or follower.describer is not describer:
+            follower = self._follower = MapStoreFollower(path, describer, bool(values["store_descriptors"]))
+        follower.store_descriptors = bool(values["store_descriptors"])
+        update = follower.poll()
+        if update.change in (Change.MISSING, Change.FAILED):
+            return self._map_unavailable(update.message)
+        if update.change is Change.NONE:
+            return True, f"map {path}: no new keyframes"
+        rows = update.rows
+        assert rows is not None
         for reason in rows.skipped:
+            self._stats.count("map_keyframes_refused")
             self.get_logger().warning(f"map {path}: left out {reason}")
-        if len(rows) == 0:
-            return False, f"map {path} has no keyframes yet"
+        if update.change is Change.APPENDED:
+            return self._append_rows(rows, describer, path)
+        ok, message = self._install_rows(rows, describer, path, update.message)
+        if ok:
+            self.get_logger().info(message)
+        else:
+            follower.forget()  # refused: look again next time (the settings may change)
+            self._map_unavailable(message)
+        return ok, message
+
+    def _map_unavailable(self, message: str) -> tuple[bool, str]:
+        """A map that cannot be used now: the one indexed stays; /diagnostics says what is awaited."""
+        with self._state_lock:
+            indexed = self._state is not None and len(self._state.localizer.index) > 0
+        if not indexed:
+            self._stats.set("map_status", message)
+        poll = float(self._params["map_poll_s"])  # type: ignore[arg-type]
+        self._stats.warn_throttled("map", f"{message}; looking again every {poll:g} s"
+                                   + (" (the map loaded before stays in use)" if indexed else ""), 60.0)  # fmt: skip
+        return False, message
+
+    def _install_rows(self, rows: MapDescriptors, describer: Describer, path: Path, why: str) -> tuple[bool, str]:
+        values = self._params.values
         expected = describer.describe([np.zeros(PROBE_IMAGE_SHAPE, dtype=np.uint8)]).shape[1]
-        if rows.matrix.shape[1] != expected:
+        if len(rows) and rows.matrix.shape[1] != expected:
             return False, (f"map {path} refused: its {describer.name} descriptors have {rows.matrix.shape[1]} values, "
                            f"this descriptor gives {expected} (the map was described with other settings)")  # fmt: skip
         pca = None
-        if int(values["pca_dim"]) > 0 and describer.metric is not Metric.MAD:
+        if len(rows) and int(values["pca_dim"]) > 0 and describer.metric is not Metric.MAD:
             try:
                 pca = PcaProjection.fit(rows.matrix, int(values["pca_dim"]), bool(values["pca_whiten"]))
             except ValueError as error:
                 self.get_logger().warning(f"PCA not applied: {error}")
-        index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]), str(values["faiss_index"]))
+        if len(rows):
+            index = build_index(rows, describer.metric, pca, int(values["faiss_threshold"]), str(values["faiss_index"]))
+        else:  # an empty map (just created, or reset): indexed as it grows
+            index = DescriptorIndex(describer.metric, expected, int(values["faiss_threshold"]), str(values["faiss_index"]))
+            self._stats.set("map_status", f"map {path} has no keyframes yet")
         orientations = [tuple(float(v) for v in q) for q in rows.orientations]
-        self._install(describer, index, orientations, pca, str(path))  # type: ignore[arg-type]
+        self._install(describer, index, orientations, [], pca, str(path))  # type: ignore[arg-type]
         computed = f", computed {rows.computed} missing descriptors ({rows.stored} stored)" if rows.computed else ""
-        return True, f"loaded map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
+        return True, f"{why} map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
 
-    def _install(self, describer, index: DescriptorIndex, orientations, pca, source: str) -> None:
+    def _append_rows(self, rows: MapDescriptors, describer: Describer, path: Path) -> tuple[bool, str]:
+        """Keyframes the mapper committed since the last look, appended to the index in use."""
+        with self._state_lock:
+            state = self._state
+            if state is None or state.describer is not describer or len(rows) == 0:
+                return True, f"map {path}: nothing to append"
+            matrix = state.pca.apply(rows.matrix) if state.pca is not None else rows.matrix
+            if matrix.shape[1] != state.localizer.index.dim:
+                return False, (f"map {path}: new keyframes have {matrix.shape[1]} descriptor values, the index "
+                               f"{state.localizer.index.dim}")  # fmt: skip
+            state.localizer.index.extend(rows.ids, matrix, rows.path_positions, rows.positions, rows.scene_classes)
+            state.orientations.extend(tuple(float(v) for v in q) for q in rows.orientations)  # type: ignore[misc]
+            size = len(state.localizer.index)
+        self._stats.set("map_keyframes", size)
+        self._stats.count("map_keyframes_followed", len(rows))
+        return True, f"map {path}: {len(rows)} new keyframes ({size} in all)"
+
+    def _install(self, describer, index: DescriptorIndex, orientations, stamps, pca, source: str) -> None:
         localizer = Localizer(index, SEARCH.build(self._params.values))
         with self._state_lock:
-            self._state = _MapState(describer, localizer, orientations, pca, source)
+            self._state = _MapState(describer, localizer, orientations, stamps, pca, source)
         self._stats.set("map_keyframes", len(index))
         self._stats.set("map", source)
 
@@ -414,17 +587,22 @@ class LocalizerNode(Node):
         response.success, response.message = self._load_map()
         return response
 
-    # --- the live map -----------------------------------------------------------------------
+    # --- the map from the topics ------------------------------------------------------------
 
     def _index_keyframe(self, image: Image, info: DiagnosticArray) -> None:
+        """One keyframe from the topics; a pose that is non-finite or absurd is refused (KeyframeRefused)."""
         label, values = result_values(info)
-        keyframe_id = int(values["id"])
+        try:
+            keyframe_id = int(values["id"])
+        except (KeyError, ValueError) as error:
+            raise KeyframeRefused(f"keyframe_info without a valid id ({error})") from None
         if keyframe_id in self._seen_ids:
             return
-        position = tuple(parse_float(values, key) or 0.0 for key in ("x", "y", "z"))
-        quaternion = tuple(parse_float(values, key) for key in ("qx", "qy", "qz", "qw"))
-        orientation = None if None in quaternion else quaternion  # an older mapper sends no orientation
-        path_position = parse_float(values, "path_position")
+        position, orientation, path_position, step = keyframe_pose_values(values)
+        if path_position is None:  # an older mapper: chain the distances between keyframes (judged as one)
+            path_position = self._chained_path(step or 0.0)
+        if (reason := keyframe_refusal(position, orientation, path_position)) is not None:
+            raise KeyframeRefused(f"keyframe {keyframe_id}: {reason}")
         with self._state_lock:
             describer, state = self._describer, self._state
         if describer is None:
@@ -434,25 +612,54 @@ class LocalizerNode(Node):
         except ImageConversionError as error:
             raise ValueError(f"keyframe {keyframe_id}: {error}") from error
         vector = describer.describe_frame(frame_key(image.header), rgb)
-        if path_position is None:  # an older mapper: chain the distances between keyframes
-            step = parse_float(values, "distance_since_last") or 0.0
-            last = state.localizer.index.path_positions[-1] if state is not None else 0.0
-            path_position = float(last) + step
         scene_class = values.get("scene_class", label)
         if state is None:
             index = DescriptorIndex(
                 describer.metric, vector.shape[0], int(self._params["faiss_threshold"]), str(self._params["faiss_index"])
             )
-            self._install(describer, index, [], None, "live")
+            self._install(describer, index, [], [], None, "topics")
             with self._state_lock:
                 state = self._state
         assert state is not None
         with self._state_lock:
             state.localizer.index.append(keyframe_id, vector, path_position, position, scene_class)
             state.orientations.append(orientation)  # type: ignore[arg-type]
+            state.stamps.append(stamp_to_ns(image.header.stamp))
             size = len(state.localizer.index)
         self._seen_ids.add(keyframe_id)
         self._stats.set("map_keyframes", size)
+
+    def _chained_path(self, step: float) -> float:
+        with self._state_lock:
+            state = self._state
+            last = state.localizer.index.path_positions[-1] if state is not None and len(state.localizer.index) else 0.0
+        return float(last) + step
+
+    def _on_map_path(self, msg: PathMsg) -> None:
+        """visual_map/path holds every keyframe of the mapper's map: when it no longer holds the first
+        keyframe indexed, the mapper was reset (or restarted on a new map), and the keyframes that
+        are not in it are dropped; keyframes on it that never arrived are counted."""
+        stamps = {stamp_to_ns(pose.header.stamp) for pose in msg.poses}
+        with self._state_lock:
+            state = self._state
+            if state is None or not state.stamps or state.stamps[0] in stamps:
+                missing = len(stamps - set(state.stamps)) if state is not None else len(stamps)
+                self._stats.set("map_keyframes_not_received", missing)
+                return
+            keep = [row for row, stamp in enumerate(state.stamps) if stamp in stamps]
+            old = state.localizer.index
+            index = DescriptorIndex(old.metric, old.dim, old.faiss_threshold, old.faiss_index)
+            index.extend(old.ids[keep], old.matrix[keep], old.path_positions[keep], old.positions[keep],
+                         [old.scene_classes[row] for row in keep])  # fmt: skip
+            orientations = [state.orientations[row] for row in keep]
+            kept_stamps = [state.stamps[row] for row in keep]
+            dropped = len(state.stamps) - len(keep)
+        self._install(state.describer, index, orientations, kept_stamps, None, "topics")
+        self._seen_ids = {int(i) for i in index.ids}
+        if not len(index):
+            self._stats.set("map_status", "the mapper's map was reset: no keyframes on visual_map/keyframes yet")
+        self._stats.count("map_resets")
+        self.get_logger().info(f"the mapper's map was reset: {dropped} keyframes dropped, {len(index)} kept")
 
     # --- queries ----------------------------------------------------------------------------
 
@@ -478,32 +685,53 @@ class LocalizerNode(Node):
 
     def _on_initial_pose(self, msg: PoseWithCovarianceStamped) -> None:
         """RViz's 2D Pose Estimate (or a GPS fix): tracking restarts around the keyframe nearest it,
-        as amcl re-seeds its particles; its position spread is the prior's width."""
-        frame = msg.header.frame_id or str(self._params["map_frame"])
+        as amcl re-seeds its particles; its position spread is the prior's width. A pose that is not
+        on the map (farther from every keyframe than its own σ plus the keyframe spacing there) is refused."""
+        if (refusal := self._initial_pose_refusal(msg)) is not None:
+            self._stats.count("initialpose_refused")
+            self.get_logger().warning(f"initialpose refused: {refusal}")
+            return
         p = msg.pose.pose.position
         position = (float(p.x), float(p.y), float(p.z))
-        covariance = msg.pose.covariance
-        stddev = math.sqrt(max(float(covariance[0]), float(covariance[7]), 0.0))
-        if frame != self._params["map_frame"] or not all(math.isfinite(v) for v in (*position, stddev)):
-            self._stats.count("initialpose_refused")
-            self.get_logger().warning(f"initialpose refused: frame {frame!r} (map_frame is "
-                                      f"{self._params['map_frame']!r}) or a non-finite pose or covariance")  # fmt: skip
-            return
-        if self._params["prior"] != Prior.TRACKING.value:
-            self._stats.count("initialpose_refused")
-            self.get_logger().warning("initialpose ignored: prior none searches the whole map every frame")
-            return
+        stddev = math.sqrt(max(float(msg.pose.covariance[0]), float(msg.pose.covariance[7])))
         stddev = stddev or float(self._params["pose_stddev_m"])  # type: ignore[arg-type]
         with self._state_lock:
             state = self._state
             if state is None or len(state.localizer.index) == 0:
-                self._stats.count("initialpose_refused")
-                self.get_logger().warning("initialpose ignored: no map loaded yet")
-                return
-            state.localizer.reset()
-            state.localizer.narrow(position, max(stddev, 1e-3))
+                refusal = "no map loaded yet"
+            else:
+                index = state.localizer.index
+                distances = np.linalg.norm(index.positions - np.asarray(position), axis=1)
+                row = int(np.argmin(distances))
+                spacing = state.localizer.spacing_at(row)
+                if distances[row] > stddev + spacing:
+                    refusal = (f"({position[0]:.1f}, {position[1]:.1f}) lies {distances[row]:.1f} m from the "
+                               f"nearest keyframe, more than its σ {stddev:.1f} m plus the keyframe spacing "
+                               f"{spacing:.1f} m")  # fmt: skip
+                else:
+                    state.localizer.reset()
+                    state.localizer.narrow(position, max(stddev, 1e-3))
+        if refusal is not None:
+            self._stats.count("initialpose_refused")
+            self.get_logger().warning(f"initialpose refused: {refusal}")
+            return
         self._stats.count("initial_poses")
         self.get_logger().info(f"initial pose ({position[0]:.1f}, {position[1]:.1f}) +- {stddev:.1f} m: tracking restarted")
+
+    def _initial_pose_refusal(self, msg: PoseWithCovarianceStamped) -> str | None:
+        """Why an initialpose cannot be used before the map is consulted, or None."""
+        frame = msg.header.frame_id or str(self._params["map_frame"])
+        if frame != self._params["map_frame"]:
+            return f"frame {frame!r}, map_frame is {self._params['map_frame']!r}"
+        p, q = msg.pose.pose.position, msg.pose.pose.orientation
+        if not all(math.isfinite(float(v)) for v in (p.x, p.y, p.z, q.x, q.y, q.z, q.w)):
+            return "a non-finite pose"
+        covariance = [float(v) for v in msg.pose.covariance]
+        if not all(math.isfinite(v) for v in covariance) or covariance[0] < 0 or covariance[7] < 0:
+            return "a non-finite or negative covariance"
+        if self._params["prior"] != Prior.TRACKING.value:
+            return "prior none searches the whole map every frame"
+        return None
 
     def _on_image(self, header: Header, rgb: np.ndarray) -> None:
         if not self._active:
@@ -528,31 +756,34 @@ class LocalizerNode(Node):
             return
         if state.pca is not None:
             descriptor = state.pca.apply(descriptor[None, :])[0]
-        path_position = self._odometry.path_position_at(stamp_ns)
-        if path_position is None:
+        motion = self._odometry.motion_at(stamp_ns, float(self._params["odom_wait_s"]))  # type: ignore[arg-type]
+        if motion.path_position is None:
             self._stats.count("no_odometry")
         with self._state_lock:
             if self._state is not state:
                 self._stats.count("skipped_map_changed")
                 return
             try:
-                result = state.localizer.localize(descriptor, path_position)
+                result = state.localizer.localize(descriptor, motion.path_position)
             except ValueError as error:  # e.g. a live map whose keyframes have another descriptor length
                 result = None
                 self._stats.count("skipped_localize_error")
                 self._stats.warn_throttled("localize", f"cannot localize a frame: {error}", 30.0)
             orientation = state.orientations[result.row] if result is not None else None
             tracking = state.localizer.tracking  # read under the lock: a live map may grow meanwhile
+            map_size = len(state.localizer.index)
         if result is None:
             return
         uncertainty = UNCERTAINTY.build(self._params.values)
         epoch = self._outputs.epoch  # before the motion: a restart after it makes the correction stale
-        estimate = estimate_pose(result, orientation, stamp_ns, self._odometry.motion_since(stamp_ns),
-                                 state.localizer.params.min_margin, uncertainty)  # fmt: skip
+        estimate = estimate_pose(result, orientation, stamp_ns, motion.composable, state.localizer.params.min_margin,
+                                 uncertainty)  # fmt: skip
+        self._count_carried(estimate, motion)
         map_frame = str(self._params["map_frame"])
         self._outputs.publish_pose(estimate, map_frame)
         self._publish_correction(estimate, result.confident, map_frame, epoch)
-        values = match_values(result, estimate, str(state.localizer.params.prior), state.describer.name, path_position)
+        values = match_values(result, estimate, str(state.localizer.params.prior), state.describer.name, motion,
+                              map_size)  # fmt: skip
         self._outputs.publish_match(query.header, result.confident, values)
         self._stats.count("processed")
         self._stats.count("confident" if result.confident else "unconfident")
@@ -560,6 +791,13 @@ class LocalizerNode(Node):
             self._stats.count("global_searches")
         self._stats.set("tracking", tracking)
         self._stats.record_latency(time.perf_counter() - started)
+
+    def _count_carried(self, estimate: PoseEstimate, motion: Motion) -> None:
+        """pose_carried, or pose_not_carried_<reason>: what the goal of carrying every pose is measured by."""
+        if estimate.carried:
+            self._stats.count("pose_carried")
+        else:
+            self._stats.count(f"pose_not_carried_{not_carried_reason(motion)}")
 
     def _publish_correction(self, estimate: PoseEstimate, confident: bool, map_frame: str, epoch: int) -> None:
         if self._odom_frames[0] == map_frame:  # e.g. converted bags whose "odometry" is GPS in the map frame
@@ -573,14 +811,6 @@ class LocalizerNode(Node):
         if self._running:
             self._stop()
         super().destroy_node()
-
-
-def _writable(path: Path) -> bool:
-    try:
-        with path.open("r+b"):
-            return True
-    except OSError:
-        return False
 
 
 def main(args: list[str] | None = None) -> int:

@@ -5,14 +5,16 @@ The two topics are separate DDS readers, so a keyframe's image and info arrive i
 and a node started after the mapper first receives the history the mapper still holds
 (transient local). Describing a keyframe may take a network pass, so pairs are handed to
 ``on_keyframe`` on a worker thread and the executor never waits for it; an exception there skips
-that keyframe (counted ``keyframes_skipped``), never the rest.
+that keyframe (counted ``keyframes_skipped``), never the rest. A keyframe whose values are
+non-finite or absurd (``core.descriptor_index.keyframe_refusal``: one at 1e308 m once made every
+later frame fail) is refused where it enters, counted ``keyframes_refused``, never indexed.
 """
 
 from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.node import Node
@@ -24,6 +26,33 @@ from dmc_mapping.ros.qos import latched_qos
 
 #: keyframe images or infos waiting for their partner (same stamp) before the oldest is dropped
 MAX_PENDING_KEYFRAMES = 200
+
+
+class KeyframeRefused(ValueError):
+    """A keyframe whose values cannot enter the index (non-finite, absurd, missing): counted, never indexed."""
+
+
+def _number(values: Mapping[str, str], key: str) -> float | None:
+    """A value of keyframe_info as a float (None when absent); KeyframeRefused when it is not a number."""
+    if key not in values:
+        return None
+    try:
+        return float(values[key])
+    except ValueError:
+        raise KeyframeRefused(f"{key} {values[key]!r} is not a number") from None
+
+
+def keyframe_pose_values(values: Mapping[str, str]) -> tuple[
+        tuple[float, float, float], tuple[float, float, float, float] | None, float | None, float | None]:  # fmt: skip
+    """(position, orientation or None for an older mapper, path position or None, distance since the
+    last keyframe or None) of a keyframe_info; a missing position is refused. The values are not
+    judged here: ``core.descriptor_index.keyframe_refusal`` does that for every map source."""
+    position = tuple(_number(values, key) for key in ("x", "y", "z"))
+    if None in position:
+        raise KeyframeRefused("keyframe_info without a position (x, y, z)")
+    quaternion = tuple(_number(values, key) for key in ("qx", "qy", "qz", "qw"))
+    orientation = None if None in quaternion else quaternion
+    return position, orientation, _number(values, "path_position"), _number(values, "distance_since_last")  # type: ignore[return-value]
 
 
 class LiveKeyframes:
@@ -67,6 +96,9 @@ class LiveKeyframes:
         while (item := self._queue.get()) is not None:
             try:
                 self._on_keyframe(*item)
+            except KeyframeRefused as refusal:
+                self._stats.count("keyframes_refused")
+                self._stats.warn_throttled("keyframe_refused", f"live keyframe refused: {refusal}")
             except Exception as error:  # one bad keyframe must not stop the live index
                 self._stats.count("keyframes_skipped")
                 self._stats.warn_throttled("keyframe", f"skipping a live keyframe: {error}")

@@ -24,13 +24,29 @@ from dmc_mapping.core.pose_estimate import PoseEstimate
 from dmc_mapping.core.rigid_transform import RigidTransform
 from dmc_mapping.ros.conversions import ns_to_stamp
 from dmc_mapping.ros.diagnostics import result_array
+from dmc_mapping.ros.odometry_input import Motion
 from dmc_mapping.ros.qos import RESULT_QOS
 
 #: a full ROS install: map→odom goes on /tf too
 TF2_AVAILABLE = importlib.util.find_spec("tf2_ros") is not None
-#: orientation variance (rad^2) of a pose: the keyframe's recorded heading, or none known
+#: yaw variance (rad^2) of a pose with the keyframe's recorded heading (30 degrees standard deviation)
 ORIENTATION_VARIANCE = 0.25
-UNKNOWN_ORIENTATION_VARIANCE = 1.0e6
+#: the variance of what the pose does not estimate, as robot_localization and nav2 read it: a term
+#: so large that a filter fusing the pose ignores it (a 0 would claim certainty)
+UNKNOWN_VARIANCE = 1.0e6
+#: row-major 6x6 (x, y, z, roll, pitch, yaw) diagonal indices of geometry_msgs' covariance
+X, Y, Z, ROLL, PITCH, YAW = (axis * 7 for axis in range(6))
+
+
+def pose_covariance(estimate: PoseEstimate) -> list[float]:
+    """The row-major 6x6 covariance of a pose (REP 103 axes): x and y from the match, the heading
+    from the keyframe's recorded yaw when known; z, roll and pitch are not estimated (a place match
+    on a ground route says nothing of them), so they carry :data:`UNKNOWN_VARIANCE`, not 0."""
+    covariance = [0.0] * 36
+    covariance[X] = covariance[Y] = estimate.position_stddev_m**2
+    covariance[Z] = covariance[ROLL] = covariance[PITCH] = UNKNOWN_VARIANCE
+    covariance[YAW] = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_VARIANCE
+    return covariance
 
 
 def pose_message(estimate: PoseEstimate, map_frame: str) -> PoseWithCovarianceStamped:
@@ -38,12 +54,7 @@ def pose_message(estimate: PoseEstimate, map_frame: str) -> PoseWithCovarianceSt
     position, o = pose.pose.pose.position, pose.pose.pose.orientation
     position.x, position.y, position.z = estimate.pose.translation
     o.x, o.y, o.z, o.w = estimate.pose.rotation
-    rotation = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_ORIENTATION_VARIANCE
-    covariance = [0.0] * 36
-    for axis in range(3):
-        covariance[axis * 7] = estimate.position_stddev_m**2
-        covariance[(axis + 3) * 7] = rotation
-    pose.pose.covariance = covariance
+    pose.pose.covariance = pose_covariance(estimate)
     return pose
 
 
@@ -55,15 +66,26 @@ def transform_message(transform: RigidTransform, stamp_ns: int, parent: str, chi
     return message
 
 
-def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descriptor: str,
-                 path_position: float | None) -> dict[str, object]:  # fmt: skip
+def _finite_or_nan(value: float) -> object:
+    return value if math.isfinite(value) else "nan"
+
+
+def not_carried_reason(motion: Motion) -> str:
+    """Why a pose was not carried to the newest odometry: the odometry's reason, else the keyframe's
+    orientation was unknown (an older map: nothing to compose with)."""
+    return motion.not_carried.value if motion.not_carried is not None else "no_orientation"
+
+
+def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descriptor: str, motion: Motion,
+                 map_keyframes: int) -> dict[str, object]:  # fmt: skip
     """The values of a ``localizer/match`` status (docs/localization.md lists them)."""
-    return {
+    values: dict[str, object] = {
         "keyframe_id": result.keyframe_id,
         "distance": result.distance,
         "score": result.score,
-        "margin": result.margin if math.isfinite(result.margin) else "nan",
+        "margin": _finite_or_nan(result.margin),
         "confident": result.confident,
+        "reason": result.reason,
         "scene_class": result.scene_class,
         "window": result.window_label,
         "window_start_id": result.window_start_id,
@@ -71,12 +93,20 @@ def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descri
         "candidates": result.n_candidates,
         "velocity": result.velocity,
         "prior": prior,
-        "spread_m": result.spread_m if math.isfinite(result.spread_m) else "nan",
+        "spread_m": _finite_or_nan(result.spread_m),
+        "off_map_m": result.off_map_m,
+        "keyframe_spacing_m": result.keyframe_spacing_m,
+        "map_keyframes": map_keyframes,
         "position_stddev_m": estimate.position_stddev_m,
+        **{f"stddev_{term}_m": value for term, value in estimate.terms.items()},
         "pose_stamp_ns": estimate.stamp_ns,
+        "carried": estimate.carried,
+        "not_carried": "" if estimate.carried else not_carried_reason(motion),
+        "odom_wait_ms": 1000.0 * motion.waited_s,
         "descriptor": descriptor,
-        "path_position": "" if path_position is None else path_position,
+        "path_position": "" if motion.path_position is None else motion.path_position,
     }
+    return values
 
 
 #: /tf gets the last map→odom again at most this often between corrections (odometry may come at 100 Hz)
