@@ -64,7 +64,14 @@ class Prior(StrEnum):
 
 
 #: tracking is "confident" when this share of the belief lies within the exclusion zone of its peak
-CONFIDENT_BELIEF = 0.5
+#: (0.5 let a track lost at the end of a growing map stay confident 90 m behind the robot; measured
+#: through the node with ``evaluate live-localization``, 0.6 left no such pose)
+CONFIDENT_BELIEF = 0.6
+#: a confident track's peak follows the odometry over this many queries, within this many grid
+#: cells or this share of the distance driven, whichever is larger
+MOTION_CHECK_QUERIES = 10
+MOTION_CHECK_CELLS = 2.0
+MOTION_CHECK_SHARE = 0.2
 #: a map must hold this many exclusion zones (2 x exclusion + 1 keyframes each) before any match on
 #: it is confident: on a smaller one a zone is most of the map, and being "in it" says nothing
 MIN_MAP_ZONES = 2
@@ -141,6 +148,7 @@ class MatchResult:
     #: finer than the keyframe spacing), clamped to the map's ends; None for other priors
     route_position: tuple[float, float, float] | None = None
     keyframe_spacing_m: float = 0.0  # mean path gap between the matched keyframe and its neighbours
+    peak_path: float = math.nan  # tracking: the belief's peak (metres along the map's path); nan otherwise
 
     @property
     def window_label(self) -> str:
@@ -172,6 +180,7 @@ class Localizer:
         self._filter: RouteFilter | None = None
         self._last_path: float | None = None  # the previous query's odometry path position
         self._queries = 0
+        self._track: deque[tuple[float, float]] = deque(maxlen=MOTION_CHECK_QUERIES)  # (odometry path, peak path)
 
     @property
     def params(self) -> SearchParams:
@@ -197,6 +206,7 @@ class Localizer:
         self._filter = None
         self._last_path = None
         self._queries = 0
+        self._track.clear()
 
     def narrow(self, position: Sequence[float], stddev_m: float) -> None:
         """A pose prior (``initialpose``, GPS) in the map frame: the route filter's belief is
@@ -267,15 +277,20 @@ class Localizer:
         if route is None:
             return self._pick(rows, scores, velocities, raw, global_search, int(np.argmin(scores)))
         route.update(None if global_search and rows.size == len(index) else rows, scores, 1.0 / params.sequence_length)
-        peak_row, peak_path, spread = route.estimate()
+        peak_row, peak_path, _ = route.estimate()
+        spread = route.mode_spread()
         hits = np.flatnonzero(rows == peak_row)
         chosen = int(hits[0]) if hits.size else None
         result = self._pick(rows, scores, velocities, raw, global_search, chosen, peak_row)
         path = index.path_positions
         off_map = max(float(path.min()) - peak_path, peak_path - float(path.max()), 0.0)
         confident, reason = self._belief_verdict(route, peak_row, off_map)
+        if path_position is not None:
+            self._track.append((path_position, peak_path))
+        if confident and (lag := self._motion_disagreement(route.resolution)) is not None:
+            confident, reason = False, lag
         return replace(result, confident=confident, reason=reason, spread_m=spread, off_map_m=off_map,
-                       route_position=self._route_position(peak_path))  # fmt: skip
+                       route_position=self._route_position(peak_path), peak_path=peak_path)  # fmt: skip
 
     def _route_filter(self) -> RouteFilter:
         """The filter over the current map, rebuilt (belief carried over) when the map has grown."""
@@ -326,6 +341,21 @@ class Localizer:
         comparison = ">=" if verdict else "<"
         return verdict, (f"belief {100 * held:.0f} % within {exclusion} keyframes of its peak "
                          f"({comparison} {100 * CONFIDENT_BELIEF:.0f} %)")  # fmt: skip
+
+    def _motion_disagreement(self, resolution: float) -> str | None:
+        """Why the belief's peak does not follow the odometry over the last queries, or None: a
+        track moves with the robot, while a peak held at a hub, at the end of a map the robot has
+        driven past, or on a wrong stretch moving at another speed does not (measured through the
+        node on a growing map: every confident pose from a place not yet mapped was one)."""
+        if len(self._track) < MOTION_CHECK_QUERIES:
+            return None
+        (odometry_then, peak_then), (odometry_now, peak_now) = self._track[0], self._track[-1]
+        driven, moved = odometry_now - odometry_then, peak_now - peak_then
+        allowed = max(MOTION_CHECK_CELLS * resolution, MOTION_CHECK_SHARE * abs(driven))
+        if abs(moved - driven) <= allowed:
+            return None
+        return (f"the belief's peak moved {moved:.1f} m over the last {len(self._track)} frames, the odometry "
+                f"{driven:.1f} m")  # fmt: skip
 
     def _map_size_refusal(self) -> str | None:
         needed = min_confident_keyframes(self._params.exclusion)

@@ -21,7 +21,10 @@ The position standard deviation combines, in quadrature, what the node knows abo
   that keyframe's stretch: a uniform error of std ``spacing / sqrt(12)``) and the keyframe term
   inflated as the match grows ambiguous (its margin below ``min_margin``, up to
   ``unconfident_inflation`` times with no runner-up to compare);
-- odometry drift over the distance driven since the query (``odom_drift`` per metre).
+- odometry drift over the distance driven since the query (``odom_drift`` per metre);
+- while the map grows (a mapper is adding keyframes now), the distance from the belief's peak to
+  the newest keyframe (``frontier_m``): a robot mapping as it drives is at that frontier, and a
+  track lost there (the place ahead is not mapped yet) is behind it by that much.
 
 Each term is reported (:attr:`PoseEstimate.terms`), so ``localizer/match`` says what the
 covariance is made of.
@@ -76,10 +79,10 @@ def ambiguity(margin: float, min_margin: float) -> float:
     return min(max(1.0 - margin / min_margin, 0.0), 1.0)
 
 
-def stddev_terms(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams
-                 ) -> dict[str, float]:  # fmt: skip
+def stddev_terms(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams,
+                 frontier_m: float = 0.0) -> dict[str, float]:  # fmt: skip
     """The standard deviations (metres) the position's combines, as the module docstring explains."""
-    terms = {"drift": params.odom_drift * abs(travelled_m)}
+    terms = {"drift": params.odom_drift * abs(travelled_m), "frontier": abs(frontier_m)}
     if math.isfinite(result.spread_m):
         terms.update(keyframe=params.keyframe_stddev_m, spread=result.spread_m, off_map=result.off_map_m)
     else:
@@ -88,9 +91,10 @@ def stddev_terms(result: MatchResult, min_margin: float, travelled_m: float, par
     return terms
 
 
-def position_stddev(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams) -> float:
+def position_stddev(result: MatchResult, min_margin: float, travelled_m: float, params: UncertaintyParams,
+                    frontier_m: float = 0.0) -> float:  # fmt: skip
     """The estimate's position standard deviation (metres): :func:`stddev_terms` in quadrature."""
-    return math.hypot(*stddev_terms(result, min_margin, travelled_m, params).values())
+    return math.hypot(*stddev_terms(result, min_margin, travelled_m, params, frontier_m).values())
 
 
 def estimate_pose(
@@ -100,11 +104,12 @@ def estimate_pose(
     motion: tuple[PoseSample, PoseSample, float] | None,
     min_margin: float,
     params: UncertaintyParams,
+    frontier_m: float = 0.0,
 ) -> PoseEstimate:
     """The robot's pose now from a match. ``motion``: (odometry pose at the query stamp, newest
     odometry pose, metres driven between them; a Trajectory's, so unit quaternions), None without
-    odometry around the query. With tracking the place is the route at the belief's peak
-    (``result.route_position``), with the matched keyframe's heading."""
+    odometry around the query; ``frontier_m``: see the module docstring. With tracking the place is
+    the route at the belief's peak (``result.route_position``), with the matched keyframe's heading."""
     position = result.route_position if result.route_position is not None else result.position
     if keyframe_orientation is not None:
         try:
@@ -112,7 +117,7 @@ def estimate_pose(
         except ValueError:  # a zero quaternion in an old map: the orientation is unknown after all
             keyframe_orientation = None
     if keyframe_orientation is None or motion is None:
-        terms = stddev_terms(result, min_margin, 0.0, params)
+        terms = stddev_terms(result, min_margin, 0.0, params, frontier_m)
         keyframe = RigidTransform(position, keyframe_orientation or IDENTITY_ROTATION)
         return PoseEstimate(query_stamp_ns, keyframe, None, math.hypot(*terms.values()),
                             keyframe_orientation is not None, terms)  # fmt: skip
@@ -120,7 +125,7 @@ def estimate_pose(
     odom_then = RigidTransform(then.position, then.orientation)  # a Trajectory's poses: unit quaternions
     odom_now = RigidTransform(newest.position, newest.orientation)
     map_to_odom = keyframe.compose(odom_then.inverse())
-    terms = stddev_terms(result, min_margin, travelled, params)
+    terms = stddev_terms(result, min_margin, travelled, params, frontier_m)
     stamp_ns = max(newest.stamp_ns, query_stamp_ns)  # odometry that ends before the query holds its last pose
     return PoseEstimate(stamp_ns, map_to_odom.compose(odom_now), map_to_odom, math.hypot(*terms.values()), True,
                         terms, carried=newest.stamp_ns >= query_stamp_ns)  # fmt: skip

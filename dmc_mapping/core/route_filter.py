@@ -27,10 +27,13 @@ TRACK_SPREAD_CELLS = 5
 ROW_TYPICAL_RATE = 0.2
 #: share of a Gaussian within one standard deviation of its mean: what the reported spread holds
 ONE_SIGMA_MASS = 0.6827
-#: ... within two: the spread is also at least half the half-width that holds this much
-TWO_SIGMA_MASS = 0.9545
+#: the belief's mode around its peak: the cells holding more than this share of the peak's belief
+MODE_FLOOR = 0.05
 #: prior weight of a cell past the map's ends against one on it, when the belief starts over
 OFF_MAP_PRIOR = 0.1
+#: past the map's ends a cell takes its end keyframe's likelihood to the power exp(-cells past / this):
+#: appearance cannot tell the last keyframe's place from one a few metres on, so odometry decides there
+OFF_MAP_LIKENESS_CELLS = 2.0
 #: the grid never has more cells than this: a map whose extent would need more gets coarser cells
 MAX_CELLS = 1_000_000
 
@@ -86,10 +89,11 @@ class RouteFilter:
     unevenly spaced keyframes (DMC maps) are handled. Call :meth:`resize` when the map grows.
 
     The grid goes ``off_map_cells`` past each end of the map: cells with no keyframe, whose
-    likelihood is that of a typical candidate. A robot driving past the map's end (a live map that
-    has not reached it yet) moves its belief there instead of piling it on the last keyframe, so
-    it is reported as off the map (:attr:`off_map_share`), never as confidently at the end; the
-    grid's own ends hold what moves past them."""
+    likelihood fades from the end keyframe's to that of a typical candidate with the distance past
+    it. A robot driving past the map's end (a live map that has not reached it yet) moves its belief
+    there instead of piling it on the last keyframe, so it is reported as off the map
+    (:attr:`off_map_share`), never as confidently at the end; the grid's own ends hold what moves
+    past them."""
 
     def __init__(self, path_positions: np.ndarray, params: FilterParams = FilterParams()) -> None:
         params.validate()
@@ -100,6 +104,7 @@ class RouteFilter:
         """(Re)build the grid for the map's current rows (a live map grows); the belief restarts
         uniform, or with ``keep_belief`` is carried over by path position (new route: the floor)."""
         previous = (self.centres, self._belief) if keep_belief and hasattr(self, "_belief") else None
+        learned = self._learned() if previous is not None else None
         path = np.asarray(path_positions, dtype=np.float64)
         if path.ndim != 1 or path.size == 0 or not np.all(np.isfinite(path)):
             raise ValueError("the route filter needs at least one keyframe with a finite path position")
@@ -119,6 +124,10 @@ class RouteFilter:
         self.centres = self.origin + step * (np.arange(cells) - margin)
         self._off = np.ones(cells, dtype=bool)  # [cells] True past the map's ends
         self._off[margin : margin + on_map] = False
+        # [cells] exponent of the nearest keyframe's likelihood: 1 on the map, fading past its ends
+        # (a place just past the last keyframe looks like it; one far past it like anything)
+        past = np.maximum(np.maximum(margin - np.arange(cells), np.arange(cells) - (margin + on_map - 1)), 0)
+        self._likeness = np.exp(-past / OFF_MAP_LIKENESS_CELLS)
         right = np.clip(np.searchsorted(sorted_path, self.centres), 1, max(path.size - 1, 1))
         left = right - 1
         if path.size == 1:
@@ -135,6 +144,20 @@ class RouteFilter:
             old_centres, old_belief = previous
             floor = self.params.kidnap_probability / max(old_belief.size, 1)
             self._set(np.interp(self.centres, old_centres, old_belief, left=floor, right=floor) + 1e-300)
+            self._restore(learned)  # type: ignore[arg-type]
+
+    def _learned(self) -> tuple:
+        """What the filter learnt from past measurements (a grown map keeps it): the map-wide score
+        statistics, each row's hubness, the fit averages of re-localization."""
+        return self._background, self._row_typical, self._fit_fast, self._fit_slow, self._lost_share
+
+    def _restore(self, learned: tuple) -> None:
+        self._background, typical, self._fit_fast, self._fit_slow, self._lost_share = learned
+        if typical is not None and self._background is not None:  # new rows: a typical candidate's score
+            grown = np.full(self._rows, self._background[0])
+            grown[: min(typical.size, self._rows)] = typical[: self._rows]
+            typical = grown
+        self._row_typical = typical
 
     def __len__(self) -> int:
         return self._rows
@@ -228,14 +251,11 @@ class RouteFilter:
         if isinstance(cells, slice):  # a window on a map in path order: touch its cells only
             posterior = self._belief
             factor = likelihood[self.cell_row[cells] - int(rows[0])]  # type: ignore[index]
-            factor[self._off[cells]] = 1.0  # no keyframe there: a typical candidate's likelihood
-            posterior[cells] *= factor
+            posterior[cells] *= factor ** self._likeness[cells]
         else:
             likelihood_rows = np.ones(self._rows)
             likelihood_rows[slice(None) if rows is None else np.asarray(rows, dtype=np.int64)] = likelihood
-            factor = likelihood_rows[self.cell_row]
-            factor[self._off] = 1.0
-            posterior = self._belief * factor
+            posterior = self._belief * likelihood_rows[self.cell_row] ** self._likeness
         fit = float(posterior.sum())  # the measurement's expected likelihood under the belief
         self._set(posterior)
         if rows is None:  # only fits over the same candidates (every row) are comparable
@@ -285,10 +305,9 @@ class RouteFilter:
     def estimate(self) -> tuple[int, float, float]:
         """(keyframe row, path position, spread in metres) of the belief's peak. The spread is the
         half-width around the peak that holds 68 % of the belief (one standard deviation of a
-        Gaussian), and at least half the one that holds 95 % (two), so a heavy tail widens it as
-        a Gaussian's would: a second mode with a third of the belief widens it to that mode, while
-        the uniform kidnap share spread thinly over the whole route does not. A peak past the
-        map's ends reports the keyframe at that end."""
+        Gaussian): a second mode with a third of the belief widens it to that mode, while the
+        uniform kidnap share spread thinly over the whole route does not. A peak past the map's
+        ends reports the keyframe at that end."""
         if self._estimate is None:
             cell = self.peak_cell()
             cumulative = np.cumsum(self._belief)
@@ -298,20 +317,36 @@ class RouteFilter:
                 hi = cumulative[min(cell + half_width, size - 1)]
                 return float(hi - (cumulative[cell - half_width - 1] if cell - half_width > 0 else 0.0))
 
-            def half_width_holding(share: float) -> int:
-                low, high = 0, size  # binary search: the belief held grows with the half-width
-                target = share * float(cumulative[-1])
-                while low < high:
-                    middle = (low + high) // 2
-                    if held(middle) >= target:
-                        high = middle
-                    else:
-                        low = middle + 1
-                return low
-
-            cells = max(half_width_holding(ONE_SIGMA_MASS), 0.5 * half_width_holding(TWO_SIGMA_MASS), 0.5)
-            self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), cells * self.resolution)
+            low, high = 0, size  # binary search: the belief held grows with the half-width
+            target = ONE_SIGMA_MASS * float(cumulative[-1])
+            while low < high:
+                middle = (low + high) // 2
+                if held(middle) >= target:
+                    high = middle
+                else:
+                    low = middle + 1
+            self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
         return self._estimate
+
+    def mode_spread(self) -> float:
+        """Root mean square distance (metres) from the peak over the peak's mode: the cells around
+        it holding more than :data:`MODE_FLOOR` of the peak's belief, at least half a cell. The thin
+        share spread over the whole route (kidnapping, re-localization), which the 68 % half-width
+        of :meth:`estimate` must reach into when the mode holds less, is not part of it; a mode that
+        merges with a second one widens it, a flat belief (start-up) makes it the whole route's.
+        Measured through the node (``evaluate live-localization``), the position error lies within
+        it as a Gaussian's would, or better; the 68 % half-width was three times as wide."""
+        belief = self._belief
+        cell = self.peak_cell()
+        above = belief > MODE_FLOOR * belief[cell]
+        below_left = np.flatnonzero(~above[:cell])
+        below_right = np.flatnonzero(~above[cell:])
+        low = int(below_left[-1]) + 1 if below_left.size else 0
+        high = cell + int(below_right[0]) - 1 if below_right.size else above.size - 1
+        mode = belief[low : high + 1]
+        offsets = (np.arange(low, high + 1) - cell) * self.resolution
+        spread = math.sqrt(float((mode * offsets**2).sum() / mode.sum()))
+        return max(spread, 0.5 * self.resolution)
 
     def mass_of_rows(self, rows: np.ndarray, with_ends: bool = False) -> float:
         """Belief on the on-map grid cells whose nearest keyframe is one of ``rows``; ``with_ends``

@@ -12,6 +12,8 @@ EXPERIMENTS = {
     "cache": ("dmc_mapping.evaluation.cache", "run the networks once over traversals and cache per-frame scores"),
     "mapping": ("dmc_mapping.evaluation.mapping", "scene-class inclusion against map share (Figures 7/8)"),
     "localization-sweep": ("dmc_mapping.evaluation.localization_sweep", "localization change against distance maps"),
+    "live-localization": ("dmc_mapping.evaluation.live_localization",
+                          "the mapper and the localizer nodes on two traversals at real rate: R@1, error, calibration"),
 }
 
 

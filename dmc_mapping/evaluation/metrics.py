@@ -83,8 +83,34 @@ def _resampled_means(hits: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return hits[indices].mean(axis=1)
 
 
-def _resample_indices(count: int, resamples: int, seed: int) -> np.ndarray:
-    return np.random.default_rng(seed).integers(0, count, size=(resamples, count))
+def _resample_indices(count: int, resamples: int, seed: int, block: int = 1) -> np.ndarray:
+    """Indices of ``resamples`` resamples of ``count`` items: single items (``block`` 1) or circular
+    blocks of ``block`` consecutive items (the moving-block bootstrap of a series)."""
+    rng = np.random.default_rng(seed)
+    if block <= 1:
+        return rng.integers(0, count, size=(resamples, count))
+    block = min(block, count)
+    starts = rng.integers(0, count, size=(resamples, math.ceil(count / block)))
+    indices = (starts[:, :, None] + np.arange(block)[None, None, :]) % count
+    return indices.reshape(resamples, -1)[:, :count]
+
+
+def default_block_length(count: int, sequence_length: int = 1) -> int:
+    """Block length of the block bootstrap over ``count`` consecutive queries: the square root of
+    the count (a conservative choice for strongly correlated series such as a tracked drive: 12 of
+    150, 39 of 1500), and never shorter than the sequence a match spans."""
+    return max(1, math.ceil(math.sqrt(max(count, 1))), int(sequence_length))
+
+
+def block_bootstrap_mean(values: Sequence[float] | np.ndarray, block: int, resamples: int = BOOTSTRAP_RESAMPLES,
+                         seed: int = 0, level: float = BOOTSTRAP_LEVEL) -> tuple[float, float]:  # fmt: skip
+    """Percentile interval of a mean over a series whose consecutive items are correlated (a drive's
+    queries: a tracked run is right or wrong for many frames in a row), resampled in blocks of
+    ``block`` consecutive items; (NaN, NaN) for no items."""
+    array = np.asarray(values, dtype=np.float64)
+    if array.size == 0:
+        return math.nan, math.nan
+    return _interval(_resampled_means(array, _resample_indices(array.size, resamples, seed, block)), level)
 
 
 def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
@@ -97,28 +123,27 @@ def _interval(samples: np.ndarray, level: float) -> tuple[float, float]:
 
 
 def bootstrap_recall(correct: Sequence[bool] | np.ndarray, resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
-                     level: float = BOOTSTRAP_LEVEL) -> tuple[float, float]:  # fmt: skip
+                     level: float = BOOTSTRAP_LEVEL, block: int = 1) -> tuple[float, float]:  # fmt: skip
     """Percentile-bootstrap interval of a recall (share of correct queries, 0..1) over the queries;
-    (NaN, NaN) without queries. Queries are resampled with replacement, so the interval says how
-    much the figure would move on another drive of the same length."""
-    hits = np.asarray(correct, dtype=np.float64)
-    if hits.size == 0:
-        return math.nan, math.nan
-    return _interval(_resampled_means(hits, _resample_indices(hits.size, resamples, seed)), level)
+    (NaN, NaN) without queries. Queries are resampled with replacement, one at a time (``block``
+    1: independent queries, e.g. a scene set) or in blocks of consecutive queries (a drive, whose
+    queries are correlated: :func:`default_block_length`), so the interval says how much the figure
+    would move on another drive of the same length."""
+    return block_bootstrap_mean(np.asarray(correct, dtype=np.float64), block, resamples, seed, level)
 
 
 def bootstrap_change(correct: Sequence[bool] | np.ndarray, baseline_correct: Sequence[bool] | np.ndarray,
                      resamples: int = BOOTSTRAP_RESAMPLES, seed: int = 0,
-                     level: float = BOOTSTRAP_LEVEL) -> tuple[float, float]:  # fmt: skip
+                     level: float = BOOTSTRAP_LEVEL, block: int = 1) -> tuple[float, float]:  # fmt: skip
     """Paired percentile-bootstrap interval of the % change of a recall against a baseline's on the
-    same queries (one resample draws the same queries for both maps)."""
+    same queries (one resample draws the same queries, or blocks of them, for both maps)."""
     hits = np.asarray(correct, dtype=np.float64)
     base = np.asarray(baseline_correct, dtype=np.float64)
     if hits.shape != base.shape:
         raise ValueError(f"paired bootstrap needs the same queries, got {hits.size} and {base.size}")
     if hits.size == 0:
         return math.nan, math.nan
-    indices = _resample_indices(hits.size, resamples, seed)
+    indices = _resample_indices(hits.size, resamples, seed, block)
     value, baseline = _resampled_means(hits, indices), _resampled_means(base, indices)
     with np.errstate(divide="ignore", invalid="ignore"):
         change = np.where(baseline > 0, 100.0 * (value - baseline) / baseline, np.nan)

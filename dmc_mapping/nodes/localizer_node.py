@@ -91,6 +91,9 @@ from dmc_mapping.ros.sensor_subscription import SensorSubscription
 NODE_NAME = "localizer_node"
 #: map_source: where the map comes from
 MAP_SOURCES = ("auto", "file", "topics")
+#: the map counts as growing (a mapper is adding keyframes: the robot may be at its frontier) this long
+#: after keyframes were last appended while following it
+MAP_GROWING_S = 30.0
 #: REP 105 frame names, used when the odometry does not name its own frames
 DEFAULT_ODOM_FRAME = "odom"
 DEFAULT_BASE_FRAME = "base_link"
@@ -340,6 +343,7 @@ class LocalizerNode(Node):
         self._path_input = None
         self._stopping = threading.Event()
         self._look_now = threading.Event()
+        self._grew_at = -math.inf  # monotonic time the map last grew (keyframes appended while following it)
         if self._source == "topics":
             self._seen_ids: set[int] = set()
             self._stats.set("map_status", "no keyframes on visual_map/keyframes yet")
@@ -572,6 +576,7 @@ class LocalizerNode(Node):
             state.localizer.index.extend(rows.ids, matrix, rows.path_positions, rows.positions, rows.scene_classes)
             state.orientations.extend(tuple(float(v) for v in q) for q in rows.orientations)  # type: ignore[misc]
             size = len(state.localizer.index)
+        self._grew_at = time.monotonic()
         self._stats.set("map_keyframes", size)
         self._stats.count("map_keyframes_followed", len(rows))
         return True, f"map {path}: {len(rows)} new keyframes ({size} in all)"
@@ -626,6 +631,7 @@ class LocalizerNode(Node):
             state.orientations.append(orientation)  # type: ignore[arg-type]
             state.stamps.append(stamp_to_ns(image.header.stamp))
             size = len(state.localizer.index)
+        self._grew_at = time.monotonic()
         self._seen_ids.add(keyframe_id)
         self._stats.set("map_keyframes", size)
 
@@ -772,12 +778,15 @@ class LocalizerNode(Node):
             orientation = state.orientations[result.row] if result is not None else None
             tracking = state.localizer.tracking  # read under the lock: a live map may grow meanwhile
             map_size = len(state.localizer.index)
+            newest_path = float(state.localizer.index.path_positions[-1]) if map_size else math.nan
         if result is None:
             return
         uncertainty = UNCERTAINTY.build(self._params.values)
         epoch = self._outputs.epoch  # before the motion: a restart after it makes the correction stale
+        growing = time.monotonic() - self._grew_at <= MAP_GROWING_S and math.isfinite(result.peak_path)
+        frontier = max(newest_path - result.peak_path, 0.0) if growing else 0.0
         estimate = estimate_pose(result, orientation, stamp_ns, motion.composable, state.localizer.params.min_margin,
-                                 uncertainty)  # fmt: skip
+                                 uncertainty, frontier)  # fmt: skip
         self._count_carried(estimate, motion)
         map_frame = str(self._params["map_frame"])
         self._outputs.publish_pose(estimate, map_frame)
