@@ -562,3 +562,60 @@ def test_bench_localizer_runs_and_writes_figures(tmp_path):
     assert all(c["top1_correct"] == 1.0 and c["bytes_per_keyframe"] > 32 * 4 for c in searches)
     assert all(c["median_ms"] > 0 for c in figures["cases"])
     assert "patchnorm-64x32-8" in figures["descriptor_ms"]
+
+
+# ----------------------------------------------------------------------------- confidence and reach
+
+
+def test_a_map_too_small_to_tell_places_apart_is_never_confident():
+    index = random_index(6)  # with exclusion 2 a confident match needs 10 keyframes
+    for prior in (Prior.TRACKING, Prior.NONE):
+        localizer = Localizer(index, SearchParams(prior=prior))
+        results = walk(localizer, index, [1, 2, 3, 4], noise=0.01)
+        assert not any(r.confident for r in results)
+        assert results[-1].reason == "map too small: 6 keyframes, a confident match needs 10"
+
+
+def test_every_match_says_why_it_is_or_is_not_confident():
+    index = random_index(200)
+    tracking = Localizer(index, SearchParams(prior=Prior.TRACKING))
+    results = walk(tracking, index, range(50, 80), noise=0.1)
+    assert results[0].reason.startswith("belief") and "<" in results[0].reason  # one frame: not yet
+    assert results[-1].confident and results[-1].reason.startswith("belief") and ">=" in results[-1].reason
+    single = Localizer(index, SearchParams(prior=Prior.NONE)).localize(index.matrix[7])
+    assert single.reason.startswith("margin") and ">= min_margin" in single.reason
+
+
+def test_driving_past_the_end_of_the_map_is_never_confident_and_reports_how_far():
+    index = random_index(200)
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING))
+    walk(localizer, index, range(160, 200), noise=0.1)  # tracked to the last keyframe (path 199 m)
+    rng = np.random.default_rng(3)
+    for step in range(1, 16):  # then on, where nothing is mapped: the frames look like no keyframe
+        result = localizer.localize(rng.normal(size=index.dim).astype(np.float32), 39.0 + step)
+    assert not result.confident and "beyond the map" in result.reason
+    assert result.off_map_m > 5.0 and result.row == 199
+    assert result.route_position == pytest.approx(tuple(index.positions[199]))  # held at the end
+
+
+def test_a_track_whose_peak_does_not_follow_the_odometry_is_not_confident():
+    index = random_index(400)
+    images_win = FilterParams(measurement_gain=3.0, motion_noise=0.5)  # a filter that trusts the camera most
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=50, route_filter=images_win))
+    results = walk(localizer, index, range(100, 130), noise=0.05)
+    assert results[-1].confident
+    # the camera sees one keyframe per frame, while the odometry says 3 m (3 keyframes) per frame
+    for step in range(1, 13):
+        result = localizer.localize(index.matrix[129 + step], 29.0 + 3.0 * step)
+    assert result.row == 141  # the images win
+    assert not result.confident and "odometry" in result.reason
+
+
+def test_the_tracked_place_is_the_route_between_the_keyframes_at_the_peak():
+    path = np.arange(0.0, 300.0, 3.0)  # keyframes 3 m apart; the grid is 3 m
+    index = DescriptorIndex.build(Metric.COSINE, range(len(path)), RNG.normal(size=(len(path), 16)).astype(np.float32),
+                                  path, positions=np.stack([path, np.zeros_like(path), np.zeros_like(path)], axis=1))
+    localizer = Localizer(index, SearchParams(prior=Prior.TRACKING, window=30))
+    result = localizer.localize(index.matrix[40], 0.0)
+    assert result.route_position == pytest.approx((result.peak_path, 0.0, 0.0))
+    assert result.keyframe_spacing_m == pytest.approx(3.0)

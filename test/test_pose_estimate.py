@@ -109,3 +109,28 @@ def test_the_stddev_grows_with_ambiguity_and_with_distance_driven():
 def test_with_tracking_the_stddev_is_the_route_filter_spread_in_quadrature():
     params = UncertaintyParams(keyframe_stddev_m=1.0, odom_drift=0.0)
     assert position_stddev(match(margin=0.0, spread_m=4.0), 0.5, 0.0, params) == pytest.approx(math.hypot(1.0, 4.0))
+
+
+def test_without_tracking_the_keyframe_spacing_enters_as_a_uniform_error():
+    params = UncertaintyParams(keyframe_stddev_m=1.0, odom_drift=0.0)
+    sparse = MatchResult(**{**match().__dict__, "keyframe_spacing_m": 12.0})
+    assert position_stddev(sparse, 0.5, 0.0, params) == pytest.approx(math.hypot(1.0, 12.0 / math.sqrt(12.0)))
+
+
+def test_past_the_map_and_behind_a_growing_map_s_frontier_the_stddev_grows_by_that_distance():
+    params = UncertaintyParams(keyframe_stddev_m=1.0, odom_drift=0.0)
+    tracked = MatchResult(**{**match(margin=0.0, spread_m=2.0).__dict__, "off_map_m": 6.0})
+    assert position_stddev(tracked, 0.5, 0.0, params) == pytest.approx(math.sqrt(1.0 + 4.0 + 36.0))
+    assert position_stddev(tracked, 0.5, 0.0, params, frontier_m=30.0) == pytest.approx(math.sqrt(41.0 + 900.0))
+    estimate = estimate_pose(tracked, yaw(0.0), 1_000, None, 0.5, params, frontier_m=30.0)
+    assert set(estimate.terms) == {"drift", "frontier", "keyframe", "spread", "off_map"}
+
+
+def test_a_tracked_pose_is_the_route_at_the_peak_and_is_carried_only_by_newer_odometry():
+    tracked = MatchResult(**{**match(spread_m=1.0).__dict__, "route_position": (11.5, 5.0, 0.0)})
+    then = PoseSample(1_000, (0.0, 0.0, 0.0), yaw(0.0))
+    now = PoseSample(1_500, (2.0, 0.0, 0.0), yaw(0.0))
+    carried = estimate_pose(tracked, yaw(0.0), 1_000, (then, now, 2.0), 0.5, UncertaintyParams())
+    assert carried.carried and carried.pose.translation == pytest.approx((13.5, 5.0, 0.0))
+    held = estimate_pose(tracked, yaw(0.0), 2_000, (now, now, 0.0), 0.5, UncertaintyParams())  # odometry older
+    assert not held.carried and held.stamp_ns == 2_000

@@ -145,3 +145,19 @@ def test_invalid_filter_params_are_refused(change):
 def test_a_route_without_finite_path_positions_is_refused():
     with pytest.raises(ValueError, match="finite path position"):
         RouteFilter(np.array([0.0, np.nan]))
+
+
+def test_the_mode_spread_leaves_out_the_thin_share_over_the_route_that_the_68_percent_width_reaches_into():
+    route = RouteFilter(np.arange(0.0, 500.0), FilterParams(off_map_cells=0))
+    route.narrow(250.0, 2.0)
+    route._set(0.6 * route.belief + 0.4 / route.belief.size)  # 40 % spread thinly: re-localization's share
+    assert route.mode_spread() < 5.0 < route.estimate()[2]
+
+
+def test_a_grown_map_keeps_what_the_filter_learnt_from_global_measurements():
+    route = RouteFilter(np.arange(0.0, 50.0), FilterParams(measurement_gain=1.0))
+    scores = np.linspace(1.0, 2.0, 50)
+    route.update(None, scores)
+    background = route._background
+    route.resize(np.arange(0.0, 60.0), keep_belief=True)
+    assert route._background == background and route._row_typical.size == 60

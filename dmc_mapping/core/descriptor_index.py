@@ -261,15 +261,15 @@ def load_map_descriptors(
     progress: bool = True,
     store: bool = True,
     after_id: int = 0,
-    start: tuple[np.ndarray, float] | None = None,
+    chain_from: tuple[np.ndarray, float] | None = None,
 ) -> MapDescriptors:
     """Every keyframe's ``describer.name`` descriptor: read from the map, or computed from its image
     when missing (with a progress bar) and written back when ``store`` and the map is writable, so a
     map built with one descriptor can be localized with another. A keyframe whose image cannot be
     decoded, or whose pose is non-finite or absurd (:func:`keyframe_refusal`), is left out and
     reported in ``skipped``, not fatal. ``after_id``: only the keyframes a follower has not indexed
-    yet; ``start``: the last indexed keyframe's (position, path position), which a map without path
-    positions chains on from."""
+    yet; ``chain_from``: the last indexed keyframe's (position, path position), which a map without
+    path positions chains on from."""
 
     keyframes = []
     skipped: list[str] = []
@@ -313,7 +313,7 @@ def load_map_descriptors(
     result.matrix = np.stack([vectors[kf.id] for kf in kept]).astype(np.float32) if kept else np.zeros((0, 0), np.float32)
     result.positions = np.array([kf.position for kf in kept], dtype=np.float64).reshape(-1, 3)
     path = np.array([kf.path_position for kf in kept], dtype=np.float64)
-    result.path_positions = path if np.all(np.isfinite(path)) else path_positions_from(result.positions, start)
+    result.path_positions = path if np.all(np.isfinite(path)) else path_positions_from(result.positions, chain_from)
     result.scene_classes = [kf.scene_class for kf in kept]
     result.orientations = np.array([kf.orientation for kf in kept], dtype=np.float64).reshape(-1, 4)
     return result

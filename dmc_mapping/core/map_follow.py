@@ -82,7 +82,7 @@ class MapStoreFollower:
                 identity = store.identity()
                 if self._identity is not None and identity == self._identity:
                     rows = load_map_descriptors(store, self.describer, progress=False, store=False,
-                                                after_id=self._last_id, start=self._last)  # fmt: skip
+                                                after_id=self._last_id, chain_from=self._last)  # fmt: skip
                     self._advance(rows)
                     return Update(Change.APPENDED, rows) if len(rows) or rows.skipped else Update(Change.NONE)
                 why = self._why_reload(identity)
