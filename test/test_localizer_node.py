@@ -4,6 +4,7 @@ later, a live map from the mapper's latched topics, bad input and parameter chan
 from __future__ import annotations
 
 import math
+import os
 import sys
 import types
 from collections.abc import Callable
@@ -12,9 +13,10 @@ from typing import ClassVar
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import PoseWithCovarianceStamped, TransformStamped
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped, TransformStamped
 from nav_msgs.msg import Odometry
+from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
@@ -34,6 +36,7 @@ from dmc_mapping.ros.qos import RESULT_QOS, SENSOR_QOS, latched_qos
 pytestmark = pytest.mark.ros
 
 N_KEYFRAMES = 30
+WARN_LEVEL = DiagnosticStatus.WARN
 WAIT_S = 20.0  # upper bound for DDS discovery and delivery; never a speed assertion
 
 
@@ -551,3 +554,188 @@ def test_the_managed_localizer_follows_its_lifecycle(tmp_path, harness_factory):
     assert harness.wait_for(lambda: harness.camera.get_subscription_count() > 0)
     values = harness.query(place_image(10), 3_000)
     assert values is not None and int(values["keyframe_id"]) == 11
+
+
+# --- a map that follows the mapper, refused input, states --------------------------------------
+
+
+def test_a_map_file_the_mapper_writes_is_followed_through_growth_reset_and_replacement(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path, 12)
+    harness = harness_factory(map_path=str(path), map_poll_s=0.1, window=10.0)
+    node = harness.start()
+    assert node._source == "file" and node._stats.snapshot()["map_keyframes"] == 12
+    with VisualMap.open(path, "append") as store:  # the mapper commits six more keyframes
+        for kf in keyframes(18)[12:]:
+            store.append(kf)
+    assert harness.wait_for(lambda: node._stats.snapshot()["map_keyframes"] == 18)
+    values = harness.query(place_image(16), 1_000_000_000)
+    assert values is not None and int(values["keyframe_id"]) == 17 and values["map_keyframes"] == "18"
+    with VisualMap.open(path, "append") as store:  # the mapper's ~/reset
+        store.clear()
+    assert harness.wait_for(lambda: node._stats.snapshot()["map_keyframes"] == 0)
+    assert node._stats.health().message.startswith("waiting for a map")
+    with VisualMap.open(path, "append") as store:
+        for kf in keyframes(11):
+            store.append(kf)
+    assert harness.wait_for(lambda: node._stats.snapshot()["map_keyframes"] == 11)
+    make_map(tmp_path / "other.db", 20)
+    os.replace(tmp_path / "other.db", path)  # a new map file at the same path
+    assert harness.wait_for(lambda: node._stats.snapshot()["map_keyframes"] == 20)
+
+
+class FakeMapper:
+    """The mapper's map topics, published from a node of the test's own."""
+
+    def __init__(self, harness: Harness) -> None:
+        self.node = harness.ros.add_node(Node, node_name="fake_mapper")
+        self.images = self.node.create_publisher(Image, "visual_map/keyframes", latched_qos(100))
+        self.infos = self.node.create_publisher(DiagnosticArray, "visual_map/keyframe_info", latched_qos(100))
+        self.path = self.node.create_publisher(PathMsg, "visual_map/path", latched_qos(1))
+
+    def announce(self, kf: Keyframe, **overrides: object) -> None:
+        header = Header(stamp=ns_to_stamp(kf.stamp_ns), frame_id=kf.frame_id)
+        self.images.publish(rgb_to_image(kf.image, header))
+        self.infos.publish(result_array(header, "dmc_mapper_node", kf.scene_class, {**keyframe_info(kf), **overrides}))
+
+    def publish_path(self, announced: list[Keyframe]) -> None:
+        self.path.publish(PathMsg(poses=[PoseStamped(header=Header(stamp=ns_to_stamp(kf.stamp_ns)))
+                                         for kf in announced]))  # fmt: skip
+
+
+def test_map_source_topics_drops_the_map_when_the_mapper_is_reset(harness_factory):
+    harness = harness_factory(map_source="topics", window=0.0)
+    mapper = FakeMapper(harness)
+    first = keyframes(12)
+    for i, kf in enumerate(first):
+        kf.id = 100 + i
+        mapper.announce(kf)
+    mapper.publish_path(first)
+    node = harness.start()
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 12)
+    mapper.publish_path([])  # the mapper's ~/reset publishes an empty path
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 0)
+    assert node._stats.get("map_resets") == 1
+    again = keyframes(14)[11:]
+    for i, kf in enumerate(again):
+        kf.id = 200 + i  # ids are never reused
+        mapper.announce(kf)
+    mapper.publish_path(again)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 3)
+    values = harness.query(place_image(12), 5_000_000_000)
+    assert values is not None and int(values["keyframe_id"]) == 201
+
+
+def test_live_keyframes_with_absurd_or_non_finite_poses_are_refused_and_counted(harness_factory):
+    harness = harness_factory(map_source="topics")
+    mapper = FakeMapper(harness)
+    good = keyframes(12)
+    for i, kf in enumerate(good):
+        kf.id = 100 + i
+        mapper.announce(kf)
+    bad = keyframes(15)[12:]
+    for kf, (key, value) in zip(bad, (("path_position", 1e308), ("x", math.nan), ("qz", "oops")), strict=True):
+        kf.id = 300 + bad.index(kf)
+        mapper.announce(kf, **{key: value})
+    node = harness.start()
+    assert harness.wait_for(lambda: node._stats.get("keyframes_refused") == 3)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 12)
+    for step, place in enumerate(range(3, 9)):  # tracking goes on: the refused keyframes never reached the filter
+        values = harness.query(noisy(place_image(place), step), 7_000_000_000 + step * 100_000_000, x=2.0 * place)
+        assert values is not None and int(values["keyframe_id"]) == 100 + place
+    assert node._stats.get("skipped_localize_error") == 0
+
+
+def test_initialpose_with_a_non_finite_covariance_or_off_the_map_is_refused(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)  # keyframes 2 m apart along y = 1, x 0..58
+    harness = harness_factory(map_path=str(path))
+    node = harness.start()
+    initial = harness.probe.create_publisher(PoseWithCovarianceStamped, "initialpose", 1)
+    assert harness.wait_for(lambda: initial.get_subscription_count() > 0)
+
+    def send(x: float, variance: float) -> None:
+        pose = PoseWithCovarianceStamped()
+        pose.header.frame_id = "map"
+        pose.pose.pose.position.x, pose.pose.pose.position.y = x, 1.0
+        pose.pose.pose.orientation.w = 1.0
+        pose.pose.covariance[0] = pose.pose.covariance[7] = variance
+        initial.publish(pose)
+
+    send(20.0, math.nan)
+    assert harness.wait_for(lambda: node._stats.get("initialpose_refused") == 1)
+    send(220.0, 4.0)  # 162 m past the map's end, with a 2 m sigma
+    assert harness.wait_for(lambda: node._stats.get("initialpose_refused") == 2)
+    send(63.0, 4.0)  # 5 m past the last keyframe: within its 2 m sigma plus the 2 m spacing? no
+    assert harness.wait_for(lambda: node._stats.get("initialpose_refused") == 3)
+    send(61.0, 4.0)  # 3 m from the last keyframe: within 2 + 2 m
+    assert harness.wait_for(lambda: node._stats.get("initial_poses") == 1)
+
+
+def test_diagnostics_say_the_node_waits_for_a_map_then_that_the_map_is_too_small(tmp_path, harness_factory):
+    path = tmp_path / "later.db"
+    harness = harness_factory(map_path=str(path), map_source="file", map_poll_s=0.1)
+    node = harness.start()
+    health = node._stats.health()
+    assert health.level == WARN_LEVEL and health.message.startswith(f"waiting for a map: map {path} does not exist yet")
+    make_map(path, 2)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 2)
+    health = node._stats.health()
+    assert health.level == WARN_LEVEL and "map too small: 2 keyframes, a confident match needs 10" in health.message
+    make_map(tmp_path / "bigger.db", 30)
+    os.replace(tmp_path / "bigger.db", path)
+    assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 30)
+    assert "within the search window" in node._stats.health().message  # 30 keyframes, window 100: all global
+
+
+def test_the_deprecated_parameter_names_still_work(tmp_path, harness_factory):
+    harness = harness_factory(follow_live_map=True, map_retry_s=0.2)
+    node = harness.start()
+    assert node._source == "topics" and node._poll_s() == pytest.approx(0.2)
+    assert not node.set_parameters([Parameter("map_source", value="file")])[0].successful  # read-only
+
+
+def test_a_frame_waits_for_odometry_past_its_stamp_and_is_carried_to_it(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0, odom_wait_s=5.0)
+    node = harness.start()
+    stamp = track(harness, range(10, 16), 40_000_000_000)
+    query_stamp = stamp + 100_000_000
+    harness.publish_odometry(query_stamp - 50_000_000, 31.0)  # the odometry the node holds is older than the frame
+    frames = node._stats.get("frames_in")
+    harness.camera.publish(rgb_to_image(noisy(place_image(16), 9), Header(stamp=ns_to_stamp(query_stamp))))
+    assert harness.wait_for(lambda: node._stats.get("frames_in") == frames + 1)
+    carried = node._stats.get("pose_carried")
+    harness.publish_odometry(query_stamp + 30_000_000, 32.3)  # arrives while the frame waits
+    pose = pose_at(harness, query_stamp + 30_000_000)  # carried to it
+    assert pose.pose.pose.position.x == pytest.approx(32.3 + 0.0, abs=2.1)
+    assert node._stats.get("pose_carried") == carried + 1
+    values = next(result_values(m)[1] for m in harness.matches if stamp_to_ns(m.header.stamp) == query_stamp)
+    assert values["carried"] == "true" and float(values["odom_wait_ms"]) > 0.0
+
+
+def test_a_pose_the_odometry_cannot_carry_is_counted_with_the_reason(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path), window=10.0, odom_wait_s=0.05)
+    node = harness.start()
+    stamp = track(harness, range(10, 14), 50_000_000_000)
+    late = stamp + 100_000_000  # no odometry comes at or past it: held from the last sample
+    harness.camera.publish(rgb_to_image(noisy(place_image(14), 9), Header(stamp=ns_to_stamp(late))))
+    assert harness.wait_for(lambda: node._stats.get("pose_not_carried_odometry_late") == 1)
+    values = next(result_values(m)[1] for m in harness.matches if stamp_to_ns(m.header.stamp) == late)
+    assert values["carried"] == "false" and values["not_carried"] == "odometry_late"
+
+
+def test_the_pose_covariance_marks_what_the_pose_does_not_estimate(tmp_path, harness_factory):
+    path = tmp_path / "map.db"
+    make_map(path)
+    harness = harness_factory(map_path=str(path))
+    harness.start()
+    harness.query(place_image(5), 1_000_000_000)
+    covariance = pose_at(harness, 1_000_000_000).pose.covariance  # row-major 6x6: x y z roll pitch yaw
+    assert covariance[0] == covariance[7] > 0.0 and covariance[1] == covariance[6] == 0.0
+    assert covariance[14] == covariance[21] == covariance[28] == localizer_outputs.UNKNOWN_VARIANCE
+    assert covariance[35] == localizer_outputs.ORIENTATION_VARIANCE  # the keyframe's recorded heading
+    assert sum(1 for value in covariance if value) == 6

@@ -445,7 +445,7 @@ class LocalizerNode(Node):
             self._build_describer()
         if changed.keys() & {*DESCRIPTOR_FIELDS, "map_path", "store_descriptors"} and self._source == "file":
             self._load_map(wait=True)
-        if "map_poll_s" in changed:
+        if changed.keys() & {"map_poll_s", "map_retry_s"}:
             self._look_now.set()
 
     def _update_search_gauges(self) -> None:
@@ -468,10 +468,15 @@ class LocalizerNode(Node):
 
     # --- the map from a file ----------------------------------------------------------------
 
+    def _poll_s(self) -> float:
+        """map_poll_s, or the deprecated map_retry_s where only that was set."""
+        defaults = {spec.name: spec.default for spec in PARAMETERS}
+        return float(effective_values(self._params.values, defaults)[0]["map_poll_s"])  # type: ignore[arg-type]
+
     def _follow(self) -> None:
         """The follower thread: look at the map file every map_poll_s (at once when asked to)."""
         while not self._stopping.is_set():
-            self._look_now.wait(float(self._params["map_poll_s"]))  # type: ignore[arg-type]
+            self._look_now.wait(self._poll_s())
             self._look_now.clear()
             if not self._stopping.is_set():
                 self._follow_file_once()
@@ -536,8 +541,7 @@ class LocalizerNode(Node):
             indexed = self._state is not None and len(self._state.localizer.index) > 0
         if not indexed:
             self._stats.set("map_status", message)
-        poll = float(self._params["map_poll_s"])  # type: ignore[arg-type]
-        self._stats.warn_throttled("map", f"{message}; looking again every {poll:g} s"
+        self._stats.warn_throttled("map", f"{message}; looking again every {self._poll_s():g} s"
                                    + (" (the map loaded before stays in use)" if indexed else ""), 60.0)  # fmt: skip
         return False, message
 
