@@ -510,6 +510,31 @@ def test_evaluate_localization_refuses_bad_inputs(tmp_path, capsys):
     assert "no images" in capsys.readouterr().err
 
 
+def test_evaluate_localization_prints_what_it_left_out_and_degrades_the_odometry(synth_route, tmp_path, capsys):
+    import json
+
+    from dmc_mapping.cli import main
+
+    out, map_path, _ = synth_route
+    corrupt = tmp_path / "corrupt.db"
+    map_from_bag(out / "traversal_0", corrupt)
+    with sqlite3.connect(corrupt) as conn:
+        conn.execute("UPDATE keyframes SET image = x'00ff' WHERE id = 5")
+    report = tmp_path / "loc.json"
+    argv = ["evaluate", "localization", "--map", str(corrupt), "--queries", str(out / "traversal_1"), "--prior",
+            "tracking", "--odom-scale", "0.05", "--odom-noise", "0.1", "--odom-drift", "2", "--odom-seed", "3",
+            "--json", str(report), "--quiet"]  # fmt: skip
+    assert main(argv) == 0
+    printed = capsys.readouterr().out
+    assert "left out: map keyframe 5:" in printed and "against 19 keyframes" in printed
+    assert "blocks of 8 queries" in printed  # ceil(sqrt(60))
+    figures = json.loads(report.read_text())
+    assert figures["map_keyframes_left_out"] == 1 and figures["bootstrap_block"] == 8
+    assert figures["odometry"] == "scale +5.0%, noise 0.1 per step, drift 2 deg/100 m (seed 3)"
+    assert main([*argv[:-3], "--odom-drop", "1.5"]) == 2  # refused, in one line
+    assert "drop share" in capsys.readouterr().err
+
+
 def test_evaluate_frames_with_tolerance_and_ground_truth(tmp_path):
     import json
 
@@ -541,6 +566,7 @@ def test_evaluate_frames_with_tolerance_and_ground_truth(tmp_path):
     assert len(lines) == 30 and lines[8].startswith("8,,")  # query 7 was unreadable
     figures = json.loads(report.read_text())
     assert figures["n_queries"] == 29 and figures["unreadable_images"] == 1
+    assert figures["left_out"] == ["query 0007.png: does not decode"]
     assert figures["recall_at_1"] == 1.0 and figures["tolerance"] == "ground_truth"
     assert figures["chance_rate"] == pytest.approx(np.mean([1 / 30 if i == 0 else 2 / 30 for i in range(30) if i != 7]))
 

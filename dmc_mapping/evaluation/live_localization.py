@@ -60,7 +60,12 @@ from dmc_mapping.datasets.bag_io import (
     typestore,
 )
 from dmc_mapping.evaluation.metrics import block_bootstrap_mean, default_block_length
-from dmc_mapping.evaluation.odometry_errors import OdometryErrors, degrade_poses
+from dmc_mapping.evaluation.odometry_errors import (
+    OdometryErrors,
+    add_odometry_arguments,
+    degrade_poses,
+    odometry_errors_from_args,
+)
 
 DEFAULT_TOLERANCE_M = 10.0
 #: the k-sigma ellipses the calibration is reported for, and the share a 2-D Gaussian puts in each
@@ -502,11 +507,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("query_bag", type=Path, help="traversal the localizer localizes (real rate)")
     parser.add_argument("--tolerance-m", type=float, default=d.tolerance_m, help="R@1: matched keyframe within this")
     parser.add_argument("--odom-rate", type=float, default=d.odom_rate_hz, help="odometry rate of the query (Hz)")
-    parser.add_argument("--odom-scale", type=float, default=0.0, help="odometry scale error (0.05: steps 5%% long)")
-    parser.add_argument("--odom-noise", type=float, default=0.0, help="white noise per odometry step (m, std)")
-    parser.add_argument("--odom-drift", type=float, default=0.0, help="odometry heading drift (degrees per 100 m)")
-    parser.add_argument("--odom-drop", type=float, default=0.0, help="share of odometry samples dropped")
-    parser.add_argument("--odom-seed", type=int, default=0)
+    add_odometry_arguments(parser)
     parser.add_argument("--no-growing", dest="growing", action="store_false",
                         help="build the map first, without localizing while it grows")
     parser.add_argument("--rate", type=float, default=d.rate, help="replay rate (1 = real time)")
@@ -552,8 +553,11 @@ def print_phase(name: str, summary: dict[str, object]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    errors = OdometryErrors(scale=args.odom_scale, noise=args.odom_noise, drift_deg_per_100m=args.odom_drift,
-                            drop=args.odom_drop, seed=args.odom_seed)  # fmt: skip
+    try:
+        errors = odometry_errors_from_args(args)
+    except ValueError as exc:
+        print(f"evaluate live-localization: {exc}", file=sys.stderr)
+        return 2
     mapper = tuple(args.mapper_param) if args.mapper_param is not None else LiveSettings().mapper_params
     settings = LiveSettings(tolerance_m=args.tolerance_m, odom_rate_hz=args.odom_rate, odometry=errors,
                             growing=args.growing, rate=args.rate, mapper_params=mapper,

@@ -13,6 +13,14 @@ Two inputs:
 - index-aligned image folders (``--frames REF --query-frames QUERY``: Nordland, the corridor set):
   query i shows the place of reference i, within ``--tolerance-frames``, or the acceptable
   references of a ground-truth file. Frames stand in for odometry (one frame = one unit of path).
+
+Both odometries are exact, which flatters tracking (the motion model alone then nearly fixes the
+place): ``--odom-scale``, ``--odom-noise``, ``--odom-drift`` and ``--odom-drop`` give the queries
+the odometry errors of a real robot (``evaluation.odometry_errors``; the truth stays exact).
+Intervals come from a block bootstrap over consecutive queries (``evaluation.metrics``; the block
+length is printed and stored), because a drive's queries are right or wrong in runs. What could
+not be evaluated (a query frame or a map keyframe that does not decode, a query without a pose) is
+printed, not dropped silently.
 """
 
 from __future__ import annotations
@@ -41,7 +49,7 @@ from dmc_mapping.core.descriptor_index import (
 )
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
 from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
-from dmc_mapping.core.trajectory import stamp_to_ns
+from dmc_mapping.core.trajectory import Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, is_store_url, map_location, open_map
 from dmc_mapping.datasets.bag_io import (
     BagError,
@@ -52,7 +60,14 @@ from dmc_mapping.datasets.bag_io import (
     summarize,
 )
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
-from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, significant
+from dmc_mapping.evaluation.metrics import bootstrap_change, bootstrap_recall, default_block_length, significant
+from dmc_mapping.evaluation.odometry_errors import (
+    OdometryErrors,
+    add_odometry_arguments,
+    degrade_path,
+    degrade_poses,
+    odometry_errors_from_args,
+)
 from dmc_mapping.models.descriptors import DESCRIPTOR_KINDS, CnnDescriptorParams, create_describer
 from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 
@@ -83,8 +98,8 @@ def _rate(hits: Sequence[bool]) -> float | None:
     return float(np.mean(hits)) if len(hits) else None
 
 
-def _interval(hits: Sequence[bool]) -> list[float] | None:
-    return list(bootstrap_recall(hits)) if len(hits) else None
+def _interval(hits: Sequence[bool], block: int) -> list[float] | None:
+    return list(bootstrap_recall(hits, block=block)) if len(hits) else None
 
 
 #: the recall of each query subset, and which queries belong to it (labels of the per-query records)
@@ -95,10 +110,10 @@ SUBSETS: dict[str, Callable[[str], bool]] = {
 }
 
 
-def change_intervals(records: Sequence[dict[str, object]], baseline: Sequence[dict[str, object]]
+def change_intervals(records: Sequence[dict[str, object]], baseline: Sequence[dict[str, object]], block: int = 1
                      ) -> dict[str, dict[str, object]]:  # fmt: skip
-    """Paired bootstrap 95 % interval of each recall's % change against the baseline map (the same
-    query frames, in the same order), and whether it excludes 0."""
+    """Paired (block) bootstrap 95 % interval of each recall's % change against the baseline map
+    (the same query frames, in the same order), and whether it excludes 0."""
     if [r["query"] for r in records] != [r["query"] for r in baseline]:
         raise EvaluationError("the map and the baseline were not evaluated on the same queries")
     intervals: dict[str, dict[str, object]] = {}
@@ -106,20 +121,22 @@ def change_intervals(records: Sequence[dict[str, object]], baseline: Sequence[di
         chosen = [i for i, r in enumerate(records) if member(str(r["label"]))]
         if not chosen:
             continue
-        low, high = bootstrap_change([records[i]["correct"] for i in chosen], [baseline[i]["correct"] for i in chosen])
+        low, high = bootstrap_change([records[i]["correct"] for i in chosen], [baseline[i]["correct"] for i in chosen],
+                                     block=block)  # fmt: skip
         intervals[key] = {"ci": [low, high], "significant": significant((low, high))}
     return intervals
 
 
-def summarise(outcomes: Sequence[QueryOutcome]) -> dict[str, object]:
-    """The figures of one map: recalls with their bootstrap 95 % intervals, ceiling, chance, shares."""
+def summarise(outcomes: Sequence[QueryOutcome], block: int = 1) -> dict[str, object]:
+    """The figures of one map: recalls with their (block) bootstrap 95 % intervals, ceiling, chance, shares."""
     scene = [o for o in outcomes if o.label is not None and o.label != UNDEFINED]
     undefined = [o for o in outcomes if o.label == UNDEFINED]
     return {
         "recall_at_1": _rate([o.correct for o in outcomes]),
-        "recall_at_1_ci": _interval([o.correct for o in outcomes]),
-        "recall_at_1_scene_ci": _interval([o.correct for o in scene]),
-        "recall_at_1_undefined_ci": _interval([o.correct for o in undefined]),
+        "recall_at_1_ci": _interval([o.correct for o in outcomes], block),
+        "recall_at_1_scene_ci": _interval([o.correct for o in scene], block),
+        "recall_at_1_undefined_ci": _interval([o.correct for o in undefined], block),
+        "bootstrap_block": block,
         "recall_at_1_scene": _rate([o.correct for o in scene]),
         "recall_at_1_undefined": _rate([o.correct for o in undefined]),
         "recall_ceiling": _rate([o.reachable for o in outcomes]),
@@ -223,6 +240,8 @@ class LocalizationSettings:
     tolerance_frames: int | None = None  # folders (default 1) or, on bags, keyframes from the nearest
     labels: str | None = None  # scene labels csv of the queries
     frame_odometry: bool = True  # folders: frames are path steps
+    odometry: OdometryErrors = field(default_factory=OdometryErrors)  # errors given to the queries' odometry
+    block_length: int | None = None  # block bootstrap; None: metrics.default_block_length of the queries
     batch_size: int = 16
     store: bool = True  # write computed descriptors back into the map
     progress: bool = True
@@ -323,13 +342,16 @@ def evaluate_frames(settings: LocalizationSettings, describer: Describer, refere
                     records: list[dict[str, object]] | None = None) -> MapEvaluation:  # fmt: skip
     """Index-aligned folders: query i belongs to reference i (+- tolerance) or to ``ground_truth[i]``."""
     references, queries = list_images(reference_dir), list_images(query_dir)
-    ref_ids, ref_images = [], []
+    ref_ids, ref_images, left_out = [], [], []
     for i, path in enumerate(references):
         image = read_rgb(path)
         if image is not None:
             ref_ids.append(i)
             ref_images.append(image)
-    unreadable = len(references) - len(ref_ids)
+        else:
+            left_out.append(f"reference {path.name}: does not decode")
+    if not ref_images:
+        raise EvaluationError(f"no reference image of {reference_dir} decodes")
     matrix = np.stack(list(_describe_batches(describer, iter(ref_images), settings.batch_size)))
     ids = np.asarray(ref_ids, dtype=np.int64)
     rows = MapDescriptors(describer.name, ids, matrix, ids.astype(float), np.zeros((len(ids), 3)), [""] * len(ids))
@@ -337,10 +359,17 @@ def evaluate_frames(settings: LocalizationSettings, describer: Describer, refere
     labels = _read_labels(settings.labels) if settings.labels else None
     tolerance = settings.tolerance_frames if settings.tolerance_frames is not None else 1
 
-    readable = [(i, path) for i, path in enumerate(queries)]
-    query_images = ((i, read_rgb(path)) for i, path in readable)
-    kept = [(i, image) for i, image in query_images if image is not None]
-    unreadable += len(readable) - len(kept)
+    kept = []
+    for i, path in enumerate(queries):
+        image = read_rgb(path)
+        if image is None:
+            left_out.append(f"query {path.name}: does not decode")
+        else:
+            kept.append((i, image))
+    odometry = degrade_path(np.arange(len(queries), dtype=np.float64), settings.odometry)
+
+    def path_of(i: int) -> float | None:
+        return None if not settings.frame_odometry or math.isnan(odometry[i]) else float(odometry[i])
 
     def true_path(i: int) -> float:
         accepted = sorted(ground_truth.get(i, ())) if ground_truth is not None else []
@@ -354,18 +383,36 @@ def evaluate_frames(settings: LocalizationSettings, describer: Describer, refere
 
     vectors = _describe_batches(describer, (image for _, image in kept), settings.batch_size)
     stream = (
-        Query(_project(v, pca), float(i) if settings.frame_odometry else None, correct_for(i),
+        Query(_project(v, pca), path_of(i), correct_for(i),
               labels.label_for(i, -1) if labels is not None else None, i, true_path(i))
         for (i, _), v in zip(kept, vectors, strict=True)
     )  # fmt: skip
     search = search_params(settings, None)
     outcomes, search_ms = localize_queries(index, search, stream, len(kept), settings.progress, records)
-    summary = summarise(outcomes)
+    summary = summarise(outcomes, block_for(settings, len(outcomes)))
     summary.update(
-        map=str(reference_dir), queries=str(query_dir), n_keyframes=len(index), unreadable_images=unreadable,
-        tolerance=("ground_truth" if ground_truth is not None else f"{tolerance} frames"), search_ms=search_ms,
-    )
+        map=str(reference_dir), queries=str(query_dir), n_keyframes=len(index), unreadable_images=len(left_out),
+        left_out=left_out, tolerance=("ground_truth" if ground_truth is not None else f"{tolerance} frames"),
+        search_ms=search_ms,
+    )  # fmt: skip
     return MapEvaluation(summary, search)
+
+
+def block_for(settings: LocalizationSettings, count: int) -> int:
+    """The bootstrap's block length: the one asked for, else the default for ``count`` queries."""
+    return settings.block_length or default_block_length(count, settings.sequence)
+
+
+def query_odometry(bag: Path, errors: OdometryErrors, truth: Trajectory) -> Trajectory:
+    """The odometry the queries are localized with: the bag's (``truth``), or a copy with ``errors``."""
+    if errors.exact:
+        return truth
+    summary = summarize(bag)
+    samples = [odometry_to_pose(msg) for _, _, msg in iter_messages(bag, (summary.odom_topic,))]
+    degraded = Trajectory(max_jump_m=truth.max_jump_m, max_samples=max(2, len(samples) + 1))
+    for sample in degrade_poses(samples, errors):
+        degraded.add(sample)
+    return degraded
 
 
 # ----------------------------------------------------------------------------- bags
@@ -390,10 +437,12 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
         raise EvaluationError(str(exc)) from exc
     if len(rows) == 0:
         raise EvaluationError(f"map {map_path} has no keyframes")
+    left_out = [f"map {reason}" for reason in rows.skipped]
     index, pca = _index(rows, describer, settings)
     try:
         summary_bag = summarize(bag, require_odom=True)
         trajectory = bag_trajectory(bag)
+        odometry = query_odometry(bag, settings.odometry, trajectory)
         bag_labels = read_labels_from_bag(bag) if summary_bag.label_topic else {}
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
@@ -409,8 +458,9 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
         for frame_index, (_, _, msg) in enumerate(iter_messages(bag, (summary_bag.image_topic,))):
             try:
                 yield frame_index, stamp_to_ns(msg.header.stamp), decode_image(msg)
-            except ValueError:
+            except ValueError as exc:
                 skipped["bad_image"] += 1
+                left_out.append(f"query frame {frame_index} (stamp {stamp_to_ns(msg.header.stamp)}): {exc}")
 
     def correct_for(true_position: np.ndarray) -> Callable[[], np.ndarray]:
         def rows_within() -> np.ndarray:
@@ -431,10 +481,11 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
                 pose = trajectory.pose_at(stamp)
                 if pose is None:
                     skipped["no_pose"] += 1
+                    left_out.append(f"query frame {frame_index} (stamp {stamp}): no odometry pose at its stamp")
                     continue
                 label = csv_labels.label_for(frame_index, stamp) if csv_labels is not None else bag_labels.get(stamp)
                 true_row = int(np.argmin(np.linalg.norm(positions - np.asarray(pose.position), axis=1)))
-                yield Query(_project(vector, pca), trajectory.path_position_at(stamp),
+                yield Query(_project(vector, pca), odometry.path_position_at(stamp),
                             correct_for(np.asarray(pose.position)), label, stamp,
                             float(keyframe_path[true_row]))  # fmt: skip
             pending.clear()
@@ -451,14 +502,14 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
         outcomes, search_ms = localize_queries(index, search, queries(), total, settings.progress, records)
     except BagError as exc:
         raise EvaluationError(str(exc)) from exc
-    summary = summarise(outcomes)
+    summary = summarise(outcomes, block_for(settings, len(outcomes)))
     tolerance = (f"{settings.tolerance_m:g} m" if settings.tolerance_frames is None
                  else f"{settings.tolerance_frames} keyframes")  # fmt: skip
     summary.update(
         map=str(map_path), queries=str(bag), n_keyframes=len(index), descriptors_computed=rows.computed,
         map_path_length=float(keyframe_path[-1] - keyframe_path[0]) if len(keyframe_path) else 0.0,
-        skipped_no_pose=skipped["no_pose"], skipped_bad_image=skipped["bad_image"], tolerance=tolerance,
-        search_ms=search_ms,
+        skipped_no_pose=skipped["no_pose"], skipped_bad_image=skipped["bad_image"],
+        map_keyframes_left_out=len(rows.skipped), left_out=left_out, tolerance=tolerance, search_ms=search_ms,
     )  # fmt: skip
     return MapEvaluation(summary, search)
 
@@ -517,7 +568,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="map size from which faiss is used")
     method.add_argument("--faiss-index", choices=FAISS_INDEXES, default=d.faiss_index, help="faiss candidate index")
     method.add_argument("--no-frame-odometry", dest="frame_odometry", action="store_false",
-                        help="folders: do not treat frames as path steps (windows then stay on the last match)")
+                        help="folders: the queries have no odometry (frames are not path steps): tracking then has "
+                             "no motion model and its belief stays put between frames")
+    add_odometry_arguments(method)
+    method.add_argument("--block-length", type=int, default=None,
+                        help="block bootstrap block length in queries (default: the square root of the number of "
+                             "queries, at least --sequence)")
     run = parser.add_argument_group("run")
     add_model_arguments(run, ModelOption.DEVICE | ModelOption.THREADS, d.model)
     run.add_argument("--batch-size", type=int, default=d.batch_size)
@@ -538,8 +594,8 @@ def settings_from_args(args: argparse.Namespace) -> LocalizationSettings:
         window=args.window, window_unit=WindowUnit(args.window_unit) if args.window_unit else None,
         sequence=args.sequence, min_margin=args.min_margin, exclusion=args.exclusion,
         contrast_radius=args.contrast_radius, tolerance_m=tolerance_m, tolerance_frames=args.tolerance_frames,
-        labels=args.labels, frame_odometry=args.frame_odometry, batch_size=args.batch_size, store=args.store,
-        progress=not args.quiet,
+        labels=args.labels, frame_odometry=args.frame_odometry, odometry=odometry_errors_from_args(args),
+        block_length=args.block_length, batch_size=args.batch_size, store=args.store, progress=not args.quiet,
     )  # fmt: skip
 
 
@@ -565,7 +621,14 @@ def run(args: argparse.Namespace) -> int:
         print("evaluate localization: give --map MAP --queries BAG, or --frames REF_DIR --query-frames DIR",
               file=sys.stderr)  # fmt: skip
         return 2
-    settings = settings_from_args(args)
+    try:
+        settings = settings_from_args(args)
+    except ValueError as exc:
+        print(f"evaluate localization: {exc}", file=sys.stderr)
+        return 2
+    if settings.block_length is not None and settings.block_length < 1:
+        print("evaluate localization: --block-length must be >= 1", file=sys.stderr)
+        return 2
     if (settings.tolerance_m is not None and not (math.isfinite(settings.tolerance_m) and settings.tolerance_m >= 0)) or (
         settings.tolerance_frames is not None and settings.tolerance_frames < 0
     ):
@@ -586,13 +649,14 @@ def run(args: argparse.Namespace) -> int:
                 baseline_records: list[dict[str, object]] = []
                 results["baseline"], _ = evaluate_bag(settings, describer, args.baseline, args.queries,
                                                       baseline_records)  # fmt: skip
-                changes = change_intervals(records, baseline_records)
+                changes = change_intervals(records, baseline_records, block_for(settings, len(records)))
     except (EvaluationError, ValueError, RuntimeError) as exc:
         print(f"evaluate localization: {exc}", file=sys.stderr)
         return 2
     output = dict(results["map"])
     output.update(descriptor=describer.name, prior=settings.prior.value, window=search.window,
-                  window_unit=search.window_unit.value, sequence=settings.sequence)
+                  window_unit=search.window_unit.value, sequence=settings.sequence,
+                  odometry=settings.odometry.describe())  # fmt: skip
     if "baseline" in results:
         base = results["baseline"]
         output["baseline"] = base
@@ -604,7 +668,11 @@ def run(args: argparse.Namespace) -> int:
         output["percent_change_significant"] = {key: value["significant"] for key, value in changes.items()}
     print(f"descriptor {describer.name}, prior {settings.prior.value}, window {search.window:g} "
           f"{search.window_unit.value}, sequence {settings.sequence}, tolerance {output['tolerance']}")  # fmt: skip
-    print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes")
+    print(f"  {output['n_queries']} queries against {output['n_keyframes']} keyframes, odometry "
+          f"{output['odometry']}, 95 % intervals from a block bootstrap (blocks of {output['bootstrap_block']} "
+          "queries)")  # fmt: skip
+    for reason in output["left_out"]:  # type: ignore[union-attr]
+        print(f"  left out: {reason}")
     for key in ("recall_at_1", "recall_at_1_scene", "recall_at_1_undefined", "recall_ceiling", "chance_rate"):
         line = f"  {key:<22} {_format(output[key])}{_format_interval(output.get(f'{key}_ci'))}"
         if "percent_change" in output:

@@ -112,3 +112,22 @@ def degrade_poses(samples: Sequence[PoseSample], errors: OdometryErrors) -> list
             out.append(PoseSample(sample.stamp_ns, (float(position[0]), float(position[1]), float(position[2])),
                                   rotation))  # fmt: skip
     return out
+
+
+def add_odometry_arguments(parser) -> None:  # an argparse parser or group
+    """The command-line options of :class:`OdometryErrors` (``evaluate localization``, ``live-localization``)."""
+    parser.add_argument("--odom-scale", type=float, default=0.0,
+                        help="odometry scale error: every step 1 + this as long (0.05: 5 %% long)")
+    parser.add_argument("--odom-noise", type=float, default=0.0,
+                        help="white noise on every odometry step, std (metres; frames for image folders)")
+    parser.add_argument("--odom-drift", type=float, default=0.0,
+                        help="odometry heading drift, degrees per 100 m (bags only)")
+    parser.add_argument("--odom-drop", type=float, default=0.0, help="share of odometry samples dropped")
+    parser.add_argument("--odom-seed", type=int, default=0, help="seed of the odometry errors")
+
+
+def odometry_errors_from_args(args) -> OdometryErrors:
+    errors = OdometryErrors(scale=args.odom_scale, noise=args.odom_noise, drift_deg_per_100m=args.odom_drift,
+                            drop=args.odom_drop, seed=args.odom_seed)  # fmt: skip
+    errors.validate()
+    return errors
