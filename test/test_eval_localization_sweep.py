@@ -65,6 +65,8 @@ def test_context_maps_trade_undefined_recall_for_scene_recall(cache):
                 assert 0.0 <= row[f"recall_{kind}_ci"][0] <= row[f"recall_{kind}_ci"][1] <= 100.0
     assert full["change_scene_significant"]  # a change above +30 % on the pooled scene queries
     assert result["settings"]["query_traversals"] == ["t1", "t2"] and result["settings"]["prior"] == "known"
+    queries = min(len(q) for q in sweep(cache).queries)
+    assert result["settings"]["bootstrap_block"] == math.ceil(math.sqrt(queries))  # consecutive queries resampled together
 
 
 def test_the_distance_baseline_matches_the_map_size(cache):

@@ -36,6 +36,7 @@ from dmc_mapping.evaluation.mapping import MappingExperiment, MappingSettings, M
 from dmc_mapping.evaluation.metrics import (
     bootstrap_change,
     bootstrap_recall,
+    default_block_length,
     format_number,
     mean_std,
     recall_at_1,
@@ -53,12 +54,15 @@ class SweepSettings:
     shares: tuple[float, ...] = SWEEP_SHARES
     tolerance_m: float = DEFAULT_TOLERANCE_M
     search: SearchParams = field(default_factory=lambda: SearchParams(prior=Prior.KNOWN))
+    block_length: int | None = None  # block bootstrap; None: default_block_length of one query traversal
 
     def validate(self) -> None:
         if not self.shares or any(not 0.0 <= s <= 1.0 for s in self.shares):
             raise ValueError(f"shares must lie in [0, 1], got {list(self.shares)}")
         if not (math.isfinite(self.tolerance_m) and self.tolerance_m > 0.0):
             raise ValueError(f"tolerance_m must be a positive distance, got {self.tolerance_m}")
+        if self.block_length is not None and self.block_length < 1:
+            raise ValueError(f"block_length must be >= 1, got {self.block_length}")
         self.search.validate()
 
 
@@ -101,15 +105,17 @@ def localize_queries(map_frames: Any, selection: MapSelection, queries: Sequence
     return QueryOutcome(*(np.concatenate([p[k] for p in parts]) for k in range(4)))
 
 
-def _intervals(kind: str, runs: Sequence[tuple[int, QueryOutcome, QueryOutcome]]) -> dict[str, Any]:
-    """Bootstrap 95 % intervals (percent) of a row's R@1 and, paired with the distance map on the same
-    queries, of its % change; the queries of every seed's map are pooled (each seed is one drive)."""
+def _intervals(kind: str, runs: Sequence[tuple[int, QueryOutcome, QueryOutcome]], block: int) -> dict[str, Any]:
+    """Block-bootstrap 95 % intervals (percent) of a row's R@1 and, paired with the distance map on the
+    same queries, of its % change; the queries of every seed's map are pooled in drive order (each seed
+    is one drive), and resampled in blocks of ``block`` consecutive queries (a drive's queries are
+    right or wrong in runs)."""
     masks = [getattr(ours, f"is_{kind}") for _, ours, _ in runs]
     hits = np.concatenate([ours.correct[mask] for (_, ours, _), mask in zip(runs, masks, strict=True)])
     base = np.concatenate([theirs.correct[mask] for (_, _, theirs), mask in zip(runs, masks, strict=True)])
-    change = bootstrap_change(hits, base)
+    change = bootstrap_change(hits, base, block=block)
     return {
-        f"recall_{kind}_ci": [100.0 * v for v in bootstrap_recall(hits)],
+        f"recall_{kind}_ci": [100.0 * v for v in bootstrap_recall(hits, block=block)],
         f"change_{kind}_ci": list(change),
         f"change_{kind}_significant": significant(change),
     }
@@ -157,12 +163,19 @@ class LocalizationSweep:
             self._baselines[key] = self._evaluate(selection, descriptor)
         return self._baselines[key]
 
+    @property
+    def block_length(self) -> int:
+        """The bootstrap's block: the one asked for, else the default for one query traversal's frames."""
+        shortest = min(len(query) for query in self.queries)
+        return self.settings.block_length or default_block_length(shortest, self.settings.search.sequence_length)
+
     def run(self, descriptors: Sequence[str] | None = None, progress: bool = True) -> dict[str, Any]:
         descriptors = list(descriptors or self.cache.descriptor_metrics)
         unknown = sorted(set(descriptors) - set(self.cache.descriptor_metrics))
         if unknown:
             raise ValueError(f"descriptors {unknown} are not in the cache (it has {sorted(self.cache.descriptor_metrics)})")
         seeds = self.experiment.settings.seeds
+        block = self.block_length
         jobs = [(d, s, share) for d in descriptors for s in SWEEP_STRATEGIES for share in self.settings.shares]
         results: dict[str, dict[str, list[dict[str, Any]]]] = {}
         with tqdm(total=len(jobs), desc="localization sweep", unit="map", disable=not progress) as bar:
@@ -181,7 +194,7 @@ class LocalizationSweep:
                     row[f"distance_recall_{kind}"] = base
                     row[f"change_{kind}"] = relative_change(value, base)
                     row[f"ceiling_{kind}"] = mean_std(ours[f"ceiling_{kind}"] for ours, _ in recalls)[0]
-                    row.update(_intervals(kind, runs))
+                    row.update(_intervals(kind, runs, block))
                 results.setdefault(descriptor, {}).setdefault(strategy.value, []).append(row)
                 bar.update(1)
         return {"results": results, "settings": self.describe(descriptors)}
@@ -198,6 +211,7 @@ class LocalizationSweep:
             "window": search.window,
             "window_unit": str(search.window_unit),
             "sequence_length": search.sequence_length,
+            "bootstrap_block": self.block_length,
             "mapping": self.experiment.describe(),
         }
 
@@ -207,7 +221,8 @@ def format_table(result: dict[str, Any]) -> str:
     ``*`` marks a change whose bootstrap 95 % interval excludes 0."""
     lines = []
     for descriptor, by_strategy in result["results"].items():
-        lines.append(f"{descriptor}: % change in R@1 vs distance map (scene / undefined; * = significant, 95 %)")
+        lines.append(f"{descriptor}: % change in R@1 vs distance map (scene / undefined; * = significant, 95 %, "
+                     f"block bootstrap of {result['settings'].get('bootstrap_block', 1)} queries)")
         for strategy, rows in by_strategy.items():
             for row in rows:
                 lines.append(
@@ -245,6 +260,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sequence", type=int, default=d.sequence_length, help="sequence length (1 = single frame)")
     parser.add_argument("--map-fraction", type=float, default=m.map_fraction)
     parser.add_argument("--seeds", type=int, default=m.seeds)
+    parser.add_argument("--block-length", type=int, default=None,
+                        help="block bootstrap block length in queries (default: the square root of one query "
+                             "traversal's frames, at least --sequence)")
     parser.add_argument("--references", choices=("traversal", "classes"), default=m.references)
     parser.add_argument("--json", type=Path, help="write the results here")
     parser.add_argument("--no-progress", action="store_true")
@@ -258,7 +276,8 @@ def run(args: argparse.Namespace) -> int:
         sweep = LocalizationSweep(
             cache, args.map_traversal, args.query_traversals,
             MappingSettings(map_fraction=args.map_fraction, seeds=args.seeds, references=args.references),
-            SweepSettings(shares=tuple(args.shares), tolerance_m=args.tolerance_m, search=search),
+            SweepSettings(shares=tuple(args.shares), tolerance_m=args.tolerance_m, search=search,
+                          block_length=args.block_length),
         )
         result = sweep.run(args.descriptors, progress=not args.no_progress)
     except (CacheError, ValueError) as exc:
