@@ -133,8 +133,8 @@
     descriptor: patchnorm                     # patchnorm (SeqSLAM thumbnails, no model) | cnn (GeM-pooled backbone)
     patchnorm_width: 64                       # patchnorm thumbnail width (px)
     patchnorm_height: 32                      # patchnorm thumbnail height (px)
-    patchnorm_patch: 8                        # patchnorm normalisation patch (px); divides width and height
-    patchnorm_clahe: false                    # patchnorm: CLAHE before the thumbnail (-clahe variant; best on Nordland with patch 16)
+    patchnorm_patch: 16                       # patchnorm normalisation patch (px); divides width and height
+    patchnorm_clahe: true                     # patchnorm: CLAHE before the thumbnail (chosen on Nordland and the corridor: docs/localization.md)
     cnn_backbone: resnet152_imagenet          # cnn: resnet152_imagenet | torchvision:<arch> | tiny (tests)
     cnn_checkpoint: ""                        # cnn: checkpoint file for torchvision:<arch> (nothing is downloaded)
     cnn_layers: [layer4]                      # cnn: stages pooled and concatenated (layer3, layer4)

@@ -481,7 +481,7 @@ def test_evaluate_localization_on_a_synthetic_route(synth_route, tmp_path):
                 "descriptor", "window"):
         assert key in figures
     assert figures["n_queries"] == 60 and figures["n_scene"] + figures["n_undefined"] == 60
-    assert figures["descriptor"] == "patchnorm-64x32-8" and figures["window"] == 10
+    assert figures["descriptor"] == "patchnorm-64x32-16-clahe" and figures["window"] == 10
     # dense map (keyframes 4.5 m apart): nearly every query has a keyframe within 3 m (not the route's very end)
     assert figures["recall_ceiling"] >= 0.95
     assert figures["recall_at_1"] >= 3 * figures["chance_rate"]
@@ -495,7 +495,7 @@ def test_evaluate_localization_on_a_synthetic_route(synth_route, tmp_path):
     assert change_low <= figures["percent_change"]["recall_at_1"] <= change_high
     assert figures["percent_change_significant"]["recall_at_1"] == (change_low > 0 or change_high < 0)
     with VisualMap.open(map_path) as store:  # computed on load and written back
-        assert "patchnorm-64x32-8" in store.descriptor_names()
+        assert "patchnorm-64x32-16-clahe" in store.descriptor_names()
 
 
 def test_evaluate_localization_refuses_bad_inputs(tmp_path, capsys):

@@ -141,14 +141,14 @@ def test_matches_a_map_store_with_descriptors_computed_on_load(tmp_path, harness
     harness = harness_factory(map_path=str(path), window=10.0)
     harness.start()
     with VisualMap.open(path) as store:  # the patchnorm descriptors were computed and stored on load
-        assert store.descriptor_names() == ["patchnorm-64x32-8"]
+        assert store.descriptor_names() == ["patchnorm-64x32-16-clahe"]
     for step, place in enumerate(range(12, 20)):  # the route filter measures globally until it is sure
         stamp = 50_000_000_000 + step * 100_000_000
         values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
         assert values is not None, f"no match for frame {step}"
         assert int(values["keyframe_id"]) == place + 1  # ids start at 1
         assert values["scene_class"] == "station"
-        assert values["descriptor"] == "patchnorm-64x32-8"
+        assert values["descriptor"] == "patchnorm-64x32-16-clahe"
     assert values["window"] != "global"  # the first match was global, then the window narrowed
     first = result_values(harness.matches[0])[1]
     assert first["window"] == "global"
@@ -182,7 +182,7 @@ def test_a_map_of_another_descriptor_length_is_refused_at_load_in_one_line(tmp_p
     make_map(path, 6)
     with VisualMap.open(path, "append") as store:  # stored under the name this node asks for, but 16 values long
         for keyframe_id in range(1, 7):
-            store.put_descriptor(keyframe_id, "patchnorm-64x32-8", np.ones(16, dtype=np.float32))
+            store.put_descriptor(keyframe_id, "patchnorm-64x32-16-clahe", np.ones(16, dtype=np.float32))
     harness = harness_factory(map_path=str(path), map_poll_s=3600.0)
     node = harness.start()
     ok, message = node._load_map()
@@ -272,7 +272,7 @@ def test_bad_image_is_skipped_and_the_node_keeps_working(tmp_path, harness_facto
     assert harness.wait_for(lambda: any(int(s.get("processed", 0)) >= 1 for s in statuses))
     latest = statuses[-1]
     assert int(latest["skipped_bad_image"]) == 1 and latest["map_keyframes"] == "6"
-    assert latest["descriptor"] == "patchnorm-64x32-8"
+    assert latest["descriptor"] == "patchnorm-64x32-16-clahe"
 
 
 def test_parameter_changes_are_validated_and_applied(tmp_path, harness_factory):
@@ -286,7 +286,7 @@ def test_parameter_changes_are_validated_and_applied(tmp_path, harness_factory):
     assert not refused[0].successful
     assert node.set_parameters([Parameter("patchnorm_width", value=32), Parameter("patchnorm_height", value=16)])[0]
     values = harness.query(place_image(6), 20_000)
-    assert values is not None and values["descriptor"] == "patchnorm-32x16-8"
+    assert values is not None and values["descriptor"] == "patchnorm-32x16-16-clahe"
     assert int(values["keyframe_id"]) == 7
     assert node.set_parameters([Parameter("sequence_length", value=3)])[0].successful
     with node._state_lock:

@@ -61,6 +61,14 @@ class PatchNormParams:
         return f"patchnorm-{self.width}x{self.height}-{self.patch}" + ("-clahe" if self.clahe else "")
 
 
+#: the localizer's and ``evaluate localization``'s patchnorm, chosen on the real sets: on Nordland's
+#: 1500 summer/winter frames it gains 6.2 points of R@1 over 64x32-8 (block-bootstrap 95 % interval
+#: [2.1, 10.2], known prior, single frame; on the selection half and the held-out half alike), on the
+#: VPR-Bench corridor it loses 1.8 points ([-11.7, +9.9]: 2 of 111 queries). The other users of
+#: patchnorm (the score cache, the benchmarks) keep the dataclass's 64x32-8.
+LOCALIZATION_PATCHNORM = PatchNormParams(patch=16, clahe=True)
+
+
 def to_grey(image: np.ndarray) -> np.ndarray:
     """HxW or HxWx{1,3,4} uint8/float -> HxW float32 grey (ITU-R 601 luma, like cv2)."""
     array = np.asarray(image)

@@ -48,7 +48,7 @@ from dmc_mapping.core.descriptor_index import (
     load_map_descriptors,
 )
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
-from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
+from dmc_mapping.core.place_descriptors import LOCALIZATION_PATCHNORM, Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.trajectory import Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, is_store_url, map_location, open_map
 from dmc_mapping.datasets.bag_io import (
@@ -219,7 +219,7 @@ class LocalizationSettings:
     the evaluation runs without a command line."""
 
     descriptor: str = "patchnorm"  # one of models.descriptors.DESCRIPTOR_KINDS
-    patchnorm: PatchNormParams = field(default_factory=PatchNormParams)
+    patchnorm: PatchNormParams = LOCALIZATION_PATCHNORM
     cnn_layers: tuple[str, ...] = ("layer4",)
     gem_p: float = 3.0
     metric: Metric = Metric.COSINE  # the cnn descriptor's distance
@@ -542,8 +542,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     method = parser.add_argument_group("method")
     d = LocalizationSettings()
     method.add_argument("--descriptor", choices=DESCRIPTOR_KINDS, default=d.descriptor)
-    method.add_argument("--patchnorm", type=int, nargs=3, default=(64, 32, 8), metavar=("W", "H", "PATCH"))
-    method.add_argument("--patchnorm-clahe", action="store_true", help="patchnorm: CLAHE before the thumbnail")
+    default = d.patchnorm
+    method.add_argument("--patchnorm", type=int, nargs=3, default=(default.width, default.height, default.patch),
+                        metavar=("W", "H", "PATCH"), help="patchnorm thumbnail and patch (default %(default)s)")
+    method.add_argument("--patchnorm-clahe", action=argparse.BooleanOptionalAction, default=default.clahe,
+                        help="patchnorm: CLAHE before the thumbnail (default on; --no-patchnorm-clahe: the plain "
+                             "SeqSLAM descriptor)")
     add_model_arguments(method, ModelOption.BACKBONE | ModelOption.CHECKPOINT | ModelOption.PREPROCESSING, d.model)
     method.add_argument("--layers", nargs="+", default=list(d.cnn_layers))
     method.add_argument("--gem-p", type=float, default=d.gem_p)

@@ -62,7 +62,13 @@ from dmc_mapping.core.descriptor_index import (
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit, min_confident_keyframes
 from dmc_mapping.core.map_follow import Change, MapStoreFollower
 from dmc_mapping.core.parameters import Rule
-from dmc_mapping.core.place_descriptors import Describer, Metric, PatchNormParams, PcaProjection
+from dmc_mapping.core.place_descriptors import (
+    LOCALIZATION_PATCHNORM,
+    Describer,
+    Metric,
+    PatchNormParams,
+    PcaProjection,
+)
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
@@ -109,8 +115,9 @@ SEARCH = DataclassParameters(
             "exclusion", "contrast_radius"),
     overrides={"prior": {"choices": LIVE_PRIORS}},
 )  # fmt: skip
-#: the patchnorm thumbnail, from PatchNormParams's fields
-PATCHNORM = DataclassParameters(PatchNormParams, prefix="patchnorm_")
+#: the patchnorm thumbnail, from PatchNormParams's fields, with the localization defaults
+PATCHNORM = DataclassParameters(PatchNormParams, prefix="patchnorm_", overrides={
+    "patch": {"default": LOCALIZATION_PATCHNORM.patch}, "clahe": {"default": LOCALIZATION_PATCHNORM.clahe}})
 #: the pose covariance's terms a user sets (the inflation keeps its default)
 UNCERTAINTY = DataclassParameters(UncertaintyParams, names={"keyframe_stddev_m": "pose_stddev_m"},
                                   fields=("keyframe_stddev_m", "odom_drift"))  # fmt: skip
