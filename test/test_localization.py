@@ -4,6 +4,7 @@ fallback, sequence matching, faiss/numpy agreement, map loading. No ROS, no torc
 from __future__ import annotations
 
 import sqlite3
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -515,7 +516,7 @@ def test_evaluate_localization_prints_what_it_left_out_and_degrades_the_odometry
 
     from dmc_mapping.cli import main
 
-    out, map_path, _ = synth_route
+    out, _, _ = synth_route
     corrupt = tmp_path / "corrupt.db"
     map_from_bag(out / "traversal_0", corrupt)
     with sqlite3.connect(corrupt) as conn:
@@ -645,3 +646,13 @@ def test_the_tracked_place_is_the_route_between_the_keyframes_at_the_peak():
     result = localizer.localize(index.matrix[40], 0.0)
     assert result.route_position == pytest.approx((result.peak_path, 0.0, 0.0))
     assert result.keyframe_spacing_m == pytest.approx(3.0)
+
+
+def test_on_a_growing_map_a_peak_far_behind_the_frontier_is_not_confident():
+    from dmc_mapping.core.localization import frontier_refusal
+
+    index = random_index(200)
+    result = Localizer(index, SearchParams(prior=Prior.TRACKING)).localize(index.matrix[5], 0.0)
+    result = replace(result, spread_m=2.0, keyframe_spacing_m=1.0)
+    assert frontier_refusal(result, 9.0) is None  # within 3 x (spread + spacing): at the frontier
+    assert "frontier" in frontier_refusal(result, 90.0)

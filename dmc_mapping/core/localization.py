@@ -82,6 +82,20 @@ def min_confident_keyframes(exclusion: int) -> int:
     return MIN_MAP_ZONES * (2 * exclusion + 1)
 
 
+#: while the map grows, a tracked match whose peak lies farther behind the newest keyframe than this
+#: many (spread + keyframe spacing) is not confident: measured through the node, every confident pose
+#: from a place not yet mapped was a track lost at the frontier and followed 90-100 m behind it
+FRONTIER_SPREADS = 3.0
+
+
+def frontier_refusal(result: MatchResult, frontier_m: float) -> str | None:
+    """Why a tracked match on a growing map is not confident, ``frontier_m`` metres of path behind
+    its newest keyframe (a robot mapping as it drives is at that frontier), or None."""
+    if frontier_m <= FRONTIER_SPREADS * (result.spread_m + result.keyframe_spacing_m):
+        return None
+    return f"the map grows {frontier_m:.1f} m ahead of the belief's peak: a robot mapping as it drives is at its frontier"
+
+
 @dataclass(frozen=True)
 class SearchParams:
     """Where and how a query is searched for, each field declared once (``core.parameters``): the

@@ -181,7 +181,9 @@ class NodeProcess:
         return self.process.poll() is None
 
     def stop(self, timeout_s: float = 60.0) -> int:
-        """Ctrl-C, as a user stops it; killed if it does not exit within ``timeout_s``."""
+        """Ctrl-C, as a user stops it; killed if it does not exit within ``timeout_s``. Again: its code."""
+        if self._handle.closed:
+            return int(self.process.returncode)
         if self.process.poll() is None:
             self.process.send_signal(signal.SIGINT)
         try:
@@ -379,6 +381,7 @@ class LiveEvaluation:
         self.progress = progress
         self.namespace = f"/live_eval_{os.getpid()}"
         self.map_path = work_dir / "map.db"
+        self._processes: list[NodeProcess] = []
         try:
             self.map_summary = summarize(map_bag)
             query_summary = summarize(query_bag)
@@ -425,8 +428,7 @@ class LiveEvaluation:
             query_options = ReplayOptions(rate=settings.rate, namespace=self.namespace.strip("/"), publish_clock=False,
                                           wait_for_subscribers_s=0.0)  # fmt: skip
             query_replay = BagReplayer(self.replayed_query, query_options, node=harness.node, on_progress=on_query_image)
-            mapper = NodeProcess("dmc_mapping.nodes.dmc_mapper_node", self.namespace, mapper_params,
-                                 self.work_dir / "mapper.log")  # fmt: skip
+            mapper = self._start("dmc_mapping.nodes.dmc_mapper_node", mapper_params, "mapper.log")
             try:
                 self._wait_for(harness, lambda: map_replay.wait_for_subscribers(0.0) and self.map_path.exists(),
                                mapper, "the mapper")  # fmt: skip
@@ -434,7 +436,7 @@ class LiveEvaluation:
                     localizer = self._start_localizer(harness, query_replay, localizer_params, "growing")
                     self._say("growing map: mapping and localizing at once")
                     record = observer.start_phase()
-                    mapping = threading.Thread(target=map_replay.run, name="map-replay")
+                    mapping = threading.Thread(target=map_replay.run, name="map-replay", daemon=True)
                     mapping.start()
                     query_replay.run()
                     mapping.join()
@@ -456,7 +458,8 @@ class LiveEvaluation:
                 localizer.stop()
                 results["full_map"] = score_phase(record, self.truth, keyframes, settings, growing=False)
             finally:
-                mapper.stop()
+                for process in self._processes:  # stopped already unless the run failed part-way
+                    process.stop()
         results.update(
             map_bag=str(self.map_bag), query_bag=str(self.query_bag), map_keyframes=len(keyframes.ids),
             tolerance_m=settings.tolerance_m, odometry=settings.odometry.describe(), odom_rate_hz=settings.odom_rate_hz,
@@ -467,13 +470,17 @@ class LiveEvaluation:
 
     def _start_localizer(self, harness: Any, query_replay: Any, parameters: Sequence[tuple[str, str]],
                          phase: str) -> NodeProcess:  # fmt: skip
-        localizer = NodeProcess("dmc_mapping.nodes.localizer_node", self.namespace, parameters,
-                                self.work_dir / f"localizer_{phase}.log")  # fmt: skip
+        localizer = self._start("dmc_mapping.nodes.localizer_node", parameters, f"localizer_{phase}.log")
         pose_topic = f"{self.namespace}/localizer/pose"
         ready = lambda: query_replay.wait_for_subscribers(0.0) and harness.node.count_publishers(pose_topic) > 0  # noqa: E731
         self._wait_for(harness, ready, localizer, "the localizer")
         harness.spin_for(1.0)  # its side of the matches settles (a reliable frame sent before it is not lost, but late)
         return localizer
+
+    def _start(self, module: str, parameters: Sequence[tuple[str, str]], log: str) -> NodeProcess:
+        process = NodeProcess(module, self.namespace, parameters, self.work_dir / log)
+        self._processes.append(process)
+        return process
 
     def _wait_for(self, harness: Any, condition: Any, process: NodeProcess, what: str) -> None:
         deadline = time.monotonic() + self.settings.start_timeout_s

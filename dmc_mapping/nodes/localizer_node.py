@@ -38,7 +38,7 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -59,7 +59,14 @@ from dmc_mapping.core.descriptor_index import (
     build_index,
     keyframe_refusal,
 )
-from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit, min_confident_keyframes
+from dmc_mapping.core.localization import (
+    Localizer,
+    Prior,
+    SearchParams,
+    WindowUnit,
+    frontier_refusal,
+    min_confident_keyframes,
+)
 from dmc_mapping.core.map_follow import Change, MapStoreFollower
 from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.place_descriptors import (
@@ -796,6 +803,8 @@ class LocalizerNode(Node):
         epoch = self._outputs.epoch  # before the motion: a restart after it makes the correction stale
         growing = time.monotonic() - self._grew_at <= MAP_GROWING_S and math.isfinite(result.peak_path)
         frontier = max(newest_path - result.peak_path, 0.0) if growing else 0.0
+        if result.confident and (refusal := frontier_refusal(result, frontier)) is not None:
+            result = replace(result, confident=False, reason=refusal)
         estimate = estimate_pose(result, orientation, stamp_ns, motion.composable, state.localizer.params.min_margin,
                                  uncertainty, frontier)  # fmt: skip
         self._count_carried(estimate, motion)
