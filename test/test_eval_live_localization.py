@@ -21,6 +21,7 @@ from dmc_mapping.evaluation.live_localization import (
     LiveSettings,
     MapKeyframes,
     PhaseRecord,
+    index_delays,
     robot_odometry,
     score_phase,
     write_query_bag,
@@ -138,6 +139,13 @@ def test_scoring_counts_calibration_r_at_1_carried_and_latency_from_what_was_pub
     assert summary["gaussian_2d"]["2sigma"] == pytest.approx(GAUSSIAN_2D[2])
 
 
+def test_the_delay_until_a_keyframe_is_indexed_is_read_from_the_matches():
+    record = PhaseRecord(keyframes=[10.0, 11.0])
+    record.matches = {1: (10.5, "unconfident", {"map_keyframes": "0"}), 2: (10.8, "unconfident", {"map_keyframes": "1"}),
+                      3: (12.5, "unconfident", {"map_keyframes": "2"})}  # fmt: skip
+    assert index_delays(record) == pytest.approx([0.8, 1.5])
+
+
 # ----------------------------------------------------------------------------- the command through the nodes
 
 
@@ -155,5 +163,6 @@ def test_the_command_runs_the_nodes_on_the_sample_bags(tmp_path):
     assert full["matches"] >= 100  # at real rate a loaded machine may drop a few (latest-only queue), counted
     assert full["carried"]["share"] > 0.9
     assert results["growing_map"]["confident_not_covered"] == 0
+    assert results["growing_map"]["keyframe_to_index_s_max"] < 60.0  # each announced keyframe was indexed
     assert int(full["counters"]["map_keyframes"]) == results["map_keyframes"] > 10
     assert (tmp_path / "work" / "mapper.log").exists() and sys.executable

@@ -209,6 +209,7 @@ class PhaseRecord:
     matches: dict[int, tuple[float, str, dict[str, str]]] = field(default_factory=dict)  # image stamp -> (arrival, ...)
     poses: list[Any] = field(default_factory=list)
     diagnostics: dict[str, str] = field(default_factory=dict)  # the localizer's last /diagnostics values
+    keyframes: list[float] = field(default_factory=list)  # arrival of each keyframe the mapper announced
 
 
 class Observer:
@@ -218,7 +219,7 @@ class Observer:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseWithCovarianceStamped
 
-        from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, RESULT_QOS
+        from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, RESULT_QOS, latched_qos
 
         self.lock = threading.Lock()
         self.record = PhaseRecord()
@@ -226,6 +227,8 @@ class Observer:
         node.create_subscription(PoseWithCovarianceStamped, f"{namespace}/localizer/pose", self._on_pose, RESULT_QOS)
         node.create_subscription(DiagnosticArray, f"{namespace}/localizer/match", self._on_match, RESULT_QOS)
         node.create_subscription(DiagnosticArray, "/diagnostics", self._on_diagnostics, DIAGNOSTICS_QOS)
+        node.create_subscription(DiagnosticArray, f"{namespace}/visual_map/keyframe_info", self._on_keyframe,
+                                 latched_qos(1000))  # fmt: skip
 
     def start_phase(self) -> PhaseRecord:
         with self.lock:
@@ -243,6 +246,10 @@ class Observer:
         message, values = result_values(msg)
         with self.lock:
             self.record.matches[stamp_to_ns(msg.header.stamp)] = (arrived, message, values)
+
+    def _on_keyframe(self, msg: Any) -> None:
+        with self.lock:
+            self.record.keyframes.append(time.monotonic())
 
     def _on_diagnostics(self, msg: Any) -> None:
         for status in msg.status:
@@ -358,7 +365,23 @@ def score_phase(record: PhaseRecord, truth: Trajectory, keyframes: MapKeyframes,
     if growing:
         summary["confident_not_covered"] = sum(1 for r in confident if not r["covered"])
         summary["not_covered"] = sum(1 for r in rows if not r["covered"])
+        delays = index_delays(record)
+        summary["keyframe_to_index_s_p50"] = _percentile(delays, 50)
+        summary["keyframe_to_index_s_max"] = max(delays) if delays else None
     return summary
+
+
+def index_delays(record: PhaseRecord) -> list[float]:
+    """Per keyframe the mapper announced: seconds until the first match that searched an index
+    holding it (``map_keyframes`` at least its rank), an upper bound on the follow's delay (it
+    includes the wait for the next camera frame and the match's latency)."""
+    matches = sorted((arrived, int(values.get("map_keyframes", 0))) for arrived, _, values in record.matches.values())
+    delays = []
+    for rank, announced in enumerate(sorted(record.keyframes), start=1):
+        first = next((arrived for arrived, size in matches if size >= rank and arrived >= announced), None)
+        if first is not None:
+            delays.append(first - announced)
+    return delays
 
 
 def _counts(items: Iterator[str]) -> dict[str, int]:
@@ -557,6 +580,8 @@ def print_phase(name: str, summary: dict[str, object]) -> None:
           f"p95 {_format_m(summary['latency_s_p95'], 'ms', 1000)}")  # fmt: skip
     if "confident_not_covered" in summary:
         print(f"  not yet mapped     {summary['not_covered']} poses, {summary['confident_not_covered']} of them confident")
+        print(f"  keyframe indexed   p50 {_format_m(summary['keyframe_to_index_s_p50'], 's')}, "
+              f"max {_format_m(summary['keyframe_to_index_s_max'], 's')} after the mapper announced it")  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
