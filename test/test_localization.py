@@ -174,7 +174,7 @@ def test_tracking_acquires_globally_then_follows_the_route_in_a_window():
     assert not any(r.global_search for r in results[5:] if localizer.params.route_filter.global_interval == 0)
     windowed = [r for r in results[5:] if not r.global_search]
     assert windowed and all(r.n_candidates == 50 for r in windowed)
-    assert results[-1].confident and results[-1].spread_m < 2.0 and localizer.tracking
+    assert results[-1].confident and results[-1].spread_m < 5.0 and localizer.tracking
 
 
 def test_tracking_keeps_its_place_through_frames_that_match_elsewhere():

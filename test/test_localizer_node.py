@@ -721,9 +721,10 @@ def test_a_pose_the_odometry_cannot_carry_is_counted_with_the_reason(tmp_path, h
     harness = harness_factory(map_path=str(path), window=10.0, odom_wait_s=0.05)
     node = harness.start()
     stamp = track(harness, range(10, 14), 50_000_000_000)
+    before = node._stats.get("pose_not_carried_odometry_late")  # a loaded machine may have delayed one already
     late = stamp + 100_000_000  # no odometry comes at or past it: held from the last sample
     harness.camera.publish(rgb_to_image(noisy(place_image(14), 9), Header(stamp=ns_to_stamp(late))))
-    assert harness.wait_for(lambda: node._stats.get("pose_not_carried_odometry_late") == 1)
+    assert harness.wait_for(lambda: node._stats.get("pose_not_carried_odometry_late") == before + 1)
     values = next(result_values(m)[1] for m in harness.matches if stamp_to_ns(m.header.stamp) == late)
     assert values["carried"] == "false" and values["not_carried"] == "odometry_late"
 

@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -147,11 +149,16 @@ def test_a_route_without_finite_path_positions_is_refused():
         RouteFilter(np.array([0.0, np.nan]))
 
 
-def test_the_mode_spread_leaves_out_the_thin_share_over_the_route_that_the_68_percent_width_reaches_into():
+def test_the_peak_rms_leaves_out_the_uniform_floor_and_counts_a_second_place():
     route = RouteFilter(np.arange(0.0, 500.0), FilterParams(off_map_cells=0))
     route.narrow(250.0, 2.0)
-    route._set(0.6 * route.belief + 0.4 / route.belief.size)  # 40 % spread thinly: re-localization's share
-    assert route.mode_spread() < 5.0 < route.estimate()[2]
+    single = route.belief.copy()
+    route._set(0.6 * single + 0.4 / single.size)  # 40 % spread thinly: re-localization's share
+    assert route.peak_rms() < 5.0 < route.estimate()[2]
+    other = RouteFilter(np.arange(0.0, 500.0), FilterParams(off_map_cells=0))
+    other.narrow(350.0, 2.0)
+    route._set(0.6 * single + 0.4 * other.belief)  # a second place 100 m on holds 40 %
+    assert route.peak_rms() == pytest.approx(100.0 * math.sqrt(0.4), rel=0.05)
 
 
 def test_a_grown_map_keeps_what_the_filter_learnt_from_global_measurements():

@@ -292,7 +292,7 @@ class Localizer:
             return self._pick(rows, scores, velocities, raw, global_search, int(np.argmin(scores)))
         route.update(None if global_search and rows.size == len(index) else rows, scores, 1.0 / params.sequence_length)
         peak_row, peak_path, _ = route.estimate()
-        spread = route.mode_spread()
+        spread = route.peak_rms()
         hits = np.flatnonzero(rows == peak_row)
         chosen = int(hits[0]) if hits.size else None
         result = self._pick(rows, scores, velocities, raw, global_search, chosen, peak_row)

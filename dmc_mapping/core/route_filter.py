@@ -27,8 +27,6 @@ TRACK_SPREAD_CELLS = 5
 ROW_TYPICAL_RATE = 0.2
 #: share of a Gaussian within one standard deviation of its mean: what the reported spread holds
 ONE_SIGMA_MASS = 0.6827
-#: the belief's mode around its peak: the cells holding more than this share of the peak's belief
-MODE_FLOOR = 0.05
 #: prior weight of a cell past the map's ends against one on it, when the belief starts over
 OFF_MAP_PRIOR = 0.1
 #: past the map's ends a cell takes its end keyframe's likelihood to the power exp(-cells past / this):
@@ -328,24 +326,21 @@ class RouteFilter:
             self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
         return self._estimate
 
-    def mode_spread(self) -> float:
-        """Root mean square distance (metres) from the peak over the peak's mode: the cells around
-        it holding more than :data:`MODE_FLOOR` of the peak's belief, at least half a cell. The thin
-        share spread over the whole route (kidnapping, re-localization), which the 68 % half-width
-        of :meth:`estimate` must reach into when the mode holds less, is not part of it; a mode that
-        merges with a second one widens it, a flat belief (start-up) makes it the whole route's.
-        Measured through the node (``evaluate live-localization``), the position error lies within
-        it as a Gaussian's would, or better; the 68 % half-width was three times as wide."""
+    def peak_rms(self) -> float:
+        """Root mean square distance (metres) of the belief from its peak, without the uniform floor
+        (the median cell's share, the kidnapping and re-localization mass spread over the whole
+        route): every mode above the floor counts, far ones most, so a track lost to another place
+        reports how far the belief's other places are. At least half a cell; a flat belief gives
+        the whole route's. Measured through the node (``evaluate live-localization``), the error lies
+        within its 2σ and 3σ as a Gaussian promises, or more often; the RMS over the peak's mode
+        alone missed tracks lost 100 m away (84 % within 2σ), the 68 % half-width of
+        :meth:`estimate` is three times as wide."""
         belief = self._belief
         cell = self.peak_cell()
-        above = belief > MODE_FLOOR * belief[cell]
-        below_left = np.flatnonzero(~above[:cell])
-        below_right = np.flatnonzero(~above[cell:])
-        low = int(below_left[-1]) + 1 if below_left.size else 0
-        high = cell + int(below_right[0]) - 1 if below_right.size else above.size - 1
-        mode = belief[low : high + 1]
-        offsets = (np.arange(low, high + 1) - cell) * self.resolution
-        spread = math.sqrt(float((mode * offsets**2).sum() / mode.sum()))
+        above = np.maximum(belief - float(np.median(belief)), 0.0)
+        weights = above if float(above.sum()) > 0.0 else belief
+        offsets = (np.arange(belief.size) - cell) * self.resolution
+        spread = math.sqrt(float((weights * offsets**2).sum() / weights.sum()))
         return max(spread, 0.5 * self.resolution)
 
     def mass_of_rows(self, rows: np.ndarray, with_ends: bool = False) -> float:
