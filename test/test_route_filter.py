@@ -159,6 +159,8 @@ def test_the_peak_rms_leaves_out_the_uniform_floor_and_counts_a_second_place():
     other.narrow(350.0, 2.0)
     route._set(0.6 * single + 0.4 * other.belief)  # a second place 100 m on holds 40 %
     assert route.peak_rms() == pytest.approx(100.0 * math.sqrt(0.4), rel=0.05)
+    route._set(0.6 * single + 0.4 / single.size)
+    assert route.peak_rms(without_floor=False) > 50.0  # unconfident: the thin share counts too
 
 
 def test_a_grown_map_keeps_what_the_filter_learnt_from_global_measurements():

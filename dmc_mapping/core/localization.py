@@ -292,7 +292,6 @@ class Localizer:
             return self._pick(rows, scores, velocities, raw, global_search, int(np.argmin(scores)))
         route.update(None if global_search and rows.size == len(index) else rows, scores, 1.0 / params.sequence_length)
         peak_row, peak_path, _ = route.estimate()
-        spread = route.peak_rms()
         hits = np.flatnonzero(rows == peak_row)
         chosen = int(hits[0]) if hits.size else None
         result = self._pick(rows, scores, velocities, raw, global_search, chosen, peak_row)
@@ -303,6 +302,7 @@ class Localizer:
             self._track.append((path_position, peak_path))
         if confident and (lag := self._motion_disagreement(route.resolution)) is not None:
             confident, reason = False, lag
+        spread = route.peak_rms(without_floor=confident)  # an unconfident belief: all of it counts
         return replace(result, confident=confident, reason=reason, spread_m=spread, off_map_m=off_map,
                        route_position=self._route_position(peak_path), peak_path=peak_path)  # fmt: skip
 

@@ -326,19 +326,21 @@ class RouteFilter:
             self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
         return self._estimate
 
-    def peak_rms(self) -> float:
-        """Root mean square distance (metres) of the belief from its peak, without the uniform floor
-        (the median cell's share, the kidnapping and re-localization mass spread over the whole
-        route): every mode above the floor counts, far ones most, so a track lost to another place
-        reports how far the belief's other places are. At least half a cell; a flat belief gives
-        the whole route's. Measured through the node (``evaluate live-localization``), the error lies
-        within its 2σ and 3σ as a Gaussian promises, or more often; the RMS over the peak's mode
-        alone missed tracks lost 100 m away (84 % within 2σ), the 68 % half-width of
-        :meth:`estimate` is three times as wide."""
+    def peak_rms(self, without_floor: bool = True) -> float:
+        """Root mean square distance (metres) of the belief from its peak. ``without_floor`` (a track
+        the localizer trusts) leaves out the uniform floor, the median cell's share: the kidnapping
+        and re-localization mass spread over the whole route, which says nothing about the error of a
+        held track; every mode above the floor counts, far ones most. Without it (an unconfident
+        belief) the whole belief counts: the robot may be anywhere the belief says. At least half a
+        cell; a flat belief gives the whole route's. Measured through the node (``evaluate
+        live-localization``), the error then lies within 2σ and 3σ as a Gaussian promises or more
+        often; the RMS over the peak's mode alone missed tracks lost 100 m away (84 % within 2σ),
+        and the 68 % half-width of :meth:`estimate` is three times as wide on a held track."""
         belief = self._belief
         cell = self.peak_cell()
-        above = np.maximum(belief - float(np.median(belief)), 0.0)
-        weights = above if float(above.sum()) > 0.0 else belief
+        weights = np.maximum(belief - float(np.median(belief)), 0.0) if without_floor else belief
+        if float(weights.sum()) <= 0.0:
+            weights = belief
         offsets = (np.arange(belief.size) - cell) * self.resolution
         spread = math.sqrt(float((weights * offsets**2).sum() / weights.sum()))
         return max(spread, 0.5 * self.resolution)
