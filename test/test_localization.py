@@ -600,7 +600,7 @@ def test_a_map_too_small_to_tell_places_apart_is_never_confident():
         localizer = Localizer(index, SearchParams(prior=prior))
         results = walk(localizer, index, [1, 2, 3, 4], noise=0.01)
         assert not any(r.confident for r in results)
-        assert results[-1].reason == "map too small: 6 keyframes, a confident match needs 10"
+        assert results[-1].reason == "map too small for a confident match: 6 keyframes, 10 needed"
 
 
 def test_every_match_says_why_it_is_or_is_not_confident():

@@ -681,7 +681,7 @@ def test_diagnostics_say_the_node_waits_for_a_map_then_that_the_map_is_too_small
     make_map(path, 2)
     assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 2)
     health = node._stats.health()
-    assert health.level == WARN_LEVEL and "map too small: 2 keyframes, a confident match needs 10" in health.message
+    assert health.level == WARN_LEVEL and "map too small for a confident match: 2 keyframes, 10 needed" in health.message
     make_map(tmp_path / "bigger.db", 30)
     os.replace(tmp_path / "bigger.db", path)
     assert harness.wait_for(lambda: node._stats.snapshot().get("map_keyframes") == 30)

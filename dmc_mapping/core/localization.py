@@ -374,7 +374,7 @@ class Localizer:
     def _map_size_refusal(self) -> str | None:
         needed = min_confident_keyframes(self._params.exclusion)
         size = len(self.index)
-        return None if size >= needed else f"map too small: {size} keyframes, a confident match needs {needed}"
+        return None if size >= needed else f"map too small for a confident match: {size} keyframes, {needed} needed"
 
     def _route_position(self, peak_path: float) -> tuple[float, float, float]:
         """The map's route at a path position: interpolated between the keyframes around it on a map

@@ -83,12 +83,13 @@ from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal
 from dmc_mapping.ros.diagnostics import (
     OK,
-    WARN,
     Health,
     NodeStatistics,
     Period,
+    map_too_small,
     result_values,
     transport_health,
+    waiting_for_map,
 )
 from dmc_mapping.ros.frame_worker import LatestFrameWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS, ImageConversionError, image_to_rgb
@@ -264,10 +265,10 @@ def map_health(period: Period) -> Health | None:
     values = period.values
     size = int(values.get("map_keyframes", 0) or 0)
     if size == 0:
-        return Health(WARN, f"waiting for a map: {values.get('map_status', 'none loaded yet')}")
+        return waiting_for_map(str(values.get("map_status", "none loaded yet")))
     needed = int(values.get("map_min_keyframes", 0) or 0)
     if size < needed:
-        return Health(WARN, f"map too small: {size} keyframes, a confident match needs {needed}")
+        return map_too_small(size, needed, "a confident match")
     window = int(values.get("map_window_keyframes", 0) or 0)
     if 0 < size <= window:
         return Health(OK, f"localizing: the map's {size} keyframes are within the search window ({window}): "
