@@ -41,7 +41,8 @@ class Update:
     message: str = ""
 
 
-def _writable(path: Path) -> bool:
+def writable(path: Path) -> bool:
+    """Whether this process may write the file (a map on a read-only medium is only read)."""
     try:
         with path.open("r+b"):
             return True
@@ -100,7 +101,7 @@ class MapStoreFollower:
         return "the map was reset (its keyframes were removed): reloaded"
 
     def _load_whole(self) -> MapDescriptors:
-        mode = "append" if self.store_descriptors and _writable(self.path) else "read"
+        mode = "append" if self.store_descriptors and writable(self.path) else "read"
         try:
             store = VisualMap.open(self.path, mode)
         except MapStoreError:  # e.g. another writer's lock: read it, and compute what is missing

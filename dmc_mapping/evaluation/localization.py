@@ -48,6 +48,7 @@ from dmc_mapping.core.descriptor_index import (
     load_map_descriptors,
 )
 from dmc_mapping.core.localization import Localizer, Prior, SearchParams, WindowUnit
+from dmc_mapping.core.map_follow import writable
 from dmc_mapping.core.place_descriptors import LOCALIZATION_PATCHNORM, Describer, Metric, PatchNormParams, PcaProjection
 from dmc_mapping.core.trajectory import Trajectory, odometry_to_pose, stamp_to_ns
 from dmc_mapping.core.visual_map import MapStoreError, is_store_url, map_location, open_map
@@ -429,7 +430,7 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
                  records: list[dict[str, object]] | None = None) -> MapEvaluation:  # fmt: skip
     """A map store against a query bag; truth from the bag's odometry (and labels)."""
     try:
-        mode = "append" if settings.store and (is_store_url(map_path) or _writable(map_path)) else "read"
+        mode = "append" if settings.store and (is_store_url(map_path) or writable(Path(map_path))) else "read"
         with open_map(map_path, mode) as store:
             rows = load_map_descriptors(store, describer, settings.batch_size, progress=settings.progress,
                                         store=settings.store)  # fmt: skip
@@ -512,14 +513,6 @@ def evaluate_bag(settings: LocalizationSettings, describer: Describer, map_path:
         map_keyframes_left_out=len(rows.skipped), left_out=left_out, tolerance=tolerance, search_ms=search_ms,
     )  # fmt: skip
     return MapEvaluation(summary, search)
-
-
-def _writable(path: Path) -> bool:
-    try:
-        with path.open("r+b"):
-            return True
-    except OSError:
-        return False
 
 
 # ----------------------------------------------------------------------------- command

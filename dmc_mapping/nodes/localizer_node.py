@@ -135,7 +135,6 @@ DESCRIPTOR_FIELDS = ("descriptor", *sorted(PATCHNORM.parameter_names), "cnn_back
                      "precision", "faiss_threshold", "faiss_index")  # fmt: skip
 
 
-
 @dataclass(frozen=True)
 class Deprecated:
     """An old parameter name, still declared (a params file or launch file that sets it keeps working)."""
