@@ -139,7 +139,7 @@ def node_overrides(config: DemoConfig, sample: SampleSet) -> dict[str, dict[str,
         "dmc_mapper_node": {**inputs, "map_path": str(config.map_path), "map_mode": "create",
                             "join_timeout_s": JOIN_TIMEOUT_S, "join_max_frames": 1000, **sampler_settings(config)},
         "localizer_node": {**inputs, "map_path": str(config.map_path), "descriptor": config.descriptor,
-                           "cnn_backbone": config.model.backbone, **networks, "map_retry_s": 3600.0},
+                           "cnn_backbone": config.model.backbone, **networks, "map_poll_s": 3600.0},
     }
 
 

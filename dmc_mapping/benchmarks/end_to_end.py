@@ -180,7 +180,7 @@ def node_parameters(
         "memorability_node": {**common, **network, "w_memorability": 1.0 if resmem else 0.0},
         "dmc_mapper_node": {**common, "map_path": str(map_path), "require_all_results": True,
                             "join_timeout_s": settings.timeout_s},
-        "localizer_node": {**common, "follow_live_map": True, "descriptor": "patchnorm"},
+        "localizer_node": {**common, "map_source": "topics", "descriptor": "patchnorm"},
     }
 
 

@@ -152,7 +152,7 @@ def parameters_file(settings: SoakSettings, workdir: Path) -> Path:
                                   "backbone": settings.backbone, "threads": settings.threads},
         "memorability_node": {"threads": settings.threads},
         "dmc_mapper_node": {"map_path": str(map_path)},
-        "localizer_node": {"map_path": str(map_path), "follow_live_map": True},
+        "localizer_node": {"map_path": str(map_path), "map_source": "topics"},
     }  # fmt: skip
     path = workdir / "soak_params.yaml"
     path.write_text(yaml.safe_dump({name: {"ros__parameters": values} for name, values in sections.items()}))
