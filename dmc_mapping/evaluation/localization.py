@@ -653,7 +653,7 @@ def run(args: argparse.Namespace) -> int:
     output = dict(results["map"])
     output.update(descriptor=describer.name, prior=settings.prior.value, window=search.window,
                   window_unit=search.window_unit.value, sequence=settings.sequence,
-                  odometry=settings.odometry.describe())  # fmt: skip
+                  odometry=settings.odometry.describe() if settings.frame_odometry or not folders else "none")  # fmt: skip
     if "baseline" in results:
         base = results["baseline"]
         output["baseline"] = base
