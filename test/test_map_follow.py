@@ -129,3 +129,19 @@ def test_a_map_without_path_positions_chains_followed_keyframes_on_from_the_last
         rows = load_map_descriptors(store, describer, progress=False, store=False, after_id=2,
                                     chain_from=(np.array([3.0, 0.0, 0.0]), 100.0))  # fmt: skip
     assert rows.ids.tolist() == [3, 4] and rows.path_positions.tolist() == [103.0, 106.0]
+
+
+def test_a_map_on_a_store_server_is_followed_the_same_way(map_url: str) -> None:
+    from dmc_mapping.core.visual_map import open_map
+
+    with open_map(map_url, "append") as store:
+        for i in range(4):
+            store.append(keyframe(i))
+    follower = MapStoreFollower(map_url, PatchNormDescriber())
+    assert follower.poll().change is Change.LOADED
+    with open_map(map_url, "append") as store:
+        store.append(keyframe(4))
+    assert follower.poll().rows.ids.tolist() == [5]
+    with open_map(map_url, "append") as store:
+        store.clear()
+    assert "reset" in follower.poll().message

@@ -21,7 +21,7 @@ import numpy as np
 
 from dmc_mapping.core.descriptor_index import MapDescriptors, load_map_descriptors
 from dmc_mapping.core.place_descriptors import Describer
-from dmc_mapping.core.visual_map import MapStoreError, VisualMap
+from dmc_mapping.core.visual_map import MapStoreError, is_store_url, open_map
 
 
 class Change(StrEnum):
@@ -57,8 +57,10 @@ class MapStoreFollower:
     is instant) when the file is writable; keyframes appended while following are read only, so
     the follower never takes the write lock from the mapper that is writing the file."""
 
-    def __init__(self, path: Path, describer: Describer, store_descriptors: bool = True, progress: bool = False) -> None:
-        self.path = Path(path).expanduser()
+    def __init__(self, path: str | Path, describer: Describer, store_descriptors: bool = True,
+                 progress: bool = False) -> None:  # fmt: skip
+        """``path``: a map file, or a map store server's URL (``core.visual_map.open_map``)."""
+        self.path = path if is_store_url(path) else Path(path).expanduser()
         self.describer = describer
         self.store_descriptors = store_descriptors
         self.progress = progress
@@ -75,11 +77,11 @@ class MapStoreFollower:
         self._identity = None
 
     def poll(self) -> Update:
-        if not self.path.is_file():
+        if not is_store_url(self.path) and not Path(self.path).is_file():
             when = "any more" if self.loaded else "yet"
             return Update(Change.MISSING, message=f"map {self.path} does not exist {when}")
         try:
-            with VisualMap.open(self.path, "read") as store:
+            with open_map(self.path, "read") as store:
                 identity = store.identity()
                 if self._identity is not None and identity == self._identity:
                     rows = load_map_descriptors(store, self.describer, progress=False, store=False,
@@ -101,11 +103,12 @@ class MapStoreFollower:
         return "the map was reset (its keyframes were removed): reloaded"
 
     def _load_whole(self) -> MapDescriptors:
-        mode = "append" if self.store_descriptors and writable(self.path) else "read"
+        server = is_store_url(self.path)
+        mode = "append" if self.store_descriptors and (server or writable(Path(self.path))) else "read"
         try:
-            store = VisualMap.open(self.path, mode)
+            store = open_map(self.path, mode)
         except MapStoreError:  # e.g. another writer's lock: read it, and compute what is missing
-            store = VisualMap.open(self.path, "read")
+            store = open_map(self.path, "read")
         with store:
             self._last_id, self._last = 0, None
             rows = load_map_descriptors(store, self.describer, progress=self.progress,

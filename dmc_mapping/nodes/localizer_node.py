@@ -1,8 +1,9 @@
 """localizer_node: matches live camera frames against the visual map, which it follows as it grows.
 
-The map comes from the mapper (``map_source``): ``file`` follows the map store at ``map_path``
-(the mapper writes it; new keyframes are indexed within ``map_poll_s``, a replaced file or a
-``~/reset`` is noticed and the map reloaded; ``~/reload_map`` reloads at once); ``topics`` follows
+The map comes from the mapper (``map_source``): ``file`` follows the map store at ``map_path`` (the
+file the mapper writes, or a map store server's URL; new keyframes are indexed within
+``map_poll_s``, a replaced file or a ``~/reset`` is noticed and the map reloaded; ``~/reload_map``
+reloads at once); ``topics`` follows
 the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info`` (and
 ``visual_map/path``, which tells a reset); ``auto`` (default) takes the file when ``map_path``
 exists at start-up (``dmc-mapping run``, the launch file: one map for both nodes) and the topics
@@ -78,6 +79,7 @@ from dmc_mapping.core.place_descriptors import (
 )
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
 from dmc_mapping.core.trajectory import stamp_to_ns
+from dmc_mapping.core.visual_map import is_store_url, map_location
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
 from dmc_mapping.models.model_options import DEVICE_HELP, PREPROCESSINGS, device_refusal
@@ -396,8 +398,8 @@ class LocalizerNode(Node):
         source = str(values["map_source"])
         if source != "auto":
             return source
-        path = Path(str(values["map_path"])).expanduser()
-        chosen = "file" if path.exists() else "topics"
+        path = map_location(str(values["map_path"]))
+        chosen = "file" if is_store_url(path) or Path(path).exists() else "topics"
         why = f"{path} exists" if chosen == "file" else f"{path} does not exist: following the mapper's topics"
         self.get_logger().info(f"map_source auto: {chosen} ({why})")
         return chosen
@@ -524,7 +526,7 @@ class LocalizerNode(Node):
             describer = self._describer
         if describer is None:
             return self._map_unavailable(f"no {values['descriptor']} descriptor (see the error above)")
-        path = Path(str(values["map_path"])).expanduser()
+        path = map_location(str(values["map_path"]))
         follower = self._follower
         if follower is None or follower.path != path or follower.describer is not describer:
             follower = self._follower = MapStoreFollower(path, describer, bool(values["store_descriptors"]))
@@ -559,7 +561,7 @@ class LocalizerNode(Node):
                                    + (" (the map loaded before stays in use)" if indexed else ""), 60.0)  # fmt: skip
         return False, message
 
-    def _install_rows(self, rows: MapDescriptors, describer: Describer, path: Path, why: str) -> tuple[bool, str]:
+    def _install_rows(self, rows: MapDescriptors, describer: Describer, path: str | Path, why: str) -> tuple[bool, str]:
         values = self._params.values
         expected = describer.describe([np.zeros(PROBE_IMAGE_SHAPE, dtype=np.uint8)]).shape[1]
         if len(rows) and rows.matrix.shape[1] != expected:
@@ -581,7 +583,7 @@ class LocalizerNode(Node):
         computed = f", computed {rows.computed} missing descriptors ({rows.stored} stored)" if rows.computed else ""
         return True, f"{why} map {path}: {len(rows)} keyframes, descriptor {describer.name}{computed}"
 
-    def _append_rows(self, rows: MapDescriptors, describer: Describer, path: Path) -> tuple[bool, str]:
+    def _append_rows(self, rows: MapDescriptors, describer: Describer, path: str | Path) -> tuple[bool, str]:
         """Keyframes the mapper committed since the last look, appended to the index in use."""
         with self._state_lock:
             state = self._state
