@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from dmc_mapping.core.route_filter import FilterParams, RouteFilter, standardised
+from dmc_mapping.core.route_filter import HELD_TRACK_SHARPENING, FilterParams, RouteFilter, standardised
 
 
 def peaked(path: np.ndarray, at: float, params: FilterParams | None = None) -> RouteFilter:
@@ -149,18 +149,22 @@ def test_a_route_without_finite_path_positions_is_refused():
         RouteFilter(np.array([0.0, np.nan]))
 
 
-def test_the_peak_rms_leaves_out_the_uniform_floor_and_counts_a_second_place():
+def test_a_held_track_s_spread_leaves_out_the_uniform_floor_and_counts_a_second_place_nearly_as_likely():
     route = RouteFilter(np.arange(0.0, 500.0), FilterParams(off_map_cells=0))
     route.narrow(250.0, 2.0)
     single = route.belief.copy()
     route._set(0.6 * single + 0.4 / single.size)  # 40 % spread thinly: re-localization's share
-    assert route.peak_rms() < 5.0 < route.estimate()[2]
+    assert route.peak_rms(HELD_TRACK_SHARPENING) < 2.0  # narrower than the mode's own 2 m: sharpened
+    assert route.peak_rms() > 50.0  # unconfident: the whole belief, the thin share too
     other = RouteFilter(np.arange(0.0, 500.0), FilterParams(off_map_cells=0))
     other.narrow(350.0, 2.0)
-    route._set(0.6 * single + 0.4 * other.belief)  # a second place 100 m on holds 40 %
-    assert route.peak_rms() == pytest.approx(100.0 * math.sqrt(0.4), rel=0.05)
-    route._set(0.6 * single + 0.4 / single.size)
-    assert route.peak_rms(without_floor=False) > 50.0  # unconfident: the thin share counts too
+    route._set(0.55 * single + 0.45 * other.belief)  # a second place 100 m on, nearly as likely
+    share = 0.45**HELD_TRACK_SHARPENING / (0.55**HELD_TRACK_SHARPENING + 0.45**HELD_TRACK_SHARPENING)
+    assert route.peak_rms(HELD_TRACK_SHARPENING) == pytest.approx(100.0 * math.sqrt(share), rel=0.05)
+    route._set(0.9 * single + 0.1 * other.belief)  # one far below the peak hardly counts
+    assert route.peak_rms(HELD_TRACK_SHARPENING) < 5.0 < 25.0 < route.peak_rms()
+    with pytest.raises(ValueError, match="sharpening"):
+        route.peak_rms(0.0)
 
 
 def test_a_grown_map_keeps_what_the_filter_learnt_from_global_measurements():

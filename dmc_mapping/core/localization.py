@@ -23,7 +23,7 @@ import numpy as np
 
 from dmc_mapping.core.descriptor_index import DescriptorIndex
 from dmc_mapping.core.parameters import Rule, coerce_choices, param, validate_fields
-from dmc_mapping.core.route_filter import FilterParams, RouteFilter
+from dmc_mapping.core.route_filter import HELD_TRACK_SHARPENING, FilterParams, RouteFilter
 
 #: Keyframe rows inside +-this many rows of the best match are "the same place" when the margin
 #: (distance to the runner-up) is measured.
@@ -302,7 +302,7 @@ class Localizer:
             self._track.append((path_position, peak_path))
         if confident and (lag := self._motion_disagreement(route.resolution)) is not None:
             confident, reason = False, lag
-        spread = route.peak_rms(without_floor=confident)  # an unconfident belief: all of it counts
+        spread = route.peak_rms(HELD_TRACK_SHARPENING if confident else 1.0)  # an unconfident belief: all of it counts
         return replace(result, confident=confident, reason=reason, spread_m=spread, off_map_m=off_map,
                        route_position=self._route_position(peak_path), peak_path=peak_path)  # fmt: skip
 

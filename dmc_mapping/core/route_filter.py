@@ -34,6 +34,10 @@ OFF_MAP_PRIOR = 0.1
 OFF_MAP_LIKENESS_CELLS = 2.0
 #: the grid never has more cells than this: a map whose extent would need more gets coarser cells
 MAX_CELLS = 1_000_000
+#: a held track's spread is the RMS about the peak of its belief raised to this power (:meth:`RouteFilter.peak_rms`).
+#: Chosen through the node on traversal_0 -> traversal_1 (``evaluate live-localization``, confident poses),
+#: confirmed on 0 -> 2, 1 -> 2, 2 -> 0: see docs/localization.md
+HELD_TRACK_SHARPENING = 3.0
 
 
 @dataclass(frozen=True)
@@ -326,24 +330,22 @@ class RouteFilter:
             self._estimate = (int(self.cell_row[cell]), float(self.centres[cell]), max(low, 0.5) * self.resolution)
         return self._estimate
 
-    def peak_rms(self, without_floor: bool = True) -> float:
-        """Root mean square distance (metres) of the belief from its peak. ``without_floor`` (a track
-        the localizer trusts) leaves out the uniform floor, the median cell's share: the kidnapping
-        and re-localization mass spread over the whole route, which says nothing about the error of a
-        held track; every mode above the floor counts, far ones most. Without it (an unconfident
-        belief) the whole belief counts: the robot may be anywhere the belief says. At least half a
-        cell; a flat belief gives the whole route's. Measured through the node (``evaluate
-        live-localization``), the error then lies within 2σ and 3σ as a Gaussian promises or more
-        often; the RMS over the peak's mode alone missed tracks lost 100 m away (84 % within 2σ),
-        and the 68 % half-width of :meth:`estimate` is three times as wide on a held track."""
+    def peak_rms(self, sharpening: float = 1.0) -> float:
+        """Root mean square distance (metres) from the belief's peak of the belief raised to the
+        power ``sharpening`` (renormalised). 1: the whole belief, the spread of an unconfident one
+        (the robot may be anywhere it says, the thin share spread over the route included).
+        :data:`HELD_TRACK_SHARPENING` for a track the localizer trusts: the filter's measurement is
+        deliberately weak (``measurement_gain`` 0.2, so a few aliased frames flatten the belief
+        instead of losing the track), which makes its belief several times wider than the error of a
+        held track; sharpened, the uniform floor and modes far below the peak vanish while a second
+        place nearly as likely still counts. A flat belief gives the whole route's RMS."""
+        if not (math.isfinite(sharpening) and sharpening > 0):
+            raise ValueError(f"sharpening must be a positive number, got {sharpening}")
         belief = self._belief
         cell = self.peak_cell()
-        weights = np.maximum(belief - float(np.median(belief)), 0.0) if without_floor else belief
-        if float(weights.sum()) <= 0.0:
-            weights = belief
+        weights = (belief / belief[cell]) ** sharpening  # relative to the peak: no underflow
         offsets = (np.arange(belief.size) - cell) * self.resolution
-        spread = math.sqrt(float((weights * offsets**2).sum() / weights.sum()))
-        return max(spread, 0.5 * self.resolution)
+        return math.sqrt(float((weights * offsets**2).sum() / weights.sum()))
 
     def mass_of_rows(self, rows: np.ndarray, with_ends: bool = False) -> float:
         """Belief on the on-map grid cells whose nearest keyframe is one of ``rows``; ``with_ends``
