@@ -164,7 +164,7 @@
     image_transport: auto                     # auto (whichever has publishers) | raw | compressed
     max_image_pixels: 8847360                 # frames larger than this (4096x2160) are refused before decoding
     odom_topic: odom                          # nav_msgs/Odometry: distance travelled moves the window
-    pose_stddev_m: 5.0                        # position std dev (m) of the matched keyframe; tracking adds the filter's spread in quadrature, without it grows up to x10 as the margin falls
+    pose_stddev_m: 1.0                        # position std dev (m) of the matched keyframe (lane offset, map pose error: a GPS-made map's GPS error); across the route of a confident match; tracking adds the filter's spread along it, without it grows up to x10 as the margin falls
     odom_drift: 0.05                          # position std dev added per metre driven since the query frame
     odom_wait_s: 0.5                          # wall seconds a frame waits for odometry at or past its stamp
     time_jump_reset_s: 2.0                    # odometry this much older than the newest: a restart (looped bag)

@@ -8,6 +8,7 @@ import os
 import sys
 import types
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import ClassVar
 
@@ -170,11 +171,34 @@ def test_tracking_pose_covariance_is_the_route_filter_spread(tmp_path, harness_f
         values = harness.query(noisy(place_image(place), step), stamp, x=2.0 * place)
         assert values is not None and values["prior"] == "tracking"
         spreads.append(float(values["spread_m"]))
-    assert int(values["keyframe_id"]) == 18
+    assert int(values["keyframe_id"]) == 18 and values["confident"] == "true"
     assert spreads[-1] < spreads[0]  # one frame leaves the belief wide; a track narrows it
     assert harness.wait_for(lambda: any(stamp_to_ns(p.header.stamp) == stamp for p in harness.poses))
     pose = next(p for p in harness.poses if stamp_to_ns(p.header.stamp) == stamp)
-    assert pose.pose.covariance[0] == pytest.approx(1.0 + spreads[-1] ** 2, rel=1e-6)
+    # a confident pose: along the route (+x here) the keyframe, the spread and the 2 m grid cell; across it the keyframe
+    assert pose.pose.covariance[0] == pytest.approx(1.0 + spreads[-1] ** 2 + 4.0 / 12.0, rel=1e-6)
+    assert pose.pose.covariance[7] == pytest.approx(1.0) and pose.pose.covariance[1] == pytest.approx(0.0, abs=1e-9)
+    assert float(values["cross_track_stddev_m"]) == pytest.approx(1.0) and float(values["track_heading_rad"]) == 0.0
+
+
+def test_a_confident_pose_s_covariance_lies_along_a_diagonal_route_in_the_map_frame(tmp_path, harness_factory):
+    path = tmp_path / "diagonal.db"
+    heading = (0.0, 0.0, math.sin(math.pi / 8), math.cos(math.pi / 8))  # the route runs at 45 degrees
+    with VisualMap.open(path, "create") as store:
+        for kf in keyframes():
+            along = kf.path_position / math.sqrt(2.0)
+            store.append(replace(kf, position=(along, along, 0.0), orientation=heading))
+    harness = harness_factory(map_path=str(path), window=10.0, pose_stddev_m=1.0, odom_drift=0.0)
+    harness.start()
+    stamp = track(harness, range(10, 18), 80_000_000_000)
+    values = next(result_values(m)[1] for m in harness.matches if stamp_to_ns(m.header.stamp) == stamp)
+    assert values["confident"] == "true" and float(values["track_heading_rad"]) == pytest.approx(math.pi / 4)
+    along, cross = float(values["position_stddev_m"]), float(values["cross_track_stddev_m"])
+    assert cross == pytest.approx(1.0)  # the keyframe term: across the route
+    assert along == pytest.approx(math.sqrt(1.0 + 4.0 / 12.0 + float(values["spread_m"]) ** 2))  # + the 2 m cell, spread
+    covariance = pose_at(harness, stamp).pose.covariance  # row-major 6x6: x-y correlated along the diagonal
+    assert covariance[0] == pytest.approx(covariance[7]) and covariance[0] == pytest.approx((along**2 + cross**2) / 2)
+    assert covariance[1] == covariance[6] == pytest.approx((along**2 - cross**2) / 2) and covariance[1] > 0.0
 
 
 def test_a_map_of_another_descriptor_length_is_refused_at_load_in_one_line(tmp_path, harness_factory):
@@ -734,9 +758,10 @@ def test_the_pose_covariance_marks_what_the_pose_does_not_estimate(tmp_path, har
     make_map(path)
     harness = harness_factory(map_path=str(path))
     harness.start()
-    harness.query(place_image(5), 1_000_000_000)
+    values = harness.query(place_image(5), 1_000_000_000)
+    assert values is not None and values["confident"] == "false"  # one frame: the belief is still wide
     covariance = pose_at(harness, 1_000_000_000).pose.covariance  # row-major 6x6: x y z roll pitch yaw
-    assert covariance[0] == covariance[7] > 0.0 and covariance[1] == covariance[6] == 0.0
+    assert covariance[0] == covariance[7] > 0.0 and covariance[1] == covariance[6] == 0.0  # unconfident: a circle
     assert covariance[14] == covariance[21] == covariance[28] == localizer_outputs.UNKNOWN_VARIANCE
     assert covariance[35] == localizer_outputs.ORIENTATION_VARIANCE  # the keyframe's recorded heading
     assert sum(1 for value in covariance if value) == 6

@@ -35,6 +35,13 @@ def conjugate(q: Quaternion) -> Quaternion:
     return (-q[0], -q[1], -q[2], q[3])
 
 
+def heading(q: Quaternion) -> float | None:
+    """The direction (radians, counterclockwise from x, REP 103) the rotation turns the x axis to, in
+    the x-y plane: a robot's heading whatever its roll and pitch; None when it points straight up or down."""
+    x, y, _ = rotate(q, (1.0, 0.0, 0.0))
+    return math.atan2(y, x) if math.hypot(x, y) > 1e-9 else None
+
+
 @dataclass(frozen=True)
 class RigidTransform:
     """A frame's pose in its parent: the child's origin and orientation, in parent coordinates."""

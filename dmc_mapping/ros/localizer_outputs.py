@@ -36,14 +36,18 @@ ORIENTATION_VARIANCE = 0.25
 UNKNOWN_VARIANCE = 1.0e6
 #: row-major 6x6 (x, y, z, roll, pitch, yaw) diagonal indices of geometry_msgs' covariance
 X, Y, Z, ROLL, PITCH, YAW = (axis * 7 for axis in range(6))
+#: row-major indices of the x-y correlation (row x column y, row y column x)
+XY, YX = 1, 6
 
 
 def pose_covariance(estimate: PoseEstimate) -> list[float]:
-    """The row-major 6x6 covariance of a pose (REP 103 axes): x and y from the match, the heading
-    from the keyframe's recorded yaw when known; z, roll and pitch are not estimated (a place match
-    on a ground route says nothing of them), so they carry :data:`UNKNOWN_VARIANCE`, not 0."""
+    """The row-major 6x6 covariance of a pose (REP 103 axes): x and y from the match (an ellipse
+    along the route for a confident one: x-y correlated), the heading from the keyframe's recorded
+    yaw when known; z, roll and pitch are not estimated (a place match on a ground route says
+    nothing of them), so they carry :data:`UNKNOWN_VARIANCE`, not 0."""
     covariance = [0.0] * 36
-    covariance[X] = covariance[Y] = estimate.position_stddev_m**2
+    covariance[X], covariance[XY], covariance[Y] = estimate.uncertainty.covariance()
+    covariance[YX] = covariance[XY]
     covariance[Z] = covariance[ROLL] = covariance[PITCH] = UNKNOWN_VARIANCE
     covariance[YAW] = ORIENTATION_VARIANCE if estimate.orientation_known else UNKNOWN_VARIANCE
     return covariance
@@ -98,6 +102,8 @@ def match_values(result: MatchResult, estimate: PoseEstimate, prior: str, descri
         "keyframe_spacing_m": result.keyframe_spacing_m,
         "map_keyframes": map_keyframes,
         "position_stddev_m": estimate.position_stddev_m,
+        "cross_track_stddev_m": estimate.uncertainty.cross_m,
+        "track_heading_rad": "" if estimate.uncertainty.heading is None else estimate.uncertainty.heading,
         **{f"stddev_{term}_m": value for term, value in estimate.terms.items()},
         "pose_stamp_ns": estimate.stamp_ns,
         "carried": estimate.carried,
