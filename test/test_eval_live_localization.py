@@ -21,7 +21,10 @@ from dmc_mapping.evaluation.live_localization import (
     LiveSettings,
     MapKeyframes,
     PhaseRecord,
+    error_ellipse,
     index_delays,
+    plot_calibration,
+    plot_path,
     robot_odometry,
     score_phase,
     write_query_bag,
@@ -137,6 +140,39 @@ def test_scoring_counts_calibration_r_at_1_carried_and_latency_from_what_was_pub
     assert summary["carried"]["share"] == 1.0 and summary["latency_s_p50"] == pytest.approx(0.05)
     assert summary["confident_not_covered"] == 1  # the map held keyframes up to 10 i m: match 9 (at 95 m) was not covered
     assert summary["gaussian_2d"]["2sigma"] == pytest.approx(GAUSSIAN_2D[2])
+    # the confident poses (odd i) on their own: 1, 3, 5, 7 within 1 sigma, 9 (30 m off) outside 3 sigma
+    assert summary["calibration_confident"]["poses"] == 5 and summary["calibration"]["poses"] == 10
+    assert summary["calibration_confident"]["1sigma"]["share"] == pytest.approx(0.8)
+    assert summary["sigma_m_median_confident"] == pytest.approx(2.0) and summary["error_m_median_confident"] == 1.0
+    assert summary["poses"][0]["sigma_minor_m"] == pytest.approx(2.0)
+
+
+def _covariance(xx: float, xy: float, yy: float) -> list[float]:
+    covariance = [0.0] * 36
+    covariance[0], covariance[1], covariance[6], covariance[7] = xx, xy, xy, yy
+    return covariance
+
+
+def test_the_error_is_measured_in_the_published_ellipse_s_axes():
+    # an ellipse of 5 m along the diagonal x = y and 1 m across it (what a confident pose on a diagonal road gets)
+    ellipse = _covariance(13.0, 12.0, 13.0)
+    along = error_ellipse(np.array([10.0, 10.0]) / math.sqrt(2.0), ellipse)  # 10 m along the road: 2 sigma
+    assert along["sigma_m"] == pytest.approx(5.0) and along["sigma_minor_m"] == pytest.approx(1.0)
+    assert along["mahalanobis"] == pytest.approx(2.0) and abs(along["error_major_m"]) == pytest.approx(10.0)
+    across = error_ellipse(np.array([-3.0, 3.0]) / math.sqrt(2.0), ellipse)  # 3 m across it: 3 sigma, not 0.6
+    assert across["mahalanobis"] == pytest.approx(3.0) and abs(across["error_minor_m"]) == pytest.approx(3.0)
+    assert error_ellipse(np.array([1.0, 0.0]), _covariance(1.0, 2.0, 1.0))["mahalanobis"] == math.inf  # not a covariance
+
+
+def test_the_calibration_plot_is_a_png_of_each_phase_s_poses(tmp_path):
+    poses = [{"mahalanobis": d, "confident": d < 2.0} for d in (0.5, 1.0, 1.5, 2.5, math.inf)]
+    results = {"map_bag": "bags/traversal_0", "query_bag": "bags/traversal_1", "full_map": {"poses": poses}}
+    plot_calibration(results, tmp_path / "calibration.png")
+    assert (tmp_path / "calibration.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    arguments = SimpleNamespace(plot=None, json=tmp_path / "live.json", work_dir=tmp_path / "work")
+    assert plot_path(arguments) == tmp_path / "live_calibration.png"  # beside the figures
+    assert plot_path(SimpleNamespace(plot=None, json=None, work_dir=tmp_path)) == tmp_path / "calibration.png"
+    assert plot_path(SimpleNamespace(plot=tmp_path / "x.png", json=None, work_dir=None)) == tmp_path / "x.png"
 
 
 def test_the_delay_until_a_keyframe_is_indexed_is_read_from_the_matches():
@@ -165,4 +201,9 @@ def test_the_command_runs_the_nodes_on_the_sample_bags(tmp_path):
     assert results["growing_map"]["confident_not_covered"] == 0
     assert results["growing_map"]["keyframe_to_index_s_max"] < 60.0  # each announced keyframe was indexed
     assert int(full["counters"]["map_keyframes"]) == results["map_keyframes"] > 10
+    confident = [pose for pose in full["poses"] if pose["confident"]]
+    assert full["calibration_confident"]["poses"] == len(confident) > 0
+    assert all(pose["sigma_minor_m"] < pose["sigma_m"] for pose in confident)  # an ellipse along the route
+    assert results["calibration_plot"] == str(tmp_path / "live_calibration.png")
+    assert Path(results["calibration_plot"]).exists()
     assert (tmp_path / "work" / "mapper.log").exists() and sys.executable

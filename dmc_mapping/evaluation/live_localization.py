@@ -21,8 +21,10 @@ traversals share one ENU frame with the map).
 
 Reported per phase: R@1 (the matched keyframe within ``--tolerance-m`` of the truth at the image
 stamp), the position error of the published pose against the truth at the pose's stamp (median,
-p95), the calibration of its covariance (the share of poses whose x-y error lies within the 1, 2
-and 3 σ ellipse; a 2-D Gaussian gives 39.3 / 86.5 / 98.9 %), the share of poses carried by odometry
+p95) against the σ of its covariance's axes, the calibration of that covariance (the share of poses
+whose x-y error lies within the 1, 2 and 3 σ ellipse; a 2-D Gaussian gives 39.3 / 86.5 / 98.9 %),
+each for the confident poses and for all, with a plot of the errors' Mahalanobis distances against
+chi-square(2) (``--plot``), the share of poses carried by odometry
 to a sample at or past the image, the latency from publishing an image to receiving its match
 (p50, p95), confident poses from a map that did not yet cover their place, and the nodes' counters.
 Block-bootstrap 95 % intervals (``evaluation.metrics``) say how far each share would move on
@@ -318,24 +320,17 @@ def score_phase(record: PhaseRecord, truth: Trajectory, keyframes: MapKeyframes,
         covered = bool(indexed.size) and float(np.min(np.linalg.norm(indexed - here, axis=1))) <= settings.tolerance_m
         p = pose.pose.pose.position
         error = np.array([p.x - true_now.position[0], p.y - true_now.position[1]])
-        c = pose.pose.covariance
-        sigma = np.array([[c[0], c[1]], [c[6], c[7]]], dtype=np.float64)
-        try:
-            mahalanobis = float(math.sqrt(max(float(error @ np.linalg.solve(sigma, error)), 0.0)))
-        except np.linalg.LinAlgError:
-            mahalanobis = math.inf
+        ellipse = error_ellipse(error, pose.pose.covariance)
         published = record.published.get(stamp)
         rows.append({
             "stamp": stamp, "confident": message == "confident", "correct": correct, "covered": covered,
-            "error_m": float(np.linalg.norm(error)), "sigma_m": float(math.sqrt(max(c[0], 0.0))),
-            "mahalanobis": mahalanobis, "carried": values.get("carried") == "true",
+            "error_m": float(np.linalg.norm(error)), **ellipse, "carried": values.get("carried") == "true",
             "not_carried": values.get("not_carried", ""),
             "latency_s": arrived - published if published is not None else None,
             "reason": values.get("reason", ""), "map_keyframes": int(values.get("map_keyframes", 0)),
             **{key: float(value) for key, value in values.items() if key.startswith("stddev_")},
         })  # fmt: skip
     block = settings.block_length or default_block_length(len(rows))
-    errors = [float(r["error_m"]) for r in rows]
     confident = [r for r in rows if r["confident"]]
     latencies = [float(r["latency_s"]) for r in rows if r["latency_s"] is not None]
     summary: dict[str, object] = {
@@ -346,14 +341,10 @@ def score_phase(record: PhaseRecord, truth: Trajectory, keyframes: MapKeyframes,
         "recall_at_1": _share([bool(r["correct"]) for r in rows], block),
         "confident_share": _share([bool(r["confident"]) for r in rows], block),
         "recall_at_1_confident": _share([bool(r["correct"]) for r in confident], block),
-        "error_m_median": _percentile(errors, 50),
-        "error_m_p95": _percentile(errors, 95),
-        "error_m_median_confident": _percentile([float(r["error_m"]) for r in confident], 50),
-        "sigma_m_median": _percentile([float(r["sigma_m"]) for r in rows], 50),
-        "calibration": {f"{k}sigma": _share([float(r["mahalanobis"]) <= k for r in rows], block) for k in SIGMAS},
-        "calibration_confident": {
-            f"{k}sigma": _share([float(r["mahalanobis"]) <= k for r in confident], block) for k in SIGMAS
-        },
+        **error_figures(rows, ""),
+        **error_figures(confident, "_confident"),
+        "calibration": calibration(rows, block),
+        "calibration_confident": calibration(confident, block),
         "gaussian_2d": {f"{k}sigma": GAUSSIAN_2D[k] for k in SIGMAS},
         "carried": _share([bool(r["carried"]) for r in rows], block),
         "not_carried_reasons": _counts(str(r["not_carried"]) for r in rows if not r["carried"]),
@@ -369,6 +360,38 @@ def score_phase(record: PhaseRecord, truth: Trajectory, keyframes: MapKeyframes,
         summary["keyframe_to_index_s_p50"] = _percentile(delays, 50)
         summary["keyframe_to_index_s_max"] = max(delays) if delays else None
     return summary
+
+
+def error_ellipse(error: np.ndarray, covariance: Sequence[float]) -> dict[str, float]:
+    """A pose's x-y ``error`` against its published covariance (row-major 6x6): the standard
+    deviations along the ellipse's axes (``sigma_m`` the major one: along the route for a confident
+    pose), the error's components along them, and its Mahalanobis distance (the ellipse it lies on,
+    in σ); a covariance that is not positive definite gives an infinite distance."""
+    sigma = np.array([[covariance[0], covariance[1]], [covariance[6], covariance[7]]], dtype=np.float64)
+    variances, axes = np.linalg.eigh(0.5 * (sigma + sigma.T))  # ascending: minor, major
+    components = axes.T @ error  # [minor, major]
+    if not (np.all(np.isfinite(variances)) and variances[0] > 0.0):
+        return {"sigma_m": math.nan, "sigma_minor_m": math.nan, "error_major_m": float(components[1]),
+                "error_minor_m": float(components[0]), "mahalanobis": math.inf}  # fmt: skip
+    return {"sigma_m": float(math.sqrt(variances[1])), "sigma_minor_m": float(math.sqrt(variances[0])),
+            "error_major_m": float(components[1]), "error_minor_m": float(components[0]),
+            "mahalanobis": float(math.sqrt(float(np.sum(components**2 / variances))))}  # fmt: skip
+
+
+def error_figures(rows: Sequence[dict[str, object]], suffix: str) -> dict[str, float | None]:
+    """Error median and p95 against the σ medians (major and minor axis) of these poses, as
+    ``error_m_median<suffix>``, ...: a calibrated 2-D Gaussian has its median error at 1.18 σ, a
+    1-D one (an ellipse much longer than wide) at 0.67 σ of its major axis."""
+    errors = [float(r["error_m"]) for r in rows]
+    return {f"error_m_median{suffix}": _percentile(errors, 50), f"error_m_p95{suffix}": _percentile(errors, 95),
+            f"sigma_m_median{suffix}": _percentile([float(r["sigma_m"]) for r in rows], 50),
+            f"sigma_minor_m_median{suffix}": _percentile([float(r["sigma_minor_m"]) for r in rows], 50)}  # fmt: skip
+
+
+def calibration(rows: Sequence[dict[str, object]], block: int) -> dict[str, object]:
+    """The share of these poses within the 1, 2, 3 σ ellipse (block-bootstrap intervals), and how many."""
+    shares: dict[str, object] = {f"{k}sigma": _share([float(r["mahalanobis"]) <= k for r in rows], block) for k in SIGMAS}
+    return {**shares, "poses": len(rows)}
 
 
 def index_delays(record: PhaseRecord) -> list[float]:
@@ -549,6 +572,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="block bootstrap block length (default: sqrt of the number of poses)")
     parser.add_argument("--work-dir", type=Path, help="keep the map, the replayed bag and the node logs here")
     parser.add_argument("--json", type=Path, help="write the figures here")
+    parser.add_argument("--plot", type=Path, help="calibration plot (PNG: the error's Mahalanobis distance against "
+                        "chi-square(2)); default beside --json (<name>_calibration.png), else in --work-dir")
     parser.add_argument("--quiet", action="store_true")
 
 
@@ -565,15 +590,18 @@ def _format_m(value: object, unit: str = "m", scale: float = 1.0) -> str:
 
 
 def print_phase(name: str, summary: dict[str, object]) -> None:
-    calibration = summary["calibration"]
     print(f"{name}: {summary['scored']} poses scored of {summary['images_published']} images "
           f"({summary['matches']} matches; block bootstrap, block {summary['block_length']})")  # fmt: skip
     print(f"  R@1                {_format_share(summary['recall_at_1'])}   "
           f"confident {_format_share(summary['confident_share'])}")  # fmt: skip
-    print(f"  error              median {_format_m(summary['error_m_median'])}, p95 {_format_m(summary['error_m_p95'])}"
-          f" (sigma median {_format_m(summary['sigma_m_median'])})")  # fmt: skip
-    sigmas = ", ".join(f"{k}σ {_format_share(calibration[f'{k}sigma'])}" for k in SIGMAS)  # type: ignore[index]
-    print(f"  calibration        {sigmas}   (2-D Gaussian: 39.3 / 86.5 / 98.9 %)")
+    for label, suffix in (("all", ""), ("confident", "_confident")):
+        shares: dict = summary[f"calibration{suffix}"]  # type: ignore[assignment]
+        error, p95, along, across = (_format_m(summary[name + suffix]) for name in (
+            "error_m_median", "error_m_p95", "sigma_m_median", "sigma_minor_m_median"))  # fmt: skip
+        print(f"  {label + ' poses':<18} {shares['poses']}: error median {error}, p95 {p95}; "
+              f"sigma median {along} along, {across} across")  # fmt: skip
+        sigmas = ", ".join(f"{k}σ {_format_share(shares[f'{k}sigma'])}" for k in SIGMAS)
+        print(f"    within           {sigmas}   (2-D Gaussian: 39.3 / 86.5 / 98.9 %)")
     reasons = summary["not_carried_reasons"] or {}
     print(f"  carried            {_format_share(summary['carried'])}" + (f"   not carried: {reasons}" if reasons else ""))
     print(f"  latency            p50 {_format_m(summary['latency_s_p50'], 'ms', 1000)}, "
@@ -617,7 +645,35 @@ def run(args: argparse.Namespace) -> int:
     if "growing_map" in results:
         print_phase("growing map", results["growing_map"])  # type: ignore[arg-type]
     print_phase("full map", results["full_map"])  # type: ignore[arg-type]
+    plot = plot_path(args)
+    if plot is not None:
+        plot.parent.mkdir(parents=True, exist_ok=True)
+        plot_calibration(results, plot)
+        results["calibration_plot"] = str(plot)
+        print(f"calibration plot: {plot}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(results, indent=2, default=str) + "\n")
     return 0
+
+
+def plot_path(args: argparse.Namespace) -> Path | None:
+    """Where the calibration plot goes: ``--plot``, else beside ``--json``, else in ``--work-dir``."""
+    if args.plot is not None:
+        return args.plot
+    if args.json is not None:
+        return args.json.with_name(f"{args.json.stem}_calibration.png")
+    return args.work_dir / "calibration.png" if args.work_dir is not None else None
+
+
+def plot_calibration(results: dict[str, object], path: Path) -> None:
+    """The Mahalanobis distances of each phase's confident and of all its poses against chi-square(2)."""
+    from dmc_mapping.evaluation.plots import calibration_cdf
+
+    curves: dict[str, list[float]] = {}
+    for phase, label in (("growing_map", "growing map"), ("full_map", "full map")):
+        rows = results.get(phase, {}).get("poses", [])  # type: ignore[union-attr]
+        curves[f"{label}, confident"] = [float(r["mahalanobis"]) for r in rows if r["confident"]]
+        curves[f"{label}, all"] = [float(r["mahalanobis"]) for r in rows]
+    calibration_cdf(curves, path, f"{Path(str(results['map_bag'])).name} -> {Path(str(results['query_bag'])).name}: "
+                    "position covariance calibration")  # fmt: skip

@@ -123,3 +123,30 @@ def thumbnail_strip(images: Sequence[np.ndarray], path: Path, height: int = 72, 
     strip = np.concatenate(tiles[:-1], axis=1)
     if not cv2.imwrite(str(path), cv2.cvtColor(strip, cv2.COLOR_RGB2BGR)):
         raise OSError(f"cannot write {path}")
+
+
+def calibration_cdf(distances: Mapping[str, Sequence[float]], path: Path, title: str) -> None:
+    """Calibration of a 2-D position covariance: per set of poses, the share whose Mahalanobis
+    distance (the error in σ of its published ellipse) lies within d, against what a calibrated
+    2-D Gaussian gives (d² is chi-square with 2 degrees of freedom: 1 - exp(-d²/2)). A curve above
+    the reference is a covariance too wide for its error, below it too narrow."""
+    figure = _figure(6.4, 4.4)
+    axes = figure.subplots()
+    grid = np.linspace(0.0, 5.0, 501)
+    axes.plot(grid, 100.0 * (1.0 - np.exp(-0.5 * grid**2)), color="black", linestyle="--", label="chi-square(2)")
+    for label, values in distances.items():
+        ordered = np.sort(np.asarray(values, dtype=float))  # an infinite distance is never within
+        if ordered.size == 0:
+            continue
+        share = 100.0 * np.searchsorted(ordered, grid, side="right") / ordered.size
+        axes.plot(grid, share, label=f"{label} ({ordered.size})")
+    for k in (1, 2, 3):
+        axes.axvline(k, color="0.7", linewidth=0.8)
+    axes.set_xlabel("Mahalanobis distance of the error (σ)")
+    axes.set_ylabel("poses within it (%)")
+    axes.set_xlim(0.0, 5.0)
+    axes.set_ylim(0.0, 101.0)
+    axes.set_title(title)
+    axes.grid(alpha=0.3)
+    axes.legend(fontsize="small", loc="lower right")
+    figure.savefig(path)
