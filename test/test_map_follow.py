@@ -1,19 +1,28 @@
-"""Unit tests of dmc_mapping.core.map_follow (a map store followed while another writer grows it)
-and of the keyframe values every map source refuses (core.descriptor_index.keyframe_refusal)."""
+"""Unit tests of dmc_mapping.core.map_follow (a map store followed while another writer grows it: a
+file polled, a map on the session's PostgreSQL server followed by its notifications) and of the
+keyframe values every map source refuses (core.descriptor_index.keyframe_refusal)."""
 
 from __future__ import annotations
 
+import json
 import math
 import os
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers_postgres import commit_unannounced, drop_followers
 
 from dmc_mapping.core.descriptor_index import MAX_COORDINATE_M, keyframe_refusal, load_map_descriptors
-from dmc_mapping.core.map_follow import Change, MapStoreFollower
+from dmc_mapping.core.map_follow import Change, FollowLatency, MapStoreFollower, ServerMapFollower, follower_for
 from dmc_mapping.core.place_descriptors import PatchNormDescriber
-from dmc_mapping.core.visual_map import Keyframe, VisualMap
+from dmc_mapping.core.postgres_map import _INSERT, CHANNEL
+from dmc_mapping.core.visual_map import Keyframe, VisualMap, _keyframe_row, open_map
+
+#: bounds on a hang, never assertions about speed
+WAIT_S = 30.0
 
 
 def keyframe(i: int, path_position: float | None = None) -> Keyframe:
@@ -131,17 +140,122 @@ def test_a_map_without_path_positions_chains_followed_keyframes_on_from_the_last
     assert rows.ids.tolist() == [3, 4] and rows.path_positions.tolist() == [103.0, 106.0]
 
 
-def test_a_map_on_a_store_server_is_followed_the_same_way(map_url: str) -> None:
-    from dmc_mapping.core.visual_map import open_map
+class Heard:
+    """A follower's wait, bounded: the wake event is set after WAIT_S, so a commit never heard fails the
+    test instead of hanging it (no assertion on how soon)."""
 
+    def __init__(self, follower) -> None:
+        self.follower = follower
+
+    def poll(self):
+        wake = threading.Event()
+        timer = threading.Timer(WAIT_S, wake.set)
+        timer.start()
+        try:
+            self.follower.wait(WAIT_S, wake)
+        finally:
+            timer.cancel()
+        return self.follower.poll()
+
+
+def test_a_server_map_is_followed_by_its_notifications(map_url: str) -> None:
     with open_map(map_url, "append") as store:
         for i in range(4):
             store.append(keyframe(i))
-    follower = MapStoreFollower(map_url, PatchNormDescriber())
-    assert follower.poll().change is Change.LOADED
+    follower = follower_for(map_url, PatchNormDescriber())
+    assert isinstance(follower, ServerMapFollower)
+    heard = Heard(follower)
+    try:
+        assert follower.poll().change is Change.LOADED
+        with open_map(map_url, "append") as store:
+            before = time.time()
+            new = store.append(keyframe(4))  # ids come from the server's one sequence: another test's are taken
+        grown = heard.poll()
+        assert grown.change is Change.APPENDED and grown.rows.ids.tolist() == [new]
+        assert grown.rows.path_positions.tolist() == [12.0]
+        assert before <= grown.committed_at[0] <= time.time()  # the writer's clock at its commit
+        with open_map(map_url, "append") as store:
+            store.clear()
+        reset = heard.poll()
+        assert reset.change is Change.LOADED and len(reset.rows) == 0 and "reset" in reset.message
+    finally:
+        follower.close()
+
+
+def test_a_lower_id_committed_after_a_higher_one_is_followed(map_url: str) -> None:
+    """Concurrent writers commit their ids out of order: "after the last id seen" would miss this one."""
+    import psycopg
+
+    from dmc_mapping.core.postgres_map import StoreUrl
+
+    open_map(map_url, "append").close()
+    follower = follower_for(map_url, PatchNormDescriber())
+    heard = Heard(follower)
+    slow = psycopg.connect(StoreUrl.parse(map_url).conninfo, autocommit=True)
+    try:
+        assert follower.poll().change is Change.LOADED
+        with slow.transaction():  # a writer that took its id first and commits last
+            (low,) = slow.execute("SELECT nextval('dmc_keyframe_ids')").fetchone()
+            with open_map(map_url, "append") as fast:
+                high = fast.append(keyframe(1))
+            assert heard.poll().rows.ids.tolist() == [high]
+            row = _keyframe_row(keyframe(0), "png")
+            slow.execute(_INSERT, (StoreUrl.parse(map_url).map_name, low, *row))
+            slow.execute("SELECT pg_notify(%s, %s)", (CHANNEL, json.dumps({"map": StoreUrl.parse(map_url).map_name,
+                                                                          "id": low, "t": time.time()})))
+        assert low < high and heard.poll().rows.ids.tolist() == [low]
+    finally:
+        slow.close()
+        follower.close()
+
+
+def test_after_a_dropped_connection_the_follower_finds_what_it_did_not_hear(map_url: str) -> None:
     with open_map(map_url, "append") as store:
-        store.append(keyframe(4))
-    assert follower.poll().rows.ids.tolist() == [5]
-    with open_map(map_url, "append") as store:
-        store.clear()
-    assert "reset" in follower.poll().message
+        store.append(keyframe(0))
+    follower = follower_for(map_url, PatchNormDescriber())
+    heard = Heard(follower)
+    try:
+        assert follower.poll().change is Change.LOADED
+        unheard = commit_unannounced(map_url, keyframe(1))
+        assert drop_followers(map_url) >= 1
+        update = heard.poll()  # the reconnect's resync compares the map's ids with those looked at
+        assert update.change is Change.APPENDED and update.rows.ids.tolist() == [unheard]
+        assert math.isnan(update.committed_at[0]) and update.reconnects == 1  # found, not heard: no latency
+        with open_map(map_url, "append") as store:  # a reset the follower does not hear
+            import psycopg
+
+            with psycopg.connect(store.url.conninfo, autocommit=True) as conn:
+                conn.execute("DELETE FROM dmc_keyframes WHERE map = %s", (store.map_name,))
+        drop_followers(map_url)
+        reset = heard.poll()
+        assert reset.change is Change.LOADED and "reset" in reset.message and len(reset.rows) == 0
+    finally:
+        follower.close()
+
+
+def test_a_refusing_server_fails_the_look_in_one_line(postgres_server) -> None:
+    url = postgres_server.url("hall", database="no_such_database").replace("postgres@", "postgres:secret@")
+    follower = follower_for(url, PatchNormDescriber())
+    update = follower.poll()
+    assert update.change is Change.FAILED and "\n" not in update.message
+    assert "no_such_database" in update.message and "secret" not in update.message
+    missing = follower_for(postgres_server.url("no_such_map"), PatchNormDescriber())
+    try:
+        update = missing.poll()
+        assert update.change is Change.FAILED and "no_such_map" in update.message
+    finally:
+        missing.close()
+
+
+def test_follow_latency_figures_are_percentiles_of_the_last_keyframes() -> None:
+    latency = FollowLatency(window=100)
+    samples = np.random.default_rng(0).exponential(0.02, 150)
+    latency.record([math.nan, *samples[:50]])  # a commit time not heard is no sample
+    latency.record(samples[50:])
+    kept = samples[-100:]
+    figures = latency.figures()
+    assert len(latency) == 100
+    assert figures["p50"] == pytest.approx(1000 * np.percentile(kept, 50))
+    assert figures["p95"] == pytest.approx(1000 * np.percentile(kept, 95))
+    assert figures["max"] == pytest.approx(1000 * kept.max())
+    assert FollowLatency().figures() == {}

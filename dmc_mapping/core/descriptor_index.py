@@ -13,6 +13,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dmc_mapping.core.place_descriptors import Describer, Metric, PcaProjection, distances, l2_normalise
+from dmc_mapping.core.visual_map import MapUnavailableError
 
 #: faiss index kinds for global search: exhaustive float, or 8-bit scalar-quantised codes
 FAISS_INDEXES = ("flat", "sq8")
@@ -295,6 +296,8 @@ def load_map_descriptors(
                 try:
                     images.append(visual_map.get(keyframe_id).image)
                     batch_ids.append(keyframe_id)
+                except MapUnavailableError:
+                    raise  # the store's server is unreachable: the whole load fails (and is repeated), none left out
                 except (KeyError, RuntimeError) as exc:  # MapStoreError: corrupt image; KeyError: removed meanwhile
                     result.skipped.append(f"keyframe {keyframe_id}: {exc}")
             if images:

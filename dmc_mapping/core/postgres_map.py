@@ -70,6 +70,8 @@ _PAGE = 64
 #: back-off between reconnection attempts: first delay, factor, longest delay
 BACKOFF_FIRST_S, BACKOFF_FACTOR, BACKOFF_MAX_S = 0.05, 2.0, 2.0
 _CONNECT_TIMEOUT_S = 5
+#: application_name of the connections (pg_stat_activity tells a store's from a follower's) unless the URL sets one
+APPLICATION_NAME, FOLLOWER_APPLICATION_NAME = "dmc_mapping", "dmc_mapping follower"
 
 MIGRATIONS: dict[int, str] = {
     0: """
@@ -147,10 +149,7 @@ class StoreUrl:
     @classmethod
     def parse(cls, url: str) -> StoreUrl:
         parts = urlsplit(url)
-        netloc = parts.netloc
-        if parts.password is not None:
-            netloc = netloc.replace(f":{parts.password}@", ":***@", 1)
-        display = urlunsplit(parts._replace(netloc=netloc))
+        display = display_url(url)
         query = parse_qsl(parts.query, keep_blank_values=True)
         names = [value for key, value in query if key == "map"]
         if len(names) != 1 or not _MAP_NAME.fullmatch(names[0]):
@@ -159,6 +158,14 @@ class StoreUrl:
         if not any(key == "connect_timeout" for key, _ in rest):
             rest.append(("connect_timeout", str(_CONNECT_TIMEOUT_S)))
         return cls(urlunsplit(parts._replace(query=urlencode(rest))), names[0], display)
+
+
+def display_url(url: str) -> str:
+    """The URL with its password left out, for messages and /diagnostics."""
+    parts = urlsplit(url)
+    if parts.password is None:
+        return url
+    return urlunsplit(parts._replace(netloc=parts.netloc.replace(f":{parts.password}@", ":***@", 1)))
 
 
 def _one_line(exc: BaseException) -> str:
@@ -215,10 +222,11 @@ class PostgresMap(MapStore):
         return cls(parsed, conn, mode != "read", image_format, busy_timeout_s)
 
     @staticmethod
-    def _connect(url: StoreUrl) -> Any:
+    def _connect(url: StoreUrl, application_name: str = APPLICATION_NAME) -> Any:
         psycopg = _psycopg()
+        named = {} if "application_name=" in url.conninfo else {"application_name": application_name}
         try:
-            return psycopg.connect(url.conninfo, autocommit=True)
+            return psycopg.connect(url.conninfo, autocommit=True, **named)
         except psycopg.Error as exc:
             raise MapStoreError(f"{url.display}: cannot connect ({_one_line(exc)})") from exc
 
@@ -389,17 +397,20 @@ class PostgresMap(MapStore):
                 image = row[len(ROW_COLUMNS)] if with_images else None
                 yield keyframe_from_row(row, image, descriptors.get(row[0], {}), self.location)
 
-    def get_many(self, ids: Iterable[int]) -> list[Keyframe]:
-        """The keyframes of these ids that exist (with images), id order: what a follower fetches."""
+    def get_many(self, ids: Iterable[int], with_images: bool = True) -> list[Keyframe]:
+        """The keyframes of these ids that exist, id order: what a follower fetches. Without images,
+        ``image`` is an empty (0, 0) array (``get`` one when its descriptor has to be computed)."""
         wanted = sorted({int(i) for i in ids})
+        columns = f"{_COLUMNS}, image" if with_images else _COLUMNS
 
         def fetch(conn: Any) -> tuple[list, dict]:
-            rows = conn.execute(f"SELECT {_COLUMNS}, image FROM dmc_keyframes WHERE map = %s AND id = ANY(%s) "
+            rows = conn.execute(f"SELECT {columns} FROM dmc_keyframes WHERE map = %s AND id = ANY(%s) "
                                 "ORDER BY id", (self.map_name, wanted)).fetchall()  # fmt: skip
             return rows, self._descriptors_of(conn, wanted)
 
         rows, descriptors = self._run("read", fetch)
-        return [keyframe_from_row(row, row[-1], descriptors.get(row[0], {}), self.location) for row in rows]
+        return [keyframe_from_row(row, row[-1] if with_images else None, descriptors.get(row[0], {}), self.location)
+                for row in rows]  # fmt: skip
 
     def keyframe_ids(self) -> np.ndarray:
         rows = self._fetch("SELECT id FROM dmc_keyframes WHERE map = %s ORDER BY id", (self.map_name,))
@@ -572,7 +583,7 @@ class MapFollower:
         self._listen()
 
     def _listen(self) -> None:
-        self._conn = PostgresMap._connect(self.url)
+        self._conn = PostgresMap._connect(self.url, FOLLOWER_APPLICATION_NAME)
         self._conn.execute(f"LISTEN {CHANNEL}")
 
     def wait(self, timeout_s: float) -> MapChanges:
