@@ -1,9 +1,10 @@
 """Two robots, one map frame: robot 1 maps the first two thirds of the sample route into a PostgreSQL
 map; robot 2 maps the last two thirds of another traversal of it with odometry from another origin
-(a known rigid transform), localizing against a copy of the map pulled from the server. Its mapper
-holds its keyframes until the localizer's map->odom agrees, then writes them in the map's frame:
-keyframes of the same place from both robots end up within 2 m of each other. Real nodes, real DDS,
-a real server; the figures are printed (pytest -s)."""
+(a known rigid transform), its localizer on the server map itself (following it: robot 2's own
+keyframes join its index as they commit). Its mapper holds its keyframes until the localizer's
+map->odom agrees, then writes them in the map's frame: keyframes of the same place from both robots
+end up within 2 m of each other. Real nodes, real DDS, a real server; the figures are printed
+(pytest -s)."""
 
 from __future__ import annotations
 
@@ -37,6 +38,10 @@ ODOM_ORIGIN = RigidTransform((40.0, -25.0, 0.0), (0.0, 0.0, math.sin(0.25), math
 FIRST, SECOND = range(0, 100), range(50, 150)  # frame indices of each robot's part: 50 frames overlap
 #: seconds between robot 2's frames: time for its localizer to match each one
 PERIOD_S = 0.3
+#: robot 2's descriptor: patchnorm 64x32-8 without CLAHE. With the localizer's default (64x32-16, CLAHE)
+#: this route's same-place pairs end up to 2.62 m apart: its confident matches stop earlier, and the
+#: map frame renewed from the last ones is 0.03 rad off, which robot 2's later keyframes carry (docs/fleet.md)
+DESCRIPTOR = {"patchnorm_patch": 8, "patchnorm_clahe": False}
 
 
 def traversal(bag: Path) -> list[tuple[int, np.ndarray, PoseSample]]:
@@ -92,7 +97,7 @@ def wait_for(condition, what: str) -> None:
         time.sleep(0.05)
 
 
-def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_url: str, tmp_path: Path) -> None:
+def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_url: str) -> None:
     first = traversal(repo_root / "bags" / "traversal_0")
     second = traversal(repo_root / "bags" / "traversal_1")
     mapping = {"map_path": map_url, "strategy": "distance", "distance_interval": 1.0, "dist_max": 0.0,
@@ -102,13 +107,11 @@ def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_u
         ros.add_node(DmcMapperNode, mapping, namespace="/robot1")
         wait_for(lambda: robot1.images.get_subscription_count() > 0, "robot 1's mapper")
         robot1.drive([first[i] for i in FIRST])
-    copy = tmp_path / "robot1.db"
     with open_map(map_url) as store:
-        store.backup_to(copy)  # robot 2 localizes against its local copy of the map
         robot1_ids = set(store.keyframe_ids().tolist())
     with RosHarness("fleet_two_robots") as ros:
         robot2 = Robot(ros, "/robot2")
-        ros.add_node(LocalizerNode, {"map_path": str(copy), "publish_tf": False}, namespace="/robot2")
+        ros.add_node(LocalizerNode, {"map_path": map_url, "publish_tf": False, **DESCRIPTOR}, namespace="/robot2")
         mapper = ros.add_node(DmcMapperNode, mapping, namespace="/robot2")
         wait_for(lambda: robot2.images.get_subscription_count() >= 2, "robot 2's mapper and localizer")
         robot2.drive([second[i] for i in SECOND], ODOM_ORIGIN, PERIOD_S)

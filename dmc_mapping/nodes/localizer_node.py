@@ -1,9 +1,9 @@
 """localizer_node: matches live camera frames against the visual map, which it follows as it grows.
 
 The map comes from the mapper (``map_source``): ``file`` follows the map store at ``map_path`` (the
-file the mapper writes, or a map store server's URL; new keyframes are indexed within
-``map_poll_s``, a replaced file or a ``~/reset`` is noticed and the map reloaded; ``~/reload_map``
-reloads at once); ``topics`` follows
+file the mapper writes: new keyframes are indexed within ``map_poll_s``; or a map store server's
+URL, followed by its commit notifications; a replaced file or a ``~/reset`` is noticed and the map
+reloaded; ``~/reload_map`` reloads at once); ``topics`` follows
 the mapper's latched ``visual_map/keyframes`` + ``visual_map/keyframe_info`` (and
 ``visual_map/path``, which tells a reset); ``auto`` (default) takes the file when ``map_path``
 exists at start-up (``dmc-mapping run``, the launch file: one map for both nodes) and the topics
@@ -68,7 +68,7 @@ from dmc_mapping.core.localization import (
     frontier_refusal,
     min_confident_keyframes,
 )
-from dmc_mapping.core.map_follow import Change, MapStoreFollower
+from dmc_mapping.core.map_follow import Change, FollowLatency, MapStoreFollower, follower_for
 from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.place_descriptors import (
     LOCALIZATION_PATCHNORM,
@@ -78,6 +78,7 @@ from dmc_mapping.core.place_descriptors import (
     PcaProjection,
 )
 from dmc_mapping.core.pose_estimate import PoseEstimate, UncertaintyParams, estimate_pose
+from dmc_mapping.core.postgres_map import display_url
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import is_store_url, map_location
 from dmc_mapping.models.backbone_spec import BACKBONE_NAMES, DEFAULT_BACKBONE, TORCHVISION_PREFIX
@@ -181,7 +182,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               "looked at every map_poll_s), topics (the mapper's visual_map/keyframes + keyframe_info), auto (file "
               "when map_path exists at start-up, else topics).", choices=MAP_SOURCES, read_only=True),
     ParamSpec("map_poll_s", 0.5, "map_source file: seconds between looks at map_path for new keyframes, a "
-              "replaced or reset map, or a missing map appearing.", min=0.05, max=3600.0),
+              "replaced or reset map, or a missing map appearing (a server map is followed by its commit "
+              "notifications: only looked at again this often while it cannot be read).", min=0.05, max=3600.0),
     ParamSpec("keyframe_history", 1000, "map_source topics: transient-local depth asked of the keyframe topics "
               "(the mapper keeps keyframe_history of them for late joiners).", min=1, max=100000, read_only=True),
     ParamSpec("store_descriptors", True, "Write descriptors computed when a map file is loaded whole back into "
@@ -354,6 +356,7 @@ class LocalizerNode(Node):
         )
         self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map)
         self._follower: MapStoreFollower | None = None
+        self._follow_latency = FollowLatency()
         self._follow_thread: threading.Thread | None = None
         self._live_keyframes: LiveKeyframes | None = None
         self._path_input = None
@@ -372,7 +375,7 @@ class LocalizerNode(Node):
             self._follow_thread = threading.Thread(target=self._follow, name=f"{self.get_name()}-map", daemon=True)
             self._follow_file_once()  # the map is there when the constructor returns, if it exists
             self._follow_thread.start()
-            source = f"the map file {values['map_path']}"
+            source = f"the map {display_url(str(values['map_path']))}"
         self._odom_input = SensorSubscription(self, Odometry, str(values["odom_topic"]), self._on_odometry, IMAGE_DEPTH)
         self._image_input = create_image_subscription(
             self, str(values["image_topic"]), str(values["image_transport"]), self._on_image, self._stats,
@@ -400,7 +403,8 @@ class LocalizerNode(Node):
             return source
         path = map_location(str(values["map_path"]))
         chosen = "file" if is_store_url(path) or Path(path).exists() else "topics"
-        why = f"{path} exists" if chosen == "file" else f"{path} does not exist: following the mapper's topics"
+        where = display_url(str(path))
+        why = f"{where} exists" if chosen == "file" else f"{where} does not exist: following the mapper's topics"
         self.get_logger().info(f"map_source auto: {chosen} ({why})")
         return chosen
 
@@ -413,6 +417,8 @@ class LocalizerNode(Node):
         self._worker.stop()
         if self._follow_thread is not None:
             self._follow_thread.join(10.0)
+        if self._follower is not None:
+            self._follower.close()
         if self._live_keyframes is not None:
             self._live_keyframes.destroy()
         with self._state_lock:
@@ -490,19 +496,21 @@ class LocalizerNode(Node):
         return float(effective_values(self._params.values, defaults)[0]["map_poll_s"])  # type: ignore[arg-type]
 
     def _follow(self) -> None:
-        """The follower thread: look at the map file every map_poll_s (at once when asked to)."""
+        """The follower thread: look at the map file every map_poll_s, at a server map when a commit is
+        heard (at once when asked to)."""
         while not self._stopping.is_set():
-            self._look_now.wait(self._poll_s())
-            self._look_now.clear()
+            follower = self._follower
+            if follower is None:
+                self._look_now.wait(self._poll_s())
+                self._look_now.clear()
+            else:
+                follower.wait(self._poll_s(), self._look_now)
             if not self._stopping.is_set():
                 self._follow_file_once()
 
     def _follow_file_once(self) -> None:
-        if self._load_lock.acquire(blocking=False):  # a reload already running looks at the file itself
-            try:
-                self._follow_locked()
-            finally:
-                self._load_lock.release()
+        with self._load_lock:  # after a reload running now: what a server map's follower heard meanwhile waits
+            self._follow_locked()
 
     def _load_map(self, wait: bool = False) -> tuple[bool, str]:
         """(success, message) of loading ``map_path`` whole; the previous map stays in use on failure.
@@ -528,22 +536,33 @@ class LocalizerNode(Node):
             return self._map_unavailable(f"no {values['descriptor']} descriptor (see the error above)")
         path = map_location(str(values["map_path"]))
         follower = self._follower
-        if follower is None or follower.path != path or follower.describer is not describer:
-            follower = self._follower = MapStoreFollower(path, describer, bool(values["store_descriptors"]))
+        if follower is None or follower.path != path:
+            if follower is not None:
+                follower.close()
+            follower = self._follower = follower_for(path, describer, bool(values["store_descriptors"]))
+        elif follower.describer is not describer:
+            follower.describer = describer
+            follower.forget()
         follower.store_descriptors = bool(values["store_descriptors"])
         update = follower.poll()
+        if update.reconnects:
+            self._stats.count("store_reconnects", update.reconnects)
+        where = follower.location  # a server's URL without its password
         if update.change in (Change.MISSING, Change.FAILED):
             return self._map_unavailable(update.message)
         if update.change is Change.NONE:
-            return True, f"map {path}: no new keyframes"
+            return True, f"map {where}: no new keyframes"
         rows = update.rows
         assert rows is not None
         for reason in rows.skipped:
             self._stats.count("map_keyframes_refused")
-            self.get_logger().warning(f"map {path}: left out {reason}")
+            self.get_logger().warning(f"map {where}: left out {reason}")
         if update.change is Change.APPENDED:
-            return self._append_rows(rows, describer, path)
-        ok, message = self._install_rows(rows, describer, path, update.message)
+            appended = self._append_rows(rows, describer, where)
+            if appended[0] and update.committed_at is not None:
+                self._record_follow_latency(time.time() - update.committed_at)
+            return appended
+        ok, message = self._install_rows(rows, describer, where, update.message)
         if ok:
             self.get_logger().info(message)
         else:
@@ -600,6 +619,13 @@ class LocalizerNode(Node):
         self._stats.set("map_keyframes", size)
         self._stats.count("map_keyframes_followed", len(rows))
         return True, f"map {path}: {len(rows)} new keyframes ({size} in all)"
+
+    def _record_follow_latency(self, seconds: np.ndarray) -> None:
+        """A server map's keyframes: commit to in the index, on /diagnostics (map_follow_latency_ms_*)."""
+        self._follow_latency.record(seconds.tolist())
+        for name, value in self._follow_latency.figures().items():
+            self._stats.set(f"map_follow_latency_ms_{name}", round(value, 1))
+        self._stats.set("map_follow_latency_keyframes", len(self._follow_latency))
 
     def _install(self, describer, index: DescriptorIndex, orientations, stamps, pca, source: str) -> None:
         localizer = Localizer(index, SEARCH.build(self._params.values))
