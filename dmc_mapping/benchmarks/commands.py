@@ -23,7 +23,7 @@ BENCHMARKS = {
     "pipeline": ("dmc_mapping.benchmarks.end_to_end", "all stages and the four nodes as a whole"),
     "soak": ("dmc_mapping.benchmarks.soak", "a live raw stream into the four nodes for minutes: loss, RSS, latency"),
     "transport": ("dmc_mapping.benchmarks.transport", "best-effort camera frames between processes, per Fast DDS profile"),
-    "fleet": ("dmc_mapping.benchmarks.fleet", "N mappers into one PostgreSQL map, followers, a SIGKILL and a crash"),
+    "fleet": ("dmc_mapping.benchmarks.fleet", "N mappers into one PostgreSQL map, localizers following, a SIGKILL, a crash"),
 }
 #: run only when named: they take minutes
 ON_REQUEST = frozenset({"soak", "transport", "fleet"})

@@ -1,16 +1,19 @@
-"""``dmc-mapping bench fleet``: N mappers writing one map on one PostgreSQL server, followers reading it live.
+"""``dmc-mapping bench fleet``: N mappers writing one map on one PostgreSQL server, localizers following it live.
 
 N ``dmc_mapper_node`` processes in the namespaces ``/robot1`` .. ``/robotN`` (strategy ``distance``,
 every frame a keyframe: ``--rate`` keyframes per second each) are fed at real rate (wall-clock
-stamps) with frames of a sample traversal and odometry of their own. Follower processes
-(``core.postgres_map.MapFollower``: LISTEN/NOTIFY, each new keyframe fetched with its image and
-descriptors as a localizer's index takes it) measure the follow latency: commit (the writer's wall
-clock in the notification) to fetched. Mid-run one mapper is killed with SIGKILL and started again
-(a new session), and the server is crashed (``pg_ctl stop -m immediate``) and restarted.
+stamps) with frames of a sample traversal and odometry of their own. ``localizer_node`` processes
+in the same namespaces (``--localizers``, default one per robot) follow the map by the server's
+notifications, as a fleet's robots do; they are given no camera frames, so what they do is follow.
+Each reports on /diagnostics the follow latency of the keyframes it indexed (commit, the writer's
+wall clock in the notification, to in its index, its own wall clock: one machine here) as p50/p95/max
+over the run, and its index size. Mid-run one mapper is killed with SIGKILL and started again (a
+new session), and the server is crashed (``pg_ctl stop -m immediate``) and restarted.
 
 Reported: keyframes committed per second (all robots, and per robot), keyframes acknowledged
 (``visual_map/decisions`` accepted with an id: published only after the commit) against stored
-(the server's rows of each robot): acknowledged and not stored must be 0; follow latency p50/p95;
+(the server's rows of each robot): acknowledged and not stored must be 0; each localizer's follow
+latency p50/p95/max, reconnects and whether its index holds every stored keyframe at the end;
 each mapper's store reconnects. The machine's own server binaries run the server unless ``--url``
 names one (a server you run; it is not restarted then).
 """
@@ -35,6 +38,8 @@ import numpy as np
 
 DEFAULT_BAG = Path("bags/traversal_0")
 STARTUP_TIMEOUT_S = 120.0
+#: after the run: how long the localizers get to index the last keyframes (a bound on a hang)
+CATCH_UP_TIMEOUT_S = 60.0
 #: metres each robot's odometry moves per frame: past dist_max, so every frame is a keyframe
 STEP_M = 0.5
 
@@ -44,7 +49,7 @@ class FleetSettings:
     robots: int = 4
     seconds: float = 60.0
     rate_hz: float = 10.0
-    followers: int = 2
+    localizers: int | None = None  # localizer processes in /robot1../robotK (None: one per robot)
     width: int = 160
     height: int = 120
     frames_bag: Path = DEFAULT_BAG
@@ -52,9 +57,15 @@ class FleetSettings:
     server_restart: bool = True  # crash and restart the server mid-run (own server only)
     url: str | None = None
 
+    @property
+    def localizer_count(self) -> int:
+        return self.robots if self.localizers is None else self.localizers
+
     def validate(self) -> None:
-        if self.robots < 1 or self.followers < 0 or not self.seconds > 0 or not self.rate_hz > 0:
-            raise ValueError("--robots must be at least 1, --followers at least 0, --seconds and --rate positive")
+        if self.robots < 1 or not self.seconds > 0 or not self.rate_hz > 0:
+            raise ValueError("--robots must be at least 1, --seconds and --rate positive")
+        if not 0 <= self.localizer_count <= self.robots:
+            raise ValueError("--localizers must be between 0 and --robots (one per robot's namespace)")
         if self.width < 8 or self.height < 8:
             raise ValueError("--size must be at least 8x8")
 
@@ -66,16 +77,24 @@ class Acknowledged:
     ids: dict[str, set[int]] = field(default_factory=lambda: defaultdict(set))
     decisions: dict[str, int] = field(default_factory=lambda: defaultdict(int))
     reconnects: dict[str, int] = field(default_factory=lambda: defaultdict(int))  # the mappers' store_reconnects
+    localizers: dict[str, dict[str, str]] = field(default_factory=dict)  # each localizer's latest /diagnostics
     lock: threading.Lock = field(default_factory=threading.Lock)
 
     def on_diagnostics(self, msg: Any) -> None:
-        """A mapper's /diagnostics: its store reconnects (a restarted mapper counts from 0 again)."""
+        """A mapper's /diagnostics: its store reconnects (a restarted mapper counts from 0 again); a
+        localizer's: its latest values (index size, follow latency, reconnects)."""
         for status in msg.status:
             robot = status.name.rsplit("/", 1)[0]
             values = {kv.key: kv.value for kv in status.values}
-            if status.name.endswith("dmc_mapper_node") and "store_reconnects" in values:
-                with self.lock:
+            with self.lock:
+                if status.name.endswith("dmc_mapper_node") and "store_reconnects" in values:
                     self.reconnects[robot] = max(self.reconnects[robot], int(values["store_reconnects"]))
+                elif status.name.endswith("localizer_node"):
+                    self.localizers[robot] = values
+
+    def localizer(self, robot: str) -> dict[str, str]:
+        with self.lock:
+            return dict(self.localizers.get(robot, {}))
 
     def on_decision(self, robot: str, msg: Any) -> None:
         values = {kv.key: kv.value for status in msg.status for kv in status.values}
@@ -132,39 +151,21 @@ def stop(process: subprocess.Popen, sig: int = signal.SIGINT) -> None:
         process.wait()
 
 
-# --- the follower process ------------------------------------------------------------------------
+def localizer_command(robot: str, url: str) -> list[str]:
+    """A localizer following the server map in the robot's namespace; its camera topic has no publisher."""
+    parameters = {"map_path": url, "map_source": "file", "publish_tf": False, "image_topic": "follow_only/image_raw"}
+    arguments = [f"{key}:={value}" for key, value in parameters.items()]
+    return [sys.executable, "-m", "dmc_mapping.nodes.localizer_node", "--ros-args", "-r", f"__ns:={robot}",
+            *[part for argument in arguments for part in ("-p", argument)]]  # fmt: skip
 
 
-def follow(url: str, seconds: float) -> dict[str, Any]:
-    """Follow the map for ``seconds``: latency (s) of each keyframe from its commit to fetched here."""
-    from dmc_mapping.core.postgres_map import PostgresMap
-    from dmc_mapping.core.visual_map import MapStoreError
-
-    store = PostgresMap.open(url, "read", busy_timeout_s=30.0)
-    follower = store.follow()
-    print("listening", flush=True)
-    latencies: list[float] = []
-    known = set(store.keyframe_ids().tolist())
-    resyncs = 0
-    deadline = time.monotonic() + seconds
-    while time.monotonic() < deadline:
-        changes = follower.wait(0.5)
-        try:
-            if changes.resync:  # reconnected: what was committed meanwhile, by the id list
-                resyncs += 1
-                missing = set(store.keyframe_ids().tolist()) - known
-                known |= {kf.id for kf in store.get_many(missing)}
-            new = [(i, t) for i, t in zip(changes.ids, changes.sent_at, strict=True) if i not in known]
-            if new:
-                fetched = store.get_many([i for i, _ in new])
-                now = time.time()
-                known |= {kf.id for kf in fetched}
-                latencies += [now - t for i, t in new if t > 0 and i in known]
-        except MapStoreError:
-            continue  # the server is restarting: the next wait reconnects and resyncs
-    follower.close()
-    store.close()
-    return {"latencies_s": latencies, "known": len(known), "resyncs": resyncs, "reconnects": follower.reconnects}
+def wait_until(condition, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.1)
+    return True
 
 
 # --- the run -------------------------------------------------------------------------------------
@@ -183,16 +184,10 @@ def drive(settings: FleetSettings, url: str, workdir: Path, server: Any) -> dict
 
     robots = [f"/robot{k + 1}" for k in range(settings.robots)]
     frames = sample_frames(settings)
-    open_map(url, "append").close()  # the followers start listening on the map before its first keyframe
-    followers = [
-        subprocess.Popen([sys.executable, "-m", "dmc_mapping.benchmarks.fleet", "--follow", url, "--seconds",
-                          str(settings.seconds + 15.0)], stdout=subprocess.PIPE, text=True, start_new_session=True)
-        for _ in range(settings.followers)
-    ]  # fmt: skip
-    for follower in followers:
-        if follower.stdout.readline().strip() != "listening":
-            raise RuntimeError("a follower did not start")
-    mappers = {robot: start(mapper_command(robot, url), workdir / f"{robot[1:]}.log") for robot in robots}
+    open_map(url, "append").close()  # the localizers load the map (empty) before its first keyframe
+    localizers = {robot: start(localizer_command(robot, url), workdir / f"{robot[1:]}_localizer.log")
+                  for robot in robots[: settings.localizer_count]}  # fmt: skip
+    mappers: dict[str, subprocess.Popen] = {}
     acknowledged = Acknowledged()
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -210,6 +205,9 @@ def drive(settings: FleetSettings, url: str, workdir: Path, server: Any) -> dict
     node.create_subscription(DiagnosticArray, "/diagnostics", acknowledged.on_diagnostics, 100)
     events: list[str] = []
     try:
+        if not wait_until(lambda: all("map" in acknowledged.localizer(r) for r in localizers), STARTUP_TIMEOUT_S):
+            raise RuntimeError("the localizers did not load the map in time (see their logs)")
+        mappers.update({robot: start(mapper_command(robot, url), workdir / f"{robot[1:]}.log") for robot in robots})
         deadline = time.monotonic() + STARTUP_TIMEOUT_S
         while any(p.get_subscription_count() == 0 for p in images.values()) and time.monotonic() < deadline:
             time.sleep(0.1)
@@ -250,21 +248,42 @@ def drive(settings: FleetSettings, url: str, workdir: Path, server: Any) -> dict
                 time.sleep(delay)
         run_seconds = time.monotonic() - begin
         time.sleep(3.0)  # the last decisions
-    finally:
         for process in mappers.values():
+            stop(process)
+        with open_map(url) as store:
+            total = len(store)
+        def caught_up() -> bool:
+            return all(int(acknowledged.localizer(r).get("map_keyframes", 0)) >= total for r in localizers)
+
+        if not wait_until(caught_up, CATCH_UP_TIMEOUT_S):
+            events.append(f"after the run: not every localizer indexed the {total} stored keyframes")
+        time.sleep(2.0)  # one more /diagnostics of each, with the figures of the last keyframes
+        followed = {robot: acknowledged.localizer(robot) for robot in localizers}
+    finally:
+        for process in [*mappers.values(), *localizers.values()]:
             stop(process)
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-    follow_results = []
-    for follower in followers:
-        out, _ = follower.communicate(timeout=settings.seconds + 60.0)
-        follow_results.append(json.loads(out.strip().splitlines()[-1]))
-    return figures(settings, url, robots, acknowledged, follow_results, run_seconds, published, events)
+    return figures(settings, url, robots, acknowledged, followed, run_seconds, published, events)
+
+
+def localizer_figures(values: dict[str, str], stored: int) -> dict[str, Any]:
+    """What a localizer's last /diagnostics said about following the map."""
+
+    def number(key: str) -> float | None:
+        return float(values[key]) if key in values else None
+
+    return {"indexed": int(values.get("map_keyframes", 0)), "indexed_all": int(values.get("map_keyframes", 0)) >= stored,
+            "follow_latency_ms_p50": number("map_follow_latency_ms_p50"),
+            "follow_latency_ms_p95": number("map_follow_latency_ms_p95"),
+            "follow_latency_ms_max": number("map_follow_latency_ms_max"),
+            "latency_keyframes": int(values.get("map_follow_latency_keyframes", 0)),
+            "store_reconnects": int(values.get("store_reconnects", 0))}  # fmt: skip
 
 
 def figures(settings: FleetSettings, url: str, robots: list[str], acknowledged: Acknowledged,
-            followed: list[dict[str, Any]], seconds: float, published: int,
+            followed: dict[str, dict[str, str]], seconds: float, published: int,
             events: list[str]) -> dict[str, Any]:  # fmt: skip
     from dmc_mapping.core.visual_map import open_map
 
@@ -272,6 +291,13 @@ def figures(settings: FleetSettings, url: str, robots: list[str], acknowledged: 
         stored: dict[str, set[int]] = defaultdict(set)
         for kf in store.iter_keyframes(with_images=False):
             stored[kf.robot].add(int(kf.id))
+    total = sum(len(s) for s in stored.values())
+    localizers = {robot: localizer_figures(values, total) for robot, values in followed.items()}
+
+    def worst(key: str) -> float | None:
+        found = [f[key] for f in localizers.values() if f[key] is not None]
+        return max(found) if found else None
+
     per_robot = {}
     for robot in robots:
         acked, kept = acknowledged.ids[robot], stored[robot]
@@ -279,7 +305,6 @@ def figures(settings: FleetSettings, url: str, robots: list[str], acknowledged: 
                             "stored_not_acknowledged": len(kept - acked), "decisions": acknowledged.decisions[robot],
                             "keyframes_per_s": len(kept) / seconds,
                             "store_reconnects": acknowledged.reconnects[robot]}  # fmt: skip
-    latencies = np.array([v for f in followed for v in f["latencies_s"]], float)
     return {
         "settings": {**asdict(settings), "frames_bag": str(settings.frames_bag), "url": url},
         "seconds": seconds,
@@ -289,11 +314,11 @@ def figures(settings: FleetSettings, url: str, robots: list[str], acknowledged: 
         "stored": sum(r["stored"] for r in per_robot.values()),
         "lost": sum(r["lost"] for r in per_robot.values()),
         "stored_not_acknowledged": sum(r["stored_not_acknowledged"] for r in per_robot.values()),
-        "follow_latency_s_p50": float(np.percentile(latencies, 50)) if latencies.size else None,
-        "follow_latency_s_p95": float(np.percentile(latencies, 95)) if latencies.size else None,
-        "follow_latency_s_max": float(latencies.max()) if latencies.size else None,
-        "followed_keyframes": int(latencies.size),
-        "follower_resyncs": [f["resyncs"] for f in followed],
+        "follow_latency_ms_p50_worst": worst("follow_latency_ms_p50"),
+        "follow_latency_ms_p95_worst": worst("follow_latency_ms_p95"),
+        "follow_latency_ms_max": worst("follow_latency_ms_max"),
+        "localizers_indexed_all": all(f["indexed_all"] for f in localizers.values()),
+        "localizers": localizers,
         "robots": per_robot,
         "events": events,
     }
@@ -302,7 +327,7 @@ def figures(settings: FleetSettings, url: str, robots: list[str], acknowledged: 
 def print_figures(result: dict[str, Any]) -> None:
     s = result["settings"]
     print(f"fleet: {s['robots']} mappers at {s['rate_hz']:g} keyframes/s each for {result['seconds']:.0f} s, "
-          f"{s['followers']} followers, frames {s['width']}x{s['height']}")  # fmt: skip
+          f"{len(result['localizers'])} localizers following, frames {s['width']}x{s['height']}")  # fmt: skip
     for event in result["events"]:
         print(f"  {event}")
     print(f"keyframes committed per second: {result['keyframes_committed_per_s']:.1f}")
@@ -312,10 +337,17 @@ def print_figures(result: dict[str, Any]) -> None:
         print(f"  {robot}: acknowledged {r['acknowledged']}, stored {r['stored']}, lost {r['lost']}, "
               f"{r['keyframes_per_s']:.1f} keyframes/s, {r['decisions']} decisions, "
               f"{r['store_reconnects']} store reconnects")  # fmt: skip
-    if result["follow_latency_s_p50"] is not None:
-        print(f"follow latency (commit -> fetched by a follower): p50 {1000 * result['follow_latency_s_p50']:.0f} ms, "
-              f"p95 {1000 * result['follow_latency_s_p95']:.0f} ms, max {1000 * result['follow_latency_s_max']:.0f} ms "
-              f"over {result['followed_keyframes']} keyframes")  # fmt: skip
+    stored = result["stored"]
+    for robot, f in result["localizers"].items():
+        latency = ("no latency measured" if f["follow_latency_ms_p50"] is None else
+                   f"follow latency p50 {f['follow_latency_ms_p50']:.0f} ms, p95 {f['follow_latency_ms_p95']:.0f} ms, "
+                   f"max {f['follow_latency_ms_max']:.0f} ms over {f['latency_keyframes']} keyframes")  # fmt: skip
+        print(f"  {robot}/localizer_node: {f['indexed']} of {stored} stored keyframes in its index; {latency}; "
+              f"{f['store_reconnects']} store reconnects")  # fmt: skip
+    if result["follow_latency_ms_p95_worst"] is not None:
+        print(f"follow latency (committed by a mapper -> in a localizer's index), the slowest localizer's: "
+              f"p50 {result['follow_latency_ms_p50_worst']:.0f} ms, p95 {result['follow_latency_ms_p95_worst']:.0f} ms, "
+              f"max {result['follow_latency_ms_max']:.0f} ms")  # fmt: skip
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -323,23 +355,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--robots", type=int, default=d.robots, help="mapper processes (default %(default)s)")
     parser.add_argument("--seconds", type=float, default=d.seconds, help="length of the run (default %(default)s)")
     parser.add_argument("--rate", type=float, default=d.rate_hz, help="frames = keyframes per second per robot")
-    parser.add_argument("--followers", type=int, default=d.followers, help="follower processes (default %(default)s)")
+    parser.add_argument("--localizers", type=int, default=None,
+                        help="localizer processes following the map, in /robot1../robotK (default: one per robot)")
     parser.add_argument("--size", default=f"{d.width}x{d.height}", help="frame size WxH (default %(default)s)")
     parser.add_argument("--bag", type=Path, default=d.frames_bag, help="sample traversal the frames come from")
     parser.add_argument("--url", help="postgresql://...?map=NAME of a server you run (default: a throwaway one)")
     parser.add_argument("--no-kill", action="store_true", help="no SIGKILL of a mapper mid-run")
     parser.add_argument("--no-server-restart", action="store_true", help="no server crash mid-run")
     parser.add_argument("--json", type=Path, help="write the figures here")
-    parser.add_argument("--follow", help=argparse.SUPPRESS)  # a follower process of the run
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.follow:
-        print(json.dumps(follow(args.follow, args.seconds)), flush=True)
-        return 0
     try:
         width, height = (int(v) for v in args.size.lower().split("x"))
-        settings = FleetSettings(robots=args.robots, seconds=args.seconds, rate_hz=args.rate, followers=args.followers,
+        settings = FleetSettings(robots=args.robots, seconds=args.seconds, rate_hz=args.rate, localizers=args.localizers,
                                  width=width, height=height, frames_bag=args.bag, kill=not args.no_kill,
                                  server_restart=not args.no_server_restart, url=args.url)  # fmt: skip
         settings.validate()
@@ -364,7 +393,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2, default=str) + "\n")
-    return 0 if result["lost"] == 0 else 1
+    return 0 if result["lost"] == 0 and result["localizers_indexed_all"] else 1
 
 
 def main() -> int:
