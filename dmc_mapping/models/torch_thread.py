@@ -18,17 +18,20 @@ Ctrl+C during a long computation (training) ends the process instead of waiting 
 
 from __future__ import annotations
 
+import atexit
 import functools
 import queue
 import threading
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, wait
 from typing import Any, ParamSpec, TypeVar
 
 P = ParamSpec("P")
 R = TypeVar("R")
 
 THREAD_NAME = "dmc_torch"
+#: seconds the interpreter's exit waits for the computation in progress (see ``_finish_at_exit``)
+EXIT_WAIT_S = 30.0
 
 _Job = tuple[Future, Callable[..., Any], tuple[Any, ...], dict[str, Any]]
 
@@ -61,6 +64,25 @@ def _start() -> None:
         if _thread is None or not _thread.is_alive():
             _thread = threading.Thread(target=_serve, name=THREAD_NAME, daemon=True)
             _thread.start()
+
+
+@atexit.register
+def _finish_at_exit() -> None:
+    """Cancel the queued computations and let the one in progress end before Python finalizes: a
+    daemon thread still inside torch then is ended by ``pthread_exit`` when it takes the GIL back,
+    which unwinds through pybind11's noexcept destructors and aborts the process ("terminate called
+    without an active exception"), as Ctrl-C did while a node's start-up loaded its weights."""
+    if _thread is None or not _thread.is_alive() or is_torch_thread():
+        return
+    while True:
+        try:
+            future, *_ = _jobs.get_nowait()
+        except queue.Empty:
+            break
+        future.cancel()
+    finished: Future[None] = Future()
+    _jobs.put((finished, lambda: None, (), {}))
+    wait([finished], timeout=EXIT_WAIT_S)
 
 
 def run_on_torch_thread(function: Callable[P, R], *args: P.args, **kwargs: P.kwargs) -> R:

@@ -105,36 +105,19 @@ def run(args: argparse.Namespace) -> int:
 
 
 def spin_nodes(names: Sequence[str], init_args: list[str], node_args: Mapping[str, Sequence[str]] | None = None) -> int:
-    """``node_args``: a node's own ROS arguments (``-p name:=value``), which win over ``init_args``."""
-    import rclpy
-    from rclpy.exceptions import ParameterException
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    """The chosen nodes on one executor until Ctrl-C or SIGTERM (``ros.node_main``: a clean stop at
+    any moment; each node's module is imported when its turn to start comes). ``node_args``: a node's
+    own ROS arguments (``-p name:=value``), which win over ``init_args``."""
     from rclpy.impl.implementation_singleton import rclpy_implementation
 
     from dmc_mapping.core.visual_map import MapStoreError
+    from dmc_mapping.ros.node_main import run_nodes
 
-    try:
-        rclpy.init(args=init_args)  # not sys.argv: its -p node:name:=value rules went to their nodes
-    except rclpy_implementation.RCLError as error:  # a -p rule or params file rcl cannot parse
-        print(f"dmc-mapping run: cannot start: {error}", file=sys.stderr)
-        return 1
-    nodes = []
-    try:
-        for name in names:
-            own = list((node_args or {}).get(name, ()))
-            nodes.append(node_class(name)(cli_args=["--ros-args", *own] if own else None))
-        executor = SingleThreadedExecutor()
-        for node in nodes:
-            executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, ParameterException, MapStoreError, rclpy_implementation.RCLInvalidROSArgsError) as error:
-        # a start-up a node refuses, or a -p rule of its own that rcl cannot parse
-        print(f"dmc-mapping run: cannot start: {error}", file=sys.stderr, flush=True)
-        return 1
-    finally:
-        for node in nodes:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+    def factory(name: str) -> Callable[[], object]:
+        own = list((node_args or {}).get(name, ()))
+        return lambda: node_class(name)(cli_args=["--ros-args", *own] if own else None)
+
+    # not sys.argv: its -p node:name:=value rules went to their nodes; a start-up a node refuses, or
+    # a -p rule of its own that rcl cannot parse, is one line
+    refused = (MapStoreError, rclpy_implementation.RCLInvalidROSArgsError)
+    return run_nodes([factory(name) for name in names], "dmc-mapping run", init_args, refused)  # type: ignore[list-item]
