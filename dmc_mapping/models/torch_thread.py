@@ -31,7 +31,7 @@ R = TypeVar("R")
 
 THREAD_NAME = "dmc_torch"
 #: seconds the interpreter's exit waits for the computation in progress (see ``_finish_at_exit``)
-EXIT_WAIT_S = 30.0
+EXIT_WAIT_S = 10.0
 
 _Job = tuple[Future, Callable[..., Any], tuple[Any, ...], dict[str, Any]]
 
