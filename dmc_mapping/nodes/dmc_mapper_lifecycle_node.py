@@ -12,16 +12,22 @@ from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 from dmc_mapping.core.visual_map import MapStoreError
 from dmc_mapping.nodes.dmc_mapper_node import NODE_NAME, DmcMapperNode
 from dmc_mapping.ros.diagnostics import INACTIVE, UNCONFIGURED
+from dmc_mapping.ros.lifecycle import TransitionGuard
 from dmc_mapping.ros.node_main import run_node
 
 
 class DmcMapperLifecycleNode(DmcMapperNode, LifecycleNode):
     """The mapper as a managed node (nav2-style bringup): configure opens the map and subscribes,
-    activate starts deciding (inactive, frames are answered ``paused``), deactivate pauses, cleanup
-    closes the map; the inputs, ``map_path`` and the other start-up parameters may change between
-    cleanup and configure."""
+    activate starts deciding (inactive, frames are answered ``paused`` and ``~/pause`` is refused),
+    deactivate stops it, cleanup closes the map; the inputs, ``map_path`` and the other start-up
+    parameters may change between cleanup and configure. A transition the current state does not
+    offer is refused with a reason (``ros.lifecycle``), never the end of the process."""
 
     MANAGED = True
+
+    def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._transitions = TransitionGuard(self)
 
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         try:
@@ -29,17 +35,16 @@ class DmcMapperLifecycleNode(DmcMapperNode, LifecycleNode):
         except (MapStoreError, ValueError, OSError) as error:
             self.get_logger().error(f"cannot configure: {error}")
             return TransitionCallbackReturn.FAILURE
-        self._paused = True
         self._stats.set_state("lifecycle", INACTIVE)
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
-        self._paused = False
+        self._active = True
         self._stats.set_state("lifecycle", None)
         return super().on_activate(state)
 
     def on_deactivate(self, state: State) -> TransitionCallbackReturn:
-        self._paused = True
+        self._active = False
         self._stats.set_state("lifecycle", INACTIVE)
         return super().on_deactivate(state)
 

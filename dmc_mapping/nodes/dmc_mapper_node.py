@@ -233,6 +233,7 @@ class DmcMapperNode(Node):
         self._running = False
         self._context_off = False  # the scene classifier has no scene classes configured
         self._last_result_s: dict[Channel, float] = {}  # monotonic time of each channel's last result
+        self._active = not self.MANAGED  # a managed node decides only while active
         self._params = ParameterSet(self, START_UP.specs(self.MANAGED), on_change=self._apply_parameters,
                                     validate=self._refusal, rules=RULES)  # fmt: skip
         if not self.MANAGED:
@@ -416,7 +417,7 @@ class DmcMapperNode(Node):
 
     def _on_image(self, header: Header, rgb: np.ndarray) -> None:
         stamp_ns = stamp_to_ns(header.stamp)
-        if self._paused:
+        if self._paused or not self._active:
             self._publish_skip(header, PAUSED)
             return
         frame = CameraFrame(header, rgb, time.monotonic())
@@ -813,6 +814,12 @@ class DmcMapperNode(Node):
         return response
 
     def _on_pause(self, request: SetBool.Request, response: SetBool.Response) -> SetBool.Response:
+        """Pause or resume an active node; an inactive managed node is its lifecycle's to start."""
+        if not self._active:
+            response.success = False
+            response.message = "refused: the node is inactive (lifecycle); activate it to map, then ~/pause applies"
+            self.get_logger().warning(f"~/pause {str(bool(request.data)).lower()} {response.message}")
+            return response
         self._paused = bool(request.data)
         response.success = True
         response.message = "paused: frames are counted, not decided" if self._paused else "mapping"

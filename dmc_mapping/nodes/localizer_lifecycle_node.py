@@ -10,13 +10,20 @@ from __future__ import annotations
 from rclpy.lifecycle import LifecycleNode, State, TransitionCallbackReturn
 
 from dmc_mapping.nodes.localizer_node import NODE_NAME, LocalizerNode
+from dmc_mapping.ros.lifecycle import TransitionGuard
 from dmc_mapping.ros.node_main import run_node
 
 
 class LocalizerLifecycleNode(LocalizerNode, LifecycleNode):
-    """The localizer as a managed node (nav2-style bringup); see the module docstring."""
+    """The localizer as a managed node (nav2-style bringup); see the module docstring. A transition
+    the current state does not offer is refused with a reason (``ros.lifecycle``), never the end of
+    the process."""
 
     MANAGED = True
+
+    def __init__(self, node_name: str = NODE_NAME, **node_kwargs) -> None:
+        super().__init__(node_name, **node_kwargs)
+        self._transitions = TransitionGuard(self)
 
     def on_configure(self, state: State) -> TransitionCallbackReturn:
         try:
