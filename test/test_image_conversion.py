@@ -5,8 +5,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+from helpers_images import bmp_claiming, png_claiming, repeated_scan_jpeg
 from sensor_msgs.msg import CompressedImage, Image
 
+from dmc_mapping.core.image_decoding import (
+    MAX_JPEG_SCANS,
+    ImageDecodeError,
+    as_bytes,
+    check_decodable,
+    jpeg_header,
+    read_rgb,
+)
 from dmc_mapping.ros.image_conversion import (
     SUPPORTED_ENCODINGS,
     ImageConversionError,
@@ -117,3 +126,53 @@ def test_writing_refuses_non_rgb_arrays() -> None:
         rgb_to_compressed(np.zeros((4, 4, 3), np.float32))
     with pytest.raises(ImageConversionError):
         rgb_to_compressed(RGB, fmt="webp")
+
+
+# --- decoding cost (core.image_decoding, which every reader uses) ------------------------------
+
+
+def test_a_progressive_jpeg_of_2000_scans_is_refused_before_decoding() -> None:
+    """98 kB, 4096x2160: inside max_image_pixels, but its decode passes over the image 2000 times."""
+    data = repeated_scan_jpeg(4096, 2160, 2000)
+    assert len(data) < 120_000 and jpeg_header(as_bytes(data)) == (4096, 2160, 2000)
+    with pytest.raises(ImageConversionError, match="2000 scans costs more to decode"):
+        compressed_to_rgb(CompressedImage(format="jpeg", data=data))
+
+
+def test_an_ordinary_progressive_jpeg_and_a_many_scan_small_one_still_decode() -> None:
+    four_k = cv2.imencode(".jpg", np.zeros((2160, 4096, 3), np.uint8), [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1]
+    assert check_decodable(four_k) == (4096, 2160)  # its 10 scans are within budget
+    small = repeated_scan_jpeg(64, 48, MAX_JPEG_SCANS)  # the scan limit, on an image that is cheap per scan
+    assert compressed_to_rgb(CompressedImage(format="jpeg", data=small)).shape == (48, 64, 3)
+    with pytest.raises(ImageConversionError, match=f"{MAX_JPEG_SCANS + 1} scans"):
+        compressed_to_rgb(CompressedImage(format="jpeg", data=repeated_scan_jpeg(64, 48, MAX_JPEG_SCANS + 1)))
+
+
+def test_the_scan_budget_follows_max_image_pixels() -> None:
+    """16 passes over max_image_pixels: 40 scans of 640x480 fit a 4K limit, not a VGA one."""
+    data = as_bytes(repeated_scan_jpeg(640, 480, 40))
+    assert check_decodable(data) == (640, 480)
+    with pytest.raises(ImageDecodeError, match="40 scans"):
+        check_decodable(data, max_pixels=640 * 480)
+
+
+@pytest.mark.parametrize(("data", "needle"), [
+    (png_claiming(12000, 12000), "12000x12000 = 144000000 pixels"),
+    (bmp_claiming(5000, 5000), "5000x5000 = 25000000 pixels"),
+    (bmp_claiming(20000, 20000), "400000000 pixels"),
+    (b"BM" + bytes(60), "not an image"),
+])  # fmt: skip
+def test_image_files_are_sized_from_their_header_and_refused_undecoded(tmp_path, data: bytes, needle: str) -> None:
+    path = tmp_path / "frame.png"
+    path.write_bytes(data)
+    with pytest.raises(ImageDecodeError, match=needle):
+        read_rgb(path)
+
+
+def test_image_files_of_every_folder_format_are_read(tmp_path) -> None:
+    for suffix in (".png", ".jpg", ".bmp", ".ppm", ".tiff", ".webp"):
+        path = tmp_path / f"frame{suffix}"
+        assert cv2.imwrite(str(path), cv2.cvtColor(RGB, cv2.COLOR_RGB2BGR))
+        assert read_rgb(path).shape == RGB.shape, suffix
+    with pytest.raises(ImageDecodeError, match="cannot read"):
+        read_rgb(tmp_path / "absent.png")

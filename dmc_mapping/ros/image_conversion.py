@@ -2,7 +2,8 @@
 
 Every consumer downstream works on HxWx3 uint8 RGB, so conversion to RGB happens once, here.
 Anything that does not describe a valid image raises ``ImageConversionError`` with the reason,
-so a node can count and skip the frame instead of dying on it.
+so a node can count and skip the frame instead of dying on it. Compressed frames are decoded only
+once their header allows it (``core.image_decoding``: size and, for a JPEG, scans).
 """
 
 from __future__ import annotations
@@ -13,6 +14,15 @@ import cv2
 import numpy as np
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
+
+from dmc_mapping.core.image_decoding import (
+    DEFAULT_MAX_IMAGE_PIXELS,
+    ImageDecodeError,
+    as_bytes,
+    check_pixels,
+    decode_bgr,
+    image_kind,
+)
 
 #: encoding -> (numpy dtype, channels)
 _LAYOUTS: dict[str, tuple[np.dtype, int]] = {
@@ -40,8 +50,8 @@ _TO_RGB: dict[str, int | None] = {
 }
 
 
-class ImageConversionError(ValueError):
-    """The message does not describe an image this package can read."""
+#: the message does not describe an image this package can read (or may decode)
+ImageConversionError = ImageDecodeError
 
 
 def image_to_numpy(msg: Image) -> np.ndarray:
@@ -58,7 +68,7 @@ def image_to_numpy(msg: Image) -> np.ndarray:
     row_bytes = width * channels * dtype.itemsize
     if step < row_bytes:
         raise ImageConversionError(f"step {step} is shorter than a row of {width} {msg.encoding} pixels ({row_bytes} bytes)")
-    data = _as_bytes(msg.data)
+    data = as_bytes(msg.data)
     if data.size != step * height:
         raise ImageConversionError(f"data holds {data.size} bytes, step x height = {step} x {height} = {step * height}")
     rows = data.reshape(height, step)[:, :row_bytes]
@@ -78,59 +88,6 @@ def image_to_rgb(msg: Image) -> np.ndarray:
     return np.ascontiguousarray(pixels) if code is None else cv2.cvtColor(pixels, code)
 
 
-#: default ``max_image_pixels``: a 4K frame (4096 x 2160) fits, a decompression bomb does not
-DEFAULT_MAX_IMAGE_PIXELS = 4096 * 2160
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
-#: JPEG start-of-frame markers (the ones that carry the frame size): C0-CF except DHT, JPG, DAC
-_JPEG_SOF = frozenset(range(0xC0, 0xD0)) - {0xC4, 0xC8, 0xCC}
-
-
-def compressed_kind(data: np.ndarray) -> str | None:
-    """"jpeg" or "png" from the data's magic bytes, None for anything else."""
-    head = data[:8].tobytes()
-    if head.startswith(b"\xff\xd8"):
-        return "jpeg"
-    if head == _PNG_SIGNATURE:
-        return "png"
-    return None
-
-
-def compressed_size(data: np.ndarray, kind: str) -> tuple[int, int]:
-    """(width, height) from a JPEG or PNG header, read before anything is decoded."""
-    if kind == "png":
-        head = data[:24].tobytes()
-        if len(head) < 24 or head[12:16] != b"IHDR":
-            raise ImageConversionError("PNG without an IHDR header")
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    return _jpeg_size(data)
-
-
-def _jpeg_size(data: np.ndarray) -> tuple[int, int]:
-    """Walk the JPEG segments to the first start-of-frame and read its size."""
-    position, size = 2, data.size
-    while position + 4 <= size:
-        if data[position] != 0xFF:
-            raise ImageConversionError(f"corrupt JPEG: no segment marker at byte {position}")
-        marker = int(data[position + 1])
-        if marker == 0xFF:  # fill byte
-            position += 1
-            continue
-        if marker in (0x01, *range(0xD0, 0xD8)):  # segments without a length
-            position += 2
-            continue
-        length = (int(data[position + 2]) << 8) | int(data[position + 3])
-        if marker in _JPEG_SOF:
-            if length < 7 or position + 9 > size:
-                raise ImageConversionError("corrupt JPEG: truncated frame header")
-            height = (int(data[position + 5]) << 8) | int(data[position + 6])
-            width = (int(data[position + 7]) << 8) | int(data[position + 8])
-            return width, height
-        if length < 2:
-            raise ImageConversionError(f"corrupt JPEG: segment of length {length}")
-        position += 2 + length
-    raise ImageConversionError("JPEG without a frame header")
-
-
 def _format_kind(fmt: str) -> str | None:
     """What a ``CompressedImage.format`` names: image_transport writes "jpeg", "png" or
     "<encoding>; jpeg compressed <encoding>"; None when it names neither (empty: sniff the data)."""
@@ -141,25 +98,17 @@ def _format_kind(fmt: str) -> str | None:
     return kinds[0] if len(kinds) == 1 else None
 
 
-def check_pixels(width: int, height: int, max_pixels: int) -> None:
-    if width <= 0 or height <= 0:
-        raise ImageConversionError(f"empty image ({width}x{height})")
-    if width * height > max_pixels:
-        raise ImageConversionError(
-            f"{width}x{height} = {width * height} pixels is more than max_image_pixels ({max_pixels})"
-        )
-
-
 def compressed_to_rgb(msg: CompressedImage, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
     """Decode a jpeg/png ``CompressedImage`` to HxWx3 uint8 RGB.
 
-    The size is read from the header and checked against ``max_pixels`` before decoding (a 140 KB
-    PNG can claim 12000x12000), and the ``format`` field must agree with the data.
+    The ``format`` field must agree with the data, and the header must allow the decode (a 140 KB
+    PNG can claim 12000x12000, a 98 kB JPEG can hold 2000 scans of 4096x2160) before anything is
+    decoded.
     """
-    buffer = _as_bytes(msg.data)
+    buffer = as_bytes(msg.data)
     if buffer.size == 0:
         raise ImageConversionError(f"compressed image ({msg.format!r}) has no data")
-    kind = compressed_kind(buffer)
+    kind = image_kind(buffer)
     if kind is None:
         raise ImageConversionError(f"compressed image ({msg.format!r}) is neither JPEG nor PNG data")
     named = _format_kind(msg.format)
@@ -167,14 +116,7 @@ def compressed_to_rgb(msg: CompressedImage, max_pixels: int = DEFAULT_MAX_IMAGE_
         raise ImageConversionError(f"compressed depth images are not supported ({msg.format!r})")
     if msg.format.strip() and named != kind:
         raise ImageConversionError(f"format {msg.format!r} does not match the {kind.upper()} data")
-    check_pixels(*compressed_size(buffer, kind), max_pixels)
-    try:
-        decoded = cv2.imdecode(buffer, cv2.IMREAD_COLOR)
-    except cv2.error as error:
-        raise ImageConversionError(f"could not decode {buffer.size} bytes of {kind.upper()}: {error}") from None
-    if decoded is None:
-        raise ImageConversionError(f"could not decode {buffer.size} bytes of compressed image ({msg.format!r})")
-    return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
+    return cv2.cvtColor(decode_bgr(buffer, max_pixels), cv2.COLOR_BGR2RGB)
 
 
 def message_to_rgb(msg: Image | CompressedImage, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
@@ -222,14 +164,6 @@ def rgb_to_compressed(
     msg.format = fmt
     msg.data = encoded.tobytes()
     return msg
-
-
-def _as_bytes(data: object) -> np.ndarray:
-    """A uint8 view of a message's ``data`` (rclpy gives array.array, bytes or, rarely, a list)."""
-    try:
-        return np.frombuffer(data, dtype=np.uint8)  # type: ignore[call-overload]
-    except TypeError:
-        return np.asarray(data, dtype=np.uint8)
 
 
 def _as_rgb8(rgb: np.ndarray) -> np.ndarray:
