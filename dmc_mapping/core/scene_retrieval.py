@@ -25,9 +25,10 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
-import cv2
 import numpy as np
 
+from dmc_mapping.core import image_decoding
+from dmc_mapping.core.image_decoding import DEFAULT_MAX_IMAGE_PIXELS, ImageDecodeError
 from dmc_mapping.core.parameters import coerce_choices, param, validate_fields
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
 
@@ -93,20 +94,10 @@ class SkippedFile:
     reason: str
 
 
-def read_rgb(path: pathlib.Path) -> np.ndarray | None:
-    """HxWx3 uint8 RGB of an image file, or None when OpenCV cannot decode it."""
-
-    # np.fromfile + imdecode also reads paths that cv2.imread mangles (non-ASCII names)
-    try:
-        data = np.fromfile(path, dtype=np.uint8)
-    except OSError:
-        return None
-    if data.size == 0:
-        return None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if image is None:
-        return None
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+def read_rgb(path: pathlib.Path, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """HxWx3 uint8 RGB of an image file; ImageDecodeError (with the reason) when it cannot be read
+    or decoded, or the nodes' limits refuse it (more than ``max_pixels``, a JPEG too costly to decode)."""
+    return image_decoding.read_rgb(path, max_pixels)
 
 
 @dataclass
@@ -118,6 +109,7 @@ class ClassImages:
     skipped: list[SkippedFile] = field(default_factory=list)
 
 
+#: an image file as RGB; None or ImageDecodeError (its message the reason) when it cannot be used
 ImageReader = Callable[[pathlib.Path], np.ndarray | None]
 
 
@@ -141,7 +133,11 @@ def read_class_folders(root: str | pathlib.Path, read: ImageReader = read_rgb) -
             if path.suffix.lower() not in IMAGE_SUFFIXES:
                 result.skipped.append(SkippedFile(path, "not an image file"))
                 continue
-            image = read(path)
+            try:
+                image = read(path)
+            except ImageDecodeError as error:
+                result.skipped.append(SkippedFile(path, f"unreadable image ({error})"))
+                continue
             if image is None:
                 result.skipped.append(SkippedFile(path, "unreadable image"))
                 continue

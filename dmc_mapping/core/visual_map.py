@@ -42,6 +42,8 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from dmc_mapping.core.image_decoding import check_decodable
+
 #: version 2: keyframes record their robot (namespace) and mapping session; version 1 maps are
 #: migrated when opened for writing, and read as they are (robot and session empty)
 SCHEMA_VERSION = 2
@@ -257,13 +259,15 @@ def decode_image(data: bytes, image_format: str, height: int, width: int, channe
     """Decoded pixels (RGB or mono); ValueError when the bytes do not decode to the recorded layout."""
     shape = (height, width) if channels == 1 else (height, width, channels)
     if image_format == "zstd":
-        try:
-            raw = _zstd().decompress(data)
+        try:  # never more than the recorded layout holds: a small frame can expand to gigabytes
+            raw = _zstd().ZstdDecompressor().decompress(data, max_length=int(np.prod(shape)) * np.dtype(dtype).itemsize)
             rows = np.frombuffer(raw, dtype=np.dtype(dtype).newbyteorder("<")).reshape(shape)
         except (ValueError, TypeError, _zstd().ZstdError) as exc:
             raise ValueError(f"corrupt zstd image ({exc})") from exc
         return np.cumsum(rows, axis=0, dtype=np.dtype(dtype))  # undo the "up" filter (wrapping sum)
 
+    # the header must claim no more than the recorded layout, and cost no more than the readers allow
+    check_decodable(np.frombuffer(data, np.uint8), max(height * width, 1))
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if decoded is None:
         raise ValueError(f"corrupt {image_format} image")

@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from dmc_mapping.core.image_decoding import DEFAULT_MAX_IMAGE_PIXELS, ImageDecodeError, check_pixels, decode_bgr
 from dmc_mapping.core.trajectory import DEFAULT_MAX_JUMP_M, Trajectory, odometry_to_pose, stamp_to_ns
 
 IMAGE_TOPIC = "/camera/image_raw"
@@ -303,15 +304,19 @@ def summarize(path: Path | str, require_image: bool = True, require_odom: bool =
     return BagSummary(Path(path), topics, image_topic, odom_topic, label_topic, count)
 
 
-def decode_image(msg: Any) -> np.ndarray:
-    """HxWx3 RGB uint8 from a deserialised rosbags Image (rgb8/bgr8/mono8) or CompressedImage."""
+def decode_image(msg: Any, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS) -> np.ndarray:
+    """HxWx3 RGB uint8 from a deserialised rosbags Image (rgb8/bgr8/mono8) or CompressedImage;
+    ValueError (``core.image_decoding.ImageDecodeError``) for one that does not decode or that the
+    nodes' limits refuse (more than ``max_pixels``, a JPEG that costs too much to decode)."""
     import cv2
 
     if hasattr(msg, "format"):
-        bgr = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"compressed image ({msg.format!r}) cannot be decoded")
+        try:
+            bgr = decode_bgr(msg.data, max_pixels)
+        except ImageDecodeError as error:
+            raise ImageDecodeError(f"compressed image ({msg.format!r}): {error}") from None
         return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    check_pixels(int(msg.width), int(msg.height), max_pixels)
     channels = {"rgb8": 3, "bgr8": 3, "mono8": 1, "8UC1": 1, "8UC3": 3}.get(msg.encoding)
     if channels is None:
         raise ValueError(f"image encoding {msg.encoding!r} is not supported here")

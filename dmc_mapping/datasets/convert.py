@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from dmc_mapping.core.geodesy import Datum, Track, yaw_to_quaternion
+from dmc_mapping.core.image_decoding import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.datasets.bag_io import STORAGES, BagError, BagWriter
 from dmc_mapping.datasets.frames import FrameSourceError, VideoSource, iter_folder, numbered_frames
 from dmc_mapping.datasets.labels import LabelError, Labels, read_labels
@@ -28,6 +29,10 @@ from dmc_mapping.datasets.stlucia import StLuciaFormatError, read_fgps
 
 #: stamp of a converted dataset's first frame when none is given (no wall clock: reproducible bags)
 DEFAULT_START_NS = 1_600_000_000 * 1_000_000_000
+
+
+#: unreadable source frames named one by one in the report; the rest are counted
+MAX_UNREADABLE_LINES = 10
 
 
 class ConvertError(ValueError):
@@ -46,6 +51,7 @@ class ConvertOptions:
     labels: Labels | None = None
     frame_id: str = "map"
     progress: bool = True
+    max_image_pixels: int = DEFAULT_MAX_IMAGE_PIXELS  # source frames above this are refused undecoded
 
     def validate(self) -> None:
         if self.storage not in STORAGES:
@@ -56,6 +62,8 @@ class ConvertOptions:
             raise ConvertError(f"--every {self.every} must be at least 1")
         if self.resize is not None and min(self.resize) < 1:
             raise ConvertError(f"--resize {self.resize} must be positive")
+        if self.max_image_pixels < 1:
+            raise ConvertError(f"--max-image-pixels {self.max_image_pixels} must be at least 1")
 
 
 @dataclass
@@ -69,6 +77,7 @@ class ConvertReport:
     skipped: Counter[str] = field(default_factory=Counter)
     notices: list[str] = field(default_factory=list)
     datum: Datum | None = None
+    unreadable: list[str] = field(default_factory=list)  # "file: why" of the source frames left out
 
     def lines(self) -> list[str]:
         out = [f"wrote {self.frames_written} of {self.frames_read} frames to {self.out}"
@@ -78,6 +87,9 @@ class ConvertReport:
         if self.skipped:
             out.append("skipped: " + ", ".join(f"{k} {v}" for k, v in sorted(self.skipped.items())))
         out += [f"note: {n}" for n in self.notices]
+        out += [f"unreadable: {line}" for line in self.unreadable[:MAX_UNREADABLE_LINES]]
+        if len(self.unreadable) > MAX_UNREADABLE_LINES:
+            out.append(f"unreadable: ... and {len(self.unreadable) - MAX_UNREADABLE_LINES} more")
         return out
 
 
@@ -185,7 +197,7 @@ def convert_nordland(gps_path: Path, options: ConvertOptions, video: Path | None
         assert frames_dir is not None   # exactly one source, checked above
         rate = fps or 1.0
         listing = numbered_frames(frames_dir)
-        iterator = iter_folder(listing, options.every)
+        iterator = iter_folder(listing, options.every, options.max_image_pixels, report.unreadable)
         duration = (listing[-1][0] - listing[0][0]) / rate
         total = (len(listing) + options.every - 1) // options.every
     if abs(duration + offset_s - gps_duration) > max(2.0, 2.0 / rate):
@@ -287,7 +299,8 @@ def convert_frames(images: Path, options: ConvertOptions, poses: Path | None = N
             def stamp_of(n: int) -> int:
                 return by_number[n]
     total = (len(listing) + options.every - 1) // options.every
-    return write_bag(iter_folder(listing, options.every), stamp_of, track, options, total, report)
+    frames = iter_folder(listing, options.every, options.max_image_pixels, report.unreadable)
+    return write_bag(frames, stamp_of, track, options, total, report)
 
 
 # ------------------------------------------------------------------------------------------ CLI
@@ -311,6 +324,9 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--datum", help="ENU origin lat,lon[,alt] (default: the first fix)")
     parser.add_argument("--start-ns", type=int, default=DEFAULT_START_NS, help="stamp of the first frame, ns")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing output")
+    parser.add_argument("--max-image-pixels", type=int, default=DEFAULT_MAX_IMAGE_PIXELS,
+                        help="source frames of more pixels (width x height, read before decoding) are left out as "
+                             f"unreadable (default {DEFAULT_MAX_IMAGE_PIXELS}, 4096x2160, the nodes' max_image_pixels)")
     parser.add_argument("--skip-corrupt", action="store_true",
                         help="exit 0 when source frames could not be read (they are left out either way)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -348,7 +364,8 @@ def run(args: argparse.Namespace) -> int:
         datum = Datum.parse(args.datum) if args.datum else None
         options = ConvertOptions(out=args.out, storage=args.storage, compressed=args.compressed,
                                  jpeg_quality=args.jpeg_quality, resize=args.resize, every=args.every,
-                                 overwrite=args.overwrite, labels=labels, progress=not args.quiet)
+                                 overwrite=args.overwrite, labels=labels, progress=not args.quiet,
+                                 max_image_pixels=args.max_image_pixels)
         options.validate()
         if args.out.exists() and not args.overwrite:
             raise ConvertError(f"{args.out} already exists (use --overwrite to replace it)")

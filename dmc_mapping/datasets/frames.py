@@ -1,7 +1,8 @@
 """Frame sources for the converters: a video file, or a folder of numbered images.
 
 A source yields ``(frame_number, rgb or None)``; None marks a frame that exists but cannot be
-decoded, so the converter counts it instead of stopping. Folder frames are numbered by the last
+decoded, or that the nodes' limits refuse (``core.image_decoding``: larger than ``max_pixels``, or
+a JPEG that costs too much to decode), so the converter counts it instead of stopping. Folder frames are numbered by the last
 integer in their file name (``images-00010.png`` is frame 10), which keeps the numbering of
 datasets published as every N-th frame of an extraction.
 """
@@ -14,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from dmc_mapping.core.image_decoding import DEFAULT_MAX_IMAGE_PIXELS, ImageDecodeError, read_rgb
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".ppm", ".pgm", ".tif", ".tiff", ".webp")
 _NUMBER = re.compile(r"(\d+)")
@@ -44,19 +47,23 @@ def numbered_frames(folder: Path | str) -> list[tuple[int, Path]]:
     return sorted(zip(numbers, files, strict=True))
 
 
-def read_rgb(path: Path) -> np.ndarray | None:
-    """An image file as HxWx3 RGB uint8, or None when it cannot be decoded."""
-    import cv2
-
-    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else np.empty(0, np.uint8)
-    bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-
-
-def iter_folder(frames: list[tuple[int, Path]], every: int = 1) -> Iterator[tuple[int, np.ndarray | None]]:
+def iter_folder(
+    frames: list[tuple[int, Path]],
+    every: int = 1,
+    max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS,
+    unreadable: list[str] | None = None,
+) -> Iterator[tuple[int, np.ndarray | None]]:
+    """Every ``every``-th frame decoded; a frame that cannot be is None, its file and the reason
+    appended to ``unreadable``."""
     for position, (number, path) in enumerate(frames):
-        if position % every == 0:
-            yield number, read_rgb(path)
+        if position % every:
+            continue
+        try:
+            yield number, read_rgb(path, max_pixels)
+        except ImageDecodeError as error:
+            if unreadable is not None:
+                unreadable.append(f"{path.name}: {error}")
+            yield number, None
 
 
 @dataclass

@@ -25,6 +25,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from tqdm import tqdm
 
+from dmc_mapping.core.image_decoding import DEFAULT_MAX_IMAGE_PIXELS, ImageDecodeError
 from dmc_mapping.core.sampling import UNDEFINED_CLASS
 from dmc_mapping.core.scene_retrieval import (
     IMAGE_SUFFIXES,
@@ -73,6 +74,7 @@ class SceneEvaluation:
     predicted_labels: tuple[str, ...]  # columns (the classes, plus undefined when rejection can produce it)
     confusion: np.ndarray  # [len(classes), len(predicted_labels)] counts
     excluded: dict[str, str] = field(default_factory=dict)  # class -> why it was left out
+    sampled: dict[str, str] = field(default_factory=dict)  # class -> how many of its frames were used
 
     def accuracy(self, name: str) -> float:
         row = self.confusion[self.classes.index(name)]
@@ -127,6 +129,7 @@ class SceneEvaluation:
                 "counts": self.confusion.astype(int).tolist(),
             },
             "excluded_classes": self.excluded,
+            "sampled_classes": self.sampled,
         }
 
 
@@ -159,9 +162,13 @@ def evaluate(
     labels = np.asarray(data.labels)
     keep = np.ones(labels.size, dtype=bool)
     undefined_rows = np.flatnonzero(labels == UNDEFINED_CLASS)
+    sampled: dict[str, str] = {}
     if undefined_rows.size:
         keep[undefined_rows] = False
-        keep[evenly_spaced(undefined_rows, undefined_max)] = True
+        used = evenly_spaced(undefined_rows, undefined_max)
+        keep[used] = True
+        if used.size < undefined_rows.size:
+            sampled[UNDEFINED_CLASS] = f"{used.size} of {undefined_rows.size} frames, evenly spaced (undefined_max)"
     excluded: dict[str, str] = {}
     for name in sorted(set(labels.tolist())):
         count = int((keep & (labels == name)).sum())
@@ -188,7 +195,7 @@ def evaluate(
         queries = np.flatnonzero(~is_reference)
         for q, result in zip(queries, classifier.classify_batch(data.embeddings[rows[queries]]), strict=True):
             confusion[classes.index(kept_labels[q]), predicted_labels.index(result.label)] += 1
-    return SceneEvaluation(rule or str(params.aggregation), classes, predicted_labels, confusion, excluded)
+    return SceneEvaluation(rule or str(params.aggregation), classes, predicted_labels, confusion, excluded, sampled)
 
 
 def plot_confusion(evaluation: SceneEvaluation, path: pathlib.Path, title: str) -> None:
@@ -217,6 +224,9 @@ def plot_confusion(evaluation: SceneEvaluation, path: pathlib.Path, title: str) 
 
 # --- reading a traversal ---------------------------------------------------------------------
 
+#: unreadable frames named one by one on stderr; the rest are counted
+MAX_UNREADABLE_LINES = 10
+
 
 def _frame_files(folder: pathlib.Path) -> list[pathlib.Path]:
     if not folder.is_dir():
@@ -224,42 +234,52 @@ def _frame_files(folder: pathlib.Path) -> list[pathlib.Path]:
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
 
 
-def labelled_frames_from_folder(folder: pathlib.Path, labels: Labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
-    """(frame index, label, RGB or None when unreadable) of a folder's labelled frames.
+#: a labelled frame: (frame index or stamp, label, RGB, or the reason it could not be read)
+LabelledFrame = tuple[int, str, np.ndarray | str]
 
-    The frame index is the position in sorted file-name order, as a converted bag numbers them.
-    """
+
+def labelled_frames_from_folder(
+    folder: pathlib.Path, labels: Labels, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> Iterator[LabelledFrame]:
+    """A folder's labelled frames; the frame index is the position in sorted file-name order, as a
+    converted bag numbers them. A frame the limits refuse (``core.image_decoding``) is not decoded."""
     if labels.key != "frame":
         raise ValueError(f"{labels.source}: a frames folder is labelled by frame,class (it has no stamps)")
     for index, path in enumerate(_frame_files(folder)):
         label = labels.label_for(index, -1)
-        if label is not None:
-            yield index, label, read_rgb(path)
+        if label is None:
+            continue
+        try:
+            yield index, label, read_rgb(path, max_pixels)
+        except ImageDecodeError as error:
+            yield index, label, f"{path.name}: {error}"
 
 
-def labelled_frames_from_bag(bag: pathlib.Path, labels: Labels) -> Iterator[tuple[int, str, np.ndarray | None]]:
-    """(frame index or stamp, label, RGB or None when undecodable) of a bag's labelled images."""
+def labelled_frames_from_bag(
+    bag: pathlib.Path, labels: Labels, max_pixels: int = DEFAULT_MAX_IMAGE_PIXELS
+) -> Iterator[LabelledFrame]:
+    """A bag's labelled images, keyed by frame index or stamp as the labels are."""
     image_topic = summarize(bag, require_odom=False).image_topic or IMAGE_TOPIC
     for index, (_, _, msg) in enumerate(iter_messages(bag, (image_topic,))):
         stamp_ns = stamp_to_ns(msg.header.stamp)
         label = labels.label_for(index, stamp_ns)
         if label is None:
             continue
+        key = index if labels.key == "frame" else stamp_ns
         try:
-            rgb = decode_image(msg)
-        except ValueError:
-            rgb = None
-        yield (index if labels.key == "frame" else stamp_ns), label, rgb
+            yield key, label, decode_image(msg, max_pixels)
+        except ValueError as error:
+            yield key, label, str(error)
 
 
 def embed_labelled(
-    frames: Iterator[tuple[int, str, np.ndarray | None]],
+    frames: Iterator[LabelledFrame],
     embed: Embed,
     batch_size: int = 8,
     progress: bool = True,
     total: int | None = None,
-) -> tuple[LabelledEmbeddings, list[int]]:
-    """Embed labelled frames in batches; returns the embeddings and the keys of unreadable frames."""
+) -> tuple[LabelledEmbeddings, list[tuple[int, str]]]:
+    """Embed labelled frames in batches; the embeddings, and (key, why) of each unreadable frame."""
     vectors, labels, keys, unreadable = [], [], [], []
     batch: list[np.ndarray] = []
 
@@ -269,8 +289,8 @@ def embed_labelled(
             batch.clear()
 
     for key, label, rgb in tqdm(frames, desc="embedding frames", unit="frame", total=total, disable=not progress):
-        if rgb is None:
-            unreadable.append(key)
+        if isinstance(rgb, str):
+            unreadable.append((key, rgb))
             continue
         batch.append(rgb)
         labels.append(label)
@@ -279,7 +299,7 @@ def embed_labelled(
             flush()
     flush()
     if not vectors:
-        raise ValueError("no labelled frame could be read")
+        raise ValueError("no labelled frame could be read" + (f" (first: {unreadable[0][1]})" if unreadable else ""))
     return LabelledEmbeddings(np.concatenate(vectors), tuple(labels), tuple(keys)), unreadable
 
 
@@ -297,6 +317,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     add_model_arguments(parser, ModelOption.ALL)
     parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--max-image-pixels", type=int, default=DEFAULT_MAX_IMAGE_PIXELS,
+                        help="frames of more pixels (width x height, read before decoding) are left out as unreadable "
+                             f"(default {DEFAULT_MAX_IMAGE_PIXELS}, 4096x2160, the nodes' max_image_pixels)")
     parser.add_argument(
         "--aggregation",
         default="mean_distance",
@@ -336,6 +359,8 @@ def _print_table(evaluation: SceneEvaluation) -> None:
     print(f"  {'macro-F1':<24} {evaluation.macro_f1:6.3f}")
     for name, why in evaluation.excluded.items():
         print(f"  excluded {name}: {why}")
+    for name, used in evaluation.sampled.items():
+        print(f"  sampled {name}: {used}")
 
 
 def traversal_labels(labels_csv: pathlib.Path | None, bag: pathlib.Path | None) -> Labels:
@@ -380,9 +405,9 @@ def run(args: argparse.Namespace) -> int:
         engine, embed = scene_embedding(model, args.batch_size)
         source = args.bag if args.bag is not None else args.frames
         frames = (
-            labelled_frames_from_bag(args.bag, labels)
+            labelled_frames_from_bag(args.bag, labels, args.max_image_pixels)
             if args.bag is not None
-            else labelled_frames_from_folder(args.frames, labels)
+            else labelled_frames_from_folder(args.frames, labels, args.max_image_pixels)
         )
         data, unreadable = embed_labelled(frames, embed, args.batch_size, not args.quiet, total=len(labels.by_key))
         evaluations = [evaluate(data, p, args.sections, args.undefined_max, str(p.aggregation)) for p in params]
@@ -392,7 +417,11 @@ def run(args: argparse.Namespace) -> int:
     for reason, count in labels.skipped.items():
         print(f"labels: skipped {count} rows ({reason})", file=sys.stderr)
     if unreadable:
-        print(f"skipped {len(unreadable)} unreadable labelled frames (first: {unreadable[:5]})", file=sys.stderr)
+        print(f"skipped {len(unreadable)} unreadable labelled frames:", file=sys.stderr)
+        for key, why in unreadable[:MAX_UNREADABLE_LINES]:
+            print(f"  {key}: {why}", file=sys.stderr)
+        if len(unreadable) > MAX_UNREADABLE_LINES:
+            print(f"  ... and {len(unreadable) - MAX_UNREADABLE_LINES} more", file=sys.stderr)
     missing = len(labels.by_key) - len(data.labels) - len(unreadable)
     if missing:
         print(f"{missing} labelled frames are not in {source}", file=sys.stderr)
