@@ -265,11 +265,13 @@ def test_a_frame_overtaken_by_results_still_waits_for_its_odometry() -> None:
     join.add_image(200 * MS, "a")  # beyond the last odometry's extrapolation: no pose to hold yet
     join.add_result(Channel.SCENE, 233 * MS, "newer")
     join.add_result(Channel.MEMORABILITY, 233 * MS, 0.5)
+    join.add_image(233 * MS, "b")  # the newer results meet their image: a's results never come
     clock.now += 0.5
     assert join.drain() == []  # overtaken, but its odometry has not come
     join.add_pose(pose(200 * MS, 0.2))
-    (a,) = join.drain()
+    a, b = join.drain()  # b has its results and takes the pose held from 200 ms
     assert a.ready and a.pose.position[0] == pytest.approx(0.2) and set(a.missing) == {"scene", "memorability"}
+    assert b.ready and b.missing == ()
 
 
 def test_old_and_duplicate_images_are_skipped_at_once() -> None:
@@ -483,3 +485,17 @@ def test_every_image_leaves_exactly_once_and_ready_means_complete(case) -> None:
         assert frame.results.keys() <= published[frame.image]
         if not frame.ready:
             assert frame.skip_reason is not None
+
+
+def test_a_result_stamped_ahead_of_every_image_gives_up_on_no_frame() -> None:
+    """One scene result stamped 9 s ahead (bogus): the frames before it still wait for their own."""
+    join, _ = make_join(timeout_s=60.0)
+    odometry_until(join, 2000 * MS)
+    join.add_result(Channel.SCENE, 9100 * MS, "bogus")
+    for stamp in (100 * MS, 200 * MS):
+        join.add_image(stamp, f"frame {stamp}")
+        join.add_result(Channel.MEMORABILITY, stamp, 0.5)
+    assert join.drain() == [] and join.counters["overtaken"] == 0
+    for stamp in (100 * MS, 200 * MS):
+        join.add_result(Channel.SCENE, stamp, "scene")
+    assert [frame.missing for frame in join.drain()] == [(), ()]

@@ -28,7 +28,8 @@ import math
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
@@ -93,18 +94,26 @@ from dmc_mapping.ros.frame_worker import OrderedWorker
 from dmc_mapping.ros.image_conversion import DEFAULT_MAX_IMAGE_PIXELS
 from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, ImageInput
 from dmc_mapping.ros.map_topics import MapTopics
-from dmc_mapping.ros.mapper_results import MemorabilityResult, SceneResult, memorability_result, scene_result
+from dmc_mapping.ros.mapper_results import (
+    MemorabilityResult,
+    SceneResult,
+    ScoredClasses,
+    memorability_result,
+    scene_result,
+)
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
-from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import DECISIONS_QOS, RESULT_QOS, SERVICE_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 from dmc_mapping.ros.stamp_join import Channel, JoinedFrame, SkipReason, StampJoin, required_channels
-from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict
+from dmc_mapping.ros.time_jump import TimeJumpDetector, Verdict, stamp_problem
 
 NODE_NAME = "dmc_mapper_node"
 #: skip reasons decided by the node itself (the join adds no_pose, no_scene, evicted, ...)
 BAD_IMAGE = "bad_image"
 PAUSED = "paused"
+BAD_STAMP = "bad_stamp"
+FUTURE_STAMP = str(SkipReason.FUTURE_STAMP)
 MAP_WRITE_FAILED = "map_write_failed"
 MAP_BUSY = "map_busy"
 #: a keyframe kept until the localizer places this robot in the shared map frame (core.map_frame)
@@ -192,7 +201,8 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.001, max=1.0e6),
     ParamSpec("time_jump_reset_s", 2.0, "Image or odometry stamps this many seconds older than the newest, "
               "three in a row, mean time restarted (a looped bag): trajectory, join and sampler restart; a "
-              "lone one is stale and skipped.", min=0.1, max=1.0e6),
+              "lone one is stale and skipped. Stamps (results' too) this far ahead wait until three agree (time "
+              "leapt); a lone one is refused as future_stamp.", min=0.1, max=1.0e6),
     # --- visualisation ---
     ParamSpec("marker_scale", 1.0, "Diameter (m) of the keyframe spheres on visual_map/markers.",
               min=0.001, max=1000.0),
@@ -208,10 +218,12 @@ RULES: tuple[Rule, ...] = (
 
 @dataclass(frozen=True)
 class _Held:
-    """An input held while its stamp is stale: applied if time restarted, dropped if it was stale."""
+    """An input held while its stamp is stale or far ahead: applied if time restarted (or leapt),
+    dropped if it was stale, refused if it was a lone stamp ahead."""
 
     apply: Callable[[], None]
     drop: Callable[[], None]
+    refuse: Callable[[], None]
 
 
 @dataclass(frozen=True)
@@ -257,9 +269,11 @@ class DmcMapperNode(Node):
             now_ns=self._clock_ns,
         )
         self._paused = False
+        self._classes = ScoredClasses()  # what the scene classifier scores, learnt from its results
         self._odom_frame_id = "odom"
         # One clock for every input: a bag played again sends its odometry, images and results back together.
-        self._time: TimeJumpDetector[_Held] = TimeJumpDetector(lambda: float(self._params["time_jump_reset_s"]))  # type: ignore[arg-type]
+        self._time: TimeJumpDetector[_Held] = TimeJumpDetector(lambda: float(self._params["time_jump_reset_s"]),  # type: ignore[arg-type]
+                                                               hold_ahead=True)  # fmt: skip
         self._map_path = map_location(str(values["map_path"]))
         self._session = f"{time.strftime('%Y%m%dT%H%M%S')}-{uuid.uuid4().hex[:8]}"
         self._map = self._open_map(values)
@@ -294,10 +308,10 @@ class DmcMapperNode(Node):
             self._result_subscriptions.append(self.create_subscription(
                 TransformStamped, str(values["map_frame_topic"]), self._on_map_to_odom, RESULT_QOS))  # fmt: skip
         self._map_services = [
-            self.create_service(Trigger, "~/save_map", self._on_save_map),
-            self.create_service(Trigger, "~/reset", self._on_reset),
-            self.create_service(SetBool, "~/pause", self._on_pause),
-            self.create_service(Trigger, "~/republish_keyframes", self._on_republish_keyframes),
+            self.create_service(Trigger, "~/save_map", self._on_save_map, qos_profile=SERVICE_QOS),
+            self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=SERVICE_QOS),
+            self.create_service(SetBool, "~/pause", self._on_pause, qos_profile=SERVICE_QOS),
+            self.create_service(Trigger, "~/republish_keyframes", self._on_republish_keyframes, qos_profile=SERVICE_QOS),
         ]
         # Armed only for the next deadline (a waiting frame's timeout or pose wait, a throttled view
         # update), so an idle mapper never wakes. Timeouts are wall time: the steady clock, even
@@ -420,12 +434,21 @@ class DmcMapperNode(Node):
         if self._paused or not self._active:
             self._publish_skip(header, PAUSED)
             return
+        if problem := stamp_problem(header.stamp):
+            self._stats.warn_throttled(BAD_STAMP, f"skipping an image: {problem}")
+            self._publish_skip(header, BAD_STAMP)
+            return
         frame = CameraFrame(header, rgb, time.monotonic())
         self._in_time("image", stamp_ns, lambda: self._join.add_image(stamp_ns, frame),
-                      lambda: self._publish_skip(header, str(SkipReason.OUT_OF_ORDER)))  # fmt: skip
+                      lambda: self._publish_skip(header, str(SkipReason.OUT_OF_ORDER)),
+                      lambda: self._refuse_ahead("image", header))  # fmt: skip
 
     def _on_odometry(self, msg: Odometry) -> None:
         self._stats.count("odom_in")
+        if problem := stamp_problem(msg.header.stamp):
+            self._stats.count(f"odom_skipped_{BAD_STAMP}")
+            self._stats.warn_throttled("odom_stamp", f"skipping odometry: {problem}")
+            return
         sample = odometry_to_pose(msg)
         clock_ns = self._clock_ns()
         max_future_s = float(self._params["max_future_s"])  # type: ignore[arg-type]
@@ -437,7 +460,8 @@ class DmcMapperNode(Node):
             )  # fmt: skip
             return
         self._in_time("odometry", sample.stamp_ns, lambda: self._add_odometry(msg.header.frame_id, sample),
-                      lambda: self._stats.count("odom_skipped_stale"))  # fmt: skip
+                      lambda: self._stats.count("odom_skipped_stale"),
+                      lambda: self._refuse_ahead("odom"))  # fmt: skip
 
     def _add_odometry(self, frame_id: str, sample: PoseSample) -> None:
         if self._join.add_pose(sample):
@@ -451,7 +475,7 @@ class DmcMapperNode(Node):
             self._stats.warn_throttled("odometry", f"skipping odometry samples on {frame_id!r}: {skipped}")
 
     def _on_scene(self, msg: DiagnosticArray) -> None:
-        self._on_result(Channel.SCENE, msg, scene_result)
+        self._on_result(Channel.SCENE, msg, lambda message, values: self._classes.checked(scene_result(message, values)))
 
     def _on_memorability(self, msg: DiagnosticArray) -> None:
         self._on_result(Channel.MEMORABILITY, msg, memorability_result)
@@ -459,9 +483,11 @@ class DmcMapperNode(Node):
     def _on_scene_classes(self, msg: DiagnosticArray) -> None:
         """The scene classifier's latched state: context off by design stops frames waiting for scene results."""
         try:
-            state, _ = result_values(msg)
+            state, values = result_values(msg)
         except ValueError:
             return
+        if scored := frozenset(key.removeprefix("class/") for key in values if key.startswith("class/")):
+            self._classes.announce(scored)  # the classes its results must score
         context_off = state == CONTEXT_OFF_STATE
         if context_off == self._context_off:
             return
@@ -506,33 +532,56 @@ class DmcMapperNode(Node):
             self._stats.count(f"bad_{channel}_result")
             self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {error}")
             return
+        if problem := stamp_problem(msg.header.stamp):
+            self._stats.count(f"bad_{channel}_result")
+            self._stats.warn_throttled(f"bad_{channel}", f"ignoring a {channel} result: {problem}")
+            return
         self._stats.count(f"{channel}_results")
         self._last_result_s[channel] = time.monotonic()
         stamp_ns = stamp_to_ns(msg.header.stamp)
         apply = lambda: self._join.add_result(channel, stamp_ns, result)  # noqa: E731
-        if self._time.pending:  # a bag played again: its results go back with its images and odometry
-            self._in_time("image", stamp_ns, apply, lambda: self._stats.count("stale_result"))  # image stamps
+        if self._time.pending or self._time.ahead(stamp_ns, "image"):
+            # a bag played again: its results go back with its images and odometry; a result far ahead
+            # of every image is held like such an image, and refused unless time really leapt
+            self._in_time("image", stamp_ns, apply, lambda: self._stats.count("stale_result"),
+                          lambda: self._refuse_ahead(f"{channel}_result"))  # fmt: skip
         else:  # a result describes a frame already seen: seconds late under load is late, not time going back
             apply()
             self._drain()
 
-    def _in_time(self, stream: str, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None]) -> None:
-        """Apply an input now, or hold it while its stamp is stale (``ros.time_jump``): a restart of
-        time applies what was held in the new time, the next current stamp drops it. A stamp too far
-        ahead goes to the join, which refuses it, and never becomes the newest."""
+    def _in_time(self, stream: str, stamp_ns: int, apply: Callable[[], None], drop: Callable[[], None],
+                 refuse: Callable[[], None]) -> None:  # fmt: skip
+        """Apply an input now, or hold it while its stamp is stale or far ahead (``ros.time_jump``): a
+        restart of time applies what was held in the new time, a leap ahead applies what agreed with
+        it, and the next current stamp drops what was stale and refuses what was alone ahead. A stamp
+        beyond ``max_future_s`` goes to the join, which refuses it, and never becomes the newest."""
         if self._join.too_far_ahead(stamp_ns):
             apply()
         else:
-            outcome = self._time.observe(stamp_ns, _Held(apply, drop), stream)
+            outcome = self._time.observe(stamp_ns, _Held(apply, drop, refuse), stream)
             for held in outcome.dropped:
                 held.drop()
+            for held in outcome.refused:
+                held.refuse()
             if outcome.verdict is Verdict.RESTART:
                 self._restart_time()
+            if outcome.verdict in (Verdict.RESTART, Verdict.LEAP):
                 for held in outcome.released:
                     held.apply()
             elif outcome.verdict is Verdict.CURRENT:
                 apply()
         self._drain()
+
+    def _refuse_ahead(self, kind: str, header: Header | None = None) -> None:
+        """A lone stamp far ahead of its stream (a clock error, a bogus message): refused and counted
+        (an image answered ``future_stamp``, else ``<kind>_skipped_future_stamp``), so it neither
+        becomes the newest stamp nor is decided before the real frames after it."""
+        self._stats.warn_throttled(FUTURE_STAMP, f"refused {kind.replace('_', ' ')} stamped more than time_jump_reset_s "
+                                                 "ahead of its stream (no stamps after it agreed)")  # fmt: skip
+        if header is not None:
+            self._publish_skip(header, FUTURE_STAMP)
+        else:
+            self._stats.count(f"{kind}_skipped_{FUTURE_STAMP}")
 
     def _restart_time(self) -> None:
         """Time restarted: start the join and the sampler afresh; the map keeps its keyframes."""
@@ -741,13 +790,25 @@ class DmcMapperNode(Node):
 
     # --- services -------------------------------------------------------------------------
 
+    @contextmanager
+    def _store_turn(self) -> Iterator[None]:
+        """The store for a service call, or MapBusyError after ``map_busy_timeout_s``: a keyframe write
+        waiting for another process's lock must not hold the executor, and every request after this
+        one, behind it."""
+        if not self._decide_lock.acquire(timeout=float(self._params["map_busy_timeout_s"])):  # type: ignore[arg-type]
+            raise MapBusyError(f"{self._map_path} is busy (a keyframe write waits for the file); try again")
+        try:
+            yield
+        finally:
+            self._decide_lock.release()
+
     def _on_save_map(self, _request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         """Every keyframe is already committed. Saving records the parameters and then either folds the
         WAL into the map file (``save_path`` empty: a plain copy of the file is then complete) or writes
         a consistent copy to ``save_path`` with SQLite's backup API while mapping goes on."""
         save_path = str(self._params["save_path"])
         try:
-            with self._decide_lock:
+            with self._store_turn():
                 self._map.set_metadata("parameters", dict(self._params.values))
                 if save_path:
                     self._map.backup_to(Path(save_path).expanduser(), overwrite=bool(self._params["save_overwrite"]))
@@ -772,7 +833,7 @@ class DmcMapperNode(Node):
             return response
         backup = None if self._params["reset_discards"] else reset_backup_path(self._map_path)  # type: ignore[arg-type]
         try:
-            with self._decide_lock:
+            with self._store_turn():
                 if backup is not None:
                     self._map.backup_to(backup, replace=False)
                 if self._map.identity_changed():

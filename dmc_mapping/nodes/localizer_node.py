@@ -102,7 +102,7 @@ from dmc_mapping.ros.localizer_outputs import TF2_AVAILABLE, LocalizerOutputs, m
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import Motion, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec, StartUpParameters
-from dmc_mapping.ros.qos import INITIAL_POSE_QOS, latched_qos
+from dmc_mapping.ros.qos import INITIAL_POSE_QOS, SERVICE_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "localizer_node"
@@ -354,7 +354,7 @@ class LocalizerNode(Node):
         self._initial_pose_input = self.create_subscription(
             PoseWithCovarianceStamped, "initialpose", self._on_initial_pose, INITIAL_POSE_QOS
         )
-        self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map)
+        self._reload_service = self.create_service(Trigger, "~/reload_map", self._on_reload_map, qos_profile=SERVICE_QOS)
         self._follower: MapStoreFollower | None = None
         self._follow_latency = FollowLatency()
         self._follow_thread: threading.Thread | None = None

@@ -59,7 +59,7 @@ from dmc_mapping.ros.image_input import IMAGE_DEPTH, TRANSPORTS, create_image_su
 from dmc_mapping.ros.node_main import run_node
 from dmc_mapping.ros.odometry_input import CameraFrame, OdometryTracker, frame_key
 from dmc_mapping.ros.parameters import DataclassParameters, ParameterSet, ParamSpec
-from dmc_mapping.ros.qos import RESULT_QOS, latched_qos
+from dmc_mapping.ros.qos import RESULT_QOS, SERVICE_QOS, latched_qos
 from dmc_mapping.ros.sensor_subscription import SensorSubscription
 
 NODE_NAME = "scene_classifier_node"
@@ -193,7 +193,8 @@ class SceneClassifierNode(Node):
         )  # fmt: skip
         SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         # Its own group: with a multi-threaded executor a reload does not hold up image callbacks.
-        self.create_service(Trigger, "~/reload_classes", self._on_reload, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_service(Trigger, "~/reload_classes", self._on_reload, qos_profile=SERVICE_QOS,
+                            callback_group=MutuallyExclusiveCallbackGroup())
         if self._classifier is not None:
             self.get_logger().info(
                 f"classifying {values['image_topic']} ({values['image_transport']}) onto {SCENE_TOPIC} with "

@@ -63,3 +63,13 @@ def latched_qos(depth: int = 1) -> QoSProfile:
         reliability=ReliabilityPolicy.RELIABLE,
         durability=DurabilityPolicy.TRANSIENT_LOCAL,
     )
+
+#: the nodes' services: a burst of requests (200 clients at once) waits in the service's queue to be
+#: answered in turn; rclpy's default keeps 10 and drops the rest unanswered. 1000, as rclpy's own
+#: parameter services keep
+SERVICE_QOS = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=1000,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)

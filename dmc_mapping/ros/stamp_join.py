@@ -20,7 +20,9 @@ Rules (why each exists):
 
   - *overtaken*: a producer publishes its results in stamp order (one worker thread per node,
     reliable in-order DDS delivery per writer), so a result newer than a waiting frame means that
-    producer dropped or deliberately skipped the frame (``min_process_distance``). Odometry newer
+    producer dropped or deliberately skipped the frame (``min_process_distance``). Only a result
+    whose image has arrived counts: one stamped ahead of every real frame (a bogus stamp) would
+    otherwise give up on every frame before it. Odometry newer
     than the frame without a pose at its stamp (a gap, or the frame predates the first odometry)
     means the pose never comes. This rule does not depend on replay speed at all.
   - *timeout*: ``timeout_s`` seconds of **wall time** since the image arrived, for a producer that
@@ -202,6 +204,7 @@ class StampJoin(Generic[ImageT]):
         for channel, early in self._early.items():
             if stamp_ns in early:
                 frame.results[channel] = early.pop(stamp_ns)
+                self._answered(channel, stamp_ns)
         self._pending.insert(index, frame)
         while len(self._pending) > self.max_frames:
             oldest = self._pending.pop(0)
@@ -223,15 +226,13 @@ class StampJoin(Generic[ImageT]):
             self.counters["future_result"] += 1
             return
         self._silent.discard(channel)
-        latest = self._latest_result_ns.get(channel)
-        if latest is None or stamp_ns > latest:
-            self._latest_result_ns[channel] = stamp_ns
         for frame in self._pending:
             if frame.stamp_ns == stamp_ns:
                 if channel in frame.results:
                     self.counters["duplicate_result"] += 1
                 else:
                     frame.results[channel] = result
+                    self._answered(channel, stamp_ns)
                 return
         if self._last_emitted_ns is not None and stamp_ns <= self._last_emitted_ns:
             self.counters["late_result"] += 1
@@ -358,6 +359,13 @@ class StampJoin(Generic[ImageT]):
         """The missing inputs worth waiting for: a silent channel's result is not (degrade only)."""
         silent = {str(channel) for channel in self._silent} if self.degrade else set()
         return tuple(name for name in self._missing(frame, located) if name not in silent)
+
+    def _answered(self, channel: Channel, stamp_ns: int) -> None:
+        """A result met its image: the producer has answered up to here (the overtaken rule's
+        evidence). A result whose image has not come proves nothing: its stamp may be bogus."""
+        latest = self._latest_result_ns.get(channel)
+        if latest is None or stamp_ns > latest:
+            self._latest_result_ns[channel] = stamp_ns
 
     def _results_overtaken(self, frame: _Pending[ImageT]) -> bool:
         """True when a missing result provably never arrives: its producer already answered a newer frame."""
