@@ -1,9 +1,12 @@
 """Hostile input against the four nodes, running together over real DDS.
 
-Each case sends one kind of bad input (images, odometry, results, parameters, the map file) and
-asserts three things: the outcome is counted where the issue says it is, every node is still alive
-(a good frame afterwards still gets its scene result, its memorability score, its mapper decision
-and a localizer match), and the map store passes ``PRAGMA integrity_check``.
+Each case sends one kind of bad input (images, odometry, results, stamps, service bursts,
+parameters, the map file) and asserts three things: the outcome is counted where the issue says it
+is, every node is still alive (a good frame afterwards still gets its scene result, its memorability
+score, its mapper decision and a localizer match), and the map store passes ``PRAGMA
+integrity_check``. The managed mapper and localizer get hostile lifecycle requests through
+lifecycle_msgs the same way: each is refused with a log line, and the node still configures,
+activates and answers a frame.
 """
 
 from __future__ import annotations
@@ -19,16 +22,22 @@ import cv2
 import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from helpers_images import repeated_scan_jpeg
+from lifecycle_msgs.msg import Transition
+from lifecycle_msgs.srv import ChangeState, GetState
 from nav_msgs.msg import Odometry
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import CompressedImage, Image
 from std_msgs.msg import Header
-from std_srvs.srv import Trigger
+from std_srvs.srv import SetBool, Trigger
 
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.core.visual_map import Keyframe, VisualMap
+from dmc_mapping.nodes.dmc_mapper_lifecycle_node import DmcMapperLifecycleNode
 from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode
+from dmc_mapping.nodes.localizer_lifecycle_node import LocalizerLifecycleNode
 from dmc_mapping.nodes.localizer_node import LocalizerNode
 from dmc_mapping.nodes.memorability_node import MemorabilityNode
 from dmc_mapping.nodes.scene_classifier_node import SceneClassifierNode
@@ -243,6 +252,7 @@ COMPRESSED_CASES: dict[str, tuple[str, bytes]] = {
     "only a PNG signature": ("png", b"\x89PNG\r\n\x1a\n"),
     "BMP data": ("bmp", cv2.imencode(".bmp", FRAME)[1].tobytes()),
     "a JPEG whose frame header is cut": ("jpeg", b"\xff\xd8\xff\xc0\x00\x11\x08"),
+    "a 98 kB progressive 4096x2160 JPEG of 2000 scans (decoding cost)": ("jpeg", repeated_scan_jpeg(4096, 2160, 2000)),
 }
 
 
@@ -346,8 +356,17 @@ def _result(stamp_ns: int, message: str, values: dict[str, str] | None) -> Diagn
     return DiagnosticArray(header=header, status=[status])
 
 
+#: the distances the fuzz classifier sends with every result (its classes: bright, dark)
+SCORED = {"distance/bright": "0.1", "distance/dark": "0.9"}
 SCENE_CASES: dict[str, tuple[str, dict[str, str] | None]] = {
     "no status": ("", None),
+    "a blank label": ("", {"class": "   ", "score": "0.1", "distance/   ": "0.1"}),
+    "a class the classifier does not have, without distances": ("", {"class": "volcano", "score": "0.1"}),
+    "a class the classifier does not have, with its own distance": ("", {"class": "volcano", "score": "0.1",
+                                                                         "distance/volcano": "0.1"}),
+    "a class the classifier does not have, among its distances": ("", {"class": "volcano", "score": "0.1",
+                                                                       "distance/volcano": "0.1", **SCORED}),
+    "a stamp with nanosec 4e9": ("", {"class": "bright", "score": "0.1", **SCORED}),
     "no class": ("", {"score": "0.1"}),
     "a NUL byte in the label (cut in transport)": ("", {"class": "tun\x00nel", "score": "0.1", "distance/tunnel": "0.1"}),
     "a label none of the scored classes": ("", {"class": "station", "score": "0.1", "distance/bright": "0.1"}),
@@ -371,10 +390,18 @@ MEMORABILITY_CASES: dict[str, dict[str, str] | None] = {
 @pytest.mark.parametrize("case", list(SCENE_CASES))
 def test_a_bad_scene_result_is_refused_at_the_boundary(pipeline: FourNodes, case: str) -> None:
     before = pipeline.value("dmc_mapper_node", "bad_scene_result")
+    stored = pipeline.value("dmc_mapper_node", "keyframes")
     message, values = SCENE_CASES[case]
-    pipeline.scene_results.publish(_result(pipeline.stamp(), message, values))
+    msg = _result(pipeline.stamp(), message, values)
+    if "nanosec" in case:
+        msg.header.stamp.nanosec = 4_000_000_000
+    pipeline.scene_results.publish(msg)
     assert pipeline.wait(lambda: pipeline.value("dmc_mapper_node", "bad_scene_result") == before + 1)
     pipeline.check_alive()
+    if pipeline.value("dmc_mapper_node", "keyframes") > stored:  # a keyframe since: never of the refused class
+        with sqlite3.connect(pipeline.map_path) as connection:
+            classes = {row[0] for row in connection.execute("SELECT scene_class FROM keyframes")}
+        assert classes.isdisjoint({"   ", "volcano"})
 
 
 @pytest.mark.parametrize("case", list(MEMORABILITY_CASES))
@@ -403,8 +430,91 @@ def test_a_flood_of_future_results_is_refused_and_real_results_still_match(pipel
 def test_a_result_for_a_frame_already_decided_is_counted_late(pipeline: FourNodes) -> None:
     decided = pipeline.check_alive()
     before = pipeline.value("dmc_mapper_node", "join_late_result")
-    pipeline.scene_results.publish(_result(decided, "bright", {"class": "bright", "score": "0.1"}))
+    pipeline.scene_results.publish(_result(decided, "bright", {"class": "bright", "score": "0.1", **SCORED}))
     assert pipeline.wait(lambda: pipeline.value("dmc_mapper_node", "join_late_result") == before + 1)
+    pipeline.check_alive()
+
+
+# --- stamps that would poison the join ------------------------------------------------------------
+
+
+def _good_frames_after(pipeline: FourNodes, count: int = 4) -> list[dict[str, str]]:
+    """``count`` good frames after a bad stamp: each decided (never out_of_order), with its results."""
+    values = [pipeline.decision_values[pipeline.check_alive()] for _ in range(count)]
+    assert [v["reason"] for v in values if v["reason"] in ("out_of_order", "duplicate_stamp")] == []
+    return values
+
+
+def test_an_image_stamped_9_s_ahead_is_refused_and_does_not_spread(pipeline: FourNodes) -> None:
+    """Inside max_future_s (10 s), so only the stream's own stamps can tell it is alone."""
+    before = pipeline.value("dmc_mapper_node", "skipped_future_stamp")
+    stamp = pipeline.stamp()
+    pipeline.publish_odometry(stamp)
+    ahead = stamp + 9 * S
+    pipeline.images.publish(pipeline.good_image(ahead))
+    values = _good_frames_after(pipeline)
+    assert pipeline.wait(lambda: pipeline.decisions.get(ahead) == "future_stamp")
+    assert pipeline.value("dmc_mapper_node", "skipped_future_stamp") == before + 1
+    assert all(v["missing"] == "" for v in values[1:])  # their results were not given up on either
+
+
+def test_an_image_stamp_with_nanosec_4e9_is_refused_as_a_bad_stamp(pipeline: FourNodes) -> None:
+    before = pipeline.value("dmc_mapper_node", "skipped_bad_stamp")
+    stamp = pipeline.stamp()
+    msg = pipeline.good_image(stamp)
+    msg.header.stamp.nanosec = 4_000_000_000  # read as sec + nanosec: 4 s ahead
+    pipeline.images.publish(msg)
+    bogus = stamp_to_ns(msg.header.stamp)
+    assert pipeline.wait(lambda: pipeline.decisions.get(bogus) == "bad_stamp")
+    assert pipeline.value("dmc_mapper_node", "skipped_bad_stamp") == before + 1
+    _good_frames_after(pipeline)
+
+
+def test_odometry_with_a_bad_or_lone_future_stamp_is_refused_and_counted(pipeline: FourNodes) -> None:
+    bad, future = (pipeline.value("dmc_mapper_node", f"odom_skipped_{k}") for k in ("bad_stamp", "future_stamp"))
+    stamp = pipeline.stamp()
+    msg = Odometry()
+    msg.header.stamp = ns_to_stamp(stamp)
+    msg.header.stamp.nanosec = 4_000_000_000
+    msg.pose.pose.orientation.w = 1.0
+    pipeline.odometry.publish(msg)
+    pipeline.publish_odometry(stamp + 9 * S)
+    _good_frames_after(pipeline)
+    assert pipeline.value("dmc_mapper_node", "odom_skipped_bad_stamp") == bad + 1
+    assert pipeline.value("dmc_mapper_node", "odom_skipped_future_stamp") == future + 1
+
+
+def test_a_scene_result_stamped_9_s_ahead_decides_no_frame_without_its_results(pipeline: FourNodes) -> None:
+    before = pipeline.value("dmc_mapper_node", "scene_result_skipped_future_stamp")
+    overtaken = pipeline.value("dmc_mapper_node", "join_overtaken")
+    pipeline.scene_results.publish(_result(pipeline.stamp() + 9 * S, "bright", {"class": "bright", "score": "0.1",
+                                                                                 **SCORED}))  # fmt: skip
+    values = _good_frames_after(pipeline, 8)
+    assert all(v["missing"] == "" for v in values)
+    assert pipeline.value("dmc_mapper_node", "scene_result_skipped_future_stamp") == before + 1
+    assert pipeline.value("dmc_mapper_node", "join_overtaken") == overtaken
+
+
+# --- services under load --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("pipeline", ["raw"], indirect=True)
+@pytest.mark.parametrize(("service", "srv_type", "count"), [("pause", SetBool, 1000), ("save_map", Trigger, 200)])
+def test_a_burst_of_service_requests_is_answered_in_full(pipeline: FourNodes, service: str, srv_type, count: int) -> None:
+    """One client, its requests all at once: the service queues up to 1000 (rclpy's default keeps 10
+    and drops the rest unanswered). The client keeps every answer too (a default client keeps 10)."""
+    client = pipeline.peer.create_client(srv_type, f"/dmc_mapper_node/{service}",
+                                         qos_profile=QoSProfile(depth=count))  # fmt: skip
+    try:
+        assert client.wait_for_service(timeout_sec=10)
+        first = client.call_async(srv_type.Request())  # matched both ways before the burst
+        assert pipeline.wait(first.done)
+        futures = [client.call_async(srv_type.Request()) for _ in range(count)]
+        answered = pipeline.wait(lambda: all(f.done() for f in futures), 120.0)
+        assert answered, f"{sum(not f.done() for f in futures)} of {count} requests unanswered"
+        assert all(f.result().success for f in futures)
+    finally:
+        pipeline.peer.destroy_client(client)
     pipeline.check_alive()
 
 
@@ -504,3 +614,155 @@ def test_the_localizer_refuses_a_corrupt_map_and_keeps_the_one_it_has(pipeline: 
     finally:
         pipeline.peer.destroy_client(client)
         localizer.set_parameters([Parameter("map_path", value=good)])
+
+# --- lifecycle requests (the managed mapper and localizer, through lifecycle_msgs) -----------------
+
+#: a bound on a hang, never an assertion about speed
+WAIT_S = 30.0
+#: the managed nodes' namespace, apart from the four nodes of the pipeline (alive in this module)
+MANAGED_NS = "managed"
+
+
+@dataclass
+class Managed:
+    """One managed node on a harness whose own node sends it frames and lifecycle requests."""
+
+    name: str
+    harness: RosHarness
+    node: Node
+    answers: set[int] = field(default_factory=set)  # stamps the node answered (a decision or a match)
+    next_stamp_ns: int = 100 * S
+
+    def __post_init__(self) -> None:
+        self.lock = threading.Lock()
+        peer = self.harness.node
+        answer_topic = "visual_map/decisions" if self.name == "dmc_mapper_node" else "localizer/match"
+        peer.create_subscription(DiagnosticArray, answer_topic, self._on_answer, RESULT_QOS)
+        self.camera = peer.create_publisher(Image, "camera/image_raw", RESULT_QOS)
+        self.odometry = peer.create_publisher(Odometry, "odom", RESULT_QOS)
+
+    def _on_answer(self, msg: DiagnosticArray) -> None:
+        with self.lock:
+            self.answers.add(stamp_to_ns(msg.header.stamp))
+
+    @staticmethod
+    def wait(condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not condition():
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
+    def change(self, transition: Transition) -> bool:
+        response = self.harness.call(ChangeState, f"/{MANAGED_NS}/{self.name}/change_state",
+                                     ChangeState.Request(transition=transition), WAIT_S)  # fmt: skip
+        assert response is not None, f"{self.name} did not answer change_state {transition}"
+        return bool(response.success)
+
+    def state(self) -> str:
+        response = self.harness.call(GetState, f"/{MANAGED_NS}/{self.name}/get_state", GetState.Request(), WAIT_S)
+        assert response is not None, f"{self.name} did not answer get_state"
+        return str(response.current_state.label)
+
+    def publish_odometry(self, stamp_ns: int) -> None:
+        msg = Odometry()
+        msg.header.stamp = ns_to_stamp(stamp_ns)
+        msg.header.frame_id = "odom"
+        msg.pose.pose.position.x = 1.0
+        msg.pose.pose.orientation.w = 1.0
+        self.odometry.publish(msg)
+
+    def answers_a_frame(self) -> bool:
+        """A good frame (a map image, odometry on both sides) gets the node's answer."""
+        assert self.wait(lambda: self.camera.get_subscription_count() > 0 and self.odometry.get_subscription_count() > 0)
+        self.next_stamp_ns += S
+        stamp = self.next_stamp_ns
+        self.publish_odometry(stamp - S // 20)
+        self.camera.publish(rgb_to_image(FRAME, Header(stamp=ns_to_stamp(stamp), frame_id="camera")))
+        self.publish_odometry(stamp + S // 20)
+        return self.wait(lambda: stamp in self.answers)
+
+
+@pytest.fixture(params=["dmc_mapper_node", "localizer_node"])
+def managed(request, tmp_path) -> Iterator[Managed]:
+    """The managed mapper or localizer, unconfigured, in a harness of its own."""
+    harness = RosHarness("lifecycle_peer", node_options={"namespace": MANAGED_NS})
+    if request.param == "dmc_mapper_node":
+        parameters = {"map_path": str(tmp_path / "map.db"), "strategy": "distance", "join_timeout_s": 1.0}
+        node = harness.add_node(DmcMapperLifecycleNode, parameters, namespace=MANAGED_NS)
+    else:
+        node = harness.add_node(LocalizerLifecycleNode, {"map_path": str(_map(tmp_path / "map.db"))}, namespace=MANAGED_NS)
+    yield Managed(request.param, harness, node)
+    harness.close()
+
+
+UNAVAILABLE: dict[str, Transition] = {
+    "an unknown id (99)": Transition(id=99),
+    "an unknown label": Transition(label="explode"),
+    "activate before configure": Transition(id=Transition.TRANSITION_ACTIVATE),
+    "deactivate before configure": Transition(id=Transition.TRANSITION_DEACTIVATE),
+    "cleanup before configure": Transition(id=Transition.TRANSITION_CLEANUP),
+    "the label activate before configure": Transition(label="activate"),
+}
+
+
+@pytest.mark.parametrize("case", list(UNAVAILABLE))
+def test_a_transition_the_state_does_not_offer_is_refused_and_logged_not_fatal(managed: Managed, case: str, capfd) -> None:
+    assert not managed.change(UNAVAILABLE[case])
+    assert "is not available in state 'unconfigured'" in capfd.readouterr().err  # the node's log line
+    assert managed.harness.is_spinning and managed.state() == "unconfigured"
+    assert managed.change(Transition(id=Transition.TRANSITION_CONFIGURE))
+    assert managed.change(Transition(id=Transition.TRANSITION_ACTIVATE)) and managed.state() == "active"
+    assert managed.answers_a_frame()
+
+
+def test_wrong_state_transitions_of_a_configured_node_are_refused(managed: Managed, capfd) -> None:
+    assert managed.change(Transition(id=Transition.TRANSITION_CONFIGURE))
+    assert not managed.change(Transition(id=Transition.TRANSITION_CONFIGURE))  # already configured
+    assert not managed.change(Transition(id=Transition.TRANSITION_DEACTIVATE))  # inactive already
+    assert managed.change(Transition(id=Transition.TRANSITION_ACTIVATE))
+    assert not managed.change(Transition(id=Transition.TRANSITION_CLEANUP))  # only from inactive
+    assert "is not available in state 'active'" in capfd.readouterr().err
+    assert managed.state() == "active" and managed.answers_a_frame()
+
+
+def test_concurrent_transition_requests_are_each_answered_once(managed: Managed) -> None:
+    """Eight clients at once (configure four times, activate four times): every request is answered,
+    the state machine takes each transition once, and the node works afterwards."""
+    peer = managed.harness.node
+    clients = [peer.create_client(ChangeState, f"/{MANAGED_NS}/{managed.name}/change_state") for _ in range(8)]
+    assert managed.wait(lambda: all(client.service_is_ready() for client in clients))
+    ids = [Transition.TRANSITION_CONFIGURE] * 4 + [Transition.TRANSITION_ACTIVATE] * 4
+    requests = [ChangeState.Request(transition=Transition(id=i)) for i in ids]
+    futures = [client.call_async(request) for client, request in zip(clients, requests, strict=True)]
+    assert managed.wait(lambda: all(future.done() for future in futures)), "a transition request was not answered"
+    succeeded = [i for i, future in zip(ids, futures, strict=True) if future.result().success]
+    assert succeeded.count(Transition.TRANSITION_CONFIGURE) == 1 and succeeded.count(Transition.TRANSITION_ACTIVATE) <= 1
+    if managed.state() == "inactive":
+        assert managed.change(Transition(id=Transition.TRANSITION_ACTIVATE))
+    assert managed.state() == "active" and managed.answers_a_frame()
+
+
+def test_pause_is_refused_while_the_managed_mapper_is_inactive(tmp_path: Path, capfd) -> None:
+    with RosHarness("lifecycle_peer", node_options={"namespace": MANAGED_NS}) as harness:
+        parameters = {"map_path": str(tmp_path / "map.db"), "strategy": "distance"}
+        node = harness.add_node(DmcMapperLifecycleNode, parameters, namespace=MANAGED_NS)
+        mapper = Managed("dmc_mapper_node", harness, node)
+        assert mapper.change(Transition(id=Transition.TRANSITION_CONFIGURE))
+
+        def pause(data: bool) -> SetBool.Response:
+            response = harness.call(SetBool, f"/{MANAGED_NS}/dmc_mapper_node/pause", SetBool.Request(data=data), WAIT_S)
+            assert response is not None, "~/pause did not answer"
+            return response
+
+        refused = pause(False)
+        assert not refused.success and "inactive" in refused.message
+        assert "~/pause false refused: the node is inactive" in capfd.readouterr().err
+        assert mapper.answers_a_frame()  # answered paused, not decided
+        statistics = node._stats.snapshot()  # type: ignore[attr-defined]
+        assert statistics.get("processed", 0) == 0 and statistics.get("skipped_paused", 0) >= 1
+        assert mapper.change(Transition(id=Transition.TRANSITION_ACTIVATE))
+        assert pause(True).success and pause(False).success
+        assert mapper.answers_a_frame()
+        assert mapper.wait(lambda: node._stats.snapshot().get("processed", 0) >= 1)  # type: ignore[attr-defined]
