@@ -200,6 +200,59 @@ def test_a_worker_that_cannot_build_its_networks_is_one_clear_error(ray_cluster,
     assert str(head) in errors[0] and not out.exists()
 
 
+@pytest.mark.slow
+def test_workers_the_cluster_cannot_place_are_waited_for_a_while_then_left_out(ray_cluster, tmp_path, capsys):
+    """Two workers of 2 CPUs on the module's 2-CPU cluster: one is placed, the other never is (no
+    autoscaler). The run waits placement_timeout_s for it, says so, and finishes with one."""
+    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray
+
+    settings = CacheSettings(backbone="tiny", resmem=False, device="cpu", threads=2)
+    options = RayOptions(workers=2, chunk_frames=64, placement_timeout_s=20.0)
+    cache, stats = build_cache_on_ray(BAGS[:1], settings, tmp_path / "c.npz", options=options, progress=False)
+    err = capsys.readouterr().err
+    assert "2 workers asked, the cluster's resources (CPU 2) fit 1 of 2 CPU(s) each" in err
+    assert "1 of 2 workers were not ready within 20 s: going on with 1" in err
+    assert stats.workers == 1 and stats.computed == stats.chunks and len(cache.arrays["path_position"]) == 150
+
+
+@pytest.mark.slow
+def test_no_worker_ready_within_the_placement_timeout_is_one_clear_error(ray_cluster, tmp_path):
+    import ray
+
+    from dmc_mapping.evaluation.ray_engine import RayOptions, build_cache_on_ray
+
+    class Holder:  # defined here, so Ray ships it by value (the workers cannot import a test module)
+        """Holds the CPUs it was placed with, so no other actor can be placed meanwhile."""
+
+        def ready(self) -> bool:
+            return True
+
+    holder = ray.remote(num_cpus=2)(Holder).remote()  # the cluster's 2 CPUs, taken
+    try:
+        assert ray.get(holder.ready.remote(), timeout=120)
+        options = RayOptions(workers=1, placement_timeout_s=2.0)
+        with pytest.raises(CacheError, match=r"no Ray worker \(1 CPU\(s\) each\) was ready within 2 s"):
+            build_cache_on_ray(BAGS[:1], TINY_SETTINGS, tmp_path / "c.npz", options=options, progress=False)
+    finally:
+        ray.kill(holder)
+
+
+@pytest.mark.slow
+def test_a_private_instance_starts_the_workers_its_cores_fit_and_finishes(tmp_path):
+    """No --address: the run's own Ray instance on this machine's cores cannot grow, so asking for
+    more workers than fit starts those that fit (a 2-CPU machine with the default 2 threads: one)."""
+    import os
+
+    cores = os.cpu_count() or 1
+    command = [sys.executable, "-m", "dmc_mapping.cli", "evaluate", "cache", str(BAGS[0]), "--out",
+               str(tmp_path / "c.npz"), "--backbone", "tiny", "--no-resmem", "--device", "cpu", "--threads",
+               str(cores), "--engine", "ray", "--workers", "2"]  # fmt: skip
+    run = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert f"2 workers asked, this machine's resources (CPU {cores}) fit 1 of {cores} CPU(s) each: starting 1" in run.stderr
+    assert "scored by 1 workers" in run.stdout
+
+
 def _bag_with_a_corrupt_image(path: Path, corrupt: int) -> None:
     """Six frames with odometry; image ``corrupt`` keeps its header but loses the rest of its bytes."""
     from rosbags.rosbag2 import Writer

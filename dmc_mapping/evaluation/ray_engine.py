@@ -77,6 +77,9 @@ class RayOptions:
     num_gpus_per_worker: float = 0.0  # fractions share a GPU between workers
     chunk_frames: int = 64  # images per chunk (rounded up to whole batches)
     chunks_dir: Path | None = None  # default: beside the cache, <out>.chunks
+    #: seconds the workers get to be placed and to build their networks; the run goes on with those
+    #: ready by then, and fails with the reason when none is
+    placement_timeout_s: float = 600.0
 
     def validate(self) -> None:
         if self.workers < 0:
@@ -85,6 +88,8 @@ class RayOptions:
             raise ValueError(f"num_gpus_per_worker must be >= 0, got {self.num_gpus_per_worker}")
         if self.chunk_frames < 1:
             raise ValueError(f"chunk_frames must be >= 1, got {self.chunk_frames}")
+        if not self.placement_timeout_s > 0:
+            raise ValueError(f"placement_timeout_s must be > 0, got {self.placement_timeout_s}")
 
 
 def chunks_folder(out: Path, options: RayOptions) -> Path:
@@ -201,7 +206,7 @@ def build_cache_on_ray(
         started_here = connect(ray, options.address)
         actors: list[Any] = []
         try:
-            _start_workers(ray, actors, settings, scene_classes, options, existing, stats)
+            _start_workers(ray, actors, settings, scene_classes, options, existing, stats, private=started_here)
             frames = (chunk for bag, plan, trajectory in zip(bags, plans, trajectories, strict=True)
                       for chunk in _raw_chunks(Path(bag), plan, trajectory, todo))
             _score_chunks(ray, actors, frames, thumb_size, store, results, stats, progress)
@@ -293,9 +298,15 @@ def connect(ray: Any, address: str) -> bool:
 
 
 def _start_workers(ray: Any, actors: list[Any], settings: CacheSettings, scene_classes: Path | None,
-                   options: RayOptions, existing: ScoreCache | None, stats: RayRunStats) -> None:
+                   options: RayOptions, existing: ScoreCache | None, stats: RayRunStats, private: bool) -> None:
     """Fill ``actors`` (the caller ends them) with workers whose networks are built; CacheError if
-    one cannot build them, if they disagree, or if they would not make the cache ``existing`` is."""
+    one cannot build them, if they disagree, if none is ready within ``placement_timeout_s``, or if
+    they would not make the cache ``existing`` is.
+
+    Never waits forever for workers the cluster cannot place: on the private instance of this run
+    (no autoscaler can add a node) the workers are reduced to what its resources fit; on a cluster
+    given by ``--address`` the run waits ``placement_timeout_s`` and goes on with the workers ready.
+    """
     cpus = max(1, settings.threads)
     gpus = options.num_gpus_per_worker
     # the cluster's whole resources, not the free ones: busy ones free up, absent ones never do
@@ -303,26 +314,45 @@ def _start_workers(ray: Any, actors: list[Any], settings: CacheSettings, scene_c
     fit = int(total.get("CPU", 0) // cpus)
     if gpus > 0:
         fit = min(fit, int(total.get("GPU", 0) // gpus))
+    each = f"{cpus} CPU(s){f', {gpus:g} GPU(s)' if gpus else ''} each"
     wanted = options.workers or fit
     if wanted == 0:
         raise CacheError(f"the Ray cluster has no room for a worker of {cpus} CPUs"
                          f"{f' and {gpus:g} GPUs' if gpus else ''} (it has {_resources(total)}); "
                          "lower --threads or --num-gpus-per-worker, or add nodes")
     if wanted > fit:
-        print(f"evaluate cache: {wanted} workers asked, the cluster's resources ({_resources(total)}) fit {fit}: "
-              "the others wait (unless an autoscaler adds nodes)", file=sys.stderr)
-    print(f"starting {wanted} Ray worker(s) ({cpus} CPU(s){f', {gpus:g} GPU(s)' if gpus else ''} each) ...",
-          file=sys.stderr, flush=True)
+        if private:
+            print(f"evaluate cache: {wanted} workers asked, this machine's resources ({_resources(total)}) fit {fit} "
+                  f"of {each}: starting {fit}", file=sys.stderr)
+            wanted = fit
+        else:
+            print(f"evaluate cache: {wanted} workers asked, the cluster's resources ({_resources(total)}) fit {fit} "
+                  f"of {each}: the others are waited for {options.placement_timeout_s:g} s (an autoscaler may add "
+                  "nodes), then the run goes on without them", file=sys.stderr)
+    print(f"starting {wanted} Ray worker(s) ({each}) ...", file=sys.stderr, flush=True)
     started = time.perf_counter()
     actor_class = ray.remote(ChunkScorer).options(num_cpus=cpus, num_gpus=gpus)
     folder = str(scene_classes) if scene_classes else None
     actors += [actor_class.remote(settings, folder) for _ in range(wanted)]
+    pending = {actor.identity.remote(): actor for actor in actors}
+    ready, _ = ray.wait(list(pending), num_returns=len(pending), timeout=options.placement_timeout_s)
     try:
-        identities = ray.get([actor.identity.remote() for actor in actors])
+        identities = ray.get(ready)
     except ray.exceptions.RayError as exc:
         raise CacheError(f"a Ray worker could not build its networks: {_cause(exc)}") from None
+    if len(ready) < len(pending):
+        late = [actor for reference, actor in pending.items() if reference not in ready]
+        for actor in late:  # never placed, or still building its networks: ended, not waited for
+            ray.kill(actor)
+            actors.remove(actor)
+        if not ready:
+            raise CacheError(f"no Ray worker ({each}) was ready within {options.placement_timeout_s:g} s: the cluster "
+                             f"({_resources(total)}) could not place one, or its networks took longer to build; "
+                             "lower --threads, or give the cluster more resources")
+        print(f"evaluate cache: {len(late)} of {wanted} workers were not ready within "
+              f"{options.placement_timeout_s:g} s: going on with {len(ready)}", file=sys.stderr)
     stats.startup_s = time.perf_counter() - started
-    stats.workers = wanted
+    stats.workers = len(actors)
     if any(identity != identities[0] for identity in identities):
         raise CacheError("the Ray workers built different producers (nodes with other packages or files?): "
                          + "; ".join(sorted({str(identity['fingerprint']) for identity in identities})))
