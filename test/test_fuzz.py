@@ -50,6 +50,8 @@ from dmc_mapping.ros.qos import RESULT_QOS
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 S = 1_000_000_000
+#: a bound on a hang, never an assertion about speed (generous: the suite runs on loaded machines)
+WAIT_S = 60.0
 RNG = np.random.default_rng(11)
 FRAME = RNG.integers(0, 256, (48, 64, 3), dtype=np.uint8)
 RELIABLE_SENSOR = RESULT_QOS  # reliable, depth 50: what a camera driver or bag player offers
@@ -119,7 +121,7 @@ class FourNodes:
         return record
 
     @staticmethod
-    def wait(condition: Callable[[], bool], timeout_s: float = 20.0) -> bool:
+    def wait(condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             if condition():
@@ -617,8 +619,6 @@ def test_the_localizer_refuses_a_corrupt_map_and_keeps_the_one_it_has(pipeline: 
 
 # --- lifecycle requests (the managed mapper and localizer, through lifecycle_msgs) -----------------
 
-#: a bound on a hang, never an assertion about speed
-WAIT_S = 30.0
 #: the managed nodes' namespace, apart from the four nodes of the pipeline (alive in this module)
 MANAGED_NS = "managed"
 
@@ -645,14 +645,7 @@ class Managed:
         with self.lock:
             self.answers.add(stamp_to_ns(msg.header.stamp))
 
-    @staticmethod
-    def wait(condition: Callable[[], bool], timeout_s: float = WAIT_S) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while not condition():
-            if time.monotonic() >= deadline:
-                return False
-            time.sleep(0.01)
-        return True
+    wait = staticmethod(FourNodes.wait)
 
     def change(self, transition: Transition) -> bool:
         response = self.harness.call(ChangeState, f"/{MANAGED_NS}/{self.name}/change_state",
