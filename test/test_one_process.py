@@ -38,8 +38,9 @@ def _stopped_cleanly(process, output: str) -> None:
         assert trace not in output, output[-3000:]
 
 
-def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: Path, tmp_path: Path) -> None:
-    process = start_node_process(_run_command(repo_root, tmp_path), tmp_path)
+def _run_until_all_four_report_then_stop(repo_root: Path, folder: Path, signum: int) -> None:
+    """Start ``dmc-mapping run``, wait until the four nodes report on /diagnostics, stop it with ``signum``."""
+    process = start_node_process(_run_command(repo_root, folder), folder)
     harness = RosHarness("one_process_probe", spin_in_thread=False)
     diagnostics = harness.watch_diagnostics()
 
@@ -51,9 +52,13 @@ def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: P
         harness.spin_until(lambda: reporting().issuperset(NODES) or process.poll() is not None, 120.0)
         assert reporting().issuperset(NODES), f"only {sorted(reporting())} reported; process exit {process.poll()}"
     finally:
-        output = interrupt(process)
+        output = interrupt(process, signum)
         harness.close()
     _stopped_cleanly(process, output)
+
+
+def test_run_starts_all_four_nodes_in_one_process_and_stops_cleanly(repo_root: Path, tmp_path: Path) -> None:
+    _run_until_all_four_report_then_stop(repo_root, tmp_path, signal.SIGINT)
 
 
 #: seconds after the run took the stop signals (while it imports its nodes, builds the networks,
@@ -82,17 +87,4 @@ def test_ctrl_c_at_any_moment_of_the_start_up_or_the_spinning_exits_0(repo_root:
 
 def test_sigterm_while_the_nodes_spin_exits_0(repo_root: Path, tmp_path: Path) -> None:
     """What ros2 launch, systemd and docker stop a process with."""
-    process = start_node_process(_run_command(repo_root, tmp_path), tmp_path)
-    harness = RosHarness("one_process_probe", spin_in_thread=False)
-    diagnostics = harness.watch_diagnostics()
-
-    def reporting() -> set[str]:
-        with diagnostics.lock:
-            return {name.lstrip("/") for name in diagnostics.latest}
-
-    try:
-        assert harness.spin_until(lambda: reporting().issuperset(NODES) or process.poll() is not None, 120.0)
-    finally:
-        output = interrupt(process, signal.SIGTERM)
-        harness.close()
-    _stopped_cleanly(process, output)
+    _run_until_all_four_report_then_stop(repo_root, tmp_path, signal.SIGTERM)
