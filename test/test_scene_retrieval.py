@@ -60,7 +60,8 @@ def test_class_folders_skip_bad_files_and_keep_order(tmp_path: pathlib.Path) -> 
     assert folders.images["railway"][0][0, 0].tolist() == [200, 180, 90]  # RGB, not BGR
     reasons = {s.path.name: s.reason for s in folders.skipped}
     assert reasons["notes.txt"] == "not an image file" and reasons.keys() == {"notes.txt", "broken.png", "empty.jpg"}
-    assert reasons["broken.png"].startswith("unreadable image (") and reasons["empty.jpg"] == "unreadable image (no image data)"
+    assert reasons["broken.png"].startswith("unreadable image (")
+    assert reasons["empty.jpg"] == "unreadable image (no image data)"
 
 
 def test_a_class_without_usable_images_is_skipped_naming_it_and_the_others_kept(tmp_path: pathlib.Path) -> None:
