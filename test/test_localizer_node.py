@@ -748,9 +748,11 @@ def test_a_pose_the_odometry_cannot_carry_is_counted_with_the_reason(tmp_path, h
     before = node._stats.get("pose_not_carried_odometry_late")  # a loaded machine may have delayed one already
     late = stamp + 100_000_000  # no odometry comes at or past it: held from the last sample
     harness.camera.publish(rgb_to_image(noisy(place_image(14), 9), Header(stamp=ns_to_stamp(late))))
-    assert harness.wait_for(lambda: node._stats.get("pose_not_carried_odometry_late") == before + 1)
+    # the match comes after the count: wait for the match itself, never for the counter alone
+    assert harness.wait_for(lambda: any(stamp_to_ns(m.header.stamp) == late for m in harness.matches))
     values = next(result_values(m)[1] for m in harness.matches if stamp_to_ns(m.header.stamp) == late)
     assert values["carried"] == "false" and values["not_carried"] == "odometry_late"
+    assert node._stats.get("pose_not_carried_odometry_late") >= before + 1
 
 
 def test_the_pose_covariance_marks_what_the_pose_does_not_estimate(tmp_path, harness_factory):
