@@ -24,7 +24,7 @@
     preprocessing: resmem                 # resmem (shares the trunk pass with memorability_node) | imagenet
     device: auto                          # auto | cpu | cuda | cuda:N
     inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
-    precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
+    precision: auto                       # auto (BF16 where the CPU has it, within budget; else fp32) | fp32 | bf16 | int8
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
     # --- classification (runtime-changeable; applies from the next frame) ---
     aggregation: mean_distance            # mean_distance (the paper) | prototype | knn
@@ -59,7 +59,7 @@
     device: auto                          # auto | cpu | cuda | cuda:N for ResMem and the torchvision detector
     threads: 0                            # torch intra-op threads (process-wide); 0: torch's default
     inference_backend: auto               # auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
-    precision: fp32                       # fp32 | int8 (OpenVINO, only if export-models found it within budget)
+    precision: auto                       # auto (BF16 where the CPU has it, within budget; else fp32) | fp32 | bf16 | int8
     resmem_checkpoint: ""                 # empty: the resmem package's model.pt (shares the scene trunk)
     time_jump_reset_s: 2.0                # s; odometry this much older than the newest restarts the buffer
 # memorability_node: END
@@ -145,7 +145,7 @@
     pca_whiten: false                         # cnn: whiten the PCA components
     device: auto                              # cnn: auto | cpu | cuda | cuda:N
     inference_backend: auto                   # cnn: auto (OpenVINO on a CPU, torch on CUDA) | torch | openvino | onnxruntime
-    precision: fp32                           # cnn: fp32 | int8 (OpenVINO, only if export-models found it within budget)
+    precision: auto                           # cnn: auto (BF16 where the CPU has it, within budget) | fp32 | bf16 | int8
     threads: 0                                # read-only; cnn: torch threads (0 = torch default)
     faiss_threshold: 50000                    # map size from which global single-frame search uses faiss (0 = never)
     faiss_index: sq8                          # faiss candidates: sq8 (8-bit codes) | flat; both re-ranked exactly

@@ -9,14 +9,9 @@ import pytest
 import torch
 
 from dmc_mapping.models.backbones import BackboneSpec, CheckpointError, resmem_checkpoint_path
-from dmc_mapping.models.engine import (
-    IMAGENET_MEAN,
-    IMAGENET_STD,
-    PREPROCESSINGS,
-    InferenceEngine,
-    get_engine,
-    resolve_device,
-)
+from dmc_mapping.models.engine import get_engine
+from dmc_mapping.models.inference_engine import IMAGENET_MEAN, IMAGENET_STD, InferenceEngine, resolve_device
+from dmc_mapping.models.trunk_types import PREPROCESSINGS
 
 TINY = BackboneSpec("tiny")
 
@@ -272,5 +267,7 @@ def test_bench_scenes_runs_on_an_exported_backend(tmp_path, monkeypatch) -> None
     argv = ["--backbone", "tiny", "--devices", "cpu", "--repeats", "1", "--references", "10", "--json", str(out)]
     assert bench.run(parser.parse_args([*argv, "--inference-backend", "openvino"])) == 0
     report = json.loads(out.read_text())
-    assert report["inference_backend"] == {"cpu": "openvino fp32"}
+    # the default precision is auto: BF16 where this CPU has it and the tiny trunk stays within budget
+    expected = get_engine(TINY, "resmem", "cpu", backend="openvino", precision="auto").precision
+    assert report["inference_backend"] == {"cpu": f"openvino {expected}"}
     assert report["embedding"]["cpu (cpu)"]["embed_ms_per_frame_batch8"] > 0

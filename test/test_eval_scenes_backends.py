@@ -23,7 +23,8 @@ def _evaluate(repo_root: pathlib.Path, out: pathlib.Path, backbone: str, backend
         pytest.skip(f"sample bag {bag} is absent (make bags)")
     parser = argparse.ArgumentParser()
     command.add_arguments(parser)
-    argv = ["--bag", str(bag), "--backbone", backbone, "--device", "cpu", "--threads", "2", "--inference-backend", backend]
+    argv = ["--bag", str(bag), "--backbone", backbone, "--device", "cpu", "--threads", "2", "--inference-backend", backend,
+            "--precision", "fp32"]  # the backends alike; BF16 moves outputs within the budget only (test_bf16.py)
     args = parser.parse_args([*argv, "--aggregation", "all", "--json", str(out), "--quiet"])
     assert command.run(args) == 0
     return json.loads(out.read_text())

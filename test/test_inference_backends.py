@@ -10,14 +10,15 @@ import torch
 
 from dmc_mapping.models import export_cache
 from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
-from dmc_mapping.models.engine import PREPROCESSINGS, TrunkOutput, get_engine
+from dmc_mapping.models.engine import get_engine
 from dmc_mapping.models.exported_graphs import load_resmem_head_graph, load_trunk
 from dmc_mapping.models.inference_backends import (
     EXPORTED_BACKENDS,
     check_precision,
     resolve_backend,
 )
-from dmc_mapping.models.resmem import ResMemHead, ResMemScorer
+from dmc_mapping.models.resmem_head import ResMemHead, ResMemScorer
+from dmc_mapping.models.trunk_types import PREPROCESSINGS, TrunkOutput
 
 TINY = BackboneSpec("tiny")
 FP32_TOLERANCE = 1e-4
@@ -51,7 +52,7 @@ def assert_same_trunk(ours: TrunkOutput, reference: TrunkOutput) -> None:
 def test_exported_trunk_gives_torchs_outputs(backend: str) -> None:
     frames = _frames(5)
     reference = get_engine(TINY, "resmem", "cpu").trunk(frames, batch_size=2)
-    engine = get_engine(TINY, "resmem", "cpu", backend=backend)
+    engine = get_engine(TINY, "resmem", "cpu", backend=backend, precision="fp32")
     assert engine.backend == backend and engine.backbone is None  # no torch weights held
     assert engine.feature_layers == ("layer3", "layer4") and engine.has_classifier
     assert_same_trunk(engine.trunk(frames, batch_size=3), reference)
@@ -155,7 +156,7 @@ def test_cnn_descriptor_from_an_exported_trunk_equals_torchs() -> None:
     params = CnnDescriptorParams(backbone="tiny", layers=("layer3", "layer4"))
     frames = _frames(3)
     reference = CnnDescriber(params, device="cpu").describe(frames)
-    ours = CnnDescriber(params, device="cpu", backend="openvino").describe(frames)
+    ours = CnnDescriber(params, device="cpu", backend="openvino", precision="fp32").describe(frames)
     np.testing.assert_allclose(ours, reference, atol=FP32_TOLERANCE, rtol=0)
 
 
@@ -167,7 +168,8 @@ def test_exported_resmem_head_gives_torchs_scores(backend: str) -> None:
     frames = [RNG.integers(0, 256, (240, 320, 3), dtype=np.uint8) for _ in range(3)]
     reference = ResMemScorer(get_engine(TINY, "resmem", "cpu"), head).score_images(frames)
     runner, _entry = load_resmem_head_graph(lambda: head, "random-head-seed-5", 227, backend)
-    ours = ResMemScorer(get_engine(TINY, "resmem", "cpu", backend=backend), runner).score_images(frames, batch_size=2)
+    engine = get_engine(TINY, "resmem", "cpu", backend=backend, precision="fp32")
+    ours = ResMemScorer(engine, runner).score_images(frames, batch_size=2)
     np.testing.assert_allclose(ours, reference, atol=FP32_TOLERANCE, rtol=0)
 
 
@@ -197,7 +199,7 @@ def test_every_backend_equals_torch_on_real_frames_with_the_real_weights(real_fr
     reference = torch_scorer.engine.trunk(real_frames, batch_size=3)
     reference_scores = torch_scorer.score_trunk(reference)
     for backend in EXPORTED_BACKENDS:
-        scorer = get_resmem_scorer(device="cpu", backend=backend)
+        scorer = get_resmem_scorer(device="cpu", backend=backend, precision="fp32")
         assert scorer.engine.backend == backend
         trunk = scorer.engine.trunk(real_frames, batch_size=3)
         assert_same_trunk(trunk, reference)

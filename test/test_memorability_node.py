@@ -260,7 +260,7 @@ def test_real_resmem_in_the_node_equals_the_scorer(start, shared_data) -> None:
     )
     h = start({"device": "cpu", "detector": "none"})
     _, values = h.score(rgb, 42 * S)
-    expected = float(get_resmem_scorer(device="cpu").score_images([rgb])[0])
+    expected = float(get_resmem_scorer(device="cpu", backend="auto").score_images([rgb])[0])  # the node's defaults
     assert 0.0 < float(values["memorability"]) < 1.0
     assert float(values["memorability"]) == pytest.approx(expected, abs=1e-5)
     assert math.isnan(float(values["staticity"]))

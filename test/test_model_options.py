@@ -13,7 +13,6 @@ from dmc_mapping.benchmarks.commands import BENCHMARKS
 from dmc_mapping.cli import COMMANDS
 from dmc_mapping.evaluation.commands import EXPERIMENTS
 from dmc_mapping.models.backbone_spec import DEFAULT_BACKBONE, BackboneSpec
-from dmc_mapping.models.engine import PREPROCESSINGS as ENGINE_PREPROCESSINGS
 from dmc_mapping.models.model_options import (
     PREPROCESSINGS,
     TORCH_REFERENCE,
@@ -22,6 +21,7 @@ from dmc_mapping.models.model_options import (
     add_model_arguments,
     device_refusal,
 )
+from dmc_mapping.models.trunk_types import PREPROCESSINGS as ENGINE_PREPROCESSINGS
 
 
 def _parser(which: ModelOption = ModelOption.ALL, defaults: ModelSettings = ModelSettings()) -> argparse.ArgumentParser:  # noqa: B008
@@ -34,7 +34,7 @@ def test_defaults_are_the_settings_defaults() -> None:
     settings = ModelSettings.from_args(_parser().parse_args([]))
     assert settings == ModelSettings()
     assert (settings.backbone, settings.device, settings.threads) == (DEFAULT_BACKBONE, "auto", 0)
-    assert (settings.inference_backend, settings.precision, settings.preprocessing) == ("auto", "fp32", "resmem")
+    assert (settings.inference_backend, settings.precision, settings.preprocessing) == ("auto", "auto", "resmem")
 
 
 def test_every_option_lands_on_its_field() -> None:

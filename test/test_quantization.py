@@ -7,15 +7,11 @@ import argparse
 import numpy as np
 import pytest
 
+from dmc_mapping.models.accuracy import AccuracyBudget, AccuracyFigures, compare_outputs, cosine_rows
 from dmc_mapping.models.backbones import BackboneSpec
-from dmc_mapping.models.engine import PREPROCESSINGS, get_engine
-from dmc_mapping.models.quantization import (
-    AccuracyBudget,
-    AccuracyFigures,
-    compare_outputs,
-    cosine_rows,
-    load_int8_trunk,
-)
+from dmc_mapping.models.engine import get_engine
+from dmc_mapping.models.quantization import load_int8_trunk
+from dmc_mapping.models.trunk_types import PREPROCESSINGS
 
 TINY = BackboneSpec("tiny")
 
@@ -55,12 +51,14 @@ def test_compare_outputs_gives_the_three_budget_figures() -> None:
 
 def test_budget_limits_are_inclusive_and_missing_figures_are_not_judged() -> None:
     budget = AccuracyBudget()
-    at_limits = AccuracyFigures(0.995, 0.01, 0.98, 40)
+    assert (budget.pooled_cosine_p5, budget.memorability_abs_delta_p95, budget.scene_top1_agreement) == (0.999, 0.005, 0.99)
+    at_limits = AccuracyFigures(0.999, 0.005, 0.99, 40)
     assert at_limits.within(budget)
-    assert not AccuracyFigures(0.995, 0.0101, 0.98, 40).within(budget)
-    assert not AccuracyFigures(0.995, 0.01, 0.975, 40).within(budget)
-    assert AccuracyFigures(0.999, None, None, 40).within(budget)  # no classifier, no scene classes
-    assert "ResMem |delta| p95 0.0100" in at_limits.describe()
+    assert not AccuracyFigures(0.9989, 0.005, 0.99, 40).within(budget)
+    assert not AccuracyFigures(0.999, 0.0051, 0.99, 40).within(budget)
+    assert not AccuracyFigures(0.999, 0.005, 0.985, 40).within(budget)
+    assert AccuracyFigures(0.9995, None, None, 40).within(budget)  # no classifier, no scene classes
+    assert "ResMem |delta| p95 0.0050" in at_limits.describe()
 
 
 def test_int8_without_a_cached_model_refuses_and_says_how_to_build_one() -> None:

@@ -9,8 +9,10 @@ import pytest
 import torch
 
 from dmc_mapping.models.backbones import BackboneSpec, CheckpointError
-from dmc_mapping.models.engine import InferenceEngine, get_engine
-from dmc_mapping.models.resmem import ResMemHead, ResMemScorer, get_resmem_scorer, load_resmem_head
+from dmc_mapping.models.engine import get_engine
+from dmc_mapping.models.inference_engine import InferenceEngine
+from dmc_mapping.models.resmem import get_resmem_scorer
+from dmc_mapping.models.resmem_head import ResMemHead, ResMemScorer, load_resmem_head
 
 torch.set_num_threads(2)
 RNG = np.random.default_rng(11)

@@ -9,8 +9,8 @@ import pytest
 import torch
 
 from dmc_mapping.models.backbones import BackboneSpec
-from dmc_mapping.models.engine import PREPROCESSINGS, InferenceEngine
 from dmc_mapping.models.heads import SceneEmbedder
+from dmc_mapping.models.inference_engine import InferenceEngine
 from dmc_mapping.models.torch_thread import (
     THREAD_NAME,
     is_torch_thread,
@@ -19,6 +19,7 @@ from dmc_mapping.models.torch_thread import (
     set_torch_threads,
     torch_threads,
 )
+from dmc_mapping.models.trunk_types import PREPROCESSINGS
 
 
 def _in_threads(work, count: int = 3) -> list[object]:

@@ -1,8 +1,11 @@
 """``dmc-mapping export-models``: build the exported graphs ahead of time and say where they are.
 
 A robot with a read-only or size-limited home runs this once (at image build time, with the same
-``XDG_CACHE_HOME``) so its nodes load verified graphs instead of exporting at start-up. With
-``--precision int8`` it quantizes the OpenVINO trunk from calibration frames (the scene-class
+``XDG_CACHE_HOME``) so its nodes load verified graphs instead of exporting at start-up; with the
+default ``--precision auto`` it also leaves the BF16 verdict ``precision: auto`` reads on a CPU with
+BF16 (measured on ``--calibration BAG``'s frames and the scene classes when given, else on the probe
+photographs). ``--precision bf16`` measures that verdict on the bag and exits 1 when BF16 cannot
+keep the budget. With ``--precision int8`` it quantizes the OpenVINO trunk from calibration frames (the scene-class
 references plus frames of ``--calibration BAG``), measures it on other frames of that bag, and
 keeps it only within the accuracy budget (docs/inference.md); otherwise it prints the measured
 figures and exits 1, and ``precision: int8`` keeps refusing.
@@ -20,7 +23,7 @@ from dmc_mapping.core.scene_retrieval import read_class_folders
 from dmc_mapping.datasets.bag_io import iter_images
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.export_cache import exports_dir
-from dmc_mapping.models.export_models import export_fp32, export_int8, exports_resmem
+from dmc_mapping.models.export_models import export_bf16, export_fp32, export_int8, exports_resmem, probe_bf16
 from dmc_mapping.models.inference_backends import BACKENDS, EXPORTED_BACKENDS
 from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_model_arguments
 
@@ -36,11 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="backend to export for, repeatable (default: openvino and onnxruntime; auto = openvino)",
     )  # fmt: skip
     parser.add_argument("--no-resmem", action="store_true", help="skip the ResMem head (default: exported with the trunk)")
-    parser.add_argument("--calibration", type=pathlib.Path, help="int8: a bag whose frames calibrate and test INT8")
+    parser.add_argument("--calibration", type=pathlib.Path,
+                        help="int8: a bag whose frames calibrate and test INT8; bf16 and auto: whose frames test BF16")
     parser.add_argument("--scene-classes", type=pathlib.Path, default=DEFAULT_SCENE_CLASSES,
                         help="int8: reference class folders, calibration frames too (default: %(default)s)")  # fmt: skip
     parser.add_argument("--calibration-frames", type=int, default=60, help="int8: bag frames used to calibrate")
-    parser.add_argument("--heldout-frames", type=int, default=40, help="int8: other bag frames the budget is measured on")
+    parser.add_argument("--heldout-frames", type=int, default=40,
+                        help="int8, bf16: other bag frames the budget is measured on (default: %(default)s)")
 
 
 def bag_frames(bag: pathlib.Path, calibration: int, heldout: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -64,13 +69,20 @@ def run(args: argparse.Namespace) -> int:
     model = ModelSettings.from_args(args)
     resmem = exports_resmem(model, not args.no_resmem)
     try:
+        if model.precision in ("int8", "bf16") and args.calibration is None:
+            raise ValueError(f"--precision {model.precision} needs --calibration BAG (frames to check the budget on)")
+        references = read_class_folders(args.scene_classes).images if args.scene_classes.is_dir() else {}
         if model.precision == "int8":
-            if args.calibration is None:
-                raise ValueError("--precision int8 needs --calibration BAG (frames to calibrate and to check the budget)")
-            references = read_class_folders(args.scene_classes).images if args.scene_classes.is_dir() else {}
             frames, heldout = bag_frames(args.calibration, args.calibration_frames, args.heldout_frames)
             return export_int8(model, references, frames, heldout, str(args.calibration), resmem)
         export_fp32(model, args.export_backends or EXPORTED_BACKENDS, resmem)
+        if model.precision in ("auto", "bf16") and args.calibration is not None:
+            _calibration, heldout = bag_frames(args.calibration, args.calibration_frames, args.heldout_frames)
+            code = export_bf16(model, references, heldout, str(args.calibration))
+            if code != 0 and model.precision == "bf16":
+                return code
+        elif model.precision == "auto":
+            probe_bf16(model)
     except (ValueError, RuntimeError, CheckpointError, OSError) as exc:
         print(f"dmc-mapping export-models: {exc}", file=sys.stderr)
         return 2

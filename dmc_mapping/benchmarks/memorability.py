@@ -23,11 +23,12 @@ from dmc_mapping.core.dynamic_objects import HogPeopleDetector, hog_available
 from dmc_mapping.core.memorability import MemorabilityParams, local_entropy, staticity
 from dmc_mapping.models.backbone_spec import CheckpointError
 from dmc_mapping.models.detection import TorchvisionDetector
-from dmc_mapping.models.engine import InferenceEngine, TrunkOutput
 from dmc_mapping.models.heads import SceneEmbedder
+from dmc_mapping.models.inference_engine import InferenceEngine
 from dmc_mapping.models.model_options import TORCH_REFERENCE, ModelOption, ModelSettings, add_model_arguments
 from dmc_mapping.models.resmem import get_resmem_scorer
 from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
+from dmc_mapping.models.trunk_types import TrunkOutput
 
 GOAL_SHARED_OVER_RESMEM = 1.15
 

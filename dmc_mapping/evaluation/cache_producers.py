@@ -49,7 +49,7 @@ class CacheSettings:
     thumbnail_height: int = THUMBNAIL_HEIGHT
     max_jump_m: float = DEFAULT_MAX_JUMP_M  # odometry steps longer than this are glitches (H1's Trajectory)
     inference_backend: str = "auto"  # what runs the trunk (models.inference_backends): the CLI's default too
-    precision: str = "fp32"
+    precision: str = "auto"
 
     def validate(self) -> None:
         if self.batch_size < 1:
@@ -99,7 +99,8 @@ class NetworkProducers:
         self.embedder = _embedder(settings, self.engine)
         self.resmem = None
         if settings.resmem:
-            from dmc_mapping.models.resmem import ResMemScorer, get_resmem_scorer, load_resmem_head
+            from dmc_mapping.models.resmem import get_resmem_scorer
+            from dmc_mapping.models.resmem_head import ResMemScorer, load_resmem_head
 
             torch_resnet = settings.backbone == DEFAULT_BACKBONE and self.engine.backend == "torch"
             shares_pass = settings.preprocessing == "resmem" and (settings.backbone == "tiny" or torch_resnet)
@@ -143,6 +144,8 @@ class NetworkProducers:
             "checkpoint": file_digest(checkpoint)[:16] if checkpoint else "none",
             "head": file_digest(s.head_path)[:16] if s.head_path else "none",
             "preprocessing": f"{s.preprocessing} {self.engine.preprocessing}",
+            # what ran, not what was asked: auto resolves per host (OpenVINO or torch, BF16 or FP32)
+            "inference": f"{self.engine.backend} {self.engine.precision}",
             "reference_classes": folder_digest(scene_classes)[:16] if scene_classes else "none",
             "memorability": f"{resmem}; staticity {'hog' if self.detector else 'off'}; {self.memorability_params}",
             "descriptors": ",".join(self.descriptor_metrics()),

@@ -23,7 +23,8 @@ from dmc_mapping.models.torch_thread import on_torch_thread
 if TYPE_CHECKING:
     import torch
 
-    from dmc_mapping.models.engine import InferenceEngine, TrunkOutput
+    from dmc_mapping.models.inference_engine import InferenceEngine
+    from dmc_mapping.models.trunk_types import TrunkOutput
 
 DESCRIPTOR_KINDS = ("patchnorm", "cnn")
 
@@ -88,7 +89,7 @@ class CnnDescriber:
         threads: int = 0,
         engine: InferenceEngine | None = None,
         backend: str = "torch",
-        precision: str = "fp32",
+        precision: str = "auto",
     ) -> None:
         params.validate()
         self.params = params
@@ -128,7 +129,7 @@ def create_describer(
     device: str = "auto",
     threads: int = 0,
     backend: str = "torch",
-    precision: str = "fp32",
+    precision: str = "auto",
 ) -> PatchNormDescriber | CnnDescriber:
     """The describer a ``descriptor: patchnorm|cnn`` setting names (a network only for cnn, run by
     ``backend`` as in ``engine.get_engine``)."""

@@ -1,315 +1,26 @@
-"""The shared inference engine: one backbone per process, one trunk pass per frame.
+"""The process's inference engines: one per configuration, so one trunk pass per frame.
 
 Nodes started in one process call ``get_engine(...)`` with the same spec and get the same engine,
 and ``trunk_for_frame(key, image)`` computes a frame's trunk once however many nodes ask for it,
-so the scene classifier and the memorability node share the ResNet-152 pass. Preprocessing lives
-here, in one place, so every consumer sees identical inputs. The pass itself runs in torch eager
-(the reference) or in a graph exported to OpenVINO or ONNX Runtime
-(:mod:`dmc_mapping.models.inference_backends`); either way the engine hands out the same
-``TrunkOutput`` of torch tensors. Building, preprocessing and passes run on the process's torch
-thread (:mod:`dmc_mapping.models.torch_thread`), whichever thread asks.
+so the scene classifier and the memorability node share the ResNet-152 pass
+(:mod:`dmc_mapping.models.inference_engine`). This registry sits above the exporters: it resolves
+the backend and the precision (``auto`` takes BF16 where the CPU has it and the accuracy budget
+holds: :mod:`dmc_mapping.models.bf16`), then loads the graph from the export cache, exporting it on
+first use, or builds the torch reference.
 """
 
 from __future__ import annotations
 
-import threading
-import zlib
-from collections import OrderedDict
-from collections.abc import Hashable, Sequence
-from dataclasses import dataclass, field
-
-import numpy as np
-import torch
-
-from dmc_mapping.models.backbones import Backbone, BackboneSpec, build_backbone
-from dmc_mapping.models.inference_backends import (
-    INPUTS,
-    LOGITS,
-    POOLED,
-    GraphRunner,
-    TrunkInterface,
-    check_precision,
-    resolve_backend,
-)
+from dmc_mapping.models import bf16
+from dmc_mapping.models.backbones import Backbone, BackboneSpec
+from dmc_mapping.models.exported_graphs import load_trunk
+from dmc_mapping.models.inference_backends import check_precision, resolve_backend
+from dmc_mapping.models.inference_engine import InferenceEngine, resolve_device
+from dmc_mapping.models.quantization import load_int8_trunk
 from dmc_mapping.models.torch_thread import on_torch_thread, set_torch_threads
+from dmc_mapping.models.trunk_types import PREPROCESSINGS, ExportedTrunk, Preprocessing, TrunkOutput
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclass(frozen=True)
-class Preprocessing:
-    """Resize to ``resize`` = (height, width) (PIL bilinear), optional centre crop, scale to [0, 1].
-
-    The default is exactly ResMem's transform: Resize((256, 256)), CenterCrop(227), ToTensor.
-    """
-
-    resize: tuple[int, int] = (256, 256)
-    crop: int | None = 227
-    normalize: bool = False  # ImageNet mean/std when True
-
-
-PREPROCESSINGS: dict[str, Preprocessing] = {
-    "resmem": Preprocessing(),
-    "imagenet": Preprocessing((256, 256), 224, True),
-}
-
-
-@dataclass
-class TrunkOutput:
-    """Everything one trunk pass produced for a batch, on the engine's device.
-
-    The tensors are inference tensors (made under ``torch.inference_mode()``): feed them to other
-    modules inside ``inference_mode`` too, or ``.clone()`` them first to use them in autograd.
-    """
-
-    inputs: torch.Tensor  # [N, 3, H, W] the preprocessed batch
-    pooled: torch.Tensor  # [N, feature_dim]
-    logits: torch.Tensor | None  # [N, 1000] or None without a classifier
-    feature_maps: dict[str, torch.Tensor] = field(default_factory=dict)
-
-    def row(self, i: int) -> TrunkOutput:
-        """Frame ``i`` of the batch, keeping the batch dimension (size 1)."""
-        return TrunkOutput(
-            inputs=self.inputs[i : i + 1],
-            pooled=self.pooled[i : i + 1],
-            logits=None if self.logits is None else self.logits[i : i + 1],
-            feature_maps={name: fm[i : i + 1] for name, fm in self.feature_maps.items()},
-        )
-
-    def __len__(self) -> int:
-        return int(self.pooled.shape[0])
-
-
-def _concat(parts: Sequence[TrunkOutput]) -> TrunkOutput:
-    if len(parts) == 1:
-        return parts[0]
-    logits = None if parts[0].logits is None else torch.cat([p.logits for p in parts])  # type: ignore[misc]
-    return TrunkOutput(
-        inputs=torch.cat([p.inputs for p in parts]),
-        pooled=torch.cat([p.pooled for p in parts]),
-        logits=logits,
-        feature_maps={name: torch.cat([p.feature_maps[name] for p in parts]) for name in parts[0].feature_maps},
-    )
-
-
-def as_rgb_uint8(image: np.ndarray) -> np.ndarray:
-    """Validate a frame: HxWx3 uint8 RGB, or HxW / HxWx1 mono (replicated to three channels)."""
-    if not isinstance(image, np.ndarray):
-        raise ValueError(f"expected a numpy image, got {type(image).__name__}")
-    if image.dtype != np.uint8:
-        raise ValueError(f"expected a uint8 image, got dtype {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 1:
-        image = image[:, :, 0]
-    if image.ndim == 2:
-        image = np.repeat(image[:, :, None], 3, axis=2)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected HxWx3 RGB or HxW mono, got shape {image.shape}")
-    if image.shape[0] < 1 or image.shape[1] < 1:
-        raise ValueError(f"empty image of shape {image.shape}")
-    return image
-
-
-def _fingerprint(image: np.ndarray) -> tuple[tuple[int, ...], str, int]:
-    """Cheap identity of a frame's pixels (CRC-32 runs at GB/s, far below one trunk pass)."""
-    array = np.ascontiguousarray(image)
-    return tuple(array.shape), str(array.dtype), zlib.crc32(array.data)
-
-
-class _PendingFrame:
-    """A frame's trunk result, computed by the first caller and awaited by the others."""
-
-    def __init__(self, fingerprint: tuple[tuple[int, ...], str, int]) -> None:
-        self.fingerprint = fingerprint
-        self.done = threading.Event()
-        self.result: TrunkOutput | None = None
-        self.error: BaseException | None = None
-
-
-@dataclass(frozen=True)
-class ExportedTrunk:
-    """A trunk graph compiled for an exported backend, with what it returns."""
-
-    runner: GraphRunner
-    interface: TrunkInterface
-    precision: str = "fp32"
-
-
-class InferenceEngine:
-    """A backbone on a device with its preprocessing, batched forward and a per-frame cache.
-
-    Forward passes run one at a time, on the torch thread: the backbone's stage hooks hold per-pass
-    state, and on a few CPU cores concurrent passes would only compete for the same cores. With
-    ``exported`` the passes run in that graph and ``backbone`` is None (no torch weights held).
-    """
-
-    @on_torch_thread
-    def __init__(
-        self,
-        spec: BackboneSpec,
-        device: torch.device,
-        preprocessing: Preprocessing,
-        frame_cache_size: int = 16,
-        backbone: Backbone | None = None,
-        exported: ExportedTrunk | None = None,
-    ) -> None:
-        self.spec = spec
-        self.device = device
-        self.preprocessing = preprocessing
-        self.exported = exported
-        if exported is None:
-            self.backbone: Backbone | None = (backbone or build_backbone(spec)).to(device).eval().requires_grad_(False)
-            self.backend = "torch"
-            self.precision = "fp32"
-            self.interface = TrunkInterface(
-                self.backbone.feature_layers, self.backbone.has_classifier, self.backbone.feature_dim
-            )
-        else:
-            if device.type != "cpu":
-                raise ValueError(f"an exported trunk runs on the CPU, not {device}")
-            self.backbone = None
-            self.backend = exported.runner.backend
-            self.precision = exported.precision
-            self.interface = exported.interface
-        self.pass_count = 0
-        #: frames whose key was cached with other pixels (e.g. two replays with the same stamps)
-        self.key_collisions = 0
-        self._frame_cache_size = max(1, frame_cache_size)
-        self._frames: OrderedDict[Hashable, _PendingFrame] = OrderedDict()
-        self._frames_lock = threading.Lock()
-        self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
-        self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-
-    @property
-    def feature_dim(self) -> int:
-        return self.interface.feature_dim
-
-    @property
-    def feature_layers(self) -> tuple[str, ...]:
-        """The stages whose maps every ``TrunkOutput`` carries."""
-        return self.interface.feature_layers
-
-    @property
-    def has_classifier(self) -> bool:
-        return self.interface.has_classifier
-
-    @on_torch_thread
-    def preprocess(self, images: Sequence[np.ndarray]) -> torch.Tensor:
-        """[N, 3, H, W] float batch on the CPU from HxWx3 uint8 RGB frames (any sizes).
-
-        The resize is PIL's bilinear (what torchvision's Resize does on the PIL images ResMem was
-        trained on), so the "resmem" preprocessing reproduces ResMem's transform exactly.
-        """
-        from PIL import Image
-        from torchvision.transforms import functional as tvf
-
-        if len(images) == 0:
-            raise ValueError("no images to preprocess")
-        p = self.preprocessing
-        height, width = p.resize
-        rows = []
-        for image in images:
-            resized = Image.fromarray(as_rgb_uint8(image)).resize((width, height), Image.Resampling.BILINEAR)
-            chw = torch.from_numpy(np.array(resized)).permute(2, 0, 1)
-            if p.crop is not None:
-                chw = tvf.center_crop(chw, [p.crop, p.crop])
-            rows.append(chw)
-        batch = torch.stack(rows).float().div_(255.0)
-        if p.normalize:
-            batch = (batch - self._mean) / self._std
-        return batch
-
-    @on_torch_thread
-    def trunk(self, images: Sequence[np.ndarray], batch_size: int = 8) -> TrunkOutput:
-        """Preprocess and run the trunk over ``images`` in batches of ``batch_size``."""
-        if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if len(images) == 0:
-            raise ValueError("no images to run the trunk on")
-        parts = []
-        for start in range(0, len(images), batch_size):
-            inputs = self.preprocess(images[start : start + batch_size]).to(self.device)
-            parts.append(self._forward(inputs))
-            self.pass_count += 1
-        return _concat(parts)
-
-    def _forward(self, inputs: torch.Tensor) -> TrunkOutput:
-        if self.exported is None:
-            assert self.backbone is not None
-            with torch.inference_mode():
-                out = self.backbone(inputs)
-            return TrunkOutput(inputs, out.pooled, out.logits, dict(out.feature_maps))
-        outputs = self.exported.runner.run({INPUTS: inputs.numpy()})
-        logits = torch.from_numpy(outputs[LOGITS]) if self.interface.has_classifier else None
-        maps = {layer: torch.from_numpy(outputs[layer]) for layer in self.interface.feature_layers}
-        return TrunkOutput(inputs, torch.from_numpy(outputs[POOLED]), logits, maps)
-
-    @on_torch_thread
-    def pooled_features(self, images: Sequence[np.ndarray], batch_size: int = 8) -> np.ndarray:
-        """[N, feature_dim] float32 pooled features on the CPU: the embedding before any head."""
-        return self.trunk(images, batch_size).pooled.float().cpu().numpy()
-
-    def trunk_for_frame(self, key: Hashable, image: np.ndarray) -> TrunkOutput:
-        """The trunk of one frame, computed once per ``key`` (e.g. ``(stamp_ns, frame_id)``).
-
-        The first caller for a key computes; concurrent callers for that key wait for its result.
-        Results stay in a small LRU cache; a failed computation is not cached (a retry recomputes)
-        and its error reaches every caller that waited for it. A cached key whose pixels differ
-        from ``image`` (two sources or replays sharing stamps) is recomputed, never served stale.
-        """
-        if not isinstance(image, np.ndarray):
-            raise ValueError(f"expected a numpy image, got {type(image).__name__}")
-        fingerprint = _fingerprint(image)
-        with self._frames_lock:
-            pending = self._frames.get(key)
-            if pending is not None and pending.fingerprint != fingerprint:
-                self.key_collisions += 1
-                pending = None
-            owner = pending is None
-            if owner:
-                pending = _PendingFrame(fingerprint)
-                self._frames[key] = pending
-                self._frames.move_to_end(key)
-                while len(self._frames) > self._frame_cache_size:
-                    self._frames.popitem(last=False)
-            else:
-                self._frames.move_to_end(key)
-        assert pending is not None
-        if owner:
-            try:
-                pending.result = self.trunk([image], batch_size=1)
-            except BaseException as exc:
-                pending.error = exc
-                with self._frames_lock:
-                    if self._frames.get(key) is pending:
-                        del self._frames[key]
-                raise
-            finally:
-                pending.done.set()
-            return pending.result
-        pending.done.wait()
-        if pending.error is not None:
-            raise pending.error
-        assert pending.result is not None
-        return pending.result
-
-
-def resolve_device(device: str) -> torch.device:
-    """``auto`` takes a GPU when there is one; ``cuda`` without one is an error, not a silent CPU."""
-    name = device.strip().lower()
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cpu":
-        return torch.device("cpu")
-    if name == "cuda" or name.startswith("cuda:"):
-        if not torch.cuda.is_available():
-            raise RuntimeError(f"device {device!r} requested but no CUDA GPU is available")
-        resolved = torch.device(name)
-        if resolved.index is not None and resolved.index >= torch.cuda.device_count():
-            raise RuntimeError(f"device {device!r} requested but only {torch.cuda.device_count()} GPU(s) exist")
-        return resolved
-    raise ValueError(f"unknown device {device!r}: use auto, cpu or cuda")
-
+__all__ = ["PREPROCESSINGS", "InferenceEngine", "TrunkOutput", "get_engine", "resolve_device"]
 
 _ENGINES: dict[tuple[BackboneSpec, str, str, str, str], InferenceEngine] = {}
 
@@ -321,7 +32,7 @@ def get_engine(
     device: str = "auto",
     threads: int = 0,
     backend: str = "torch",
-    precision: str = "fp32",
+    precision: str = "auto",
 ) -> InferenceEngine:
     """The process's engine for (spec, preprocessing, device, backend, precision), built on first
     use (on the torch thread, so concurrent callers queue and get the same engine).
@@ -329,9 +40,12 @@ def get_engine(
     ``threads`` > 0 sets torch's intra-op thread count, which is process-wide, and the exported
     backend's thread count. ``backend``: ``torch`` (the reference, the default here so callers that
     do not choose keep torch), ``openvino``, ``onnxruntime`` or ``auto`` (OpenVINO on the CPU, torch
-    on CUDA). ``precision`` ``int8`` loads the quantized OpenVINO trunk that ``export-models
-    --precision int8`` left in the cache, and refuses when there is none within its accuracy budget.
-    An exported trunk comes from the export cache (exported there on first use).
+    on CUDA). ``precision``: ``fp32``; ``auto`` (BF16 on OpenVINO where the CPU reports it and the
+    budget holds, FP32 otherwise and on the other backends); ``bf16`` (OpenVINO, refused on a CPU
+    without it or over budget); ``int8`` (the quantized OpenVINO trunk that ``export-models
+    --precision int8`` left in the cache; refused when there is none within the budget). ``auto``
+    and the precision it resolves to give the same engine. An exported trunk comes from the export
+    cache (exported there on first use); ``engine.describe()`` says what runs and why.
     """
     if preprocessing not in PREPROCESSINGS:
         raise ValueError(f"unknown preprocessing {preprocessing!r}: use one of {sorted(PREPROCESSINGS)}")
@@ -342,29 +56,31 @@ def get_engine(
     precision = check_precision(chosen, precision)
     if threads > 0:
         set_torch_threads(threads)
-    key = (spec, preprocessing, str(resolved), chosen, precision)
+    # Another preprocessing, backend or precision of the same trunk reuses its torch weights.
+    shared = next((e.backbone for (s, _, d, _, _), e in _ENGINES.items()
+                   if s == spec and d == str(resolved) and e.backbone is not None), None)  # fmt: skip
+    choice = bf16.Bf16Choice(precision)
+    if precision in ("auto", "bf16"):
+        if chosen == "openvino":
+            choice = bf16.choose(spec, PREPROCESSINGS[preprocessing], precision, threads, shared)
+        else:
+            choice = bf16.Bf16Choice("fp32", detail=f"auto: {chosen} computes in FP32")
+    key = (spec, preprocessing, str(resolved), chosen, choice.precision)
     engine = _ENGINES.get(key)
     if engine is None:
-        # Another preprocessing or backend of the same trunk reuses its torch weights instead of loading them again.
-        shared = next((e.backbone for (s, _, d, _, _), e in _ENGINES.items()
-                       if s == spec and d == str(resolved) and e.backbone is not None), None)  # fmt: skip
         exported = None
         if chosen != "torch":
-            exported = _exported_trunk(spec, PREPROCESSINGS[preprocessing], chosen, precision, threads, shared)
+            exported = _exported_trunk(spec, PREPROCESSINGS[preprocessing], chosen, choice, threads, shared)
         engine = InferenceEngine(spec, resolved, PREPROCESSINGS[preprocessing], backbone=shared, exported=exported)
         _ENGINES[key] = engine
     return engine
 
 
-def _exported_trunk(
-    spec: BackboneSpec, preprocessing: Preprocessing, backend: str, precision: str, threads: int, backbone: Backbone | None
-) -> ExportedTrunk:
-    if precision == "int8":
-        from dmc_mapping.models.quantization import load_int8_trunk
-
+def _exported_trunk(spec: BackboneSpec, preprocessing: Preprocessing, backend: str, choice: bf16.Bf16Choice,
+                    threads: int, backbone: Backbone | None) -> ExportedTrunk:  # fmt: skip
+    if choice.precision == "int8":
         runner, interface = load_int8_trunk(spec, preprocessing, threads)
-        return ExportedTrunk(runner, interface, "int8")
-    from dmc_mapping.models.exported_graphs import load_trunk
-
-    runner, interface, _entry = load_trunk(spec, preprocessing, backend, threads, backbone)
-    return ExportedTrunk(runner, interface)
+        return ExportedTrunk(runner, interface, "int8", "cached within the accuracy budget")
+    runner, interface, _entry = load_trunk(spec, preprocessing, backend, threads, backbone, choice.precision,
+                                           choice.fp32_convolutions)  # fmt: skip
+    return ExportedTrunk(runner, interface, choice.precision, choice.detail)

@@ -14,7 +14,7 @@ import hashlib
 import pathlib
 from collections.abc import Callable
 from dataclasses import asdict
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import torch
 from torch import nn
@@ -29,20 +29,16 @@ from dmc_mapping.models.backbones import (
     build_backbone,
     resmem_checkpoint_path,
 )
-from dmc_mapping.models.inference_backends import (
+from dmc_mapping.models.inference_backends import backend_versions, load_runner, write_backend_files
+from dmc_mapping.models.resmem_head import TRUNK_LOGITS, ResMemHead
+from dmc_mapping.models.trunk_types import (
     INPUTS,
     MEMORABILITY,
     TRUNK_LOGITS_INPUT,
     GraphRunner,
+    Preprocessing,
     TrunkInterface,
-    backend_versions,
-    load_runner,
-    write_backend_files,
 )
-
-if TYPE_CHECKING:  # the engine and resmem import this module
-    from dmc_mapping.models.engine import Preprocessing
-    from dmc_mapping.models.resmem import ResMemHead
 
 
 class _TrunkGraph(nn.Module):
@@ -80,11 +76,6 @@ def weights_sha256(spec: BackboneSpec) -> str:
     return export_cache.checkpoint_sha256(spec.checkpoint_path)
 
 
-def input_size(preprocessing: Preprocessing) -> tuple[int, int]:
-    """(height, width) of the preprocessed batch: the crop, or the resize without one."""
-    return (preprocessing.crop, preprocessing.crop) if preprocessing.crop is not None else preprocessing.resize
-
-
 def trunk_fields(spec: BackboneSpec, preprocessing: Preprocessing, backend: str, precision: str) -> dict[str, Any]:
     """Everything that changes an exported trunk: the cache key of its entry."""
     return {
@@ -102,9 +93,21 @@ def trunk_fields(spec: BackboneSpec, preprocessing: Preprocessing, backend: str,
 def export_trunk_files(backbone: Backbone, preprocessing: Preprocessing, backend: str, folder: pathlib.Path) -> dict:
     """Write ``backbone``'s FP32 trunk graph for ``backend`` into ``folder``; returns the manifest meta."""
     interface = TrunkInterface(backbone.feature_layers, backbone.has_classifier, backbone.feature_dim)
-    example = torch.zeros(1, 3, *input_size(preprocessing))
+    example = torch.zeros(1, 3, *preprocessing.input_size)
     write_backend_files(backend, folder, _TrunkGraph(backbone.eval()), [example], [INPUTS], interface.output_names)
     return interface.as_meta()
+
+
+def trunk_entry(
+    spec: BackboneSpec, preprocessing: Preprocessing, backend: str, backbone: Backbone | None = None
+) -> export_cache.CacheEntry:
+    """The FP32 trunk graph's cache entry for ``backend``, exported now when absent (``backbone`` saves a load)."""
+    fields = trunk_fields(spec, preprocessing, backend, "fp32")
+
+    def build(folder: pathlib.Path) -> dict:
+        return export_trunk_files(backbone or build_backbone(spec), preprocessing, backend, folder)
+
+    return export_cache.lookup_or_store(fields, build, f"the {spec.describe()} trunk for {backend}")
 
 
 def load_trunk(
@@ -113,15 +116,14 @@ def load_trunk(
     backend: str,
     threads: int = 0,
     backbone: Backbone | None = None,
+    precision: str = "fp32",
+    fp32_convolutions: int = 0,
 ) -> tuple[GraphRunner, TrunkInterface, export_cache.CacheEntry]:
-    """The FP32 trunk runner for ``backend``, from the cache or exported now (``backbone`` saves a load)."""
-    fields = trunk_fields(spec, preprocessing, backend, "fp32")
-
-    def build(folder: pathlib.Path) -> dict:
-        return export_trunk_files(backbone or build_backbone(spec), preprocessing, backend, folder)
-
-    entry = export_cache.lookup_or_store(fields, build, f"the {spec.describe()} trunk for {backend}")
-    return load_runner(backend, entry, threads), TrunkInterface.from_meta(entry.meta), entry
+    """The trunk runner for ``backend`` from its FP32 graph, computing in ``precision`` (OpenVINO's
+    ``bf16``, with its first ``fp32_convolutions`` in FP32: :class:`OpenVinoRunner`)."""
+    entry = trunk_entry(spec, preprocessing, backend, backbone)
+    runner = load_runner(backend, entry, threads, precision, fp32_convolutions)
+    return runner, TrunkInterface.from_meta(entry.meta), entry
 
 
 class _HeadGraph(nn.Module):
@@ -148,11 +150,12 @@ def head_fields(checkpoint_sha: str, size: int, backend: str) -> dict[str, Any]:
 
 
 def load_resmem_head_graph(
-    load_head: Callable[[], ResMemHead], checkpoint_sha: str, size: int, backend: str, threads: int = 0
+    load_head: Callable[[], ResMemHead], checkpoint_sha: str, size: int, backend: str, threads: int = 0,
+    precision: str = "fp32",
 ) -> tuple[GraphRunner, export_cache.CacheEntry]:
-    """The ResMem head runner for ``backend`` (always FP32: its scores spread over ~0.1 only);
-    ``load_head`` is called only when the head must be exported."""
-    from dmc_mapping.models.resmem import TRUNK_LOGITS
+    """The ResMem head runner for ``backend``, computing in ``precision`` (OpenVINO's ``bf16``
+    compiles the FP32 graph with the BF16 hint; the head is never quantized: its scores spread
+    over ~0.2 only); ``load_head`` is called only when the head must be exported."""
 
     def build(folder: pathlib.Path) -> dict:
         example = (torch.zeros(1, 3, size, size), torch.zeros(1, TRUNK_LOGITS))
@@ -161,4 +164,4 @@ def load_resmem_head_graph(
         return {"input_size": size}
 
     entry = export_cache.lookup_or_store(head_fields(checkpoint_sha, size, backend), build, f"the ResMem head for {backend}")
-    return load_runner(backend, entry, threads), entry
+    return load_runner(backend, entry, threads, precision), entry

@@ -22,28 +22,26 @@ import pathlib
 import tempfile
 import warnings
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Protocol
+from functools import cache
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from dmc_mapping.models import export_cache
+from dmc_mapping.models.trunk_types import GraphRunner
 
 if TYPE_CHECKING:
     from torch import nn
 
 BACKENDS = ("auto", "torch", "openvino", "onnxruntime")
 EXPORTED_BACKENDS = ("openvino", "onnxruntime")
-PRECISIONS = ("fp32", "int8")
+#: auto: BF16 where the CPU has it and the accuracy budget holds, FP32 elsewhere (models.bf16)
+PRECISIONS = ("auto", "fp32", "bf16", "int8")
 ONNX_OPSET = 17
 ONNX_FILE = "model.onnx"
 OPENVINO_FILE = "model.xml"
-#: names of the exported graphs' inputs and outputs (stage maps are named by their layer)
-INPUTS = "inputs"
-POOLED = "pooled"
-LOGITS = "logits"
-TRUNK_LOGITS_INPUT = "trunk_logits"
-MEMORABILITY = "memorability"
+#: OpenVINO's names of the precisions it computes in (INFERENCE_PRECISION_HINT)
+_OPENVINO_HINTS = {"fp32": "f32", "bf16": "bf16"}
 
 
 def resolve_backend(backend: str, device_type: str) -> str:
@@ -62,49 +60,150 @@ def resolve_backend(backend: str, device_type: str) -> str:
 
 
 def check_precision(backend: str, precision: str) -> str:
-    """``int8`` exists for OpenVINO only (NNCF-quantized); torch and ONNX Runtime run FP32."""
+    """The precision name, lower-cased; ``bf16`` and ``int8`` exist for OpenVINO only (torch and
+    ONNX Runtime run FP32, so ``auto`` means FP32 there). Whether this CPU has BF16 is
+    :func:`openvino_cpu` 's answer, checked where the trunk is built."""
     name = precision.strip().lower()
     if name not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
-    if name == "int8" and backend != "openvino":
-        raise ValueError(f"precision int8 needs the openvino backend, not {backend}")
+    if name in ("bf16", "int8") and backend != "openvino":
+        raise ValueError(f"precision {name} needs the openvino backend, not {backend}")
     return name
 
 
-class GraphRunner(Protocol):
-    """A compiled graph: named float32 arrays in, named float32 arrays out (copies, caller-owned)."""
+@cache
+def openvino_cpu() -> dict[str, Any]:
+    """What OpenVINO's CPU plugin says about this CPU: its name and ``OPTIMIZATION_CAPABILITIES``
+    (``BF16`` where it computes in bfloat16 natively: AVX512-BF16 or AMX), asked once per process.
+    An empty capability list when OpenVINO is not installed."""
+    try:
+        import openvino as ov
+    except ImportError:
+        return {"device": "unknown (openvino is not installed)", "capabilities": []}
+    core = ov.Core()
+    return {"device": str(core.get_property("CPU", "FULL_DEVICE_NAME")),
+            "capabilities": sorted(str(c) for c in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"))}  # fmt: skip
 
-    backend: str
 
-    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+def has_bf16() -> bool:
+    """True when the OpenVINO CPU plugin reports BF16 among its optimization capabilities."""
+    return "BF16" in openvino_cpu()["capabilities"]
+
+
+def bf16_refusal() -> str:
+    """Why ``precision: bf16`` cannot run here (say so to the user), or "" when it can."""
+    if has_bf16():
+        return ""
+    cpu = openvino_cpu()
+    reported = ", ".join(cpu["capabilities"]) or "nothing"
+    return (f"precision bf16 needs a CPU whose OpenVINO plugin reports BF16 (AVX512-BF16 or AMX); "
+            f"{cpu['device']} reports {reported}: use precision auto or fp32")  # fmt: skip
+
+
+#: the parameter of the second part of a split graph (``split_after_convolutions``)
+CUT_INPUT = "fp32_part"
+
+
+def split_after_convolutions(model: Any, count: int) -> tuple[Any, Any] | None:
+    """``model`` cut in two after its ``count``-th convolution, at the first tensor that every later
+    computation flows through (in a ResNet: a stage's or a block's output), as (first part, rest);
+    None when no such tensor comes before the model's outputs. ``model`` is changed: read it afresh.
+
+    The first part takes the model's inputs and returns that tensor; the rest takes it as
+    :data:`CUT_INPUT` and returns the model's outputs, so the two parts can run in two precisions.
+    """
+    import openvino as ov
+    from openvino import opset13
+
+    ops = model.get_ordered_ops()
+    position = {op.get_name(): i for i, op in enumerate(ops)}
+    carries_data: set[str] = set()  # ops fed (transitively) by an input, not only by constants
+    for op in ops:
+        sources = [inp.get_source_output().get_node().get_name() for inp in op.inputs()]
+        if op.get_type_name() == "Parameter" or any(name in carries_data for name in sources):
+            carries_data.add(op.get_name())
+    last_use: dict[tuple[str, int], int] = {}  # each data tensor: the position of its last consumer
+    for op in ops:
+        if op.get_name() in carries_data:
+            for port, output in enumerate(op.outputs()):
+                uses = [position[target.get_node().get_name()] for target in output.get_target_inputs()]
+                if uses:
+                    last_use[(op.get_name(), port)] = max(uses)
+    live: set[tuple[str, int]] = set()  # tensors made so far that a later op still reads
+    convolutions = 0
+    for i, op in enumerate(ops):
+        if op.get_type_name() == "Result":
+            return None  # an output comes first: nothing left to cut
+        made = {(op.get_name(), port) for port in range(op.get_output_size())} & last_use.keys()
+        live = {key for key in live | made if last_use[key] > i}
+        convolutions += op.get_type_name() in ("Convolution", "GroupConvolution")
+        if convolutions >= count and len(live) == 1 and live <= made:
+            output = op.output(next(iter(live))[1])
+            targets = list(output.get_target_inputs())
+            first = ov.Model([opset13.result(output)], model.get_parameters(), "fp32_part")
+            cut = opset13.parameter(output.get_partial_shape(), output.get_element_type(), name=CUT_INPUT)
+            cut.output(0).get_tensor().set_names({CUT_INPUT})
+            for target in targets:
+                target.replace_source_output(cut.output(0))
+            return first, ov.Model(model.get_results(), [cut], "rest")
+    return None
 
 
 class OpenVinoRunner:
-    """An OpenVINO IR compiled for the CPU in FP32 (no BF16 hint), latency mode, one infer request."""
+    """An OpenVINO IR compiled for the CPU in latency mode, one infer request per part.
+
+    ``precision`` ``fp32`` (also for an INT8-quantized IR: its unquantized layers stay FP32) or
+    ``bf16`` (``INFERENCE_PRECISION_HINT``; the plugin must confirm it). With ``fp32_convolutions``
+    = k > 0 and bf16, the graph runs in two parts: up to its k-th convolution in FP32, the rest in
+    BF16 (``split_after_convolutions``; models.bf16 measured why: the early layers carry most of
+    BF16's error).
+    """
 
     backend = "openvino"
 
-    def __init__(self, model_path: pathlib.Path, threads: int = 0) -> None:
+    def __init__(self, model_path: pathlib.Path, threads: int = 0, precision: str = "fp32",
+                 fp32_convolutions: int = 0) -> None:  # fmt: skip
         import openvino as ov
 
-        config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": "f32"}
-        if threads > 0:
-            config["INFERENCE_NUM_THREADS"] = threads
+        if precision not in ("fp32", "bf16", "int8"):
+            raise ValueError(f"OpenVINO runs fp32, bf16 or int8, not {precision}")
+        self.precision = precision
         core = ov.Core()
         model = core.read_model(str(model_path))
         # Names from the model as exported: compiling may fuse an output's node and rename it.
         self._outputs = [output.get_any_name() for output in model.outputs]
-        self._request = core.compile_model(model, "CPU", config).create_infer_request()
+        parts = [(model, "bf16" if precision == "bf16" else "fp32")]
+        if precision == "bf16" and fp32_convolutions > 0:
+            split = split_after_convolutions(model, fp32_convolutions)
+            if split is None:
+                raise ValueError(f"{model_path} has no tensor to cut at after {fp32_convolutions} convolutions")
+            parts = [(split[0], "fp32"), (split[1], "bf16")]
+        self._requests = []
+        for part, hint in parts:
+            config: dict[str, Any] = {"PERFORMANCE_HINT": "LATENCY", "INFERENCE_PRECISION_HINT": _OPENVINO_HINTS[hint]}
+            if threads > 0:
+                config["INFERENCE_NUM_THREADS"] = threads
+            compiled = core.compile_model(part, "CPU", config)
+            got = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
+            if got != _OPENVINO_HINTS[hint]:
+                raise RuntimeError(f"OpenVINO compiled {model_path.name} in {got}, not the {hint} asked for")
+            self._requests.append(compiled.create_infer_request())
 
     def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        self._request.infer({name: np.ascontiguousarray(a, dtype=np.float32) for name, a in inputs.items()})
-        return {name: self._request.get_output_tensor(i).data.copy() for i, name in enumerate(self._outputs)}
+        feed: Mapping[str, np.ndarray] = {name: np.ascontiguousarray(a, dtype=np.float32) for name, a in inputs.items()}
+        *first, last = self._requests
+        for request in first:  # the FP32 part of a split graph hands its one tensor on
+            request.infer(feed)
+            feed = {CUT_INPUT: request.get_output_tensor(0).data}
+        last.infer(feed)
+        return {name: last.get_output_tensor(i).data.copy() for i, name in enumerate(self._outputs)}
 
 
 class OnnxRuntimeRunner:
     """An ONNX model in an ONNX Runtime CPU session, all graph optimisations on."""
 
     backend = "onnxruntime"
+    precision = "fp32"
 
     def __init__(self, model_path: pathlib.Path, threads: int = 0) -> None:
         import onnxruntime as ort
@@ -122,10 +221,12 @@ class OnnxRuntimeRunner:
         return dict(zip(self._outputs, self._session.run(self._outputs, feed), strict=True))
 
 
-def load_runner(backend: str, entry: export_cache.CacheEntry, threads: int = 0) -> GraphRunner:
-    """The runner of a verified cache entry for ``backend``."""
+def load_runner(backend: str, entry: export_cache.CacheEntry, threads: int = 0, precision: str = "fp32",
+                fp32_convolutions: int = 0) -> GraphRunner:  # fmt: skip
+    """The runner of a verified cache entry for ``backend`` (``precision`` and ``fp32_convolutions``:
+    OpenVINO's, see :class:`OpenVinoRunner`)."""
     if backend == "openvino":
-        return OpenVinoRunner(entry.file(OPENVINO_FILE), threads)
+        return OpenVinoRunner(entry.file(OPENVINO_FILE), threads, precision, fp32_convolutions)
     if backend == "onnxruntime":
         return OnnxRuntimeRunner(entry.file(ONNX_FILE), threads)
     raise ValueError(f"backend {backend} runs no exported graph")
@@ -192,24 +293,3 @@ def write_backend_files(
         staged = pathlib.Path(scratch) / ONNX_FILE
         export_onnx(module, example_inputs, input_names, output_names, staged)
         onnx_to_openvino(staged, folder / OPENVINO_FILE)
-
-
-@dataclass(frozen=True)
-class TrunkInterface:
-    """What an exported trunk graph returns, stored in its manifest so loading needs no torch model."""
-
-    feature_layers: tuple[str, ...]
-    has_classifier: bool
-    feature_dim: int
-
-    @property
-    def output_names(self) -> tuple[str, ...]:
-        return (POOLED, *((LOGITS,) if self.has_classifier else ()), *self.feature_layers)
-
-    def as_meta(self) -> dict[str, Any]:
-        return {"feature_layers": list(self.feature_layers), "has_classifier": self.has_classifier,
-                "feature_dim": self.feature_dim}  # fmt: skip
-
-    @classmethod
-    def from_meta(cls, meta: Mapping[str, Any]) -> TrunkInterface:
-        return cls(tuple(meta["feature_layers"]), bool(meta["has_classifier"]), int(meta["feature_dim"]))

@@ -53,7 +53,7 @@ class ModelSettings:
     #: (one per core), which is what every command gets unless told otherwise
     threads: int = 0
     inference_backend: str = "auto"  # auto: OpenVINO on the CPU, torch on CUDA (models.inference_backends)
-    precision: str = "fp32"
+    precision: str = "auto"  # auto: BF16 where the CPU has it within the accuracy budget, else FP32 (models.bf16)
 
     @property
     def backbone_spec(self) -> BackboneSpec:
@@ -136,6 +136,7 @@ def add_model_arguments(
                             "(default: %(default)s)")
     if ModelOption.PRECISION in which:
         parser.add_argument("--precision", default=d.precision, choices=PRECISIONS,
-                            help="int8: the NNCF-quantized OpenVINO trunk, which export-models builds "
-                            "within an accuracy budget (default: %(default)s)")
+                            help="auto: BF16 where OpenVINO reports it on this CPU and the accuracy budget "
+                            "holds, FP32 otherwise; bf16: refused without; int8: the NNCF-quantized OpenVINO "
+                            "trunk, which export-models builds within the budget (default: %(default)s)")
 

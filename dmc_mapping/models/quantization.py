@@ -3,7 +3,7 @@
 Naive INT8 (NNCF defaults, 45 frames) ran ResNet-152 3x faster here but moved ResMem by up to 0.085
 (its scores on the sample spread over ~0.1) and the scene embedding down to cosine 0.944. So an
 INT8 trunk is measured against the FP32 one on held-back frames (never the calibration frames) and
-cached only if it meets :data:`BUDGET`; attempts go from plain quantization towards more layers in
+cached only if it meets ``accuracy.BUDGET``; attempts go from plain quantization towards more layers in
 FP32 (ignored scopes: the stem and the first stages, where the sample showed the error starts).
 The ResMem head is never quantized: it stays an FP32 graph of its own.
 When no attempt meets the budget, :func:`quantize_trunk` returns the figures of each attempt and
@@ -21,124 +21,13 @@ from typing import Any
 import numpy as np
 
 from dmc_mapping.models import export_cache
+from dmc_mapping.models.accuracy import compare, measure
 from dmc_mapping.models.backbones import BackboneSpec
-from dmc_mapping.models.engine import ExportedTrunk, InferenceEngine, Preprocessing
-from dmc_mapping.models.exported_graphs import load_trunk, trunk_fields
-from dmc_mapping.models.inference_backends import OPENVINO_FILE, GraphRunner, OpenVinoRunner, TrunkInterface
-
-
-@dataclass(frozen=True)
-class AccuracyBudget:
-    """How far a faster backend may move the outputs the nodes use, measured against FP32 torch/OpenVINO."""
-
-    pooled_cosine_p5: float = 0.995  # 5th percentile of per-frame cosine(pooled, reference pooled), at least
-    memorability_abs_delta_p95: float = 0.01  # 95th percentile of |ResMem - reference ResMem|, at most
-    scene_top1_agreement: float = 0.98  # share of frames given the reference's scene class, at least
-
-
-BUDGET = AccuracyBudget()
-
-
-@dataclass(frozen=True)
-class AccuracyFigures:
-    """A candidate's outputs measured against the reference on the same frames."""
-
-    pooled_cosine_p5: float
-    memorability_abs_delta_p95: float | None  # None without a classifier (no ResMem)
-    scene_top1_agreement: float | None  # None without scene classes
-    frames: int
-
-    def within(self, budget: AccuracyBudget = BUDGET) -> bool:
-        delta, agreement = self.memorability_abs_delta_p95, self.scene_top1_agreement
-        return (
-            self.pooled_cosine_p5 >= budget.pooled_cosine_p5
-            and (delta is None or delta <= budget.memorability_abs_delta_p95)
-            and (agreement is None or agreement >= budget.scene_top1_agreement)
-        )
-
-    def describe(self) -> str:
-        parts = [f"pooled cosine p5 {self.pooled_cosine_p5:.4f} (>= {BUDGET.pooled_cosine_p5})"]
-        if self.memorability_abs_delta_p95 is not None:
-            limit = BUDGET.memorability_abs_delta_p95
-            parts.append(f"ResMem |delta| p95 {self.memorability_abs_delta_p95:.4f} (<= {limit})")
-        if self.scene_top1_agreement is not None:
-            parts.append(f"scene top-1 agreement {self.scene_top1_agreement:.3f} (>= {BUDGET.scene_top1_agreement})")
-        return ", ".join(parts) + f" on {self.frames} held-back frames"
-
-
-def cosine_rows(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Per-row cosine similarity of two [N, D] arrays (a zero row against a zero row counts as 1)."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
-    if a.shape != b.shape or a.ndim != 2:
-        raise ValueError(f"expected two [N, D] arrays of one shape, got {a.shape} and {b.shape}")
-    norms = np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1)
-    dots = np.einsum("ij,ij->i", a, b)
-    both_zero = (np.linalg.norm(a, axis=1) == 0) & (np.linalg.norm(b, axis=1) == 0)
-    return np.where(both_zero, 1.0, dots / np.where(norms > 0, norms, 1.0))
-
-
-def compare_outputs(
-    reference_pooled: np.ndarray,
-    pooled: np.ndarray,
-    reference_memorability: np.ndarray | None = None,
-    memorability: np.ndarray | None = None,
-    reference_labels: Sequence[str] | None = None,
-    labels: Sequence[str] | None = None,
-) -> AccuracyFigures:
-    """The budget's three figures for one candidate against its reference on the same frames."""
-    cosine = cosine_rows(reference_pooled, pooled)
-    if cosine.size == 0:
-        raise ValueError("no frames to compare")
-    delta = None
-    if reference_memorability is not None and memorability is not None:
-        delta = float(np.percentile(np.abs(np.asarray(memorability) - np.asarray(reference_memorability)), 95))
-    agreement = None
-    if reference_labels is not None and labels is not None:
-        if len(labels) != len(reference_labels):
-            raise ValueError(f"{len(labels)} labels against {len(reference_labels)} reference labels")
-        agreement = float(np.mean([a == b for a, b in zip(labels, reference_labels, strict=True)]))
-    return AccuracyFigures(float(np.percentile(cosine, 5)), delta, agreement, int(cosine.size))
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What the budget compares, from one engine on the held-back frames."""
-
-    pooled: np.ndarray  # [N, D]
-    memorability: np.ndarray | None  # [N], None without a ResMem head
-    labels: list[str] | None  # scene class per frame, None without reference classes
-
-
-def measure(
-    engine: InferenceEngine,
-    frames: Sequence[np.ndarray],
-    resmem_head: Any = None,
-    reference_images: Mapping[str, Sequence[np.ndarray]] | None = None,
-    batch_size: int = 8,
-) -> Measurement:
-    """Pooled features, ResMem (``resmem_head``: a ``ResMemHead`` or head runner) and the scene label
-    (mean-distance rule, references embedded by the same engine, as the node does) of ``frames``."""
-    from dmc_mapping.core.scene_retrieval import ReferenceClasses, SceneClassifier
-    from dmc_mapping.models.heads import SceneEmbedder
-    from dmc_mapping.models.resmem import ResMemScorer
-
-    trunk = engine.trunk(list(frames), batch_size=batch_size)
-    pooled = trunk.pooled.float().cpu().numpy()
-    memorability = ResMemScorer(engine, resmem_head).score_trunk(trunk) if resmem_head is not None else None
-    labels = None
-    if reference_images:
-        embedder = SceneEmbedder()
-        references = ReferenceClasses.from_images(
-            reference_images, lambda images: embedder(engine.trunk(images, batch_size=batch_size).pooled)
-        )
-        labels = [r.label for r in SceneClassifier(references).classify_batch(embedder(pooled))]
-    return Measurement(pooled, memorability, labels)
-
-
-def compare(reference: Measurement, candidate: Measurement) -> AccuracyFigures:
-    return compare_outputs(reference.pooled, candidate.pooled, reference.memorability, candidate.memorability,
-                           reference.labels, candidate.labels)  # fmt: skip
+from dmc_mapping.models.exported_graphs import trunk_entry, trunk_fields
+from dmc_mapping.models.inference_backends import OPENVINO_FILE, OpenVinoRunner
+from dmc_mapping.models.inference_engine import InferenceEngine
+from dmc_mapping.models.resmem_head import ResMemHead
+from dmc_mapping.models.trunk_types import ExportedTrunk, GraphRunner, Preprocessing, TrunkInterface
 
 
 @dataclass(frozen=True)
@@ -189,7 +78,7 @@ def load_int8_trunk(
             "build one with `dmc-mapping export-models --precision int8 --calibration BAG` (it refuses, with "
             "the measured figures, when INT8 cannot meet the budget), or use precision fp32"
         )
-    return OpenVinoRunner(entry.file(OPENVINO_FILE), threads), TrunkInterface.from_meta(entry.meta)
+    return OpenVinoRunner(entry.file(OPENVINO_FILE), threads, "int8"), TrunkInterface.from_meta(entry.meta)
 
 
 def _nncf_quantize(xml: pathlib.Path, calibration: np.ndarray, attempt: Attempt) -> Any:
@@ -209,7 +98,7 @@ def quantize_trunk(
     fp32_engine: InferenceEngine,
     calibration_inputs: np.ndarray,
     heldout_frames: Sequence[np.ndarray],
-    resmem_head: Any = None,
+    resmem_head: ResMemHead | GraphRunner | None = None,
     reference_images: Mapping[str, Sequence[np.ndarray]] | None = None,
     attempts: Sequence[Attempt] = ATTEMPTS,
     threads: int = 0,
@@ -227,7 +116,7 @@ def quantize_trunk(
     if len(calibration_inputs) == 0 or not heldout_frames:
         raise ValueError("INT8 needs calibration frames and held-back frames")
     spec, preprocessing = fp32_engine.spec, fp32_engine.preprocessing
-    _runner, _interface, fp32_entry = load_trunk(spec, preprocessing, "openvino", threads)
+    fp32_entry = trunk_entry(spec, preprocessing, "openvino")
     reference = measure(fp32_engine, heldout_frames, resmem_head, reference_images)
     result = QuantizationResult()
     for attempt in attempts:
@@ -236,7 +125,7 @@ def quantize_trunk(
         with tempfile.TemporaryDirectory(prefix="dmc_int8_") as staging:
             xml = pathlib.Path(staging) / OPENVINO_FILE
             ov.save_model(quantized, str(xml), compress_to_fp16=False)
-            exported = ExportedTrunk(OpenVinoRunner(xml, threads), fp32_engine.interface, "int8")
+            exported = ExportedTrunk(OpenVinoRunner(xml, threads, "int8"), fp32_engine.interface, "int8")
             candidate = InferenceEngine(spec, fp32_engine.device, preprocessing, exported=exported)
             figures = compare(reference, measure(candidate, heldout_frames, resmem_head, reference_images))
         kept = figures.within()

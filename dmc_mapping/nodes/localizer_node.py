@@ -218,8 +218,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("device", "auto", f"cnn: inference device, {DEVICE_HELP}."),
     ParamSpec("inference_backend", "auto", "cnn: what runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), "
               "torch, openvino, onnxruntime; the same as the other nodes' shares their pass.", choices=BACKENDS),
-    ParamSpec("precision", "fp32", "cnn: fp32, or int8 (OpenVINO, only if export-models found it within its "
-              "accuracy budget).", choices=PRECISIONS),
+    ParamSpec("precision", "auto", "cnn: auto (BF16 where OpenVINO reports it and the accuracy budget holds, FP32 "
+              "otherwise), fp32, bf16, or int8 (OpenVINO, only if export-models found it within budget).",
+              choices=PRECISIONS),
     ParamSpec("threads", 0, "cnn: torch threads (0 = torch default).", min=0, max=256, read_only=True),
     # --- search ---
     *SEARCH.specs(),

@@ -86,8 +86,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("inference_backend", "auto", "What runs ResMem's trunk and head: auto (OpenVINO on a CPU, torch on "
               "CUDA), torch, openvino, onnxruntime (docs/inference.md); process-wide, shared with the scene "
               "classifier.", choices=BACKENDS),
-    ParamSpec("precision", "fp32", "fp32, or int8 (OpenVINO only; refused unless export-models found it "
-              "within its accuracy budget).", choices=PRECISIONS),
+    ParamSpec("precision", "auto", "auto: BF16 where OpenVINO reports it on this CPU and the accuracy budget holds "
+              "(trunk and head), FP32 otherwise; fp32; bf16 (OpenVINO; refused without it); int8 (OpenVINO trunk; "
+              "refused unless export-models found it within the budget). docs/inference.md.", choices=PRECISIONS),
     ParamSpec("resmem_checkpoint", "", "ResMem model.pt (trunk and head); empty: the resmem package's own, "
               "which is what lets the scene classifier share the trunk."),
     ParamSpec("time_jump_reset_s", 2.0, "Odometry this many seconds older than the newest means time restarted "
@@ -190,6 +191,7 @@ class MemorabilityNode(Node):
         self._components = Components(None, None, None)
         self._resmem_off_reason = ""
         self._detector_off_reason = ""
+        self._inference = "injected"  # ResMem's backend and precision, and why, once a scorer is built
 
         # Build the models before any frame can arrive, so start-up errors show at once.
         self._refresh_components()
@@ -202,7 +204,7 @@ class MemorabilityNode(Node):
         SensorSubscription(self, Odometry, str(values["odom_topic"]), self._odometry.on_odometry, IMAGE_DEPTH)
         self.get_logger().info(
             f"scoring {values['image_topic']} ({values['image_transport']}) onto {SCORE_TOPIC}: "
-            f"memorability {'on' if self._components.resmem else 'off'}, entropy "
+            f"memorability {f'on ({self._inference})' if self._components.resmem else 'off'}, entropy "
             f"{'on' if float(values['w_entropy']) > 0 else 'off'}, staticity "  # type: ignore[arg-type]
             f"{'on (' + str(values['detector']) + ')' if self._components.detector else 'off'}"
         )
@@ -273,6 +275,8 @@ class MemorabilityNode(Node):
             )
         except (CheckpointError, RuntimeError, ValueError, OSError) as error:
             raise ComponentError(f"ResMem cannot be built: {error}") from error
+        self._inference = scorer.engine.describe()
+        self._stats.set("inference", self._inference)
         return scorer.score_frame
 
     def _build_detector(self, values: Mapping[str, object], params: MemorabilityParams) -> Detector | None:

@@ -105,8 +105,9 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("inference_backend", "auto", "What runs the trunk: auto (OpenVINO on a CPU, torch on CUDA), torch, "
               "openvino, onnxruntime (docs/inference.md); process-wide, so one pass per frame stays one.",
               choices=BACKENDS),
-    ParamSpec("precision", "fp32", "fp32, or int8 (OpenVINO only; refused unless export-models found it "
-              "within its accuracy budget).", choices=PRECISIONS),
+    ParamSpec("precision", "auto", "auto: BF16 where OpenVINO reports it on this CPU and the accuracy budget holds, "
+              "FP32 otherwise; fp32; bf16 (OpenVINO; refused without it); int8 (OpenVINO; refused unless "
+              "export-models found it within the budget). docs/inference.md.", choices=PRECISIONS),
     ParamSpec("threads", 0, "torch intra-op threads (process-wide); 0 leaves torch's default.", min=0, max=256),
     # --- classification ---
     *RETRIEVAL.specs(),
@@ -161,6 +162,10 @@ class Model:
     def embed(self, images: list[np.ndarray]) -> np.ndarray:
         return self.embedder(self.engine.trunk(images, batch_size=REFERENCE_BATCH).pooled)  # type: ignore[attr-defined,operator]
 
+    def inference(self) -> str:
+        """Backend and precision of the trunk, and why (the start-up log and /diagnostics say it)."""
+        return self.engine.describe()  # type: ignore[attr-defined]
+
     def embed_frame(self, header: Header, rgb: np.ndarray) -> np.ndarray:
         trunk = self.engine.trunk_for_frame(frame_key(header), rgb)  # type: ignore[attr-defined]
         return self.embedder(trunk.pooled)[0]  # type: ignore[operator]
@@ -198,7 +203,8 @@ class SceneClassifierNode(Node):
         if self._classifier is not None:
             self.get_logger().info(
                 f"classifying {values['image_topic']} ({values['image_transport']}) onto {SCENE_TOPIC} with "
-                f"{values['backbone']}: {len(self._classifier.classes)} classes {list(self._classifier.classes)}"
+                f"{values['backbone']} ({self._model.inference() if self._model else 'no model'}): "
+                f"{len(self._classifier.classes)} classes {list(self._classifier.classes)}"
             )
         elif not str(values["scene_classes_dir"]):
             self.get_logger().info(
@@ -258,6 +264,7 @@ class SceneClassifierNode(Node):
                  error: str = "") -> None:  # fmt: skip
         with self._lock:
             self._model, self._references, self._classifier = model, references, classifier
+        self._stats.set("inference", model.inference() if model else "none")
         self._stats.set("classes", len(classifier.classes) if classifier else 0)
         if classifier is not None:
             state, health = CLASSIFYING_STATE, None
