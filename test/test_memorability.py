@@ -278,3 +278,85 @@ def test_torchvision_detector_loads_a_weights_file_strictly(tmp_path) -> None:
         build_detection_model(partial)
     with pytest.raises(ValueError, match="unknown torchvision detection architecture"):
         build_detection_model(weights, arch="not_a_detector")
+
+
+# --- the same values, cheaper ------------------------------------------------------------------
+
+
+def _skimage_entropy(image: np.ndarray, radius: int, footprint: str) -> float:
+    """The rank filter on the uint8 grey image itself (what local_entropy computed before renumbering)."""
+    from skimage.filters.rank import entropy as rank_entropy
+    from skimage.morphology import disk, footprint_rectangle
+
+    from dmc_mapping.core.memorability import ENTROPY_BITS, downscale
+
+    grey = downscale(to_grey(image), 128)
+    neighbourhood = disk(radius) if footprint == "disk" else footprint_rectangle((2 * radius + 1,) * 2)
+    return float(np.clip(rank_entropy(grey, neighbourhood).mean() / ENTROPY_BITS, 0.0, 1.0))
+
+
+@pytest.mark.parametrize("name", ["random", "mono", "large", "black", "one_pixel_high", "two_levels", "sample"])
+@pytest.mark.parametrize(("radius", "footprint"), [(4, "disk"), (2, "square")])
+def test_renumbered_grey_levels_give_the_rank_filters_entropy_bit_for_bit(name, radius, footprint, repo_root) -> None:
+    if name == "two_levels":
+        image = np.where(RNG.random((96, 128)) < 0.3, 17, 240).astype(np.uint8)
+    elif name == "sample":
+        from dmc_mapping.datasets.bag_io import iter_images
+
+        image = next(rgb for _, rgb in iter_images(repo_root / "bags" / "traversal_0"))
+    else:
+        image = EDGE_IMAGES[name]
+    assert local_entropy(image, radius, footprint) == _skimage_entropy(image, radius, footprint)
+
+
+def _threads_meet(timeout_s: float = 10.0):
+    """A ResMem stand-in and a detector that each wait for the other: they finish only if they overlap."""
+    import threading
+
+    resmem_started, detector_started = threading.Event(), threading.Event()
+
+    def resmem() -> float:
+        resmem_started.set()
+        assert detector_started.wait(timeout_s), "the pixel components did not run beside ResMem"
+        return 0.4
+
+    def detector(image: np.ndarray) -> list:
+        detector_started.set()
+        assert resmem_started.wait(timeout_s), "ResMem did not run beside the pixel components"
+        return [(0, 0, image.shape[1] / 2, image.shape[0])]
+
+    return resmem, detector
+
+
+def test_frame_scorer_overlaps_resmem_with_the_pixels_and_gives_score_frames_values() -> None:
+    from dmc_mapping.core.memorability import FrameScorer
+
+    scorer = FrameScorer()
+    try:
+        image = EDGE_IMAGES["random"]
+        resmem, detector = _threads_meet()
+        overlapped = scorer.score(image, MemorabilityParams(), resmem, detector)
+        assert overlapped == score_frame(image, MemorabilityParams(), 0.4, box_detector((0, 0, 80, 120)))
+        assert overlapped.staticity == pytest.approx(0.5)
+        entropy_only = MemorabilityParams(w_memorability=0.0, w_staticity=0.0)
+        alone = scorer.score(image, entropy_only, None)
+        assert math.isnan(alone.memorability) and alone.entropy == local_entropy(image)
+    finally:
+        scorer.close()
+
+
+def test_frame_scorer_passes_either_sides_error_on_once_both_are_done() -> None:
+    from dmc_mapping.core.memorability import FrameScorer
+
+    scorer = FrameScorer()
+    try:
+        image = EDGE_IMAGES["random"]
+        with pytest.raises(ValueError, match="finite ResMem score"):
+            scorer.score(image, MemorabilityParams(), lambda: float("nan"), box_detector())
+        with pytest.raises(ValueError, match="needs a dynamic-object detector"):
+            scorer.score(image, MemorabilityParams(), lambda: 0.5, None)
+        with pytest.raises(ValueError, match="uint8"):
+            scorer.score(image.astype(np.float32), MemorabilityParams(), lambda: 0.5, box_detector())
+        assert scorer.score(image, MemorabilityParams(), lambda: 0.5, box_detector()).memorability == 0.5  # still serves
+    finally:
+        scorer.close()

@@ -4,12 +4,15 @@ Pure numpy: the ResMem score is computed elsewhere (``dmc_mapping.models.resmem`
 and the dynamic-object detector is injected (``dmc_mapping.core.dynamic_objects``), so this module
 is testable without torch or ROS. Every component lies in [0, 1]; a component whose weight is 0 is
 switched off: it is not computed (that saves its cost) and is reported as NaN ("not computed").
+:class:`FrameScorer` computes the pixel components (entropy, staticity) on a thread of their own
+while the caller computes ResMem, with the values of :func:`score_frame`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import ClassVar
@@ -143,7 +146,11 @@ def local_entropy(
     grey = downscale(to_grey(image), size)
     shape = Footprint(footprint)
     neighbourhood = disk(radius) if shape is Footprint.DISK else footprint_rectangle((2 * radius + 1, 2 * radius + 1))
-    bits = rank_entropy(np.ascontiguousarray(grey), neighbourhood)
+    # A neighbourhood's entropy depends only on which of its pixels are equal, so the grey levels the
+    # image holds are renumbered 0..K-1 in order: the rank filter then sums K histogram bins per pixel
+    # instead of 256, in the same order (the same values, bit for bit; ~15 % less time on the sample).
+    _levels, dense = np.unique(grey, return_inverse=True)
+    bits = rank_entropy(dense.reshape(grey.shape).astype(np.uint16), neighbourhood)
     return float(np.clip(bits.mean() / ENTROPY_BITS, 0.0, 1.0))
 
 
@@ -189,6 +196,42 @@ def combine(params: MemorabilityParams, memorability: float, entropy: float, sta
     return float(np.clip(sum(w * v for w, v in used) / total, 0.0, 1.0))
 
 
+@dataclass(frozen=True)
+class PixelScores:
+    """The components computed from the pixels alone; NaN for one switched off."""
+
+    entropy: float
+    staticity: float
+
+
+def pixel_scores(image: np.ndarray, params: MemorabilityParams, detector: Detector | None = None) -> PixelScores:
+    """Entropy and staticity of one frame (``detector`` required when ``w_staticity`` > 0)."""
+    array = check_image(image)
+    nan = float("nan")
+    ent = nan
+    if params.uses_entropy:
+        ent = local_entropy(array, params.entropy_radius, params.entropy_footprint, params.entropy_size)
+    stat = nan
+    if params.uses_staticity:
+        if detector is None:
+            raise ValueError("w_staticity > 0 needs a dynamic-object detector")
+        stat = staticity(detector(array), array.shape[0], array.shape[1])
+    return PixelScores(ent, stat)
+
+
+def _memorability(params: MemorabilityParams, memorability: float | None) -> float:
+    if not params.uses_memorability:
+        return float("nan")
+    if memorability is None or not math.isfinite(memorability):
+        raise ValueError(f"w_memorability > 0 needs a finite ResMem score, got {memorability!r}")
+    return float(np.clip(memorability, 0.0, 1.0))
+
+
+def _result(params: MemorabilityParams, mem: float, pixels: PixelScores) -> MemorabilityResult:
+    score = combine(params, mem, pixels.entropy, pixels.staticity)
+    return MemorabilityResult(memorability=mem, entropy=pixels.entropy, staticity=pixels.staticity, score=score)
+
+
 def score_frame(
     image: np.ndarray,
     params: MemorabilityParams,
@@ -201,18 +244,33 @@ def score_frame(
     ``detector`` finds dynamic objects (required when ``w_staticity`` > 0).
     """
     array = check_image(image)
-    nan = float("nan")
-    mem = nan
-    if params.uses_memorability:
-        if memorability is None or not math.isfinite(memorability):
-            raise ValueError(f"w_memorability > 0 needs a finite ResMem score, got {memorability!r}")
-        mem = float(np.clip(memorability, 0.0, 1.0))
-    ent = nan
-    if params.uses_entropy:
-        ent = local_entropy(array, params.entropy_radius, params.entropy_footprint, params.entropy_size)
-    stat = nan
-    if params.uses_staticity:
-        if detector is None:
-            raise ValueError("w_staticity > 0 needs a dynamic-object detector")
-        stat = staticity(detector(array), array.shape[0], array.shape[1])
-    return MemorabilityResult(memorability=mem, entropy=ent, staticity=stat, score=combine(params, mem, ent, stat))
+    mem = _memorability(params, memorability)
+    return _result(params, mem, pixel_scores(array, params, detector))
+
+
+class FrameScorer:
+    """:func:`score_frame` with the pixel components on a thread of their own while the caller's
+    ResMem runs: HOG and the entropy filter release the GIL, and a network pass on a few cores
+    leaves them room (measured on 2 cores: trunk + head then entropy + HOG in 116-174 ms a frame,
+    overlapped in 97-117 ms). The values are :func:`score_frame`'s; :meth:`close` ends the thread."""
+
+    def __init__(self, name: str = "memorability_pixels") -> None:
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+
+    def score(self, image: np.ndarray, params: MemorabilityParams, memorability: Callable[[], float] | None,
+              detector: Detector | None = None) -> MemorabilityResult:  # fmt: skip
+        """Score one frame; ``memorability`` computes its ResMem score (required when
+        ``w_memorability`` > 0) on the calling thread. Errors of either side reach the caller, once
+        both sides are done."""
+        array = check_image(image)
+        pixels = self._pool.submit(pixel_scores, array, params, detector)
+        try:
+            value = memorability() if memorability is not None and params.uses_memorability else None
+            mem = _memorability(params, value)
+        except BaseException:
+            wait([pixels])
+            raise
+        return _result(params, mem, pixels.result())
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True)

@@ -24,7 +24,7 @@ from rclpy.node import Node
 from std_msgs.msg import Header
 
 from dmc_mapping.core.dynamic_objects import DetectorUnavailable, HogParams, HogPeopleDetector
-from dmc_mapping.core.memorability import Detector, MemorabilityParams, score_frame
+from dmc_mapping.core.memorability import Detector, FrameScorer, MemorabilityParams
 from dmc_mapping.core.parameters import Rule
 from dmc_mapping.core.trajectory import stamp_to_ns
 from dmc_mapping.models.inference_backends import BACKENDS, PRECISIONS
@@ -192,6 +192,7 @@ class MemorabilityNode(Node):
         self._resmem_off_reason = ""
         self._detector_off_reason = ""
         self._inference = "injected"  # ResMem's backend and precision, and why, once a scorer is built
+        self._scorer = FrameScorer(f"{node_name}_pixels")  # entropy and staticity beside ResMem
 
         # Build the models before any frame can arrive, so start-up errors show at once.
         self._refresh_components()
@@ -338,10 +339,9 @@ class MemorabilityNode(Node):
         header = frame.header
         key = frame_key(header)
         try:
-            memorability = None
-            if components.params.uses_memorability and components.resmem is not None:
-                memorability = components.resmem(key, frame.rgb)
-            result = score_frame(frame.rgb, components.params, memorability, components.detector)
+            resmem = components.resmem
+            memorability = (lambda: resmem(key, frame.rgb)) if resmem is not None else None
+            result = self._scorer.score(frame.rgb, components.params, memorability, components.detector)
         except ValueError as error:
             self._stats.count("skipped_bad_image")
             self._stats.warn_throttled("bad_frame", f"skipping a frame that cannot be scored: {error}")
@@ -355,6 +355,7 @@ class MemorabilityNode(Node):
 
     def destroy_node(self) -> None:
         self._worker.stop()
+        self._scorer.close()
         super().destroy_node()
 
 
