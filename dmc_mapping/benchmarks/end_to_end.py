@@ -215,6 +215,7 @@ def run_one_process(settings: BenchSettings, image_topic: str, copies: Sequence[
         if real_rate:
             joining = real_rate_joining()
             _set_parameters(nodes["dmc_mapper_node"], joining)
+            probe.record_decisions()
             result["real_rate"] = {}
             for rate, copy in zip(settings.rates_hz, real_rate, strict=True):
                 replay = measure_real_rate(copy, image_topic, rate, probe, joining["join_timeout_s"], settings.timeout_s)

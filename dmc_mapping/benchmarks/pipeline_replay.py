@@ -98,15 +98,15 @@ def probe_harness() -> Any:
 
 
 class Probe:
-    """Keyframe arrival times and the mapper's decisions (by header stamp) on the harness's node,
-    which also carries the replayer, so the replayer's publishers live in a participant that has
-    already discovered every node."""
+    """Keyframe arrival times and, once :meth:`record_decisions` is called, the mapper's decisions (by
+    header stamp) on the harness's node, which also carries the replayer, so the replayer's
+    publishers live in a participant that has already discovered every node."""
 
     def __init__(self, harness: Any) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import Image
 
-        from dmc_mapping.ros.qos import DECISIONS_QOS, DIAGNOSTICS_QOS, latched_qos
+        from dmc_mapping.ros.qos import DIAGNOSTICS_QOS, latched_qos
 
         self.harness = harness
         self.node = node = harness.node
@@ -116,8 +116,16 @@ class Probe:
         self.recording = False
         self._lock = threading.Lock()
         node.create_subscription(Image, "/visual_map/keyframes", self._keyframe, latched_qos(1000))
-        node.create_subscription(DiagnosticArray, "/visual_map/decisions", self._decision, DECISIONS_QOS)
         node.create_subscription(DiagnosticArray, "/diagnostics", self._diagnostics, DIAGNOSTICS_QOS)
+
+    def record_decisions(self) -> None:
+        """Record the mapper's decisions from now on. Not before: in lock-step the replayer already
+        takes each decision, and one more callback per frame would be the probe's cost, not the nodes'."""
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from dmc_mapping.ros.qos import DECISIONS_QOS
+
+        self.node.create_subscription(DiagnosticArray, "/visual_map/decisions", self._decision, DECISIONS_QOS)
 
     def _diagnostics(self, msg: Any) -> None:
         """Each node's own latency (its processing time; the mapper's: image receipt to decision)."""

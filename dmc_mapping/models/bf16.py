@@ -13,9 +13,9 @@ The verdict is an export-cache entry (``bf16_budget-openvino-bf16-*``: its manif
 attempt's figures) keyed by the FP32 graph, the head, the budget, the attempts and the CPU as
 OpenVINO names it, so a changed model, library or host is measured again. It is measured at first
 use on :func:`probe_frames` (photographs bundled with scikit-image: no download, nothing the trunk
-was tuned on), or ahead of time on a recording of the robot's own with scene classes by
-``dmc-mapping export-models --precision bf16 --calibration BAG`` (which replaces the probe's
-verdict). ``precision: auto`` takes BF16 when the verdict admits it and FP32 otherwise;
+was tuned on) within :data:`PROBE_SHARE` of the budget, or ahead of time on a recording of the
+robot's own with scene classes by ``dmc-mapping export-models --calibration BAG`` (which replaces
+the probe's verdict). ``precision: auto`` takes BF16 when the verdict admits it and FP32 otherwise;
 ``precision: bf16`` refuses on a CPU without BF16, or when no attempt met the budget.
 """
 
@@ -43,10 +43,12 @@ from dmc_mapping.models.torch_thread import on_torch_thread
 from dmc_mapping.models.trunk_types import PREPROCESSINGS, ExportedTrunk, GraphRunner, Preprocessing, TrunkInterface
 
 FIGURES_FILE = "figures.json"
-#: the share of each budget allowance a verdict measured on the probe photographs may use: they stand
-#: in for frames nobody has shown the trunk, and measured here all-BF16 moved ResMem by 0.0047 (p95) on
-#: them but by 0.0059 on the sample bag, so the probe must pass with room to spare
-PROBE_SHARE = 0.5
+#: the share of each budget allowance a verdict measured on the probe photographs may use. They stand
+#: in for frames nobody has shown the trunk and carry no scene classes, and measured here they are
+#: kinder: all-BF16 moved ResMem by 0.0047 (p95) on them but by 0.0059 on the sample bag, and
+#: "first convolution fp32" (0.0025 on them) flipped the scene class of 2 of 150 sample frames
+#: (agreement 0.987, budget 0.99) where "first block fp32" flipped at most 1
+PROBE_SHARE = 0.4
 #: scikit-image's bundled photographs (colour and grey, indoor, outdoor, texture, text)
 PROBE_IMAGES = ("astronaut", "coffee", "chelsea", "rocket", "immunohistochemistry", "hubble_deep_field", "retina",
                 "colorwheel", "camera", "coins", "moon", "brick", "grass", "gravel", "clock", "page")  # fmt: skip
@@ -63,7 +65,7 @@ class Attempt:
 
 #: fastest first. In ResNet-152 the first convolution is the stem's, the second opens layer1.0
 #: (cut after that block), the eleventh closes layer1. Measured on the sample (docs/inference.md):
-#: ResMem |delta| p95 0.0059 all in BF16, 0.0038 / 0.0015 / 0.0015 with these FP32 prefixes.
+#: ResMem |delta| p95 0.0056 all in BF16, 0.0034 / 0.0017 / 0.0015 with these FP32 prefixes.
 ATTEMPTS = (
     Attempt("bf16 everywhere"),
     Attempt("first convolution fp32", 1),
