@@ -49,7 +49,9 @@ class CacheSettings:
     thumbnail_height: int = THUMBNAIL_HEIGHT
     max_jump_m: float = DEFAULT_MAX_JUMP_M  # odometry steps longer than this are glitches (H1's Trajectory)
     inference_backend: str = "auto"  # what runs the trunk (models.inference_backends): the CLI's default too
-    precision: str = "auto"
+    #: FP32, not auto: the cache is the experiments' reference data, and chunks scored on hosts with and
+    #: without BF16 (a Ray cluster) must merge; --precision auto or bf16 is there for speed
+    precision: str = "fp32"
 
     def validate(self) -> None:
         if self.batch_size < 1:
