@@ -77,7 +77,7 @@ def test_without_bf16_auto_is_fp32_and_bf16_is_refused_saying_why(monkeypatch) -
     engine = get_engine(TINY, "resmem", "cpu", backend="openvino", precision="auto")
     assert engine.precision == "fp32" and engine is get_engine(TINY, "resmem", "cpu", backend="openvino",
                                                                 precision="fp32")  # fmt: skip
-    assert "reports no BF16" in engine.describe()
+    assert "a CPU without BF16 reports no BF16" in bf16.choose(TINY, RESMEM, "auto").detail  # what a new engine logs
     with pytest.raises(ValueError, match=r"needs a CPU whose OpenVINO plugin reports BF16.*FP32, INT8"):
         get_engine(TINY, "resmem", "cpu", backend="openvino", precision="bf16")
 
