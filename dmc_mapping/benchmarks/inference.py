@@ -22,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm import tqdm
 
 from dmc_mapping.benchmarks import cpu_conditions
@@ -38,7 +37,7 @@ from dmc_mapping.models.model_options import ModelOption, ModelSettings, add_mod
 from dmc_mapping.models.resmem import get_resmem_scorer
 from dmc_mapping.models.resmem_head import ResMemScorer
 from dmc_mapping.models.torch_thread import set_torch_threads, torch_threads
-from dmc_mapping.models.trunk_types import ExportedTrunk, TrunkInterface
+from dmc_mapping.models.trunk_types import TrunkInterface
 
 GOAL_SPEEDUP = 2.0
 VARIANTS = (("torch", "fp32"), ("openvino", "fp32"), ("onnxruntime", "fp32"), ("openvino", "int8"))
@@ -86,8 +85,7 @@ def _bf16_attempt_scorers(fp32: ResMemScorer, threads: int) -> dict[Variant, Res
             runner = load_runner("openvino", entry, threads, "bf16", attempt.fp32_convolutions)
         except ValueError:
             continue  # no tensor to cut at: the attempt does not apply to this graph
-        exported = ExportedTrunk(runner, TrunkInterface.from_meta(entry.meta), "bf16")
-        candidate = InferenceEngine(engine.spec, torch.device("cpu"), engine.preprocessing, exported=exported)
+        candidate = InferenceEngine.on_graph(engine.spec, engine.preprocessing, runner, TrunkInterface.from_meta(entry.meta))
         scorers[Variant("openvino", "bf16", attempt.name)] = ResMemScorer(candidate, head)
     return scorers
 

@@ -29,7 +29,6 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-import torch
 
 from dmc_mapping.models import export_cache, inference_backends
 from dmc_mapping.models.accuracy import BUDGET, AccuracyBudget, Measurement, compare, measure
@@ -40,7 +39,7 @@ from dmc_mapping.models.inference_backends import load_runner
 from dmc_mapping.models.inference_engine import InferenceEngine
 from dmc_mapping.models.resmem_head import RESMEM_INPUT_SIZE, RESMEM_PREPROCESSING, head_precision, load_resmem_head
 from dmc_mapping.models.torch_thread import on_torch_thread
-from dmc_mapping.models.trunk_types import PREPROCESSINGS, ExportedTrunk, GraphRunner, Preprocessing, TrunkInterface
+from dmc_mapping.models.trunk_types import PREPROCESSINGS, GraphRunner, Preprocessing, TrunkInterface
 
 FIGURES_FILE = "figures.json"
 #: the share of each budget allowance a verdict measured on the probe photographs may use. They stand
@@ -130,12 +129,6 @@ def head_runner(spec: BackboneSpec, precision: str, threads: int = 0) -> GraphRu
     return runner
 
 
-def _engine(spec: BackboneSpec, preprocessing: Preprocessing, runner: GraphRunner,
-            interface: TrunkInterface) -> InferenceEngine:  # fmt: skip
-    exported = ExportedTrunk(runner, interface, runner.precision)
-    return InferenceEngine(spec, torch.device("cpu"), preprocessing, exported=exported)
-
-
 @on_torch_thread
 def measure_attempts(
     spec: BackboneSpec,
@@ -152,7 +145,7 @@ def measure_attempts(
     entry = trunk_entry(spec, preprocessing, "openvino", backbone)
     interface = TrunkInterface.from_meta(entry.meta)
     resmem = has_resmem_head(spec, preprocessing)
-    fp32 = _engine(spec, preprocessing, load_runner("openvino", entry, threads), interface)
+    fp32 = InferenceEngine.on_graph(spec, preprocessing, load_runner("openvino", entry, threads), interface)
     reference: Measurement = measure(fp32, frames, head_runner(spec, "fp32", threads) if resmem else None, references)
     del fp32  # one trunk's weights compiled at a time
     head = head_runner(spec, head_precision("bf16"), threads) if resmem else None
@@ -164,7 +157,8 @@ def measure_attempts(
         except ValueError as error:  # this graph has no tensor to cut at there
             attempts.append({"attempt": attempt.name, "applicable": False, "describe": str(error)})
             continue
-        figures = compare(reference, measure(_engine(spec, preprocessing, runner, interface), frames, head, references))
+        candidate = InferenceEngine.on_graph(spec, preprocessing, runner, interface)
+        figures = compare(reference, measure(candidate, frames, head, references))
         kept = figures.within(budget)
         attempts.append({"attempt": attempt.name, "applicable": True, **asdict(figures), "within_budget": kept,
                          "describe": figures.describe(budget)})  # fmt: skip

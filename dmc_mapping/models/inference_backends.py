@@ -200,7 +200,9 @@ class OpenVinoRunner:
 
 
 class OnnxRuntimeRunner:
-    """An ONNX model in an ONNX Runtime CPU session, all graph optimisations on."""
+    """An ONNX model in an ONNX Runtime CPU session, all graph optimisations on, its threads not
+    spinning after a run: on 2 cores they took the next computation's CPU (an OpenVINO pass right
+    after one took 47-72 ms with spinning, 40-43 ms without; ONNX Runtime's own 106 against 114 ms)."""
 
     backend = "onnxruntime"
     precision = "fp32"
@@ -211,6 +213,7 @@ class OnnxRuntimeRunner:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
         options.inter_op_num_threads = 1
+        options.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if threads > 0:
             options.intra_op_num_threads = threads
         self._session = ort.InferenceSession(str(model_path), options, providers=["CPUExecutionProvider"])

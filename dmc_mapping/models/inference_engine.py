@@ -26,6 +26,7 @@ from dmc_mapping.models.trunk_types import (
     LOGITS,
     POOLED,
     ExportedTrunk,
+    GraphRunner,
     Preprocessing,
     TrunkInterface,
     TrunkOutput,
@@ -127,6 +128,13 @@ class InferenceEngine:
         self._frames_lock = threading.Lock()
         self._mean = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+
+    @classmethod
+    def on_graph(cls, spec: BackboneSpec, preprocessing: Preprocessing, runner: GraphRunner,
+                 interface: TrunkInterface) -> InferenceEngine:  # fmt: skip
+        """An engine on the CPU around a compiled trunk graph, in the precision the runner computes in
+        (the accuracy measurements build their candidates so, outside the process registry)."""
+        return cls(spec, torch.device("cpu"), preprocessing, exported=ExportedTrunk(runner, interface, runner.precision))
 
     def describe(self) -> str:
         """Backend and precision, and why: what a node logs at start-up and puts on /diagnostics."""

@@ -3,8 +3,11 @@
 Naive INT8 (NNCF defaults, 45 frames) ran ResNet-152 3x faster here but moved ResMem by up to 0.085
 (its scores on the sample spread over ~0.1) and the scene embedding down to cosine 0.944. So an
 INT8 trunk is measured against the FP32 one on held-back frames (never the calibration frames) and
-cached only if it meets ``accuracy.BUDGET``; attempts go from plain quantization towards more layers in
-FP32 (ignored scopes: the stem and the first stages, where the sample showed the error starts).
+cached only if it meets ``accuracy.BUDGET`` (BF16's); attempts go from plain quantization towards
+more layers in FP32 (ignored scopes: the stem and the first stages, where the sample showed the
+error starts). NNCF's accuracy-aware quantization, measured with that budget on this AMX-INT8 CPU,
+was still six times over it after reverting eleven layer groups (docs/inference.md), so it is no
+attempt here.
 The ResMem head is never quantized: it stays an FP32 graph of its own.
 When no attempt meets the budget, :func:`quantize_trunk` returns the figures of each attempt and
 nothing is cached, so ``precision: int8`` refuses with them instead of running a degraded model.
@@ -27,7 +30,7 @@ from dmc_mapping.models.exported_graphs import trunk_entry, trunk_fields
 from dmc_mapping.models.inference_backends import OPENVINO_FILE, OpenVinoRunner
 from dmc_mapping.models.inference_engine import InferenceEngine
 from dmc_mapping.models.resmem_head import ResMemHead
-from dmc_mapping.models.trunk_types import ExportedTrunk, GraphRunner, Preprocessing, TrunkInterface
+from dmc_mapping.models.trunk_types import GraphRunner, Preprocessing, TrunkInterface
 
 
 @dataclass(frozen=True)
@@ -42,7 +45,7 @@ class Attempt:
 #: from the fastest to the most conservative (patterns match the exported trunk's ONNX node names).
 #: Measured on the sample (docs/inference.md): keeping the classifier and layer4 in FP32 left the
 #: pooled cosine where plain INT8 put it (0.974), so the later attempts keep the early layers in
-#: FP32 instead (0.988 with the stem and layer1, 0.989 with layer2 too; the budget is 0.995).
+#: FP32 instead (0.988 with the stem and layer1, 0.989 with layer2 too; the budget was 0.995, now 0.999).
 ATTEMPTS = (
     Attempt("int8 everywhere", ()),
     Attempt("stem and layer1 fp32", (r"/backbone/network/conv1/.*", r".*/layer1/.*"), "mixed"),
@@ -125,8 +128,8 @@ def quantize_trunk(
         with tempfile.TemporaryDirectory(prefix="dmc_int8_") as staging:
             xml = pathlib.Path(staging) / OPENVINO_FILE
             ov.save_model(quantized, str(xml), compress_to_fp16=False)
-            exported = ExportedTrunk(OpenVinoRunner(xml, threads, "int8"), fp32_engine.interface, "int8")
-            candidate = InferenceEngine(spec, fp32_engine.device, preprocessing, exported=exported)
+            runner = OpenVinoRunner(xml, threads, "int8")
+            candidate = InferenceEngine.on_graph(spec, preprocessing, runner, fp32_engine.interface)
             figures = compare(reference, measure(candidate, heldout_frames, resmem_head, reference_images))
         kept = figures.within()
         result.attempts.append({"attempt": attempt.name, **asdict(figures), "within_budget": kept,
