@@ -61,8 +61,8 @@ def resolve_backend(backend: str, device_type: str) -> str:
 
 def check_precision(backend: str, precision: str) -> str:
     """The precision name, lower-cased; ``bf16`` and ``int8`` exist for OpenVINO only (torch and
-    ONNX Runtime run FP32, so ``auto`` means FP32 there). Whether this CPU has BF16 is
-    :func:`openvino_cpu` 's answer, checked where the trunk is built."""
+    ONNX Runtime run FP32, so ``auto`` means FP32 there). Whether this CPU has BF16 is for
+    :func:`openvino_cpu` to say, where the trunk is built."""
     name = precision.strip().lower()
     if name not in PRECISIONS:
         raise ValueError(f"unknown precision {precision!r}: use one of {', '.join(PRECISIONS)}")
