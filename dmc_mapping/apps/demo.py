@@ -66,9 +66,12 @@ DIAGNOSTICS_WAIT_S = 5.0
 #: nearly every frame. threshold_S is ``--threshold-s``.
 DEMO_SAMPLER = {"b_mem": -0.5, "threshold_mem": 0.75, "dist_min": 2.0, "dist_max": 20.0}
 DEMO_THRESHOLD_S = 0.38
-#: the nodes' networks: the defaults of every command (model_options); the demo shows --backbone,
-#: --device and --inference-backend of them
-DEMO_MODEL = ModelSettings()
+#: the nodes' networks: the defaults of every command (model_options) but the precision, FP32, the
+#: reference every host computes alike: with ``auto`` a host with BF16 takes two more keyframes of the
+#: sample (frames 93 and 101 lie within 0.0004 of threshold_S), so the documented figures would
+#: depend on the CPU (docs/demo.md). The demo shows --backbone, --device, --inference-backend and
+#: --precision of them
+DEMO_MODEL = ModelSettings(precision="fp32")
 
 
 class DemoError(RuntimeError):
@@ -126,7 +129,8 @@ def node_overrides(config: DemoConfig, sample: SampleSet) -> dict[str, dict[str,
     from dmc_mapping.core.dynamic_objects import hog_available
 
     inputs = {"image_topic": sample.image_topic, "image_transport": sample.image_transport}
-    networks = {"device": config.model.device, "inference_backend": config.model.inference_backend}
+    networks = {"device": config.model.device, "inference_backend": config.model.inference_backend,
+                "precision": config.model.precision}
     memorability: dict[str, object] = {**inputs, **networks}
     if config.model.backbone == "tiny":
         memorability["w_memorability"] = 0.0
@@ -164,7 +168,8 @@ def shared_engine(config: DemoConfig) -> InferenceEngine | None:
     from dmc_mapping.models.engine import get_engine
 
     model = config.model
-    return get_engine(model.backbone_spec, "resmem", model.device, backend=model.inference_backend)
+    return get_engine(model.backbone_spec, "resmem", model.device, backend=model.inference_backend,
+                      precision=model.precision)
 
 
 def check_classifier(diagnostics: DiagnosticsWatcher) -> None:
@@ -319,7 +324,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="map store to build; replaced on every run (default %(default)s)")
     parser.add_argument("--json", dest="json_path", type=Path, default=None, help="write the figures as JSON here")
     # the demo runs resnet152_imagenet or tiny (a random test network, ResMem off): DemoConfig.validate
-    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.DEVICE | ModelOption.INFERENCE_BACKEND, DEMO_MODEL)
+    add_model_arguments(parser, ModelOption.BACKBONE | ModelOption.DEVICE | ModelOption.INFERENCE, DEMO_MODEL)
     parser.add_argument("--descriptor", choices=DESCRIPTORS, default=d.descriptor,
                         help="localization descriptor (default %(default)s)")
     parser.add_argument("--tolerance-m", type=float, default=d.tolerance_m,
