@@ -87,9 +87,11 @@
     map_busy_timeout_s: 2.0                   # s a keyframe write waits for another process's lock (then map_busy)
     map_frame_policy: auto                    # auto | localize | odometry: a robot joining a map holds keyframes until localized
     map_frame_topic: localizer/map_to_odom    # the localizer's confident corrections that place a joining robot
-    map_frame_confirmations: 3                # corrections (at least) that must agree before it writes
-    map_frame_agreement_m: 1.0                # m within which they agree
-    map_frame_travel_m: 10.0                  # m of driving over which they must agree
+    map_frame_match_topic: localizer/match    # its matches: each correction's image stamp and matched keyframe
+    map_frame_confirmations: 3                # confident matches (at least) the fitted map <- odom must agree with
+    map_frame_agreement_m: 1.0                # m within which a match agrees with the fit (and a refinement may move it)
+    map_frame_travel_m: 10.0                  # m of driving the agreeing matches must span
+    map_frame_heading_stddev_rad: 0.025       # the fit's heading standard deviation at most before it writes
     map_frame_max_held: 200                   # keyframes held meanwhile (the oldest dropped beyond this, counted)
     # --- Algorithm 1 (runtime-changeable; a change applies from the next frame) ---
     strategy: dmc                             # dmc | distance | memorability | context (the paper's baselines)

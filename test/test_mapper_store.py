@@ -1,7 +1,7 @@
 """The mapper and its map store (issue 21's file operations, issue 25's fleet store): reset backups
 that never overwrite one another, save_path refusals, a map file deleted underneath, one mapper per
 file, a mapper on a PostgreSQL map (robot and session recorded), and a joining robot that holds its
-keyframes until the localizer's map->odom places it in the map's frame. Real nodes over real DDS."""
+keyframes until the localizer's confident matches place it in the map's frame. Real nodes over real DDS."""
 
 from __future__ import annotations
 
@@ -13,11 +13,14 @@ import pytest
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import TransformStamped
 from helpers_mapper import make_route
+from std_msgs.msg import Header
 from test_mapper_node import DMC_PARAMS, InProcess, stored
 
 from dmc_mapping.core.visual_map import MapLockedError, open_map
 from dmc_mapping.nodes import dmc_mapper_node
 from dmc_mapping.nodes.dmc_mapper_node import DmcMapperNode, reset_backup_path
+from dmc_mapping.ros.conversions import ns_to_stamp
+from dmc_mapping.ros.diagnostics import result_array
 from dmc_mapping.ros.harness import RosHarness
 from dmc_mapping.ros.qos import RESULT_QOS
 
@@ -153,8 +156,7 @@ def test_a_robot_joining_a_map_holds_its_keyframes_until_localized_then_writes_t
     first = InProcess(harnesses(), map_url, DMC_PARAMS)  # type: ignore[arg-type]
     first_ids = accepted_ids(first.play(make_route(20)))
     first.close()
-    second = InProcess(harnesses(), map_url, DMC_PARAMS, map_frame_confirmations=2,  # type: ignore[arg-type]
-                       map_frame_travel_m=0.0)  # the two corrections come while the robot stands
+    second = InProcess(harnesses(), map_url, DMC_PARAMS)  # type: ignore[arg-type]
     route = make_route(40, seed=11, start_index=100)
     waiting = second.play(route[:20])
     held = [d for d in waiting if d["reason"] == "held_for_map_frame"]
@@ -162,14 +164,18 @@ def test_a_robot_joining_a_map_holds_its_keyframes_until_localized_then_writes_t
     with open_map(map_url) as store:
         assert store.keyframe_ids().tolist() == first_ids  # nothing in this robot's own frame entered the map
     corrections = second.ros.node.create_publisher(TransformStamped, "/localizer/map_to_odom", RESULT_QOS)
-    second.player.spin_until(lambda: corrections.get_subscription_count() > 0, "the mapper to hear map->odom")
-    correction = TransformStamped()
-    correction.header.frame_id, correction.child_frame_id = "map", "odom"
-    t, q = correction.transform.translation, correction.transform.rotation
-    t.x, t.y = 100.0, 50.0
-    q.x, q.y, q.z, q.w = yaw(math.pi / 2)
-    for _ in range(2):
+    matches = second.ros.node.create_publisher(DiagnosticArray, "/localizer/match", RESULT_QOS)
+    second.player.spin_until(lambda: corrections.get_subscription_count() > 0 and matches.get_subscription_count() > 0,
+                             "the mapper to hear map->odom and the matches")  # fmt: skip
+    for frame in route[:20]:  # the localizer's confident matches along the 20 frames driven: a baseline to fit
+        header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id="map")
+        correction = TransformStamped(header=header, child_frame_id="odom")
+        t, q = correction.transform.translation, correction.transform.rotation
+        t.x, t.y = 100.0, 50.0
+        q.x, q.y, q.z, q.w = yaw(math.pi / 2)
         corrections.publish(correction)
+        values = {"confident": True, "pose_stamp_ns": frame.stamp_ns, "keyframe_id": first_ids[0]}
+        matches.publish(result_array(header, "localizer", "confident", values))
 
     def written() -> int:
         with open_map(map_url) as store:

@@ -11,7 +11,7 @@ this node publishes as accepted is already durable (committed to the file, or on
 ``postgresql://`` map store, docs/fleet.md). A map file takes one mapper (its writer lock), and a
 file deleted or replaced underneath fails every later write (ERROR on /diagnostics) until
 ``~/reset`` re-creates it. A mapper that joins a map other robots built holds its keyframes until
-its localizer's ``localizer/map_to_odom`` says where it is (``core.map_frame``). Every frame that comes in gets exactly
+its localizer's confident matches fit where it is (``core.map_frame``). Every frame that comes in gets exactly
 one message on ``visual_map/decisions`` (accepted, rejected or skipped with its reason), which is
 what lets a bag replay run in lock-step with the mapper. Every name is relative (``__ns`` moves them).
 
@@ -46,10 +46,15 @@ from std_srvs.srv import SetBool, Trigger
 from dmc_mapping.core.map_frame import (
     DEFAULT_AGREEMENT_M,
     DEFAULT_CONFIRMATIONS,
+    DEFAULT_HEADING_STDDEV_RAD,
     DEFAULT_MAX_HELD,
     DEFAULT_TRAVEL_M,
+    CorrectionJoin,
+    FramePair,
     FrameState,
     MapFrameAlignment,
+    MatchedCorrection,
+    confident_match,
 )
 from dmc_mapping.core.map_views import UNCLASSIFIED
 from dmc_mapping.core.parameters import Rule
@@ -166,19 +171,25 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               min=0.01, max=600.0, read_only=True),
     ParamSpec("map_frame_policy", "auto", "Where keyframe poses go. odometry: as they come (this robot's odometry "
               "is the map frame); localize: when the map already holds another session's keyframes, hold new "
-              "ones until localizer/map_to_odom agrees with itself, then write them in the map frame; auto: "
-              "localize for a postgresql:// map, odometry for a file.", choices=("auto", "localize", "odometry"),
+              "ones until the localizer's confident matches fit one map <- odom, then write them in the map frame; "
+              "auto: localize for a postgresql:// map, odometry for a file.", choices=("auto", "localize", "odometry"),
               read_only=True),
     ParamSpec("map_frame_topic", "localizer/map_to_odom", "The localizer's confident map->odom corrections "
               "(geometry_msgs/TransformStamped) that place a joining robot in the map frame.", read_only=True),
-    ParamSpec("map_frame_confirmations", DEFAULT_CONFIRMATIONS, "Corrections at least that must agree (within "
-              "map_frame_agreement_m) over map_frame_travel_m of driving before a joining robot writes keyframes.",
-              min=1, max=1000, read_only=True),
-    ParamSpec("map_frame_agreement_m", DEFAULT_AGREEMENT_M, "Metres within which corrections agree.",
-              min=0.01, max=1000.0, read_only=True),
-    ParamSpec("map_frame_travel_m", DEFAULT_TRAVEL_M, "Metres of driving over which the corrections must agree "
-              "(a localizer stuck on one keyframe gives corrections that move with the robot).",
+    ParamSpec("map_frame_match_topic", "localizer/match", "The localizer's matches (DiagnosticArray): a "
+              "correction is used with its match (the image's stamp, the keyframe matched).", read_only=True),
+    ParamSpec("map_frame_confirmations", DEFAULT_CONFIRMATIONS, "Confident matches at least that the fitted "
+              "map <- odom must agree with (within map_frame_agreement_m) before a joining robot writes keyframes.",
+              min=2, max=1000, read_only=True),
+    ParamSpec("map_frame_agreement_m", DEFAULT_AGREEMENT_M, "Metres within which a match's position agrees with "
+              "the fit (an inlier), and which a refinement may move an inlier by.", min=0.01, max=1000.0,
+              read_only=True),
+    ParamSpec("map_frame_travel_m", DEFAULT_TRAVEL_M, "Metres of driving the agreeing matches must span (a "
+              "localizer stuck on one keyframe gives positions that stay put while the robot drives).",
               min=0.0, max=10000.0, read_only=True),
+    ParamSpec("map_frame_heading_stddev_rad", DEFAULT_HEADING_STDDEV_RAD, "The fit's heading standard deviation "
+              "(the position error over the matches' baseline) at most before keyframes are written.",
+              min=0.0001, max=3.2, read_only=True),
     ParamSpec("map_frame_max_held", DEFAULT_MAX_HELD, "Keyframes held while waiting for the map frame; beyond "
               "this the oldest is dropped (counted held_dropped).", min=1, max=100000, read_only=True),
     # --- Algorithm 1 ---
@@ -305,8 +316,13 @@ class DmcMapperNode(Node):
                                      latched_qos()),
         ]  # fmt: skip
         if self._alignment.state is not FrameState.OWN:
-            self._result_subscriptions.append(self.create_subscription(
-                TransformStamped, str(values["map_frame_topic"]), self._on_map_to_odom, RESULT_QOS))  # fmt: skip
+            self._corrections = CorrectionJoin()
+            self._result_subscriptions += [
+                self.create_subscription(TransformStamped, str(values["map_frame_topic"]), self._on_map_to_odom,
+                                         RESULT_QOS),
+                self.create_subscription(DiagnosticArray, str(values["map_frame_match_topic"]), self._on_match,
+                                         RESULT_QOS),
+            ]  # fmt: skip
         self._map_services = [
             self.create_service(Trigger, "~/save_map", self._on_save_map, qos_profile=SERVICE_QOS),
             self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=SERVICE_QOS),
@@ -418,6 +434,7 @@ class DmcMapperNode(Node):
             join_existing=join, confirmations=int(values["map_frame_confirmations"]),  # type: ignore[call-overload]
             agreement_m=float(values["map_frame_agreement_m"]),  # type: ignore[arg-type]
             travel_m=float(values["map_frame_travel_m"]),  # type: ignore[arg-type]
+            heading_stddev_rad=float(values["map_frame_heading_stddev_rad"]),  # type: ignore[arg-type]
             max_held=int(values["map_frame_max_held"]),  # type: ignore[call-overload]
         )
 
@@ -592,6 +609,7 @@ class DmcMapperNode(Node):
             self._submit(frame)
         self._join.reset()
         self._decisions.submit(self._sampler.reset, always=True)
+        self._decisions.submit(self._restart_map_frame, always=True)
 
     # --- decisions ------------------------------------------------------------------------
 
@@ -683,7 +701,9 @@ class DmcMapperNode(Node):
         """Write a keyframe in the map frame (decision worker, under the decide lock); store counters to /diagnostics."""
         keyframe.position, keyframe.orientation = self._alignment.to_map(keyframe.position, keyframe.orientation)
         try:
-            return self._map.append(keyframe)
+            keyframe_id = self._map.append(keyframe)
+            self._alignment.wrote(keyframe_id)  # the localizer matching it is this robot's own fit fed back
+            return keyframe_id
         finally:
             for key, count in self._map.counters().items():  # a server store's reconnects, as counters
                 self._stats.count(f"store_{key}", count - self._stats.get(f"store_{key}"))
@@ -717,24 +737,46 @@ class DmcMapperNode(Node):
             self._stats.count("bad_map_to_odom")
             self._stats.warn_throttled("bad_map_to_odom", f"ignoring a map->odom correction: {error}")
             return
-        latest = self._trajectory.latest
-        travelled = self._trajectory.path_position_at(stamp_to_ns(msg.header.stamp))
-        if travelled is None and latest is not None:
-            travelled = self._trajectory.path_position_at(latest.stamp_ns)
-        if travelled is None:
-            return  # no odometry yet: the correction cannot be placed on this robot's path
-        self._decisions.submit(lambda: self._observe_correction(correction, travelled), always=True)
+        self._use_match(self._corrections.add_correction(stamp_to_ns(msg.header.stamp), correction))
 
-    def _observe_correction(self, correction: RigidTransform, travelled_m: float) -> None:
-        """A confident correction (decision worker): once they agree, the held keyframes are written."""
+    def _on_match(self, msg: DiagnosticArray) -> None:
+        query_stamp_ns = stamp_to_ns(msg.header.stamp)
+        for status in msg.status:
+            try:
+                match = confident_match({kv.key: kv.value for kv in status.values})
+            except ValueError as error:
+                self._stats.count("bad_localizer_match")
+                self._stats.warn_throttled("bad_localizer_match", f"ignoring a localizer match: {error}")
+                continue
+            if match is not None:
+                self._use_match(self._corrections.add_match(match[0], query_stamp_ns, match[1]))
+
+    def _use_match(self, matched: MatchedCorrection | None) -> None:
+        """A confident match with its correction: where this robot was in its odometry at the matched
+        image's stamp and in the map then, a pair for the fit."""
+        if matched is None:
+            return
+        pose = self._trajectory.pose_at(matched.query_stamp_ns)
+        travelled = self._trajectory.path_position_at(matched.query_stamp_ns)
+        if pose is None or travelled is None:
+            self._stats.count("map_frame_match_without_odometry")
+            return
+        in_map = matched.map_to_odom.compose(RigidTransform(pose.position)).translation
+        pair = FramePair(pose.position, in_map, travelled)
+        self._decisions.submit(lambda: self._observe_match(pair, matched.keyframe_id), always=True)
+
+    def _observe_match(self, pair: FramePair, keyframe_id: int) -> None:
+        """A pair for the fit (decision worker): once it is good enough, the held keyframes are written."""
         with self._decide_lock:
-            aligned = self._alignment.observe(correction, travelled_m)
-            self._stats.set("map_frame", str(self._alignment.state))
-            self._stats.set("map_frame_corrections", self._alignment.counts["corrections"])
+            aligned = self._alignment.observe(pair, keyframe_id)
+            self._map_frame_diagnostics()
             if not aligned:
                 return
             held = self._alignment.release()
-            self.get_logger().info(f"localized in the map's frame: writing the {len(held)} held keyframes")
+            fit = self._alignment.fit
+            self.get_logger().info(f"localized in the map's frame ({fit.inliers} matches over {fit.travel_m:.0f} m, "
+                                   f"heading +-{fit.heading_stddev_rad:.3f} rad): writing the {len(held)} held "
+                                   "keyframes")  # fmt: skip
             written = []
             for frame, keyframe in held:
                 try:
@@ -745,6 +787,16 @@ class DmcMapperNode(Node):
             self._stats.set("held", 0)
         for frame, keyframe, keyframe_id in written:
             self._announce_keyframe(frame, keyframe, keyframe_id)
+
+    def _restart_map_frame(self) -> None:
+        """Time restarted (decision worker): the fit was of the odometry before; a joining robot waits again."""
+        with self._decide_lock:
+            self._alignment.restart()
+            self._map_frame_diagnostics()
+
+    def _map_frame_diagnostics(self) -> None:
+        for key, value in self._alignment.diagnostics().items():
+            self._stats.set(key, value)
 
     def _announce_keyframe(self, frame: JoinedFrame[CameraFrame], keyframe: Keyframe, keyframe_id: int) -> None:
         self._map_topics.announce(frame.image.header, keyframe, self._odom_frame_id)
