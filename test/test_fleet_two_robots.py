@@ -1,10 +1,11 @@
 """Two robots, one map frame: robot 1 maps the first two thirds of the sample route into a PostgreSQL
 map; robot 2 maps the last two thirds of another traversal of it with odometry from another origin
 (a known rigid transform), its localizer on the server map itself (following it: robot 2's own
-keyframes join its index as they commit). Its mapper holds its keyframes until the localizer's
-map->odom agrees, then writes them in the map's frame: keyframes of the same place from both robots
-end up within 2 m of each other. Real nodes, real DDS, a real server; the figures are printed
-(pytest -s)."""
+keyframes join its index as they commit), with the localizer's defaults. Its mapper holds its
+keyframes until the map <- odom fitted to the localizer's confident matches is good enough, then
+writes them in the map's frame: keyframes of the same place from both robots end up within 2 m of
+each other, and the fitted heading within three of its standard deviations of the true one. Real
+nodes, real DDS, a real server; the figures are printed (pytest -s)."""
 
 from __future__ import annotations
 
@@ -38,16 +39,30 @@ ODOM_ORIGIN = RigidTransform((40.0, -25.0, 0.0), (0.0, 0.0, math.sin(0.25), math
 FIRST, SECOND = range(0, 100), range(50, 150)  # frame indices of each robot's part: 50 frames overlap
 #: seconds between robot 2's frames: time for its localizer to match each one
 PERIOD_S = 0.3
-#: robot 2's descriptor: patchnorm 64x32-8 without CLAHE. With the localizer's default (64x32-16, CLAHE)
-#: this route's same-place pairs end up to 2.62 m apart: its confident matches stop earlier, and the
-#: map frame renewed from the last ones is 0.03 rad off, which robot 2's later keyframes carry (docs/fleet.md)
-DESCRIPTOR = {"patchnorm_patch": 8, "patchnorm_clahe": False}
 
 
 def traversal(bag: Path) -> list[tuple[int, np.ndarray, PoseSample]]:
     """(stamp, RGB, world pose) of every frame of a sample traversal (odometry has the images' stamps)."""
     poses = {p.stamp_ns: p for p in (odometry_to_pose(m) for _, _, m in iter_messages(bag, ("/odom",)))}
     return [(stamp, rgb, poses[stamp]) for stamp, rgb in iter_images(bag)]
+
+
+class MapperDiagnostics:
+    """The last /diagnostics values of one mapper."""
+
+    def __init__(self, ros: RosHarness, name: str) -> None:
+        self.name, self.values, self.lock = name, {}, threading.Lock()
+        ros.node.create_subscription(DiagnosticArray, "/diagnostics", self._on, 50)
+
+    def _on(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name == self.name:
+                with self.lock:
+                    self.values = {kv.key: kv.value for kv in status.values}
+
+    def get(self) -> dict[str, str]:
+        with self.lock:
+            return dict(self.values)
 
 
 class Robot:
@@ -111,12 +126,16 @@ def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_u
         robot1_ids = set(store.keyframe_ids().tolist())
     with RosHarness("fleet_two_robots") as ros:
         robot2 = Robot(ros, "/robot2")
-        ros.add_node(LocalizerNode, {"map_path": map_url, "publish_tf": False, **DESCRIPTOR}, namespace="/robot2")
+        diagnostics = MapperDiagnostics(ros, "/robot2/dmc_mapper_node")
+        ros.add_node(LocalizerNode, {"map_path": map_url, "publish_tf": False}, namespace="/robot2")  # its defaults
         mapper = ros.add_node(DmcMapperNode, mapping, namespace="/robot2")
         wait_for(lambda: robot2.images.get_subscription_count() >= 2, "robot 2's mapper and localizer")
         robot2.drive([second[i] for i in SECOND], ODOM_ORIGIN, PERIOD_S)
         wait_for(lambda: mapper._alignment.held == 0, "robot 2's held keyframes to be written")
         held = sum(d.get("reason") == "held_for_map_frame" for d in robot2.decisions)
+        wait_for(lambda: diagnostics.get().get("map_frame_pairs") == str(mapper._alignment.counts["pairs"]),
+                 "robot 2's mapper's /diagnostics of its last match")  # fmt: skip
+        fit = diagnostics.get()
     with open_map(map_url) as store:
         keyframes = list(store.iter_keyframes(with_images=False))
     by_stamp = {kf.stamp_ns: kf for kf in keyframes}
@@ -135,6 +154,13 @@ def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_u
           f"robot 2 against its true poses: median {np.median(errors):.2f} m, max {max(errors):.2f} m; "
           f"same place, both robots ({len(same_place)} pairs): median {np.median(same_place):.2f} m, "
           f"max {max(same_place):.2f} m")  # fmt: skip
+    heading_error = float(fit["map_frame_yaw_rad"]) - 2.0 * math.atan2(ODOM_ORIGIN.rotation[2], ODOM_ORIGIN.rotation[3])
+    print(f"robot 2's fit: {fit['map_frame_inliers']} of {fit['map_frame_pairs']} matches (refined "
+          f"{fit.get('map_frame_refined', 0)} times, {fit.get('map_frame_own_matches', 0)} matches of its own "
+          f"keyframes left out), residual {fit['map_frame_residual_m']} m, baseline {fit['map_frame_baseline_m']} m, "
+          f"heading {heading_error:+.4f} rad off (standard deviation {fit['map_frame_heading_stddev_rad']} rad)")
+    assert fit["map_frame"] == "aligned"
+    assert abs(heading_error) < 3.0 * float(fit["map_frame_heading_stddev_rad"])
     assert held > 0 and len(two) > 0.8 * len(SECOND)
     assert len(same_place) >= 40  # of the 50 frames both robots drove
     assert max(same_place) < 2.0
