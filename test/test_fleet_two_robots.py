@@ -155,8 +155,8 @@ def test_two_robots_from_two_origins_end_in_one_map_frame(repo_root: Path, map_u
           f"same place, both robots ({len(same_place)} pairs): median {np.median(same_place):.2f} m, "
           f"max {max(same_place):.2f} m")  # fmt: skip
     heading_error = float(fit["map_frame_yaw_rad"]) - 2.0 * math.atan2(ODOM_ORIGIN.rotation[2], ODOM_ORIGIN.rotation[3])
-    print(f"robot 2's fit: {fit['map_frame_inliers']} of {fit['map_frame_pairs']} matches (refined "
-          f"{fit.get('map_frame_refined', 0)} times, {fit.get('map_frame_own_matches', 0)} matches of its own "
+    print(f"robot 2's fit: {fit['map_frame_inliers']} of {fit['map_frame_pairs']} matches (refinements "
+          f"{fit.get('map_frame_refined', 0)}, {fit.get('map_frame_own_matches', 0)} matches of its own "
           f"keyframes left out), residual {fit['map_frame_residual_m']} m, baseline {fit['map_frame_baseline_m']} m, "
           f"heading {heading_error:+.4f} rad off (standard deviation {fit['map_frame_heading_stddev_rad']} rad)")
     assert fit["map_frame"] == "aligned"
