@@ -31,12 +31,12 @@ setup(
     tests_require=["pytest"],
     entry_points={
         "console_scripts": [
-            "scene_classifier_node = dmc_mapping.nodes.scene_classifier_node:main",
-            "memorability_node = dmc_mapping.nodes.memorability_node:main",
-            "dmc_mapper_node = dmc_mapping.nodes.dmc_mapper_node:main",
-            "dmc_mapper_lifecycle_node = dmc_mapping.nodes.dmc_mapper_lifecycle_node:main",
-            "localizer_node = dmc_mapping.nodes.localizer_node:main",
-            "localizer_lifecycle_node = dmc_mapping.nodes.localizer_lifecycle_node:main",
+            "scene_classifier_node = dmc_mapping.nodes.console_scripts:scene_classifier_node",
+            "memorability_node = dmc_mapping.nodes.console_scripts:memorability_node",
+            "dmc_mapper_node = dmc_mapping.nodes.console_scripts:dmc_mapper_node",
+            "dmc_mapper_lifecycle_node = dmc_mapping.nodes.console_scripts:dmc_mapper_lifecycle_node",
+            "localizer_node = dmc_mapping.nodes.console_scripts:localizer_node",
+            "localizer_lifecycle_node = dmc_mapping.nodes.console_scripts:localizer_lifecycle_node",
             "dmc-mapping = dmc_mapping.cli:main",
         ],
     },

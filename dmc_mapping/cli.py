@@ -9,6 +9,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from contextlib import nullcontext
+
+from dmc_mapping.stop_signals import stop_signals_taken
 
 #: name -> (module implementing it, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -25,6 +28,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("dmc_mapping.evaluation.report", "write the HTML report with plots"),
     "bench": ("dmc_mapping.benchmarks.commands", "stage and pipeline benchmarks"),
 }
+
+#: commands that run ROS nodes until Ctrl-C or SIGTERM: the stop signals are taken before their
+#: module is imported, so a signal during the imports is a clean stop too (ros.node_main)
+NODE_COMMANDS = frozenset({"run"})
 
 
 def _usage() -> str:
@@ -45,13 +52,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dmc-mapping: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
     module_name, help_ = COMMANDS[name]
-    module = importlib.import_module(module_name)
-    parser = argparse.ArgumentParser(prog=f"dmc-mapping {name}", description=help_)
-    module.add_arguments(parser)
-    rest, ros_args = split_ros_args(rest)
-    args = parser.parse_args(rest)
-    args.ros_args = ros_args
-    return int(module.run(args) or 0)
+    with stop_signals_taken() if name in NODE_COMMANDS else nullcontext():
+        module = importlib.import_module(module_name)
+        parser = argparse.ArgumentParser(prog=f"dmc-mapping {name}", description=help_)
+        module.add_arguments(parser)
+        rest, ros_args = split_ros_args(rest)
+        args = parser.parse_args(rest)
+        args.ros_args = ros_args
+        return int(module.run(args) or 0)
 
 
 def split_ros_args(argv: list[str]) -> tuple[list[str], list[str]]:

@@ -88,3 +88,28 @@ def test_ctrl_c_at_any_moment_of_the_start_up_or_the_spinning_exits_0(repo_root:
 def test_sigterm_while_the_nodes_spin_exits_0(repo_root: Path, tmp_path: Path) -> None:
     """What ros2 launch, systemd and docker stop a process with."""
     _run_until_all_four_report_then_stop(repo_root, tmp_path, signal.SIGTERM)
+
+
+#: moments after a console script took the stop signals, while it still imports its node's module
+#: (rclpy, numpy, OpenCV: about half a second) and then constructs the node
+CONSOLE_DELAYS_S = [0.0, 0.02, 0.05, 0.1, 0.2, 0.3, 0.5, 0.8]
+
+
+def test_a_console_script_interrupted_while_it_imports_its_node_exits_0(tmp_path: Path) -> None:
+    """The console scripts take the signals before the node's imports (nodes.console_scripts): no
+    KeyboardInterrupt traceback from inside an import."""
+    executable = str(Path(sys.executable).with_name("dmc_mapper_node"))
+    failures = []
+    for index, delay_s in enumerate(CONSOLE_DELAYS_S):
+        folder = tmp_path / f"run{index}"
+        folder.mkdir()
+        process = start_node_process([executable, "--ros-args", "-p", f"map_path:={folder / 'map.db'}"], folder)
+        if not takes_stop_signals(process):
+            failures.append(f"{delay_s} s: the process never took SIGTERM (exit {process.poll()})")
+        time.sleep(delay_s)  # the moment of the interruption is what varies, not a wait for a condition
+        output = interrupt(process)
+        try:
+            _stopped_cleanly(process, output)
+        except AssertionError as failure:
+            failures.append(f"{delay_s} s: {failure}")
+    assert not failures, "\n".join(failures)

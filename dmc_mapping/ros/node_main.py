@@ -15,7 +15,8 @@ Why the signals are handled here and not by rclpy or Python's defaults:
   'pybind11::error_already_set'"); inside the ``exec`` of a dataclass being defined it marks the
   interrupt unhandled, and Python ends itself with SIGINT at exit although the interrupt was caught.
 
-So a signal only records a stop request (:class:`StopSignals`): a start-up in progress finishes the
+So a signal only records a stop request (:class:`dmc_mapping.stop_signals.StopSignals`, taken by
+the console scripts and ``dmc-mapping run`` before their imports): a start-up in progress finishes the
 node it is constructing and constructs no more; a spinning executor returns from its wait. The nodes
 are then destroyed while the context is still valid, so the frames they hold are decided and
 announced, and rclpy is shut down. Later signals change nothing.
@@ -23,82 +24,14 @@ announced, and rclpy is shut down. Later signals change nothing.
 
 from __future__ import annotations
 
-import signal
-import socket
 import sys
-import threading
 from collections.abc import Callable, Sequence
-from types import FrameType
 from typing import TYPE_CHECKING
+
+from dmc_mapping.stop_signals import StopSignals, stop_signals
 
 if TYPE_CHECKING:
     from rclpy.node import Node
-
-#: the signals that stop a node: Ctrl-C, and what ``ros2 launch``, systemd and docker send
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-
-class StopSignals:
-    """SIGINT and SIGTERM as one stop request, from construction until :meth:`restore`.
-
-    The Python handlers do nothing but keep the signals from interrupting (or ending) the process;
-    the work is done by a thread that reads Python's signal wakeup fd, which gets each signal's
-    number the moment it comes, whatever the main thread does (its executor waits in C, where no
-    Python handler runs until something wakes it). That thread calls the ``wake`` given to
-    :meth:`spinning` once, which ends the executor's spin.
-    """
-
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._requested = False
-        self._wake: Callable[[], None] | None = None
-        self._previous: dict[int, object] = {}
-        self._reader, self._writer = socket.socketpair()
-        self._writer.setblocking(False)
-        self._previous_wakeup_fd = -1
-        self._installed = threading.current_thread() is threading.main_thread()
-        if self._installed:  # signal handlers can only be set from the main thread
-            for signum in STOP_SIGNALS:
-                self._previous[signum] = signal.signal(signum, _record_only)
-            self._previous_wakeup_fd = signal.set_wakeup_fd(self._writer.fileno(), warn_on_full_buffer=False)
-        self._watcher = threading.Thread(target=self._watch, name="stop_signals", daemon=True)
-        self._watcher.start()
-
-    @property
-    def requested(self) -> bool:
-        """A stop signal came."""
-        with self._lock:
-            return self._requested
-
-    def spinning(self, wake: Callable[[], None]) -> bool:
-        """A signal from now on calls ``wake``; True if one came already (then do not spin)."""
-        with self._lock:
-            self._wake = wake
-            return self._requested
-
-    def _watch(self) -> None:
-        while data := self._reader.recv(64):
-            if not any(signum in STOP_SIGNALS for signum in data):
-                continue
-            with self._lock:
-                wake = None if self._requested else self._wake
-                self._requested = True
-            if wake is not None:
-                wake()
-
-    def restore(self) -> None:
-        """Put back the handlers found at construction and end the watcher."""
-        if self._installed:
-            signal.set_wakeup_fd(self._previous_wakeup_fd)
-            for signum, handler in self._previous.items():
-                signal.signal(signum, handler)  # type: ignore[arg-type]
-        self._writer.close()  # the watcher reads the end of the stream and returns
-        self._watcher.join()
-        self._reader.close()
-
-
-def _record_only(_signum: int, _frame: FrameType | None) -> None:
-    """A stop signal's Python handler: the wakeup fd has its number already (see StopSignals)."""
 
 
 def run_node(
@@ -119,7 +52,7 @@ def run_nodes(
 ) -> int:
     """Construct the nodes in order, spin them on one single-threaded executor until a stop signal
     or an external shutdown, destroy them (last first) and shut rclpy down: the exit status."""
-    stop = StopSignals()
+    stop = stop_signals()
     try:
         return _run(factories, name, args, refused, stop)
     finally:
